@@ -1,0 +1,216 @@
+"""The stages, as functions of explicit paths: mesh -> model.h5, simulate -> results.h5, post -> VTU/PNG/report.
+
+    runs/<scene>/model.h5      mesh stage      (nodes, hexes, materials, levels; simulate.model)
+    runs/<scene>/results.h5    simulate stage  (full time series; simulate.results)
+    runs/<scene>/post/         post stage      (step_NNNNN.vtu, results.pvd, von_mises.png, energy.png)
+    runs/<scene>/report.json   post stage      (per-step times, CG iterations, residuals, energies)
+
+Each stage skips its work when its artifact's stored digest matches its inputs (pipeline.artifacts).
+"""
+
+from __future__ import annotations
+
+import datetime
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.artifacts import atomic_file, digest, stored_digest
+from pipeline.errors import InputError
+from pipeline.scene import Scene
+from preprocess.volume import Volume, file_sha256, make_volume, read_volume
+
+Log = Callable[[str], None]
+
+
+class SimulationFailed(RuntimeError):
+    """The run itself broke down (e.g. diverged); exit code 1 with this one-line message."""
+
+
+def run_dir(scene: Scene, out: Path | None = None) -> Path:
+    return Path(out) if out is not None else Path("runs") / scene.name
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).parent, timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+# ------------------------------------------------------------------------------------------- mesh
+def load_volume(scene: Scene) -> Volume:
+    spec = scene.volume
+    if spec.phantom is not None:
+        from workflows.phantoms import PHANTOMS
+
+        fn = PHANTOMS[spec.phantom]
+        labels = fn(spec.size) if spec.size is not None else fn()
+        return make_volume(labels, spec.spacing, spec.origin, spec.direction, path=scene.path,
+                           provenance={"source": f"phantom:{spec.phantom}", "size": list(labels.shape)})
+    return read_volume(spec.path, spec.spacing, spec.origin, spec.direction)
+
+
+def mesh_digest(scene: Scene) -> str:
+    spec = scene.volume
+    source = file_sha256(spec.path) if spec.path is not None and spec.path.is_file() else "phantom"
+    return digest("mesh", scene.section_digest("volume", "materials", "void_labels", "mesh"), source)
+
+
+def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
+    from simulate.model import Model, write_model
+    from simulate.voxel_mesh import voxel_hex_mesh
+
+    target = out_dir / "model.h5"
+    if scene.volume.path is not None and not scene.volume.path.is_file():
+        raise InputError(scene.volume.path, "volume.path", "file not found")
+    want = mesh_digest(scene)
+    if not force and stored_digest(target) == want:
+        log(f"mesh: {target} is up to date")
+        return target
+    vol = load_volume(scene)
+    source = scene.volume.path or scene.path
+    present = set(np.unique(vol.labels).tolist()) - scene.void_labels
+    known = {m.label for m in scene.materials}
+    unknown = sorted(present - known)
+    if unknown:
+        raise InputError(scene.path, "materials",
+                         f"label {unknown[0]} occurs in {source} but has no material (add it, or list it in void_labels)")
+    if not present:
+        raise InputError(source, "labels", "every voxel is void: nothing to simulate")
+    label_to_material = {m.label: i for i, m in enumerate(scene.materials)}
+    mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
+                          scene.void_labels, scene.mesh.coarsen)
+    meta = {"hexcut_version": __version__, "inputs_digest": want, "voxel_spacing": vol.spacing,
+            "origin": vol.origin, "direction": vol.direction, "coarsen": scene.mesh.coarsen,
+            "volume_source": str(vol.provenance.get("source", "")), "volume_shape": np.array(vol.labels.shape)}
+    with atomic_file(target) as tmp:
+        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta))
+    log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
+    return target
+
+
+# --------------------------------------------------------------------------------------- simulate
+def simulate_digest(scene: Scene, model_digest: str) -> str:
+    return digest("simulate", model_digest,
+                  scene.section_digest("boundary", "loads", "solver", "initial"),
+                  str(scene.output.every))
+
+
+def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None,
+                   progress: bool = True, log: Log = print) -> Path:
+    import h5py
+    from tqdm import tqdm
+
+    from simulate.boundary import SelectionError, resolve
+    from simulate.model import read_model
+    from simulate.results import ResultsWriter
+    from simulate.simulation import Simulation, pick_device
+    from simulate.stress import element_stress, von_mises
+
+    model_path = out_dir / "model.h5"
+    target = out_dir / "results.h5"
+    model_digest = stored_digest(model_path)
+    if model_digest is None:
+        raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")
+    if model_digest != mesh_digest(scene):
+        raise InputError(model_path, "model.h5", "out of date for this scene: run `hexcut mesh` (or `hexcut run`)")
+    want = simulate_digest(scene, model_digest)
+    if not force and stored_digest(target) == want:
+        log(f"simulate: {target} is up to date")
+        return target
+    model = read_model(model_path)
+    try:
+        boundary = resolve(model.mesh, scene.boundary, model.lumped_mass())
+    except SelectionError as exc:
+        raise InputError(scene.path, exc.source, str(exc)) from None
+    settings = scene.solver
+    dev = pick_device(device or settings.device)
+    sim = Simulation(model, boundary, settings, device=dev)
+    if any(scene.initial.velocity):
+        sim.set_state(v=np.broadcast_to(np.asarray(scene.initial.velocity), (model.mesh.n_nodes, 3)))
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    every = scene.output.every
+    field_dtype = np.float32 if settings.precision == "float32" else np.float64
+
+    def output(writer, step, t):
+        u = sim.displacement()
+        sigma = element_stress(model, u, settings.corotational)
+        writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma))
+
+    with atomic_file(target) as tmp:
+        writer = ResultsWriter(tmp, model, field_dtype)
+        try:
+            output(writer, 0, 0.0)
+            bar = tqdm(range(1, settings.steps + 1), desc=f"simulate {scene.name}", unit="step",
+                       disable=not progress, file=sys.stderr, dynamic_ncols=True)
+            for step in bar:
+                stats = sim.step()
+                writer.add_step(stats)
+                if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)):
+                    raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
+                                           f"non-finite energy; try a smaller solver.dt or more damping")
+                bar.set_postfix(cg=stats.cg_iterations, res=f"{stats.residual:.1e}")
+                if step % every == 0 or step == settings.steps:
+                    output(writer, step, stats.time)
+            writer.close({
+                "scene": scene.text, "scene_path": str(scene.path), "hexcut_version": __version__,
+                "git_commit": git_commit(), "device": str(sim.device), "device_name": _device_name(sim.device),
+                "precision": settings.precision, "analysis": settings.analysis,
+                "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
+                "started": started, "inputs_digest": want,
+                "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            })
+        except BaseException:
+            writer.abort()
+            raise
+    with h5py.File(target, "r") as f:
+        n_out = f["fields/step"].shape[0]
+    log(f"simulate: {settings.steps} steps on {sim.device}, {n_out} output steps -> {target}")
+    return target
+
+
+def _device_name(device) -> str:
+    try:
+        return str(device.name)
+    except Exception:
+        return str(device)
+
+
+# ------------------------------------------------------------------------------------------- post
+def post_digest(scene: Scene, results_digest: str) -> str:
+    return digest("post", results_digest, scene.section_digest("output"))
+
+
+def post_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
+    from postprocess.report import write_post
+
+    results = out_dir / "results.h5"
+    rd = stored_digest(results)
+    if rd is None:
+        raise InputError(results, "results.h5", "missing or incomplete: run `hexcut simulate` first")
+    model_digest = stored_digest(out_dir / "model.h5")
+    if model_digest is None or simulate_digest(scene, model_digest) != rd:
+        raise InputError(results, "results.h5", "out of date for this scene: run `hexcut simulate` (or `hexcut run`)")
+    want = post_digest(scene, rd)
+    report = out_dir / "report.json"
+    if not force and stored_digest(report) == want:
+        log(f"post: {report} is up to date")
+        return report
+    t0 = time.perf_counter()
+    write_post(scene, out_dir / "model.h5", results, out_dir / "post", report, want)
+    log(f"post: VTU/PVD/PNG in {out_dir / 'post'}, report {report} ({time.perf_counter() - t0:.1f} s)")
+    return report
+
+
+def run_all(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None, progress: bool = True,
+            log: Log = print) -> Path:
+    mesh_stage(scene, out_dir, force, log)
+    simulate_stage(scene, out_dir, force, device, progress, log)
+    return post_stage(scene, out_dir, force, log)

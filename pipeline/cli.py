@@ -1,0 +1,90 @@
+"""``hexcut mesh|simulate|post|run SCENE.yaml``: one command per stage, plus ``run`` for all.
+
+Exit codes: 0 ok, 2 bad input (one line naming the file and field), 1 internal error or failed run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+from pathlib import Path
+
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hexcut",
+        description="Labelled voxel volume -> co-rotational hex FEM on Warp -> VTU/HDF5 stress and topology.",
+        epilog="Outputs go to runs/<scene name>/ unless --out is given. Exit codes: 0 ok, 2 bad input, 1 failure.",
+    )
+    sub = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
+    helps = {
+        "mesh": "labelled volume -> model.h5 (hexahedra, materials)",
+        "simulate": "model.h5 -> results.h5 (time series of displacement, stress, energies)",
+        "post": "results.h5 -> per-step VTU + PVD, PNG previews, report.json",
+        "run": "all stages, each skipped when its output is up to date",
+    }
+    for name, text in helps.items():
+        s = sub.add_parser(name, help=text, description=text)
+        s.add_argument("scene", type=Path, help="scene file (YAML)")
+        s.add_argument("--out", type=Path, default=None, help="output folder (default: runs/<scene name>)")
+        s.add_argument("--force", action="store_true", help="redo the stage(s) even if up to date")
+        if name in ("simulate", "run"):
+            s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
+                           help="override solver.device")
+            s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    os.environ.setdefault("WARP_CACHE_PATH", str(Path(".warp-cache").resolve()))
+    from pipeline.errors import InputError
+
+    try:
+        from pipeline import api
+        from pipeline.scene import load_scene
+
+        scene = load_scene(args.scene)
+        out = api.run_dir(scene, args.out)
+        _quiet_warp()
+        if args.stage == "mesh":
+            api.mesh_stage(scene, out, args.force)
+        elif args.stage == "simulate":
+            api.simulate_stage(scene, out, args.force, args.device, not args.no_progress)
+        elif args.stage == "post":
+            api.post_stage(scene, out, args.force)
+        else:
+            report = api.run_all(scene, out, args.force, args.device, not args.no_progress)
+            print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
+                  f"report {report.resolve()})")
+        return EXIT_OK
+    except InputError as exc:
+        print(f"hexcut: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("hexcut: interrupted", file=sys.stderr)
+        return EXIT_INTERNAL
+    except Exception as exc:
+        from pipeline.api import SimulationFailed
+
+        if isinstance(exc, SimulationFailed):
+            print(f"hexcut: {exc}", file=sys.stderr)
+        else:
+            traceback.print_exc()
+            print(f"hexcut: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _quiet_warp() -> None:
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
+
+
+if __name__ == "__main__":
+    sys.exit(main())

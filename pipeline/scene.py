@@ -1,0 +1,437 @@
+"""Scene files: YAML (safe loader) into typed frozen dataclasses, validated at load time.
+
+Every problem raises :class:`pipeline.errors.InputError` naming the scene file and the key path,
+e.g. ``steak.yaml: solver.dt: must be > 0, got -0.01``. A complete example with every key is
+``workflows/scenes/reference.yaml``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pipeline.errors import InputError
+from simulate.boundary import (
+    FACES,
+    BoundaryConditions,
+    Constraint,
+    Gravity,
+    LoadCurve,
+    PointLoad,
+    Selection,
+    Traction,
+)
+from simulate.model import Material
+from simulate.settings import ANALYSES, DEVICES, PRECISIONS, SolverSettings
+
+OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
+
+#: Default PCG tolerance by precision: float32 stalls near 1e-6 relative on stiff scenes.
+DEFAULT_TOLERANCE = {"float32": 1e-5, "float64": 1e-8}
+
+
+@dataclass(frozen=True)
+class VolumeSpec:
+    path: Path | None = None  #: label file (relative paths are relative to the scene file)
+    phantom: str | None = None  #: or a built-in phantom name (workflows.phantoms)
+    size: tuple[int, int, int] | None = None  #: phantom voxel counts
+    spacing: tuple[float, float, float] | None = None
+    origin: tuple[float, float, float] | None = None
+    direction: tuple[tuple[float, ...], ...] | None = None
+
+
+@dataclass(frozen=True)
+class MeshSpec:
+    coarsen: int = 1  #: one hexahedron per coarsen^3 voxels
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    every: int = 1  #: write fields every N steps (and the last step)
+    fields: tuple[str, ...] = OUTPUT_FIELDS
+    png: bool = True
+    vtu: bool = True
+
+
+@dataclass(frozen=True)
+class InitialSpec:
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    path: Path
+    text: str  #: the file's text, stored with results for provenance
+    raw: dict  #: parsed YAML (for stage digests)
+    volume: VolumeSpec
+    materials: tuple[Material, ...]
+    void_labels: frozenset[int]
+    mesh: MeshSpec
+    boundary: BoundaryConditions
+    solver: SolverSettings
+    output: OutputSpec
+    initial: InitialSpec
+
+    def section_digest(self, *keys: str) -> str:
+        """Canonical JSON of the named top-level sections (what a stage depends on)."""
+        return json.dumps({k: self.raw.get(k) for k in keys}, sort_keys=True, default=str)
+
+
+TOP_KEYS = {"name", "volume", "materials", "void_labels", "mesh", "boundary", "loads", "solver", "output", "initial"}
+
+
+class _Section:
+    """Typed access to one mapping of the scene, with the key path kept for messages."""
+
+    def __init__(self, path: Path, data: Any, where: str):
+        self.path, self.where = path, where
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            self.fail(f"must be a mapping, got {type(data).__name__}")
+        self.data = data
+
+    def key(self, k) -> str:
+        return f"{self.where}.{k}" if self.where else str(k)
+
+    def fail(self, message: str, key=None):
+        raise InputError(self.path, self.key(key) if key is not None else (self.where or "<top>"), message)
+
+    def allow(self, keys) -> None:
+        for k in self.data:
+            if k not in keys:
+                self.fail(f"unknown key (allowed: {', '.join(sorted(map(str, keys)))})", k)
+
+    def has(self, k) -> bool:
+        return k in self.data and self.data[k] is not None
+
+    def sub(self, k) -> _Section:
+        return _Section(self.path, self.data.get(k), self.key(k))
+
+    def number(self, k, default=None, *, gt=None, ge=None, lt=None, required=False) -> float:
+        if not self.has(k):
+            if required or default is None:
+                self.fail("missing required number", k)
+            return default
+        v = _as_number(self.data[k])
+        if v is None:
+            self.fail(f"must be a number, got {self.data[k]!r}", k)
+        if not math.isfinite(v):
+            self.fail(f"must be finite, got {v}", k)
+        if gt is not None and not v > gt:
+            self.fail(f"must be > {gt:g}, got {v:g}", k)
+        if ge is not None and not v >= ge:
+            self.fail(f"must be >= {ge:g}, got {v:g}", k)
+        if lt is not None and not v < lt:
+            self.fail(f"must be < {lt:g}, got {v:g}", k)
+        return v
+
+    def integer(self, k, default=None, *, ge=None) -> int:
+        if not self.has(k):
+            if default is None:
+                self.fail("missing required integer", k)
+            return default
+        v = self.data[k]
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(f"must be an integer, got {v!r}", k)
+        if ge is not None and v < ge:
+            self.fail(f"must be >= {ge}, got {v}", k)
+        return int(v)
+
+    def boolean(self, k, default: bool) -> bool:
+        if not self.has(k):
+            return default
+        v = self.data[k]
+        if not isinstance(v, bool):
+            self.fail(f"must be true or false, got {v!r}", k)
+        return v
+
+    def choice(self, k, choices, default=None) -> str:
+        if not self.has(k):
+            if default is None:
+                self.fail(f"missing; one of {', '.join(choices)}", k)
+            return default
+        v = self.data[k]
+        if v not in choices:
+            self.fail(f"must be one of {', '.join(choices)}, got {v!r}", k)
+        return v
+
+    def string(self, k, default=None) -> str:
+        if not self.has(k):
+            if default is None:
+                self.fail("missing required text", k)
+            return default
+        v = self.data[k]
+        if not isinstance(v, str) or not v.strip():
+            self.fail(f"must be non-empty text, got {v!r}", k)
+        return v
+
+    def vec3(self, k, default=None, *, positive=False) -> tuple[float, float, float]:
+        if not self.has(k):
+            if default is None:
+                self.fail("missing; give 3 numbers", k)
+            return default
+        return _vec3(self, k, self.data[k], positive)
+
+
+def _as_number(v) -> float | None:
+    """A YAML number; also '1.0e6'-style text, which YAML 1.1 (PyYAML) reads as a string."""
+    if isinstance(v, bool):
+        return None
+    if isinstance(v, (int, float)):
+        return float(v)
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return None
+    return None
+
+
+def _vec3(sec: _Section, k, v, positive=False) -> tuple[float, float, float]:
+    if not isinstance(v, (list, tuple)) or len(v) != 3:
+        sec.fail(f"must be a list of 3 numbers, got {v!r}", k)
+    out = []
+    for x in v:
+        x = _as_number(x)
+        if x is None or not math.isfinite(x):
+            sec.fail(f"must be 3 finite numbers, got {v!r}", k)
+        if positive and not x > 0:
+            sec.fail(f"must be 3 positive numbers, got {v!r}", k)
+        out.append(x)
+    return tuple(out)
+
+
+def load_scene(path: Path | str) -> Scene:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "<file>", "scene file not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = yaml.safe_load(text)
+    except UnicodeDecodeError:
+        raise InputError(path, "<file>", "scene file is not UTF-8 text") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark is not None else "<file>"
+        raise InputError(path, where, f"not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
+    top = _Section(path, data, "")
+    top.allow(TOP_KEYS)
+    name = top.string("name", default=path.stem)
+    if any(c in name for c in "/\\") or name in (".", ".."):
+        top.fail(f"must be a plain name (used as a folder), got {name!r}", "name")
+
+    volume = _volume(top.sub("volume"), path)
+    materials = _materials(top, path)
+    void = top.data.get("void_labels", [0])
+    if not isinstance(void, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in void):
+        top.fail(f"must be a list of integer labels, got {void!r}", "void_labels")
+    void_labels = frozenset(void)
+    for m in materials:
+        if m.label in void_labels:
+            top.fail(f"label {m.label} is both a material and void", "void_labels")
+
+    msec = top.sub("mesh")
+    msec.allow({"coarsen"})
+    mesh = MeshSpec(coarsen=msec.integer("coarsen", 1, ge=1))
+
+    solver = _solver(top.sub("solver"))
+    boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})
+    if solver.analysis == "static" and not boundary.constraints:
+        top.fail("a static analysis needs at least one fixed or prescribed region", "boundary")
+
+    osec = top.sub("output")
+    osec.allow({"every", "fields", "png", "vtu"})
+    fields = osec.data.get("fields", list(OUTPUT_FIELDS))
+    if not isinstance(fields, list) or any(f not in OUTPUT_FIELDS for f in fields):
+        osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {fields!r}", "fields")
+    output = OutputSpec(every=osec.integer("every", 1, ge=1), fields=tuple(fields),
+                        png=osec.boolean("png", True), vtu=osec.boolean("vtu", True))
+    isec = top.sub("initial")
+    isec.allow({"velocity"})
+    initial = InitialSpec(velocity=isec.vec3("velocity", (0.0, 0.0, 0.0)))
+    return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
+                 void_labels=void_labels, mesh=mesh, boundary=boundary, solver=solver, output=output,
+                 initial=initial)
+
+
+def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
+    from workflows.phantoms import PHANTOMS
+
+    sec.allow({"path", "phantom", "size", "spacing", "origin", "direction"})
+    if sec.has("path") == sec.has("phantom"):
+        sec.fail("give exactly one of 'path' (a label file) or 'phantom' (built-in)")
+    spacing = sec.vec3("spacing", None, positive=True) if sec.has("spacing") else None
+    origin = sec.vec3("origin") if sec.has("origin") else None
+    direction = None
+    if sec.has("direction"):
+        d = sec.data["direction"]
+        if not isinstance(d, list) or len(d) != 3:
+            sec.fail("must be a 3x3 list (rows)", "direction")
+        direction = tuple(_vec3(sec, "direction", row) for row in d)
+    if sec.has("phantom"):
+        name = sec.choice("phantom", tuple(PHANTOMS))
+        if spacing is None:
+            sec.fail("a phantom needs volume.spacing (voxel size in metres)", "spacing")
+        size = None
+        if sec.has("size"):
+            s = sec.data["size"]
+            if not isinstance(s, list) or len(s) != 3 or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1
+                                                                 for v in s):
+                sec.fail(f"must be 3 positive integers, got {s!r}", "size")
+            size = tuple(s)
+        return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction)
+    if sec.has("size"):
+        sec.fail("size is for phantoms only", "size")
+    p = Path(sec.string("path"))
+    if not p.is_absolute():
+        p = scene_path.parent / p
+    return VolumeSpec(path=p, spacing=spacing, origin=origin, direction=direction)
+
+
+def _materials(top: _Section, path: Path) -> tuple[Material, ...]:
+    sec = top.sub("materials")
+    if not sec.data:
+        sec.fail("give at least one material: materials: {LABEL: {name, E, nu, density}}")
+    out = []
+    for label, spec in sec.data.items():
+        if isinstance(label, bool) or not isinstance(label, int):
+            sec.fail(f"material keys are integer label values, got {label!r}", label)
+        m = sec.sub(label)
+        m.allow({"name", "E", "nu", "density"})
+        out.append(Material(
+            name=m.string("name", default=f"label{label}"),
+            label=int(label),
+            E=m.number("E", gt=0.0, required=True),
+            nu=m.number("nu", gt=-1.0, lt=0.5, required=True),
+            density=m.number("density", gt=0.0, required=True),
+        ))
+    return tuple(sorted(out, key=lambda m: m.label))
+
+
+def _solver(sec: _Section) -> SolverSettings:
+    sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
+               "nonlinear_iterations", "nonlinear_tolerance", "precision", "device"})
+    d = SolverSettings()
+    dt = sec.number("dt", d.dt, gt=0.0)
+    if sec.has("steps") and sec.has("t_end"):
+        sec.fail("give steps or t_end, not both", "t_end")
+    if sec.has("t_end"):
+        t_end = sec.number("t_end", gt=0.0)
+        steps = max(1, int(round(t_end / dt)))
+    else:
+        steps = sec.integer("steps", d.steps, ge=1)
+    ray = sec.sub("rayleigh")
+    ray.allow({"alpha", "beta"})
+    precision = sec.choice("precision", PRECISIONS, d.precision)
+    return SolverSettings(
+        analysis=sec.choice("analysis", ANALYSES, d.analysis),
+        corotational=sec.boolean("corotational", d.corotational),
+        dt=dt,
+        steps=steps,
+        rayleigh_alpha=ray.number("alpha", 0.0, ge=0.0),
+        rayleigh_beta=ray.number("beta", 0.0, ge=0.0),
+        tolerance=sec.number("tolerance", DEFAULT_TOLERANCE[precision], gt=0.0, lt=1.0),
+        max_iterations=sec.integer("max_iterations", d.max_iterations, ge=1),
+        nonlinear_iterations=sec.integer("nonlinear_iterations", d.nonlinear_iterations, ge=1),
+        nonlinear_tolerance=sec.number("nonlinear_tolerance", d.nonlinear_tolerance, gt=0.0),
+        precision=precision,
+        device=sec.choice("device", DEVICES, d.device),
+    )
+
+
+def _curve(sec: _Section, k) -> LoadCurve:
+    if not sec.has(k):
+        return LoadCurve()
+    v = sec.data[k]
+    if v == "constant":
+        return LoadCurve()
+    if isinstance(v, dict) and set(v) == {"ramp"}:
+        t = _as_number(v["ramp"])
+        if t is None or not math.isfinite(t) or not t > 0:
+            sec.fail(f"ramp duration must be a positive number, got {v['ramp']!r}", k)
+        return LoadCurve.ramp(t)
+    if isinstance(v, list) and v and all(isinstance(p, list) and len(p) == 2 for p in v):
+        times = tuple(_as_number(p[0]) for p in v)
+        scales = tuple(_as_number(p[1]) for p in v)
+        if None in times or None in scales:
+            sec.fail(f"table entries must be [time, scale] numbers, got {v!r}", k)
+        if not all(math.isfinite(x) for x in times + scales):
+            sec.fail("table entries must be finite", k)
+        if any(b <= a for a, b in zip(times, times[1:])):
+            sec.fail(f"times must increase strictly, got {list(times)}", k)
+        return LoadCurve(times, scales)
+    sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {v!r}", k)
+
+
+def _selection(sec: _Section, labels: set[int]) -> Selection:
+    given = [k for k in ("label", "box", "face") if sec.has(k)]
+    if len(given) != 1:
+        sec.fail("give exactly one of label, box or face")
+    if given[0] == "label":
+        lab = sec.integer("label")
+        if lab not in labels:
+            sec.fail(f"label {lab} has no material", "label")
+        return Selection(label=lab)
+    if given[0] == "face":
+        return Selection(face=sec.choice("face", FACES))
+    b = sec.data["box"]
+    if not isinstance(b, list) or len(b) != 2:
+        sec.fail("must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]", "box")
+    lo, hi = _vec3(sec, "box", b[0]), _vec3(sec, "box", b[1])
+    if any(h < l for l, h in zip(lo, hi)):
+        sec.fail(f"box minimum {list(lo)} exceeds its maximum {list(hi)}", "box")
+    return Selection(box=(lo, hi))
+
+
+def _components(sec: _Section) -> tuple[bool, bool, bool]:
+    if not sec.has("components"):
+        return (True, True, True)
+    c = sec.data["components"]
+    if not isinstance(c, list) or not c or any(x not in ("x", "y", "z") for x in c):
+        sec.fail(f"must be a list drawn from x, y, z, got {c!r}", "components")
+    return tuple(a in c for a in "xyz")
+
+
+def _entries(sec: _Section, k) -> list[_Section]:
+    v = sec.data.get(k)
+    if v is None:
+        return []
+    if not isinstance(v, list):
+        sec.fail("must be a list of entries", k)
+    return [_Section(sec.path, item, f"{sec.key(k)}[{i}]") for i, item in enumerate(v)]
+
+
+def _boundary(bsec: _Section, lsec: _Section, labels: set[int]) -> BoundaryConditions:
+    bsec.allow({"fixed", "displacement"})
+    constraints = []
+    for e in _entries(bsec, "fixed"):
+        e.allow({"label", "box", "face", "components"})
+        constraints.append(Constraint(selection=_selection(e, labels), components=_components(e), source=e.where))
+    for e in _entries(bsec, "displacement"):
+        e.allow({"label", "box", "face", "components", "value", "curve"})
+        constraints.append(Constraint(selection=_selection(e, labels), value=e.vec3("value"),
+                                      components=_components(e), curve=_curve(e, "curve"), source=e.where))
+    lsec.allow({"gravity", "traction", "point"})
+    gravity = None
+    if lsec.has("gravity"):
+        g = lsec.sub("gravity")
+        g.allow({"acceleration", "curve"})
+        gravity = Gravity(acceleration=g.vec3("acceleration"), curve=_curve(g, "curve"), source=g.where)
+    tractions = []
+    for e in _entries(lsec, "traction"):
+        e.allow({"label", "box", "face", "value", "curve"})
+        tractions.append(Traction(selection=_selection(e, labels), value=e.vec3("value"), curve=_curve(e, "curve"),
+                                  source=e.where))
+    points = []
+    for e in _entries(lsec, "point"):
+        e.allow({"at", "force", "curve"})
+        points.append(PointLoad(point=e.vec3("at"), force=e.vec3("force"), curve=_curve(e, "curve"), source=e.where))
+    return BoundaryConditions(constraints=tuple(constraints), tractions=tuple(tractions), point_loads=tuple(points),
+                              gravity=gravity)

@@ -1,0 +1,1 @@
+"""Results out: VTU/PVD series, PNG previews and the run report."""

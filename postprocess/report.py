@@ -1,0 +1,92 @@
+"""The post stage: results.h5 -> per-step VTU + PVD, PNG previews and report.json."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipeline.artifacts import atomic_dir, write_json
+from postprocess.render import plot_series, render_von_mises
+from postprocess.vtu import write_pvd, write_step_vtu
+from simulate.model import read_model
+
+
+def _attr(f, k, default=None):
+    v = f.attrs.get(k, default)
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, report_path: Path, digest: str) -> None:
+    model = read_model(model_path)
+    mesh = model.mesh
+    fields = set(scene.output.fields)
+    with h5py.File(results_path, "r") as f:
+        steps = f["fields/step"][()]
+        times = f["fields/time"][()]
+        series = {k: f["series"][k][()] for k in f["series"]}
+        meta = {k: _attr(f, k) for k in ("device", "device_name", "precision", "analysis", "corotational",
+                                         "hexcut_version", "git_commit", "started", "finished", "dt", "steps")}
+        vtus, pvd_entries = [], []
+        with atomic_dir(post_dir) as tmp:
+            for k, (step, t) in enumerate(zip(steps, times)):
+                if not scene.output.vtu:
+                    break
+                u = f["fields/displacement"][k]
+                point_data = {"displacement": u}
+                if "velocity" in fields:
+                    point_data["velocity"] = f["fields/velocity"][k]
+                cell_data = {"material_id": mesh.material.astype(np.int32), "label": mesh.label.astype(np.int32),
+                             "level": mesh.level.astype(np.int32)}
+                if "von_mises" in fields:
+                    cell_data["von_mises"] = f["fields/von_mises"][k]
+                if "stress" in fields:
+                    cell_data["stress"] = f["fields/stress"][k]
+                name = f"step_{int(step):05d}.vtu"
+                write_step_vtu(tmp / name, mesh.nodes, mesh.hexes, point_data, cell_data)
+                vtus.append(name)
+                pvd_entries.append((float(t), name))
+            if vtus:
+                write_pvd(tmp / "results.pvd", pvd_entries)
+            pngs = []
+            u_last = f["fields/displacement"][-1]
+            vm_last = f["fields/von_mises"][-1]
+            if scene.output.png:
+                render_von_mises(tmp / "von_mises.png", mesh.nodes, mesh.hexes, u_last, vm_last,
+                                 f"{scene.name}: von Mises at t = {times[-1]:.4g} s (deformation x1)")
+                pngs.append("von_mises.png")
+                if len(series["time"]) > 1:
+                    plot_series(tmp / "energy.png", series, f"{scene.name}: energy and solver effort")
+                    pngs.append("energy.png")
+    wall = series["wall_s"]
+    report = {
+        "scene": scene.name,
+        "inputs_digest": digest,
+        "run": meta,
+        "problem": {"elements": mesh.n_elements, "nodes": mesh.n_nodes, "dofs": 3 * mesh.n_nodes,
+                    "materials": [m.name for m in model.materials]},
+        "summary": {
+            "steps": int(len(wall)),
+            "total_wall_s": float(wall.sum()),
+            "median_step_s": float(np.median(wall)) if len(wall) else 0.0,
+            "total_cg_iterations": int(series["cg_iterations"].sum()),
+            "max_final_residual": float(series["residual"].max()) if len(wall) else 0.0,
+            "max_displacement_m": float(np.linalg.norm(u_last, axis=1).max()),
+            "max_von_mises_pa": float(vm_last.max()),
+            "final_kinetic_energy_j": float(series["kinetic_energy"][-1]) if len(wall) else 0.0,
+            "final_elastic_energy_j": float(series["elastic_energy"][-1]) if len(wall) else 0.0,
+            "external_work_j": float(series["external_work"][-1]) if len(wall) else 0.0,
+        },
+        "steps": [
+            {k: (series[k][i].item() if hasattr(series[k][i], "item") else series[k][i]) for k in series}
+            for i in range(len(wall))
+        ],
+        "outputs": {"post_dir": str(post_dir), "vtu": vtus, "pvd": "results.pvd" if vtus else None, "png": pngs,
+                    "results_h5": str(results_path)},
+    }
+    write_json(report_path, report)

@@ -1,0 +1,1 @@
+"""Label volumes in: readers, geometry, (later) clean-up and provenance."""

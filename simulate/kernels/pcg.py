@@ -1,0 +1,189 @@
+"""Warp kernels of the Jacobi-preconditioned conjugate gradient method, and the solver loop.
+
+The scalars of the iteration live in a small float64 device array (inner products accumulate in
+float64 whatever the field precision: float32 accumulation doubled the iteration count on a
+cantilever), so an iteration launches its kernels without reading anything back; the host looks at the residual only every ``check_every``
+iterations. The iteration counter is kept on the device too, so the count is exact whatever
+``check_every`` is (iterations after convergence are no-ops).
+
+Why not ``warp.optim.linear.cg``: its tiled reductions are made for CUDA and cost ~500x more than
+``wp.utils.array_inner`` on the CPU (measured 754 ms vs 1.4 ms per dot at 300k vec3, Warp 1.19),
+and CI runs every solve on the CPU.
+
+Note: no ``from __future__ import annotations`` here: Warp resolves kernel annotations from the closure.
+"""
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import SimpleNamespace
+
+import numpy as np
+import warp as wp
+
+# slots of the scalar state array
+_RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB = 0, 1, 2, 3, 4, 5
+
+
+#: threads per block of the tiled (CUDA) inner product
+DOT_BLOCK = 256
+
+
+@functools.cache
+def pcg_kernels(scalar) -> SimpleNamespace:
+    vec3 = wp.types.vector(3, scalar)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def dot_tiled(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int, out: wp.array(dtype=wp.float64),
+                  slot: int):
+        # one atomic per block: launch with dim padded to DOT_BLOCK and block_dim=DOT_BLOCK
+        i = wp.tid()
+        v = wp.float64(0.0)
+        if i < n:
+            v = wp.float64(wp.dot(a[i], b[i]))
+        wp.tile_atomic_add(out, wp.tile_sum(wp.tile(v)), offset=slot)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def dot_serial(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int, out: wp.array(dtype=wp.float64),
+                   slot: int):
+        # CPU: Warp runs CPU threads one after another, so one thread looping is the fast reduction
+        acc = wp.float64(0.0)
+        for j in range(n):
+            acc += wp.float64(wp.dot(a[j], b[j]))
+        out[slot] = acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def start(
+        r: wp.array(dtype=vec3), inv_diag: wp.array(dtype=vec3), z: wp.array(dtype=vec3), p: wp.array(dtype=vec3)
+    ):
+        i = wp.tid()
+        zi = wp.cw_mul(inv_diag[i], r[i])
+        z[i] = zi
+        p[i] = zi
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def update_x_r_z(
+        state: wp.array(dtype=wp.float64),
+        x: wp.array(dtype=vec3),
+        r: wp.array(dtype=vec3),
+        z: wp.array(dtype=vec3),
+        p: wp.array(dtype=vec3),
+        Ap: wp.array(dtype=vec3),
+        inv_diag: wp.array(dtype=vec3),
+    ):
+        i = wp.tid()
+        if state[_RR] > state[_ATOL_SQ] and state[_PAP] > wp.float64(0.0):
+            alpha = scalar(state[_RZ] / state[_PAP])
+            x[i] = x[i] + alpha * p[i]
+            ri = r[i] - alpha * Ap[i]
+            r[i] = ri
+            z[i] = wp.cw_mul(inv_diag[i], ri)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def update_p(state: wp.array(dtype=wp.float64), z: wp.array(dtype=vec3), p: wp.array(dtype=vec3)):
+        i = wp.tid()
+        if state[_RR] > state[_ATOL_SQ] and state[_RZ] > wp.float64(0.0):
+            beta = scalar(state[_RZ_NEW] / state[_RZ])
+            p[i] = z[i] + beta * p[i]
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def count_and_shift(state: wp.array(dtype=wp.float64), prev_rr: wp.array(dtype=wp.float64),
+                        counter: wp.array(dtype=wp.int32)):
+        if prev_rr[0] > state[_ATOL_SQ]:
+            counter[0] = counter[0] + 1
+        state[_RZ] = state[_RZ_NEW]
+        prev_rr[0] = state[_RR]
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def axpy(x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), alpha: scalar):
+        i = wp.tid()
+        y[i] = y[i] + alpha * x[i]
+
+    return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start, update_x_r_z=update_x_r_z, update_p=update_p,
+                           count_and_shift=count_and_shift, axpy=axpy)
+
+
+@dataclass
+class PcgResult:
+    iterations: int
+    relative_residual: float  #: |r| / |b| of the recursively updated residual
+
+
+class JacobiPCG:
+    """Preallocated PCG for ``A x = b`` with A given as ``apply(x, out)`` (out = A x) and a diagonal inverse."""
+
+    def __init__(self, n: int, scalar, device, check_every: int = 1):
+        self.k = pcg_kernels(scalar)
+        self.n = n
+        self.device = device
+        self.check_every = max(1, int(check_every))
+        vec3 = self.k.vec3
+        self.r = wp.zeros(n, dtype=vec3, device=device)
+        self.z = wp.zeros(n, dtype=vec3, device=device)
+        self.p = wp.zeros(n, dtype=vec3, device=device)
+        self.Ap = wp.zeros(n, dtype=vec3, device=device)
+        self.state = wp.zeros(6, dtype=wp.float64, device=device)
+        self.prev_rr = wp.zeros(1, dtype=wp.float64, device=device)
+        self.counter = wp.zeros(1, dtype=wp.int32, device=device)
+
+    def _inner(self, a, b, slot: int) -> None:
+        inner_product(a, b, self.state, slot)
+
+    def solve(
+        self, apply: Callable[[wp.array, wp.array], None], inv_diag: wp.array, b: wp.array, x: wp.array,
+        tol: float, maxiter: int,
+    ) -> PcgResult:
+        k, dev, n = self.k, self.device, self.n
+        self._inner(b, b, _BB)
+        bb = float(self.state.numpy()[_BB])
+        if not np.isfinite(bb):
+            raise FloatingPointError("PCG right-hand side is not finite")
+        if bb == 0.0:
+            x.zero_()
+            return PcgResult(0, 0.0)
+        atol_sq = (tol * tol) * bb
+        # r = b - A x
+        apply(x, self.Ap)
+        self.r.assign(b)
+        wp.launch(k.axpy, dim=n, device=dev, inputs=[self.Ap, self.r, k.scalar(-1.0)])
+        wp.launch(k.start, dim=n, device=dev, inputs=[self.r, inv_diag, self.z, self.p])
+        self._inner(self.r, self.z, _RZ)
+        self._inner(self.r, self.r, _RR)
+        self.state[_ATOL_SQ : _ATOL_SQ + 1].fill_(atol_sq)
+        self.prev_rr.assign(self.state[_RR : _RR + 1])
+        self.counter.zero_()
+        it = 0
+        rr = float(self.state.numpy()[_RR])
+        while rr > atol_sq and it < maxiter:
+            for _ in range(min(self.check_every, maxiter - it)):
+                apply(self.p, self.Ap)
+                self._inner(self.p, self.Ap, _PAP)
+                wp.launch(k.update_x_r_z, dim=n, device=dev,
+                          inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
+                self._inner(self.r, self.z, _RZ_NEW)
+                self._inner(self.r, self.r, _RR)
+                wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.z, self.p])
+                wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
+                it += 1
+            rr = float(self.state.numpy()[_RR])
+            if not np.isfinite(rr):
+                raise FloatingPointError("PCG residual is not finite (operator not positive definite?)")
+        return PcgResult(int(self.counter.numpy()[0]), float(np.sqrt(max(rr, 0.0) / bb)))
+
+
+
+def inner_product(a: wp.array, b: wp.array, out: wp.array, slot: int = 0) -> None:
+    """out[slot] = sum_i a_i . b_i, accumulated in float64 (``out`` is a float64 device array)."""
+    if a.shape != b.shape or a.dtype != b.dtype or a.device != b.device:
+        raise ValueError("inner_product: a and b must match in shape, dtype and device")
+    if out.dtype != wp.float64 or out.device != a.device:
+        raise ValueError("inner_product: out must be a float64 array on the same device")
+    k = pcg_kernels(a.dtype._wp_scalar_type_)
+    n = a.shape[0]
+    if a.device.is_cuda:
+        out[slot : slot + 1].zero_()
+        dim = -(-n // DOT_BLOCK) * DOT_BLOCK
+        wp.launch(k.dot_tiled, dim=max(dim, DOT_BLOCK), block_dim=DOT_BLOCK, device=a.device,
+                  inputs=[a, b, n, out, slot])
+    else:
+        wp.launch(k.dot_serial, dim=1, device=a.device, inputs=[a, b, n, out, slot])

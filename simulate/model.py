@@ -1,0 +1,144 @@
+"""The simulation model: hexahedral mesh, materials and the reference-element table.
+
+``model.h5`` is the artifact between the ``mesh`` and ``simulate`` stages; this module owns its layout:
+
+    /mesh/nodes            (N, 3) float64   rest positions, world coordinates [m]
+    /mesh/hexes            (E, 8) int32     node ids, VTK_HEXAHEDRON order (see simulate.hex8)
+    /mesh/material         (E,)   int32     index into /materials
+    /mesh/label            (E,)   int32     label value of the voxels the element came from
+    /mesh/level            (E,)   int8      size level: edge = 2**level * reference edge
+    /mesh/node_grid_index  (N, 3) int32     integer lattice position of each node (finest level units)
+    /mesh/reference_hex    (8, 3) float64   node offsets of a level-0 element (its shape, any orientation)
+    /materials             compound rows (name, label, E, nu, density)
+    /constraints           reserved for hanging-node/cut constraints (empty on a uniform grid)
+    attrs: hexcut_version, inputs_digest, voxel_spacing, origin, direction, coarsen
+
+Elements of several sizes share one reference shape, so the per-(material, level) stiffness is
+``2**level * K_ref[material]``: the table has one entry per material (paper Section 5.1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from simulate import hex8
+
+
+@dataclass(frozen=True)
+class Material:
+    name: str
+    label: int  #: label value in the volume
+    E: float  #: Young's modulus [Pa]
+    nu: float  #: Poisson's ratio
+    density: float  #: [kg/m^3]
+
+
+@dataclass(frozen=True, eq=False)
+class HexMesh:
+    """A conforming or (later) hierarchical hexahedral mesh. Node order per hex: simulate.hex8."""
+
+    nodes: np.ndarray  #: (N, 3) float64 rest positions [m]
+    hexes: np.ndarray  #: (E, 8) int32 node ids
+    material: np.ndarray  #: (E,) int32 index into the model's materials
+    label: np.ndarray  #: (E,) int32 source label value
+    level: np.ndarray  #: (E,) int8 size level, edge = 2**level reference edges
+    node_grid_index: np.ndarray  #: (N, 3) int32 lattice coordinates of nodes
+    reference_hex: np.ndarray  #: (8, 3) float64 node offsets of one level-0 element
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.hexes.shape[0])
+
+    @property
+    def scale(self) -> np.ndarray:
+        """(E,) float64 size factor of each element relative to the reference hex."""
+        return np.ldexp(1.0, self.level.astype(np.int64))
+
+    def with_nodes(self, nodes: np.ndarray) -> HexMesh:
+        return replace(self, nodes=nodes)
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    mesh: HexMesh
+    materials: tuple[Material, ...]
+    metadata: dict = field(default_factory=dict)
+
+    def reference_stiffness(self) -> np.ndarray:
+        """(M, 8, 8, 3, 3) nodal stiffness blocks of the level-0 element for each material."""
+        return np.stack(
+            [hex8.stiffness_blocks(hex8.element_stiffness(self.mesh.reference_hex, m.E, m.nu)) for m in self.materials]
+        )
+
+    def reference_center_gradients(self) -> np.ndarray:
+        """(8, 3) dN/dX at the centre of the level-0 element."""
+        return hex8.center_gradients(self.mesh.reference_hex)
+
+    def reference_volume(self) -> float:
+        return hex8.element_volume(self.mesh.reference_hex)
+
+    def lumped_mass(self) -> np.ndarray:
+        """(N,) lumped (row-sum) nodal masses: each element gives rho * V / 8 to each of its nodes."""
+        rho = np.array([m.density for m in self.materials])[self.mesh.material]
+        elem_mass = rho * self.reference_volume() * self.mesh.scale**3
+        mass = np.zeros(self.mesh.n_nodes)
+        np.add.at(mass, self.mesh.hexes.reshape(-1), np.repeat(elem_mass / 8.0, 8))
+        return mass
+
+
+_MATERIAL_DTYPE = np.dtype(
+    [("name", h5py.string_dtype()), ("label", "<i4"), ("E", "<f8"), ("nu", "<f8"), ("density", "<f8")]
+)
+
+
+def write_model(path: Path, model: Model) -> None:
+    """Write model.h5 (caller handles the temporary name and rename)."""
+    m = model.mesh
+    with h5py.File(path, "w") as f:
+        g = f.create_group("mesh")
+        g.create_dataset("nodes", data=m.nodes.astype(np.float64))
+        g.create_dataset("hexes", data=m.hexes.astype(np.int32))
+        g.create_dataset("material", data=m.material.astype(np.int32))
+        g.create_dataset("label", data=m.label.astype(np.int32))
+        g.create_dataset("level", data=m.level.astype(np.int8))
+        g.create_dataset("node_grid_index", data=m.node_grid_index.astype(np.int32))
+        g.create_dataset("reference_hex", data=m.reference_hex.astype(np.float64))
+        rows = np.array([(x.name, x.label, x.E, x.nu, x.density) for x in model.materials], dtype=_MATERIAL_DTYPE)
+        f.create_dataset("materials", data=rows)
+        f.create_group("constraints")
+        for k, v in model.metadata.items():
+            f.attrs[k] = v
+
+
+def read_model(path: Path) -> Model:
+    with h5py.File(path, "r") as f:
+        g = f["mesh"]
+        mesh = HexMesh(
+            nodes=g["nodes"][()],
+            hexes=g["hexes"][()],
+            material=g["material"][()],
+            label=g["label"][()],
+            level=g["level"][()],
+            node_grid_index=g["node_grid_index"][()],
+            reference_hex=g["reference_hex"][()],
+        )
+        mats = tuple(
+            Material(
+                name=r["name"].decode() if isinstance(r["name"], bytes) else str(r["name"]),
+                label=int(r["label"]),
+                E=float(r["E"]),
+                nu=float(r["nu"]),
+                density=float(r["density"]),
+            )
+            for r in f["materials"][()]
+        )
+        meta = {k: f.attrs[k] for k in f.attrs}
+    return Model(mesh=mesh, materials=mats, metadata=meta)

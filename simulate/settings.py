@@ -1,0 +1,29 @@
+"""Solver settings: the typed ``solver`` section of a scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+ANALYSES = ("dynamic", "static")
+PRECISIONS = ("float32", "float64")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    analysis: str = "dynamic"  #: "dynamic" (backward Euler) or "static" (no inertia)
+    corotational: bool = True  #: warped stiffness; False gives small-strain linear elasticity
+    dt: float = 0.01  #: time step [s] (static: pseudo-time per load increment)
+    steps: int = 100
+    rayleigh_alpha: float = 0.0  #: C = alpha M + beta K
+    rayleigh_beta: float = 0.0
+    tolerance: float = 1e-6  #: PCG relative residual
+    max_iterations: int = 1000  #: PCG iterations per solve
+    nonlinear_iterations: int = 10  #: static co-rotational fixed-point iterations per load step
+    nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
+    precision: str = "float32"
+    device: str = "auto"
+
+    @property
+    def t_end(self) -> float:
+        return self.dt * self.steps

@@ -1,0 +1,253 @@
+"""Time stepping of the co-rotational hex FEM on a Warp device.
+
+Dynamic analysis, backward Euler linearised once per step about the current rotations (R fixed within
+the step), Rayleigh damping C = alpha M + beta K_R, solved for the velocity increment dv:
+
+    [(1 + alpha dt) M + (beta dt + dt^2) K_R] dv = dt (f_ext(t+dt) - f_int(u) - alpha M v - (beta + dt) K_R v)
+    v <- v + dv,  u <- u + dt v
+
+Static analysis solves K_R du = f_ext - f_int(u) per load increment (a fixed-point on R when
+co-rotational; exact in one solve when linear).
+
+Prescribed DoFs are eliminated by lifting: with g the prescribed increment, the solver works on
+P (A) P y = P (b - A g) over the free DoFs (P the free mask) and the increment is y + g. The
+operator is matrix-free (simulate.kernels.elastic) and solved by Warp's PCG with a Jacobi
+preconditioner; the state is element-centric so DoFs can be added (cutting) by reallocating it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from simulate.boundary import ResolvedBoundary
+from simulate.kernels.elastic import POLAR_MAX_ITERATIONS, elastic_kernels
+from simulate.kernels.pcg import JacobiPCG
+from simulate.model import Model
+from simulate.settings import SolverSettings
+
+
+@dataclass(frozen=True)
+class StepStats:
+    step: int
+    time: float
+    wall_s: float
+    cg_iterations: int  #: summed over the solves of the step
+    residual: float  #: relative PCG residual of the last solve
+    nonlinear_iterations: int
+    kinetic_energy: float
+    elastic_energy: float
+    external_work: float  #: cumulative work of the external forces (not of prescribed motion)
+
+
+def pick_device(requested: str) -> str:
+    if requested == "cpu":
+        return "cpu"
+    if requested == "cuda":
+        if not wp.is_cuda_available():
+            raise RuntimeError("solver.device is 'cuda' but no CUDA device is available")
+        return "cuda:0"
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+class _WarpedStiffnessOperator:
+    """out = P (c_mass M + c_stiff K_R) P x + (I - P) x, P the free mask (ones: the raw operator)."""
+
+    def __init__(self, sim: Simulation, mask: wp.array):
+        self._sim = sim
+        self._mask = mask
+
+    def __call__(self, x: wp.array, out: wp.array) -> None:
+        s, k = self._sim, self._sim.k
+        s._scatter.zero_()
+        wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
+                  inputs=[x, self._mask, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
+        wp.launch(k.operator_finalize, dim=s.n_nodes, device=s.device,
+                  inputs=[x, x, s._scatter, s.mass, self._mask, k.scalar(s.c_mass), k.scalar(s.c_stiff),
+                          k.scalar(1.0), k.scalar(0.0), out])
+
+
+class Simulation:
+    """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats."""
+
+    def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None):
+        self.settings = settings
+        self.device = wp.get_device(device or pick_device(settings.device))
+        scalar = wp.float32 if settings.precision == "float32" else wp.float64
+        self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
+        self.k = k = elastic_kernels(scalar)
+        mesh = model.mesh
+        self.model = model
+        self.boundary = boundary
+        self.n_nodes, self.n_elements = mesh.n_nodes, mesh.n_elements
+        self.dynamic = settings.analysis == "dynamic"
+
+        vec = self._vec3_array
+        dev = self.device
+        self.X = vec(mesh.nodes)
+        self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
+        self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
+        self.scale = wp.array(mesh.scale.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.K_table = wp.array(model.reference_stiffness().astype(self.np_dtype), dtype=k.mat33, device=dev)
+        self.G_ref = vec(model.reference_center_gradients())
+        self.nodal_mass = model.lumped_mass()
+        self.mass = wp.array(self.nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.free = vec(boundary.free_mask)
+        self.ones = vec(np.ones((self.n_nodes, 3)))
+
+        n_p = max(len(boundary.force_curves), 1)
+        n_q = max(len(boundary.target_curves), 1)
+        self._force_patterns = self._patterns(boundary.force_patterns, n_p)
+        self._target_patterns = self._patterns(boundary.target_patterns, n_q)
+
+        # state and work arrays (element-centric: everything is per node or per element)
+        self.u = vec(np.zeros((self.n_nodes, 3)))
+        self.v = vec(np.zeros((self.n_nodes, 3)))
+        self.R = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (self.n_elements, 1, 1)), dtype=k.mat33, device=dev)
+        zeros = [vec(np.zeros((self.n_nodes, 3))) for _ in range(12)]
+        (self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g, self._Ag,
+         self._y, self._du, self._scatter, self._diag) = zeros
+        self._inv_diag = vec(np.ones((self.n_nodes, 3)))
+        self._elem_energy = wp.zeros(self.n_elements, dtype=scalar, device=dev)
+        self._node_kinetic = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
+        self._node_work = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
+
+        self.c_mass, self.c_stiff = self._coefficients()
+        self._A = _WarpedStiffnessOperator(self, self.free)
+        self._A_raw = _WarpedStiffnessOperator(self, self.ones)
+        self._pcg = JacobiPCG(self.n_nodes, scalar, dev, check_every=8 if self.device.is_cuda else 1)
+        self.step_index = 0
+        self.time = 0.0
+        self.external_work = 0.0
+        self._weights_f = np.zeros(n_p)
+        self._weights_u = np.zeros(n_q)
+        self._set_external(0.0, self.f_ext)
+        self._refresh()
+
+    # ----------------------------------------------------------------- helpers
+    def _vec3_array(self, a: np.ndarray) -> wp.array:
+        return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+
+    def _patterns(self, patterns: np.ndarray, count: int) -> wp.array:
+        p = patterns if len(patterns) else np.zeros((1, self.n_nodes, 3))
+        return wp.array(np.ascontiguousarray(p[:count], dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+
+    def _coefficients(self) -> tuple[float, float]:
+        s = self.settings
+        if self.dynamic:
+            return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
+        return 0.0, 1.0
+
+    def _combine(self, patterns: wp.array, curves, t: float, out: wp.array) -> None:
+        weights = np.array([c(t) for c in curves] or [0.0], dtype=self.np_dtype)
+        w = wp.array(weights, dtype=self.k.scalar, device=self.device)
+        wp.launch(self.k.combine_patterns, dim=self.n_nodes, device=self.device,
+                  inputs=[patterns, w, len(weights), out])
+
+    def _set_external(self, t: float, out: wp.array) -> None:
+        self._combine(self._force_patterns, self.boundary.force_curves, t, out)
+
+    def _refresh(self) -> None:
+        """Rotations, internal forces, K_R v and element energies for the current state."""
+        k, dev = self.k, self.device
+        if self.settings.corotational:
+            wp.launch(k.rotations, dim=self.n_elements, device=dev,
+                      inputs=[self.X, self.u, self.hexes, self.scale, self.G_ref, POLAR_MAX_ITERATIONS,
+                              k.scalar(1e-6 if self.np_dtype == np.float32 else 1e-12), self.R])
+        self.f_int.zero_()
+        self.kv.zero_()
+        wp.launch(k.forces, dim=self.n_elements, device=dev,
+                  inputs=[self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
+                          self.f_int, self.kv, self._elem_energy])
+
+    def _solve(self, t_new: float) -> tuple[int, float]:
+        """Assemble the right-hand side for time t_new, lift the prescribed DoFs, run PCG into self._y + g."""
+        k, dev, s = self.k, self.device, self.settings
+        if self.dynamic:
+            wp.launch(k.dynamic_rhs, dim=self.n_nodes, device=dev,
+                      inputs=[self.f_ext, self.f_int, self.kv, self.v, self.mass, k.scalar(s.dt),
+                              k.scalar(s.rayleigh_alpha), k.scalar(s.rayleigh_beta), self._b])
+        else:
+            wp.launch(k.static_rhs, dim=self.n_nodes, device=dev, inputs=[self.f_ext, self.f_int, self._b])
+        self._combine(self._target_patterns, self.boundary.target_curves, t_new, self._target)
+        wp.launch(k.constraint_increment, dim=self.n_nodes, device=dev,
+                  inputs=[self._target, self.u, self.v, self.free, k.scalar(1.0 / s.dt), int(self.dynamic), self._g])
+        self._A_raw(self._g, self._Ag)
+        wp.launch(k.lift_rhs, dim=self.n_nodes, device=dev, inputs=[self._b, self._Ag, self.free])
+        self._diag.zero_()
+        wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=dev,
+                  inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, self._diag])
+        wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=dev,
+                  inputs=[self._diag, self.mass, self.free, k.scalar(self.c_mass), k.scalar(self.c_stiff),
+                          self._inv_diag])
+        result = self._pcg.solve(self._A, self._inv_diag, self._b, self._y, s.tolerance, s.max_iterations)
+        wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.free])
+        return result.iterations, result.relative_residual
+
+    # ----------------------------------------------------------------- API
+    def step(self) -> StepStats:
+        start = time.perf_counter()
+        k, dev, s = self.k, self.device, self.settings
+        t_new = (self.step_index + 1) * s.dt
+        self._f_ext_old.assign(self.f_ext)
+        self._set_external(t_new, self.f_ext)
+        cg_total, nonlinear, rel = 0, 0, 0.0
+        if self.dynamic:
+            iters, rel = self._solve(t_new)
+            cg_total, nonlinear = iters, 1
+            wp.launch(k.advance_dynamic, dim=self.n_nodes, device=dev,
+                      inputs=[self._y, k.scalar(s.dt), self.u, self.v, self._du])
+            self._refresh()
+        else:
+            self._du.zero_()
+            u_norm_prev = None
+            for nonlinear in range(1, s.nonlinear_iterations + 1):
+                iters, rel = self._solve(t_new)
+                cg_total += iters
+                wp.launch(k.advance_static, dim=self.n_nodes, device=dev, inputs=[self._y, self.u, self._du])
+                self._refresh()
+                if not s.corotational:
+                    break  # linear: one solve is exact
+                inc = float(np.sqrt(wp.utils.array_inner(self._y, self._y)))
+                u_norm = float(np.sqrt(wp.utils.array_inner(self.u, self.u)))
+                if inc <= s.nonlinear_tolerance * max(u_norm, 1e-300) or (u_norm_prev == u_norm):
+                    break
+                u_norm_prev = u_norm
+            self._y.zero_()
+        wp.launch(k.node_energies, dim=self.n_nodes, device=dev,
+                  inputs=[self.mass, self.v, self._f_ext_old, self.f_ext, self._du, self._node_kinetic,
+                          self._node_work])
+        kinetic = float(wp.utils.array_sum(self._node_kinetic))
+        elastic = float(wp.utils.array_sum(self._elem_energy))
+        self.external_work += float(wp.utils.array_sum(self._node_work))
+        self.step_index += 1
+        self.time = t_new
+        wp.synchronize_device(dev)
+        return StepStats(
+            step=self.step_index, time=t_new, wall_s=time.perf_counter() - start, cg_iterations=cg_total,
+            residual=rel, nonlinear_iterations=nonlinear, kinetic_energy=kinetic, elastic_energy=elastic,
+            external_work=self.external_work,
+        )
+
+    def displacement(self) -> np.ndarray:
+        return self.u.numpy().astype(np.float64)
+
+    def velocity(self) -> np.ndarray:
+        return self.v.numpy().astype(np.float64)
+
+    def rotations(self) -> np.ndarray:
+        return self.R.numpy().astype(np.float64)
+
+    def set_state(self, u: np.ndarray | None = None, v: np.ndarray | None = None) -> None:
+        """Replace displacement and/or velocity (initial conditions, restarts) and refresh forces."""
+        if u is not None:
+            self.u.assign(np.ascontiguousarray(u, dtype=self.np_dtype))
+        if v is not None:
+            self.v.assign(np.ascontiguousarray(v, dtype=self.np_dtype))
+        self._refresh()
+
+    def internal_forces(self) -> np.ndarray:
+        return self.f_int.numpy().astype(np.float64)

@@ -1,0 +1,1 @@
+"""Built-in scenes and the synthetic phantoms they use."""
