@@ -19,8 +19,9 @@ from pipeline.errors import InputError
 MAX_VOXELS = 512**3 * 2
 
 VTK_SUFFIXES = {".vti": "vtkXMLImageDataReader", ".mha": "vtkMetaImageReader", ".mhd": "vtkMetaImageReader",
-                ".nrrd": "vtkNrrdReader", ".nhdr": "vtkNrrdReader", ".nii": "vtkNIFTIImageReader",
-                ".nii.gz": "vtkNIFTIImageReader"}
+                ".nii": "vtkNIFTIImageReader", ".nii.gz": "vtkNIFTIImageReader"}
+#: vtkNrrdReader (VTK 9.7) reads a 3-D NRRD's first axis as vector components, so NRRD goes through pynrrd.
+NRRD_SUFFIXES = (".nrrd", ".nhdr")
 NUMPY_SUFFIXES = (".npy", ".npz")
 HDF5_SUFFIXES = (".h5", ".hdf5")
 
@@ -43,7 +44,7 @@ def suffix_of(path: Path) -> str:
 
 
 def supported_suffixes() -> tuple[str, ...]:
-    return tuple(VTK_SUFFIXES) + NUMPY_SUFFIXES + HDF5_SUFFIXES
+    return tuple(VTK_SUFFIXES) + NRRD_SUFFIXES + NUMPY_SUFFIXES + HDF5_SUFFIXES
 
 
 def file_sha256(path: Path) -> str:
@@ -69,8 +70,8 @@ def read_volume(path: Path, spacing=None, origin=None, direction=None, field_nam
     elif suffix in HDF5_SUFFIXES:
         labels, geometry = _read_hdf5(path)
         geometry = tuple(g if o is None else o for g, o in zip(geometry, (spacing, origin, direction)))
-    elif suffix in VTK_SUFFIXES:
-        labels, geometry = _read_vtk(path, VTK_SUFFIXES[suffix])
+    elif suffix in VTK_SUFFIXES or suffix in NRRD_SUFFIXES:
+        labels, geometry = _read_nrrd(path) if suffix in NRRD_SUFFIXES else _read_vtk(path, VTK_SUFFIXES[suffix])
         if spacing is not None:
             raise InputError(path, "volume.spacing", f"{suffix} files carry their spacing; remove volume.spacing")
     else:
@@ -160,6 +161,27 @@ def _read_hdf5(path: Path):
     if direction is not None:
         direction = np.asarray(direction, dtype=np.float64).reshape(3, 3)
     return labels, (attrs["spacing"], attrs["origin"], direction)
+
+
+def _read_nrrd(path: Path):
+    import nrrd
+
+    try:
+        data, header = nrrd.read(str(path), index_order="F")
+    except Exception as exc:  # pynrrd raises NRRDError, ValueError, OSError on broken files
+        raise InputError(path, "volume.path", f"cannot read NRRD: {_one_line(exc)}") from None
+    if data.ndim != 3:
+        raise InputError(path, "labels", f"a label volume must be 3-D, got {data.ndim}-D shape {data.shape}")
+    dirs = header.get("space directions")
+    if dirs is not None:
+        dirs = np.asarray(dirs, dtype=np.float64)  # rows: world vector of one index step per axis
+        spacing = np.linalg.norm(dirs, axis=1)
+        direction = (dirs / spacing[:, None]).T
+    else:
+        spacing = np.asarray(header.get("spacings", [1.0, 1.0, 1.0]), dtype=np.float64)
+        direction = np.eye(3)
+    origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
+    return data, (spacing, origin, direction)
 
 
 class _VtkErrors:

@@ -125,6 +125,18 @@ class JacobiPCG:
         self.state = wp.zeros(6, dtype=wp.float64, device=device)
         self.prev_rr = wp.zeros(1, dtype=wp.float64, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
+        self._graphs: dict = {}
+
+    def _iterations(self, apply, inv_diag, x, count: int) -> None:
+        k, dev, n = self.k, self.device, self.n
+        for _ in range(count):
+            apply(self.p, self.Ap)
+            self._inner(self.p, self.Ap, _PAP)
+            wp.launch(k.update_x_r_z, dim=n, device=dev, inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
+            self._inner(self.r, self.z, _RZ_NEW)
+            self._inner(self.r, self.r, _RR)
+            wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.z, self.p])
+            wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
     def _inner(self, a, b, slot: int) -> None:
         inner_product(a, b, self.state, slot)
@@ -155,16 +167,19 @@ class JacobiPCG:
         it = 0
         rr = float(self.state.numpy()[_RR])
         while rr > atol_sq and it < maxiter:
-            for _ in range(min(self.check_every, maxiter - it)):
-                apply(self.p, self.Ap)
-                self._inner(self.p, self.Ap, _PAP)
-                wp.launch(k.update_x_r_z, dim=n, device=dev,
-                          inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
-                self._inner(self.r, self.z, _RZ_NEW)
-                self._inner(self.r, self.r, _RR)
-                wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.z, self.p])
-                wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
-                it += 1
+            count = min(self.check_every, maxiter - it)
+            if dev.is_cuda and count == self.check_every and it > 0:
+                # replay a captured graph of `count` iterations: the arrays are the same every solve
+                key = (id(apply), x.ptr, inv_diag.ptr)
+                graph = self._graphs.get(key)
+                if graph is None:
+                    with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
+                        self._iterations(apply, inv_diag, x, count)
+                    graph = self._graphs[key] = capture.graph
+                wp.capture_launch(graph)
+            else:
+                self._iterations(apply, inv_diag, x, count)
+            it += count
             rr = float(self.state.numpy()[_RR])
             if not np.isfinite(rr):
                 raise FloatingPointError("PCG residual is not finite (operator not positive definite?)")

@@ -1,0 +1,48 @@
+# hexcut: `make` prints this menu.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
+export PYTHONPATH := $(CURDIR)
+
+.PHONY: help demo test bench bench-gpu scenes clean distclean
+.DEFAULT_GOAL := help
+
+help:
+	@echo "hexcut targets:"
+	@echo "  make demo       run the built-in steak scene end to end (mesh -> simulate -> post) and say where results are"
+	@echo "  make test       unit, physics and end-to-end tests on the CPU (pytest)"
+	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
+	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
+	@echo "  make scenes     run every scene in workflows/scenes"
+	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
+	@echo "The first target that needs it creates $(VENV) from requirements-test.txt (pinned)."
+
+$(STAMP): requirements.txt requirements-test.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements-test.txt
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m pipeline run workflows/scenes/steak.yaml
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.bench_step --device cpu
+
+bench-gpu:
+	$(PYTHON) -m benchmarks.bench_step --device cuda
+
+scenes: $(STAMP)
+	@for s in workflows/scenes/*.yaml; do $(PY) -m pipeline run $$s --no-progress || exit 1; done
+
+clean:
+	rm -rf runs .warp-cache .pytest_cache .hypothesis
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV)

@@ -1,0 +1,184 @@
+"""Speed against error of one implicit co-rotational step, for growing uniform voxel grids.
+
+    python -m benchmarks.bench_step --device cuda            # 8^3 .. 100^3 (1M elements)
+    python -m benchmarks.bench_step --device cpu             # up to what runs in about a minute
+
+Scene: an n^3 heterogeneous steak-like block (bone 9e8, muscle 3e7, fat 3e7 Pa; nu 0.333), clamped at
+zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32.
+Per size: median step time and CG iterations over the timed steps, peak device memory, the error of
+the float32 run against a float64 run at PCG tolerance 1e-10 after the same steps, and the
+bandwidth floor of one CG iteration (the bytes it must move / measured device copy bandwidth).
+Records are appended to benchmarks/results.jsonl, one JSON object per size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+os.environ.setdefault("WARP_CACHE_PATH", str(HERE.parent / ".warp-cache"))
+
+import warp as wp  # noqa: E402
+
+from simulate.boundary import BoundaryConditions, Constraint, Gravity, LoadCurve, Selection, Traction, resolve  # noqa: E402
+from simulate.model import Material, Model  # noqa: E402
+from simulate.settings import SolverSettings  # noqa: E402
+from simulate.simulation import Simulation  # noqa: E402
+from simulate.voxel_mesh import voxel_hex_mesh  # noqa: E402
+from workflows.phantoms import steak  # noqa: E402
+
+MATERIALS = (Material("bone", 1, 9e8, 0.333, 1900.0), Material("muscle", 2, 3e7, 0.333, 1060.0),
+             Material("fat", 3, 3e7, 0.333, 920.0))
+H = 0.002  # voxel edge [m]
+
+
+def steak_block(n: int) -> Model:
+    """n^3 elements: the steak cross-section extruded, with the void around it filled by fat."""
+    labels = steak((n, n, n))
+    labels[labels == 0] = 3
+    mesh = voxel_hex_mesh(labels, np.full(3, H), np.zeros(3), np.eye(3), {1: 0, 2: 1, 3: 2})
+    return Model(mesh=mesh, materials=MATERIALS)
+
+
+def boundary(model: Model):
+    top = (n_top := model.mesh.nodes[:, 2].max()) - 0.25 * H
+    bc = BoundaryConditions(
+        constraints=(Constraint(Selection(face="zmin")),),
+        tractions=(Traction(Selection(box=((-1.0, -1.0, top), (1.0, 1.0, n_top + 1.0))), (0.0, 0.0, -5e4),
+                            LoadCurve.ramp(0.05)),),
+        gravity=Gravity((0.0, 0.0, -9.81)),
+    )
+    return resolve(model.mesh, bc, model.lumped_mass())
+
+
+def settings(precision: str, tol: float, max_iterations: int) -> SolverSettings:
+    return SolverSettings(analysis="dynamic", corotational=True, dt=1.0 / 60.0, steps=1000, rayleigh_alpha=1.0,
+                          rayleigh_beta=1e-4, tolerance=tol, max_iterations=max_iterations, precision=precision)
+
+
+def copy_bandwidth(device) -> float:
+    """Device-to-device copy bandwidth [B/s], counting bytes read plus bytes written (median of 10)."""
+    n = (256 << 20) // 4 if device.is_cuda else (64 << 20) // 4
+    a = wp.ones(n, dtype=wp.float32, device=device)
+    b = wp.zeros(n, dtype=wp.float32, device=device)
+    wp.copy(b, a)
+    wp.synchronize_device(device)
+    times = []
+    for _ in range(10):
+        t = time.perf_counter()
+        wp.copy(b, a)
+        wp.synchronize_device(device)
+        times.append(time.perf_counter() - t)
+    return 2 * 4 * n / float(np.median(times))
+
+
+def cg_iteration_bytes(n_nodes: int, n_elements: int, itemsize: int) -> int:
+    """Fewest bytes one PCG iteration must move, each array touched once.
+
+    Per element: 8 node ids (32 B), rotation (9 words), material id and scale (2 words).
+    Per node (vec3 = 3 words): read p, mask, inverse diagonal, mass (1 word), x, r;
+    write Ap, x, r, z, p. The reference stiffness table stays in cache.
+    """
+    per_element = 32 + 11 * itemsize
+    per_node = (6 * 3 + 1 + 5 * 3) * itemsize
+    return n_elements * per_element + n_nodes * per_node
+
+
+def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
+    model = steak_block(n)
+    rb = boundary(model)
+    dev = wp.get_device(device)
+    if dev.is_cuda:
+        wp.synchronize_device(dev)
+        base = wp.get_mempool_used_mem_current(dev)
+    sim = Simulation(model, rb, settings("float32", 1e-5, 10000), device=device)
+    stats = [sim.step()]  # warm-up (kernel load)
+    wp.synchronize_device(dev)
+    for _ in range(timed_steps):
+        stats.append(sim.step())
+    timed = stats[1:]
+    peak = (wp.get_mempool_used_mem_high(dev) - base) if dev.is_cuda else resource.getrusage(
+        resource.RUSAGE_SELF).ru_maxrss * 1024
+    step_s = float(np.median([s.wall_s for s in timed]))
+    iters = float(np.median([s.cg_iterations for s in timed]))
+
+    # error against a tightly converged float64 run over the first error_steps steps
+    err = None
+    if error_steps > 0:
+        fast = Simulation(model, rb, settings("float32", 1e-5, 10000), device=device)
+        ref = Simulation(model, rb, settings("float64", 1e-10, 50000), device=device)
+        for _ in range(error_steps):
+            fast.step()
+            ref.step()
+        u, u_ref = fast.displacement(), ref.displacement()
+        err = float(np.linalg.norm(u - u_ref) / np.linalg.norm(u_ref))
+        del fast, ref
+
+    bytes_iter = cg_iteration_bytes(model.mesh.n_nodes, model.mesh.n_elements, 4)
+    bw = copy_bandwidth(dev)
+    return {
+        "benchmark": "bench_step", "device": device, "device_name": str(dev.name),
+        "n": n, "elements": model.mesh.n_elements, "dofs": 3 * model.mesh.n_nodes,
+        "steps_per_s": 1.0 / step_s, "step_s_median": step_s, "cg_iterations": iters,
+        "cg_iteration_s": step_s / max(iters, 1.0), "rel_error": err, "error_steps": error_steps,
+        "peak_memory_bytes": int(peak), "bytes_per_element": peak / model.mesh.n_elements,
+        "cg_iteration_bytes": bytes_iter, "copy_bandwidth_Bps": bw, "cg_iteration_floor_s": bytes_iter / bw,
+        "precision": "float32", "timed_steps": timed_steps,
+    }
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=HERE).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--sizes", type=int, nargs="*", default=None, help="grid sizes n (n^3 elements)")
+    p.add_argument("--steps", type=int, default=5, help="timed steps per size")
+    p.add_argument("--error-steps", type=int, default=3, help="steps compared with the float64 reference")
+    p.add_argument("--budget-s", type=float, default=60.0, help="CPU: stop after a size that took longer")
+    p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
+    if args.device == "cuda" and not wp.is_cuda_available():
+        print("bench_step: no CUDA device here", file=sys.stderr)
+        return 2
+    device = "cuda:0" if args.device == "cuda" else "cpu"
+    sizes = args.sizes or ([8, 16, 32, 50, 64, 80, 100] if args.device == "cuda" else [8, 12, 16, 20, 24, 32])
+    command = " ".join([Path(sys.executable).name, "-m", "benchmarks.bench_step"] + (argv or sys.argv[1:]))
+    print(f"{'n':>4} {'elements':>9} {'steps/s':>8} {'CG it':>6} {'it [ms]':>8} {'floor [ms]':>10} "
+          f"{'rel err':>8} {'B/elem':>7}")
+    for n in sizes:
+        t0 = time.perf_counter()
+        rec = run_size(n, device, args.steps, args.error_steps)
+        rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                   git_commit=git_commit(), command=command)
+        with open(args.out, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        err = f"{rec['rel_error']:.1e}" if rec["rel_error"] is not None else "-"
+        print(f"{n:>4} {rec['elements']:>9} {rec['steps_per_s']:>8.2f} {rec['cg_iterations']:>6.0f} "
+              f"{1e3 * rec['cg_iteration_s']:>8.3f} {1e3 * rec['cg_iteration_floor_s']:>10.4f} {err:>8} "
+              f"{rec['bytes_per_element']:>7.0f}", flush=True)
+        if device == "cpu" and time.perf_counter() - t0 > args.budget_s:
+            break
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

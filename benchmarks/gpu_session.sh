@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# One call on the GPU machine: device facts, correctness checks, then the step benchmark.
+# Run after staging Warp (../shared/tools/device-warp/prepare.sh), as call 2:
+#   source .warp-device/b/install.sh && bash benchmarks/gpu_session.sh
+set -uo pipefail
+export PYTHONPATH="$(pwd)${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+export WARP_CACHE_PATH=/tmp/warp-cache
+OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.mem --format=csv | tee "$OUT/device.txt"
+python3 -m benchmarks.gpu_check 2>&1 | tee "$OUT/gpu_check.log"
+python3 -m benchmarks.bench_step --device cuda --out "$OUT/results.jsonl" ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log"

@@ -1,0 +1,22 @@
+# The paper's heterogeneous bar (Figure 4): three materials along x in the ratio 6:1:3, clamped at
+# one end and sagging under gravity. Monolithic for now; the EFG coupling adds `coupling: hybrid`.
+name: bar
+volume:
+  phantom: bar
+  size: [40, 4, 4]
+  spacing: [0.005, 0.005, 0.005]
+materials:
+  1: {name: soft,   E: 1.0e6, nu: 0.3, density: 1000.0}
+  2: {name: stiff,  E: 3.0e7, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+loads:
+  gravity: {acceleration: [0, 0, -9.81]}
+solver:
+  dt: 0.01
+  steps: 60
+  rayleigh: {alpha: 1.0, beta: 0.001}
+output:
+  every: 10
