@@ -9,6 +9,7 @@ class InputError(Exception):
     """Bad input: ``str()`` is one line, ``<file>: <field>: <what is wrong>``."""
 
     def __init__(self, path: Path | str, field: str, message: str):
+        message = " ".join(str(message).split())  # library messages (YAML, VTK) can span lines
         super().__init__(f"{path}: {field}: {message}")
         self.path = str(path)
         self.field = field
