@@ -122,8 +122,8 @@ class Simulation:
         self.step_index = 0
         self.time = 0.0
         self.external_work = 0.0
-        self._weights_f = np.zeros(n_p)
-        self._weights_u = np.zeros(n_q)
+        self._force_weights = wp.zeros(n_p, dtype=scalar, device=dev)
+        self._target_weights = wp.zeros(n_q, dtype=scalar, device=dev)
         self._set_external(0.0, self.f_ext)
         self._refresh()
 
@@ -141,14 +141,15 @@ class Simulation:
             return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
         return 0.0, 1.0
 
-    def _combine(self, patterns: wp.array, curves, t: float, out: wp.array) -> None:
+    def _combine(self, patterns: wp.array, w: wp.array, curves, t: float, out: wp.array) -> None:
+        """out = sum_p curve_p(t) * patterns[p] (one small host-to-device copy of the weights w)."""
         weights = np.array([c(t) for c in curves] or [0.0], dtype=self.np_dtype)
-        w = wp.array(weights, dtype=self.k.scalar, device=self.device)
+        w.assign(weights)
         wp.launch(self.k.combine_patterns, dim=self.n_nodes, device=self.device,
                   inputs=[patterns, w, len(weights), out])
 
     def _set_external(self, t: float, out: wp.array) -> None:
-        self._combine(self._force_patterns, self.boundary.force_curves, t, out)
+        self._combine(self._force_patterns, self._force_weights, self.boundary.force_curves, t, out)
 
     def _refresh(self) -> None:
         """Rotations, internal forces, K_R v and element energies for the current state."""
@@ -172,7 +173,7 @@ class Simulation:
                               k.scalar(s.rayleigh_alpha), k.scalar(s.rayleigh_beta), self._b])
         else:
             wp.launch(k.static_rhs, dim=self.n_nodes, device=dev, inputs=[self.f_ext, self.f_int, self._b])
-        self._combine(self._target_patterns, self.boundary.target_curves, t_new, self._target)
+        self._combine(self._target_patterns, self._target_weights, self.boundary.target_curves, t_new, self._target)
         wp.launch(k.constraint_increment, dim=self.n_nodes, device=dev,
                   inputs=[self._target, self.u, self.v, self.free, k.scalar(1.0 / s.dt), int(self.dynamic), self._g])
         self._A_raw(self._g, self._Ag)

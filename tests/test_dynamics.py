@@ -65,3 +65,34 @@ def test_gravity_sag_matches_static_solution():
     assert st.kinetic_energy < 1e-12 * st.elastic_energy + 1e-30
     # at rest, external work = 2 x elastic energy (linear, load applied suddenly, dissipated the rest)
     assert np.isclose(st.external_work, 2.0 * st.elastic_energy, rtol=1e-6)
+
+
+def test_hard_case_large_rotation_and_contrast_1e4_stays_stable():
+    """Two beams with stiffness contrast 1e4 under an end load that swings the tip past 45 degrees."""
+    from simulate.boundary import Traction
+    from simulate.model import Material, Model
+    from simulate.voxel_mesh import voxel_hex_mesh
+
+    labels = np.ones((12, 2, 2), np.int32)
+    labels[6:] = 2
+    mesh = voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1})
+    model = Model(mesh, (Material("stiff", 1, 1e7, 0.3, 1000.0), Material("soft", 2, 1e3, 0.3, 1000.0)))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -200.0)),))
+    rb = resolve(model.mesh, bc, model.lumped_mass())
+    s = SolverSettings(analysis="dynamic", corotational=True, dt=0.02, steps=40, rayleigh_alpha=2.0,
+                       rayleigh_beta=1e-3, tolerance=1e-6, max_iterations=3000, precision="float32")
+    sim = Simulation(model, rb, s, device="cpu")
+    for _ in range(40):
+        st = sim.step()
+        assert np.isfinite(st.kinetic_energy + st.elastic_energy)
+        assert st.cg_iterations < 3000 and st.residual <= 1e-6  # every solve converged
+    u = sim.displacement()
+    x = model.mesh.nodes + u
+    tip = np.isclose(model.mesh.nodes[:, 0], model.mesh.nodes[:, 0].max())
+    mid = model.mesh.node_grid_index[:, 0] == 6  # the material interface
+    chord = x[tip].mean(0) - x[mid].mean(0)
+    angle = np.degrees(np.arctan2(-chord[2], chord[0]))
+    assert angle > 45.0  # the soft half swings down (measured 60-70 degrees): no blow-up
+    R = sim.rotations()
+    assert np.allclose(np.einsum("eji,ejk->eik", R, R), np.eye(3), atol=1e-4)
