@@ -93,6 +93,6 @@ def test_hard_case_large_rotation_and_contrast_1e4_stays_stable():
     mid = model.mesh.node_grid_index[:, 0] == 6  # the material interface
     chord = x[tip].mean(0) - x[mid].mean(0)
     angle = np.degrees(np.arctan2(-chord[2], chord[0]))
-    assert angle > 45.0  # the soft half swings down (measured 60-70 degrees): no blow-up
+    assert angle > 45.0  # the soft half swings down (measured 82.7 degrees): no blow-up
     R = sim.rotations()
     assert np.allclose(np.einsum("eji,ejk->eik", R, R), np.eye(3), atol=1e-4)
