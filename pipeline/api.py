@@ -131,7 +131,10 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     except SelectionError as exc:
         raise InputError(scene.path, exc.source, str(exc)) from None
     settings = scene.solver
-    dev = pick_device(device or settings.device)
+    try:
+        dev = pick_device(device or settings.device)
+    except RuntimeError as exc:
+        raise InputError(scene.path, "solver.device" if device is None else "--device", str(exc)) from None
     sim = Simulation(model, boundary, settings, device=dev)
     if any(scene.initial.velocity):
         sim.set_state(v=np.broadcast_to(np.asarray(scene.initial.velocity), (model.mesh.n_nodes, 3)))

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from simulate.boundary import ResolvedBoundary
-from simulate.kernels.elastic import POLAR_MAX_ITERATIONS, elastic_kernels
+from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
 from simulate.kernels.pcg import JacobiPCG
 from simulate.model import Model
 from simulate.settings import SolverSettings
@@ -153,16 +153,11 @@ class Simulation:
 
     def _refresh(self) -> None:
         """Rotations, internal forces, K_R v and element energies for the current state."""
-        k, dev = self.k, self.device
         if self.settings.corotational:
-            wp.launch(k.rotations, dim=self.n_elements, device=dev,
-                      inputs=[self.X, self.u, self.hexes, self.scale, self.G_ref, POLAR_MAX_ITERATIONS,
-                              k.scalar(1e-6 if self.np_dtype == np.float32 else 1e-12), self.R])
-        self.f_int.zero_()
-        self.kv.zero_()
-        wp.launch(k.forces, dim=self.n_elements, device=dev,
-                  inputs=[self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
-                          self.f_int, self.kv, self._elem_energy])
+            element_rotations(self.X, self.u, self.hexes, self.scale, self.G_ref, self.R,
+                              tol=1e-6 if self.np_dtype == np.float32 else 1e-12)
+        element_forces(self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
+                       self.f_int, self.kv, self._elem_energy)
 
     def _solve(self, t_new: float) -> tuple[int, float]:
         """Assemble the right-hand side for time t_new, lift the prescribed DoFs, run PCG into self._y + g."""
@@ -249,6 +244,3 @@ class Simulation:
         if v is not None:
             self.v.assign(np.ascontiguousarray(v, dtype=self.np_dtype))
         self._refresh()
-
-    def internal_forces(self) -> np.ndarray:
-        return self.f_int.numpy().astype(np.float64)

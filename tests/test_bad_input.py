@@ -78,6 +78,7 @@ CASES = {
                           "solver.precision"),
     "corrupted vti": (BASE.replace("vol.npy", "vol.vti").replace("  spacing: [0.01, 0.01, 0.01]\n", ""),
                       _garbage_vti, "vol.vti", ""),
+    "cuda without a GPU": (BASE.replace("device: cpu", "device: cuda"), _volume, "scene.yaml", "solver.device"),
     "unsupported format": (BASE.replace("vol.npy", "vol.tiff"), lambda t: (t / "vol.tiff").write_bytes(b"II*\0"),
                            "vol.tiff", "volume.path"),
 }
@@ -85,6 +86,10 @@ CASES = {
 
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
 def test_bad_input_gives_one_line_exit_2_and_no_output(case, tmp_path, capsys):
+    import warp as wp
+
+    if case == "cuda without a GPU" and wp.is_cuda_available():
+        pytest.skip("this machine has a CUDA device")
     text, prepare, filename, field = CASES[case]
     scene = tmp_path / "scene.yaml"
     if text is not None:
@@ -107,4 +112,4 @@ def test_bad_input_gives_one_line_exit_2_and_no_output(case, tmp_path, capsys):
 
 
 # these pass the mesh stage (its model.h5 is complete and valid) and fail when simulate resolves the scene
-_FAILS_AFTER_MESH = {"selection matches nothing"}
+_FAILS_AFTER_MESH = {"selection matches nothing", "cuda without a GPU"}

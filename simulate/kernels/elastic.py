@@ -352,10 +352,3 @@ def element_forces(X, u, v, hexes, material, scale, K_table, R, f_int, kv, energ
     wp.launch(k.forces, dim=hexes.shape[0], device=device,
               inputs=[X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy])
 
-
-def stiffness_apply(p, mask, hexes, material, scale, K_table, R, out) -> None:
-    """out += K_R (mask * p) (does not zero ``out``)."""
-    k = elastic_kernels(scale.dtype)
-    device = _check_same_device(p, mask, hexes, material, scale, K_table, R, out)
-    wp.launch(k.stiffness_apply, dim=hexes.shape[0], device=device,
-              inputs=[p, mask, hexes, material, scale, K_table, R, out])
