@@ -58,7 +58,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             vm_last = f["fields/von_mises"][-1]
             if scene.output.png:
                 render_von_mises(tmp / "von_mises.png", mesh.nodes, mesh.hexes, u_last, vm_last,
-                                 f"{scene.name}: von Mises at t = {times[-1]:.4g} s (deformation x1)")
+                                 f"{scene.name}: von Mises at t = {times[-1]:.4g} s")
                 pngs.append("von_mises.png")
                 if len(series["time"]) > 1:
                     plot_series(tmp / "energy.png", series, f"{scene.name}: energy and solver effort")

@@ -89,3 +89,12 @@ def test_stages_skip_when_up_to_date_and_redo_when_scene_changes(tiny_run, tmp_p
     assert main(["simulate", str(changed), "--out", str(out), "--no-progress"]) == 0
     with h5py.File(out / "results.h5") as f:
         assert list(f["fields/step"][()]) == [0, 2]
+
+
+def test_preview_deformation_scale_is_one_two_five_and_never_shrinks():
+    from postprocess.render import deformation_scale
+
+    nodes = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    assert deformation_scale(nodes, np.array([[0.0, 0, 0], [1e-3, 0, 0]])) == 50.0  # 0.05 / 1e-3
+    assert deformation_scale(nodes, np.array([[0.0, 0, 0], [0.3, 0, 0]])) == 1.0
+    assert deformation_scale(nodes, np.zeros((2, 3))) == 1.0
