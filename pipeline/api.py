@@ -81,7 +81,8 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
     unknown = sorted(present - known)
     if unknown:
         raise InputError(scene.path, "materials",
-                         f"label {unknown[0]} occurs in {source} but has no material (add it, or list it in void_labels)")
+                         f"label {unknown[0]} occurs in {source} but has no material "
+                         "(add it, or list it in void_labels)")
     if not present:
         raise InputError(source, "labels", "every voxel is void: nothing to simulate")
     label_to_material = {m.label: i for i, m in enumerate(scene.materials)}

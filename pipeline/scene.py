@@ -282,8 +282,8 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
         size = None
         if sec.has("size"):
             s = sec.data["size"]
-            if not isinstance(s, list) or len(s) != 3 or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1
-                                                                 for v in s):
+            whole = isinstance(s, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in s)
+            if not whole or len(s) != 3:
                 sec.fail(f"must be 3 positive integers, got {s!r}", "size")
             size = tuple(s)
         return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction)
@@ -300,7 +300,7 @@ def _materials(top: _Section, path: Path) -> tuple[Material, ...]:
     if not sec.data:
         sec.fail("give at least one material: materials: {LABEL: {name, E, nu, density}}")
     out = []
-    for label, spec in sec.data.items():
+    for label in sec.data:
         if isinstance(label, bool) or not isinstance(label, int):
             sec.fail(f"material keys are integer label values, got {label!r}", label)
         m = sec.sub(label)
@@ -364,7 +364,7 @@ def _curve(sec: _Section, k) -> LoadCurve:
             sec.fail(f"table entries must be [time, scale] numbers, got {v!r}", k)
         if not all(math.isfinite(x) for x in times + scales):
             sec.fail("table entries must be finite", k)
-        if any(b <= a for a, b in zip(times, times[1:])):
+        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
             sec.fail(f"times must increase strictly, got {list(times)}", k)
         return LoadCurve(times, scales)
     sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {v!r}", k)
@@ -385,7 +385,7 @@ def _selection(sec: _Section, labels: set[int]) -> Selection:
     if not isinstance(b, list) or len(b) != 2:
         sec.fail("must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]", "box")
     lo, hi = _vec3(sec, "box", b[0]), _vec3(sec, "box", b[1])
-    if any(h < l for l, h in zip(lo, hi)):
+    if any(h < l for l, h in zip(lo, hi, strict=False)):
         sec.fail(f"box minimum {list(lo)} exceeds its maximum {list(hi)}", "box")
     return Selection(box=(lo, hi))
 

@@ -34,7 +34,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                                          "hexcut_version", "git_commit", "started", "finished", "dt", "steps")}
         vtus, pvd_entries = [], []
         with atomic_dir(post_dir) as tmp:
-            for k, (step, t) in enumerate(zip(steps, times)):
+            for k, (step, t) in enumerate(zip(steps, times, strict=False)):
                 if not scene.output.vtu:
                     break
                 u = f["fields/displacement"][k]

@@ -69,13 +69,14 @@ def read_volume(path: Path, spacing=None, origin=None, direction=None, field_nam
         geometry = (spacing, origin, direction)
     elif suffix in HDF5_SUFFIXES:
         labels, geometry = _read_hdf5(path)
-        geometry = tuple(g if o is None else o for g, o in zip(geometry, (spacing, origin, direction)))
+        geometry = tuple(g if o is None else o for g, o in zip(geometry, (spacing, origin, direction), strict=False))
     elif suffix in VTK_SUFFIXES or suffix in NRRD_SUFFIXES:
         labels, geometry = _read_nrrd(path) if suffix in NRRD_SUFFIXES else _read_vtk(path, VTK_SUFFIXES[suffix])
         if spacing is not None:
             raise InputError(path, "volume.spacing", f"{suffix} files carry their spacing; remove volume.spacing")
     else:
-        raise InputError(path, field_name, f"unsupported format {suffix!r}; use one of {', '.join(supported_suffixes())}")
+        known = ", ".join(supported_suffixes())
+        raise InputError(path, field_name, f"unsupported format {suffix!r}; use one of {known}")
     sp, org, dirn = geometry
     if sp is None:
         raise InputError(path, "volume.spacing", f"{suffix} files carry no voxel size: give volume.spacing")
@@ -97,7 +98,7 @@ def make_volume(labels, spacing, origin=None, direction=None, path: Path | str =
         labels = labels.astype(np.int32)
     if labels.dtype.kind not in "iu":
         raise InputError(path, "labels", f"labels must be integers, got {labels.dtype} (a probability map?)")
-    if labels.dtype.kind == "u" and labels.dtype.itemsize >= 4 and labels.size and labels.max() > np.iinfo(np.int32).max:
+    if labels.dtype.kind == "u" and labels.dtype.itemsize >= 4 and labels.max() > np.iinfo(np.int32).max:
         raise InputError(path, "labels", "label values exceed int32")
     spacing = _vector(spacing, path, "spacing")
     if np.any(spacing <= 0.0):

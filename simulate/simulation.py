@@ -200,7 +200,7 @@ class Simulation:
         else:
             self._du.zero_()
             u_norm_prev = None
-            for nonlinear in range(1, s.nonlinear_iterations + 1):
+            for nonlinear in range(1, s.nonlinear_iterations + 1):  # noqa: B007 (the count is reported)
                 iters, rel = self._solve(t_new)
                 cg_total += iters
                 wp.launch(k.advance_static, dim=self.n_nodes, device=dev, inputs=[self._y, self.u, self._du])

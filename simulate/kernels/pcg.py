@@ -1,10 +1,10 @@
 """Warp kernels of the Jacobi-preconditioned conjugate gradient method, and the solver loop.
 
 The scalars of the iteration live in a small float64 device array (inner products accumulate in
-float64 whatever the field precision: float32 accumulation doubled the iteration count on a
-cantilever), so an iteration launches its kernels without reading anything back; the host looks at the residual only every ``check_every``
-iterations. The iteration counter is kept on the device too, so the count is exact whatever
-``check_every`` is (iterations after convergence are no-ops).
+float64 whatever the field precision), so an iteration launches its kernels without reading anything
+back; the host looks at the residual only every ``check_every`` iterations. The iteration counter
+is kept on the device too, so the count is exact whatever ``check_every`` is (iterations after
+convergence are no-ops). On CUDA, blocks of ``check_every`` iterations replay as a captured graph.
 
 Why not ``warp.optim.linear.cg``: its tiled reductions are made for CUDA and cost ~500x more than
 ``wp.utils.array_inner`` on the CPU (measured 754 ms vs 1.4 ms per dot at 300k vec3, Warp 1.19),
@@ -99,8 +99,8 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         i = wp.tid()
         y[i] = y[i] + alpha * x[i]
 
-    return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start, update_x_r_z=update_x_r_z, update_p=update_p,
-                           count_and_shift=count_and_shift, axpy=axpy)
+    return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start,
+                           update_x_r_z=update_x_r_z, update_p=update_p, count_and_shift=count_and_shift, axpy=axpy)
 
 
 @dataclass
@@ -132,7 +132,8 @@ class JacobiPCG:
         for _ in range(count):
             apply(self.p, self.Ap)
             self._inner(self.p, self.Ap, _PAP)
-            wp.launch(k.update_x_r_z, dim=n, device=dev, inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
+            wp.launch(k.update_x_r_z, dim=n, device=dev,
+                      inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
             self._inner(self.r, self.z, _RZ_NEW)
             self._inner(self.r, self.r, _RR)
             wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.z, self.p])
