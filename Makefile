@@ -6,13 +6,13 @@ STAMP  := $(VENV)/.installed
 export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
-.PHONY: help demo test bench bench-gpu scenes clean distclean
+.PHONY: help demo test lint bench bench-gpu scenes clean distclean
 .DEFAULT_GOAL := help
 
 help:
 	@echo "hexcut targets:"
 	@echo "  make demo       run the built-in steak scene end to end (mesh -> simulate -> post) and say where results are"
-	@echo "  make test       unit, physics and end-to-end tests on the CPU (pytest)"
+	@echo "  make test       lint (ruff), then unit, physics and end-to-end tests on the CPU (pytest)"
 	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
 	@echo "  make scenes     run every scene in workflows/scenes"
@@ -30,6 +30,7 @@ demo: $(STAMP)
 	$(PY) -m pipeline run workflows/scenes/steak.yaml
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check pipeline preprocess simulate postprocess workflows benchmarks tests
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)
