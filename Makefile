@@ -6,16 +6,17 @@ STAMP  := $(VENV)/.installed
 export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
-.PHONY: help demo test lint bench bench-gpu scenes clean distclean
+.PHONY: help demo test lint bench bench-gpu scenes clean distclean FORCE
 .DEFAULT_GOAL := help
 
 help:
 	@echo "hexcut targets:"
 	@echo "  make demo       run the built-in steak scene end to end (mesh -> simulate -> post) and say where results are"
 	@echo "  make test       lint (ruff), then unit, physics and end-to-end tests on the CPU (pytest)"
+	@echo "  make lint       ruff over the code and tests"
 	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
-	@echo "  make scenes     run every scene in workflows/scenes"
+	@echo "  make scenes     run every scene in workflows/scenes into runs/<file name>/ (make -j for a batch)"
 	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
 	@echo "The first target that needs it creates $(VENV) from requirements-test.txt (pinned)."
 
@@ -29,8 +30,10 @@ $(STAMP): requirements.txt requirements-test.txt
 demo: $(STAMP)
 	$(PY) -m pipeline run workflows/scenes/steak.yaml
 
-test: $(STAMP)
+lint: $(STAMP)
 	$(VENV)/bin/ruff check pipeline preprocess simulate postprocess workflows benchmarks tests
+
+test: lint
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)
@@ -39,8 +42,15 @@ bench: $(STAMP)
 bench-gpu:
 	$(PYTHON) -m benchmarks.bench_step --device cuda
 
-scenes: $(STAMP)
-	@for s in workflows/scenes/*.yaml; do $(PY) -m pipeline run $$s --no-progress || exit 1; done
+SCENES  := $(wildcard workflows/scenes/*.yaml)
+REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))
+
+scenes: $(REPORTS)   ## `make -j2 scenes` runs two at a time; hexcut itself skips stages that are up to date
+
+runs/%/report.json: workflows/scenes/%.yaml $(STAMP) FORCE
+	$(PY) -m pipeline run $< --out runs/$* --no-progress
+
+FORCE:
 
 clean:
 	rm -rf runs .warp-cache .pytest_cache .hypothesis
