@@ -105,18 +105,19 @@ def simulate_digest(scene: Scene, model_digest: str) -> str:
 
 
 def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None,
-                   progress: bool = True, log: Log = print) -> Path:
+                   progress: bool = True, log: Log = print, resume: bool = False) -> Path:
     import h5py
     from tqdm import tqdm
 
     from simulate.boundary import SelectionError, resolve
     from simulate.model import read_model
-    from simulate.results import ResultsWriter
+    from simulate.results import ResultsWriter, partial_digest
     from simulate.simulation import Simulation, pick_device
     from simulate.stress import element_stress, von_mises
 
     model_path = out_dir / "model.h5"
     target = out_dir / "results.h5"
+    partial = out_dir / "results.h5.partial"
     model_digest = stored_digest(model_path)
     if model_digest is None:
         raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")
@@ -142,18 +143,32 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     every = scene.output.every
     field_dtype = np.float32 if settings.precision == "float32" else np.float64
+    resuming = resume and partial.is_file() and partial_digest(partial) == want
+    if resume and not resuming:
+        log(f"simulate: no matching {partial.name} to resume; starting from step 0")
 
     def output(writer, step, t):
         u = sim.displacement()
         sigma = element_stress(model, u, settings.corotational)
-        writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma))
+        writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
+                          sim.solver_guess())
 
     with atomic_file(target) as tmp:
-        writer = ResultsWriter(tmp, model, field_dtype)
+        if resuming:
+            partial.replace(tmp)
+            writer = ResultsWriter(tmp, model, field_dtype, want, resume=True)
+            ck = writer.checkpoint()
+            sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess)
+            log(f"simulate: resuming {partial.name} at step {ck.step}")
+        else:
+            partial.unlink(missing_ok=True)
+            writer = ResultsWriter(tmp, model, field_dtype, want)
         try:
-            output(writer, 0, 0.0)
-            bar = tqdm(range(1, settings.steps + 1), desc=f"simulate {scene.name}", unit="step",
-                       disable=not progress, file=sys.stderr, dynamic_ncols=True)
+            if not resuming:
+                output(writer, 0, 0.0)
+            bar = tqdm(range(sim.step_index + 1, settings.steps + 1), desc=f"simulate {scene.name}", unit="step",
+                       disable=not progress, file=sys.stderr, dynamic_ncols=True, initial=sim.step_index,
+                       total=settings.steps)
             for step in bar:
                 stats = sim.step()
                 writer.add_step(stats)
@@ -171,8 +186,13 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                 "started": started, "inputs_digest": want,
                 "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             })
+        except SimulationFailed:
+            writer.abort()  # a diverged state is no place to resume from
+            raise
         except BaseException:
-            writer.abort()
+            writer.abort(keep_as=partial)
+            if partial.exists():
+                log(f"simulate: stopped; {partial} keeps the last checkpoint (continue with --resume)")
             raise
     with h5py.File(target, "r") as f:
         n_out = f["fields/step"].shape[0]
@@ -214,7 +234,7 @@ def post_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
 
 
 def run_all(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None, progress: bool = True,
-            log: Log = print) -> Path:
+            log: Log = print, resume: bool = False) -> Path:
     mesh_stage(scene, out_dir, force, log)
-    simulate_stage(scene, out_dir, force, device, progress, log)
+    simulate_stage(scene, out_dir, force, device, progress, log, resume=resume)
     return post_stage(scene, out_dir, force, log)

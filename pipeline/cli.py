@@ -36,6 +36,8 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
                            help="override solver.device")
             s.add_argument("--no-progress", action="store_true", help="no progress bar")
+            s.add_argument("--resume", action="store_true",
+                           help="continue an interrupted run from results.h5.partial's checkpoint")
     return p
 
 
@@ -54,11 +56,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.stage == "mesh":
             api.mesh_stage(scene, out, args.force)
         elif args.stage == "simulate":
-            api.simulate_stage(scene, out, args.force, args.device, not args.no_progress)
+            api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
         elif args.stage == "post":
             api.post_stage(scene, out, args.force)
         else:
-            report = api.run_all(scene, out, args.force, args.device, not args.no_progress)
+            report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
             print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
                   f"report {report.resolve()})")
         return EXIT_OK

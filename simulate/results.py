@@ -1,18 +1,22 @@
 """``results.h5``: the simulate stage's artifact, written as the run goes (h5py).
 
-    /mesh/nodes (N, 3) float64, /mesh/hexes (E, 8) int32, /mesh/material_id (E,) int32
+    /mesh/nodes (N, 3) float64, /mesh/hexes (E, 8) int32, /mesh/material_id (E,) int32, /mesh/label (E,)
     /series/<stat>       (S,)  one entry per time step: step, time, wall_s, cg_iterations, residual,
                                nonlinear_iterations, kinetic_energy, elastic_energy, external_work
     /fields/step (K,) int32, /fields/time (K,) float64      the output steps (step 0 = initial state)
     /fields/displacement (K, N, 3), /fields/velocity (K, N, 3)        point data [m], [m/s]
     /fields/stress (K, E, 3, 3) [Pa], /fields/von_mises (K, E) [Pa]     cell data (Cauchy, centre)
+    /checkpoint          the state at the last output step: u, v, guess (float64), attrs step, time, external_work
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished)
+
+A run that stops early (an error, Ctrl-C) leaves ``results.h5.partial`` (complete = False) beside
+the final name; ``hexcut simulate --resume`` continues it from its checkpoint.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import h5py
@@ -22,12 +26,34 @@ from simulate.model import Model
 from simulate.simulation import StepStats
 
 SERIES_FIELDS = tuple(f.name for f in fields(StepStats))
+_FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises")
+
+
+@dataclass(frozen=True, eq=False)
+class Checkpoint:
+    step: int
+    time: float
+    external_work: float
+    u: np.ndarray  #: (N, 3) float64
+    v: np.ndarray  #: (N, 3) float64
+    guess: np.ndarray  #: (N, 3) float64 the solver's warm start (last increment), for a bit-identical resume
 
 
 class ResultsWriter:
-    def __init__(self, path: Path, model: Model, field_dtype=np.float32):
+    """Streams one run into an HDF5 file. ``resume=True`` reopens a partial file at its checkpoint."""
+
+    def __init__(self, path: Path, model: Model, field_dtype=np.float32, inputs_digest: str = "",
+                 resume: bool = False):
         self.path = Path(path)
+        if resume:
+            self.f = h5py.File(self.path, "a")
+            self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES}
+            self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
+            self._truncate(self.checkpoint().step)
+            return
         self.f = h5py.File(self.path, "w")
+        self.f.attrs["complete"] = False
+        self.f.attrs["inputs_digest"] = inputs_digest
         m = model.mesh
         g = self.f.create_group("mesh")
         g.create_dataset("nodes", data=m.nodes)
@@ -37,48 +63,87 @@ class ResultsWriter:
         n, e = m.n_nodes, m.n_elements
         fg = self.f.create_group("fields")
 
-        def grow(name, shape, dtype):
-            chunk = (1,) + shape
-            return fg.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype, chunks=chunk,
-                                     compression="gzip", compression_opts=1)
+        def grow(group, name, shape, dtype, compress=True):
+            opts = {"compression": "gzip", "compression_opts": 1} if compress else {}
+            return group.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                        chunks=(1,) + shape if shape else (1024,), **opts)
 
         self._d = {
-            "step": fg.create_dataset("step", shape=(0,), maxshape=(None,), dtype=np.int32),
-            "time": fg.create_dataset("time", shape=(0,), maxshape=(None,), dtype=np.float64),
-            "displacement": grow("displacement", (n, 3), field_dtype),
-            "velocity": grow("velocity", (n, 3), field_dtype),
-            "stress": grow("stress", (e, 3, 3), np.float32),
-            "von_mises": grow("von_mises", (e,), np.float32),
+            "step": grow(fg, "step", (), np.int32, False),
+            "time": grow(fg, "time", (), np.float64, False),
+            "displacement": grow(fg, "displacement", (n, 3), field_dtype),
+            "velocity": grow(fg, "velocity", (n, 3), field_dtype),
+            "stress": grow(fg, "stress", (e, 3, 3), np.float32),
+            "von_mises": grow(fg, "von_mises", (e,), np.float32),
         }
-        self._series: list[StepStats] = []
+        sg = self.f.create_group("series")
+        kinds = {"step": np.int32, "cg_iterations": np.int32, "nonlinear_iterations": np.int32}
+        self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
 
-    def add_output(self, step: int, time: float, u, v, stress, von_mises) -> None:
-        k = self._d["step"].shape[0]
+    @staticmethod
+    def _append(d, value) -> None:
+        k = d.shape[0]
+        d.resize(k + 1, axis=0)
+        d[k] = value
+
+    def _truncate(self, step: int) -> None:
+        keep_f = int(np.count_nonzero(self._d["step"][()] <= step))
+        for d in self._d.values():
+            d.resize(keep_f, axis=0)
+        keep_s = int(np.count_nonzero(self._s["step"][()] <= step))
+        for d in self._s.values():
+            d.resize(keep_s, axis=0)
+
+    def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess) -> None:
         for name, value in (("step", step), ("time", time), ("displacement", u), ("velocity", v),
                             ("stress", stress), ("von_mises", von_mises)):
-            d = self._d[name]
-            d.resize(k + 1, axis=0)
-            d[k] = value
+            self._append(self._d[name], value)
+        if "checkpoint" in self.f:
+            del self.f["checkpoint"]
+        c = self.f.create_group("checkpoint")
+        c.create_dataset("u", data=np.asarray(u, dtype=np.float64))
+        c.create_dataset("v", data=np.asarray(v, dtype=np.float64))
+        c.create_dataset("guess", data=np.asarray(guess, dtype=np.float64))
+        c.attrs["step"], c.attrs["time"], c.attrs["external_work"] = int(step), float(time), float(external_work)
         self.f.flush()
 
     def add_step(self, stats: StepStats) -> None:
-        self._series.append(stats)
+        row = asdict(stats)
+        for name in SERIES_FIELDS:
+            self._append(self._s[name], row[name])
+
+    def checkpoint(self) -> Checkpoint:
+        c = self.f["checkpoint"]
+        return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
+                          external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
+                          guess=c["guess"][()])
 
     def close(self, attrs: dict) -> None:
-        g = self.f.create_group("series")
-        rows = [asdict(s) for s in self._series]
-        for name in SERIES_FIELDS:
-            g.create_dataset(name, data=np.array([r[name] for r in rows]))
         for k, v in attrs.items():
             self.f.attrs[k] = v
         self.f.attrs["complete"] = True
         self.f.close()
 
-    def abort(self) -> None:
-        try:
-            self.f.close()
-        finally:
+    def abort(self, keep_as: Path | None = None) -> None:
+        """Close after a failure; keep the file as ``keep_as`` if it holds a checkpoint, else delete it."""
+        has_checkpoint = "checkpoint" in self.f
+        self.f.close()
+        if keep_as is not None and has_checkpoint:
+            self.path.replace(keep_as)
+        else:
             self.path.unlink(missing_ok=True)
+
+
+def partial_digest(path: Path) -> str | None:
+    """inputs_digest of a partial results file that holds a checkpoint (None otherwise)."""
+    try:
+        with h5py.File(path, "r") as f:
+            if "checkpoint" not in f:
+                return None
+            d = f.attrs.get("inputs_digest")
+            return d.decode() if isinstance(d, bytes) else d
+    except Exception:
+        return None
 
 
 def read_series(path: Path) -> dict[str, np.ndarray]:

@@ -234,8 +234,21 @@ class Simulation:
     def velocity(self) -> np.ndarray:
         return self.v.numpy().astype(np.float64)
 
+    def solver_guess(self) -> np.ndarray:
+        """The PCG warm start of the next step (the last velocity or displacement increment)."""
+        return self._y.numpy().astype(np.float64)
+
     def rotations(self) -> np.ndarray:
         return self.R.numpy().astype(np.float64)
+
+    def restore(self, step: int, time: float, external_work: float, u: np.ndarray, v: np.ndarray,
+                guess: np.ndarray | None = None) -> None:
+        """Continue from a checkpoint taken after ``step`` steps (``guess``: the PCG warm start)."""
+        self.step_index, self.time, self.external_work = int(step), float(time), float(external_work)
+        if guess is not None:
+            self._y.assign(np.ascontiguousarray(guess, dtype=self.np_dtype))
+        self._set_external(self.time, self.f_ext)
+        self.set_state(u, v)
 
     def set_state(self, u: np.ndarray | None = None, v: np.ndarray | None = None) -> None:
         """Replace displacement and/or velocity (initial conditions, restarts) and refresh forces."""

@@ -97,3 +97,32 @@ def test_preview_deformation_scale_is_one_two_five_and_never_shrinks():
     assert deformation_scale(nodes, np.array([[0.0, 0, 0], [1e-3, 0, 0]])) == 50.0  # 0.05 / 1e-3
     assert deformation_scale(nodes, np.array([[0.0, 0, 0], [0.3, 0, 0]])) == 1.0
     assert deformation_scale(nodes, np.zeros((2, 3))) == 1.0
+
+
+def test_interrupted_run_resumes_from_its_checkpoint_to_the_same_result(tmp_path, monkeypatch):
+    from pipeline.cli import main
+    from simulate.simulation import Simulation
+
+    scene = tmp_path / "tiny6.yaml"
+    scene.write_text(TINY.read_text().replace("steps: 4", "steps: 6").replace("name: tiny", "name: tiny6"))
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+
+    real_step = Simulation.step
+
+    def failing_step(self):
+        if self.step_index == 4:  # after the checkpoint of step 4
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(Simulation, "step", failing_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 1
+    assert not (cut / "results.h5").exists() and (cut / "results.h5.partial").exists()
+    monkeypatch.setattr(Simulation, "step", real_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    assert not (cut / "results.h5.partial").exists()
+    with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
+        assert list(b["fields/step"][()]) == [0, 2, 4, 6]
+        assert np.array_equal(a["fields/displacement"][()], b["fields/displacement"][()])
+        for k in ("step", "time", "cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
+            assert np.array_equal(a["series"][k][()], b["series"][k][()]), k
