@@ -37,10 +37,10 @@ test: lint
 	$(PY) -m pytest -q tests
 
 bench: $(STAMP)
-	$(PY) -m benchmarks.bench_step --device cpu
+	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
 
 bench-gpu:
-	$(PYTHON) -m benchmarks.bench_step --device cuda
+	$(PYTHON) -m benchmarks.bench_step --device cuda --sweep-n 64
 
 SCENES  := $(wildcard workflows/scenes/*.yaml)
 REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))

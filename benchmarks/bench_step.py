@@ -137,6 +137,31 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
     }
 
 
+def tolerance_sweep(n: int, device: str, tolerances, steps: int) -> list[dict]:
+    """Speed against error at one size: the same `steps` steps at each PCG tolerance (float32),
+    against a float64 run at 1e-10. Returns one record per tolerance."""
+    model = steak_block(n)
+    rb = boundary(model)
+    ref = Simulation(model, rb, settings("float64", 1e-10, 50000), device=device)
+    for _ in range(steps):
+        ref.step()
+    u_ref = ref.displacement()
+    del ref
+    out = []
+    for tol in tolerances:
+        sim = Simulation(model, rb, settings("float32", tol, 10000), device=device)
+        st = [sim.step() for _ in range(steps)]
+        err = float(np.linalg.norm(sim.displacement() - u_ref) / np.linalg.norm(u_ref))
+        # the first step includes kernel loading: time the rest
+        walls = [s.wall_s for s in st[1:]] or [st[0].wall_s]
+        out.append({"benchmark": "bench_tolerance", "device": device, "device_name": str(wp.get_device(device).name),
+                    "n": n, "elements": model.mesh.n_elements, "dofs": 3 * model.mesh.n_nodes, "tolerance": tol,
+                    "steps_per_s": 1.0 / float(np.median(walls)),
+                    "cg_iterations": float(np.median([s.cg_iterations for s in st])), "rel_error": err,
+                    "error_steps": steps, "precision": "float32", "peak_memory_bytes": None})
+    return out
+
+
 def git_commit() -> str:
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -153,6 +178,8 @@ def main(argv=None) -> int:
     p.add_argument("--error-steps", type=int, default=3, help="steps compared with the float64 reference")
     p.add_argument("--budget-s", type=float, default=60.0, help="CPU: stop after a size that took longer")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
+    p.add_argument("--sweep-n", type=int, default=None, help="also sweep PCG tolerances at this size")
+    p.add_argument("--sweep-steps", type=int, default=4)
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -177,6 +204,16 @@ def main(argv=None) -> int:
               f"{rec['bytes_per_element']:>7.0f}", flush=True)
         if device == "cpu" and time.perf_counter() - t0 > args.budget_s:
             break
+    if args.sweep_n:
+        print(f"\nspeed vs error at n = {args.sweep_n} ({args.sweep_steps} steps):")
+        print(f"{'tol':>8} {'steps/s':>8} {'CG it':>6} {'rel err':>8}")
+        for rec in tolerance_sweep(args.sweep_n, device, (1e-2, 1e-3, 1e-4, 1e-5, 1e-6), args.sweep_steps):
+            rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                       git_commit=git_commit(), command=command)
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            print(f"{rec['tolerance']:>8.0e} {rec['steps_per_s']:>8.2f} {rec['cg_iterations']:>6.0f} "
+                  f"{rec['rel_error']:>8.1e}", flush=True)
     return 0
 
 

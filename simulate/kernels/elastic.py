@@ -56,12 +56,12 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         tol: scalar,
         R: wp.array(dtype=mat33),
     ):
+        # F = I + sum_a u_a (x) G_a (eq. 8 as written): no cancellation of the rest positions in float32
         e = wp.tid()
-        F = mat33()
+        H = mat33()
         for a in range(8):
-            n = hexes[e, a]
-            F += wp.outer(X[n] + u[n], G_ref[a])
-        R[e] = polar_rotation(F / scale[e], iterations, tol)
+            H += wp.outer(u[hexes[e, a]], G_ref[a])
+        R[e] = polar_rotation(wp.identity(n=3, dtype=scalar) + H / scale[e], iterations, tol)
 
     @wp.kernel(module="unique", enable_backward=False)
     def forces(
@@ -77,17 +77,23 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         kv: wp.array(dtype=vec3),
         energy: wp.array(dtype=scalar),
     ):
-        # f_int = R K (R^T x - X), kv = R K R^T v, energy = 1/2 d.K d (per element)
+        # f_int = R K (R^T x - X), kv = R K R^T v, energy = 1/2 d.K d (per element).
+        # d is taken relative to node 0 (K ignores translations) and split as R^T du + (R^T - I) dX, so
+        # float32 never subtracts world coordinates: the error scales with the element size, not |X|.
         e = wp.tid()
         Re = R[e]
         Rt = wp.transpose(Re)
+        Rt_minus_I = Rt - wp.identity(n=3, dtype=scalar)
         m = material[e]
         s = scale[e]
+        n0 = hexes[e, 0]
+        X0 = X[n0]
+        u0 = u[n0]
         d = mat83()
         w = mat83()
         for a in range(8):
             n = hexes[e, a]
-            d[a] = Rt @ (X[n] + u[n]) - X[n]
+            d[a] = Rt @ (u[n] - u0) + Rt_minus_I @ (X[n] - X0)
             w[a] = Rt @ v[n]
         en = scalar(0.0)
         for a in range(8):
