@@ -124,3 +124,15 @@ def test_warped_stiffness_product_matches_numpy(device, rng):
     ref = np.zeros_like(v)
     np.add.at(ref, m.hexes.reshape(-1), ref_e.reshape(-1, 3))
     assert np.linalg.norm(kv - ref) <= 1e-12 * np.linalg.norm(ref)
+
+
+def test_float32_forces_do_not_depend_on_where_the_body_sits(rng):
+    """The kernel never subtracts world coordinates in float32 (it works relative to node 0 and
+    builds F = I + sum u (x) G), so a body 1 km from the origin gets the same forces as one at it.
+    Subtracting world positions instead loses ~eps * |X| / |u| = 6e-8 * 1e3 / 1e-4, i.e. everything."""
+    near = block_model(shape=(3, 2, 2))
+    far = block_model(shape=(3, 2, 2), origin=(1000.0, -1000.0, 500.0))
+    u = rng.normal(scale=1e-4, size=near.mesh.nodes.shape)
+    f64, _, _, _ = warp_forces(near, u, "cpu", wp.float64)
+    f_far, _, _, _ = warp_forces(far, u, "cpu", wp.float32)
+    assert np.linalg.norm(f_far - f64) <= 1e-4 * np.linalg.norm(f64)
