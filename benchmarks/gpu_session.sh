@@ -8,4 +8,4 @@ export WARP_CACHE_PATH=/tmp/warp-cache
 OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.mem --format=csv | tee "$OUT/device.txt"
 python3 -m benchmarks.gpu_check 2>&1 | tee "$OUT/gpu_check.log"
-python3 -m benchmarks.bench_step --device cuda --out "$OUT/results.jsonl" ${BENCH_ARGS:-} 2>&1 | tee "$OUT/bench.log"
+python3 -m benchmarks.bench_step --device cuda --out "$OUT/results.jsonl" ${BENCH_ARGS:---sizes 100 8 16 32 64 --steps 3 --error-steps 2 --sweep-n 64} 2>&1 | tee "$OUT/bench.log"
