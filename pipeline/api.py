@@ -139,7 +139,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         raise InputError(scene.path, "solver.device" if device is None else "--device", str(exc)) from None
     sim = Simulation(model, boundary, settings, device=dev)
     if any(scene.initial.velocity):
-        sim.set_state(v=np.broadcast_to(np.asarray(scene.initial.velocity), (model.mesh.n_nodes, 3)))
+        # prescribed DoFs follow their targets: they start at rest
+        sim.set_state(v=np.asarray(scene.initial.velocity)[None, :] * boundary.free_mask)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     every = scene.output.every
     field_dtype = np.float32 if settings.precision == "float32" else np.float64
