@@ -115,7 +115,7 @@ class JacobiPCG:
     def __init__(self, n: int, scalar, device, check_every: int = 1):
         self.k = pcg_kernels(scalar)
         self.n = n
-        self.device = device
+        self.device = device = wp.get_device(device)
         self.check_every = max(1, int(check_every))
         vec3 = self.k.vec3
         self.r = wp.zeros(n, dtype=vec3, device=device)
