@@ -4,7 +4,7 @@
     python -m benchmarks.bench_step --device cpu             # up to what runs in about a minute
 
 Scene: an n^3 heterogeneous steak-like block (bone 9e8, muscle 3e7, fat 3e7 Pa; nu 0.333), clamped at
-zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32.
+zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32 at the scene default PCG tolerance (1e-4).
 Per size: median step time and CG iterations over the timed steps, peak device memory, the error of
 the float32 run against a float64 run at PCG tolerance 1e-10 after the same steps, and the
 bandwidth floor of one CG iteration (the bytes it must move / measured device copy bandwidth).
@@ -30,6 +30,7 @@ os.environ.setdefault("WARP_CACHE_PATH", str(HERE.parent / ".warp-cache"))
 
 import warp as wp  # noqa: E402
 
+from pipeline.scene import DEFAULT_TOLERANCE  # noqa: E402
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, LoadCurve, Selection, Traction, resolve  # noqa: E402
 from simulate.model import Material, Model  # noqa: E402
 from simulate.settings import SolverSettings  # noqa: E402
@@ -101,7 +102,7 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
     if dev.is_cuda:
         wp.synchronize_device(dev)
         base = wp.get_mempool_used_mem_current(dev)
-    sim = Simulation(model, rb, settings("float32", 1e-5, 10000), device=device)
+    sim = Simulation(model, rb, settings("float32", DEFAULT_TOLERANCE["float32"], 10000), device=device)
     stats = [sim.step()]  # warm-up (kernel load)
     wp.synchronize_device(dev)
     for _ in range(timed_steps):
@@ -115,7 +116,7 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
     # error against a tightly converged float64 run over the first error_steps steps
     err = None
     if error_steps > 0:
-        fast = Simulation(model, rb, settings("float32", 1e-5, 10000), device=device)
+        fast = Simulation(model, rb, settings("float32", DEFAULT_TOLERANCE["float32"], 10000), device=device)
         ref = Simulation(model, rb, settings("float64", 1e-10, 50000), device=device)
         for _ in range(error_steps):
             fast.step()

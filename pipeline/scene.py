@@ -31,8 +31,9 @@ from simulate.settings import ANALYSES, DEVICES, PRECISIONS, SolverSettings
 
 OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
 
-#: Default PCG tolerance by precision: float32 stalls near 1e-6 relative on stiff scenes.
-DEFAULT_TOLERANCE = {"float32": 1e-5, "float64": 1e-8}
+#: Default PCG tolerance by precision. float32: below 1e-4 the displacement error stops falling (its
+#: float32 floor, ~1.5e-5) while iterations keep rising (benchmarks/RESULTS.md, speed against error).
+DEFAULT_TOLERANCE = {"float32": 1e-4, "float64": 1e-8}
 
 
 @dataclass(frozen=True)

@@ -69,7 +69,7 @@ def test_report_json_and_pngs(tiny_run):
     steps = report["steps"]
     assert len(steps) == 4
     for s in steps:
-        assert s["cg_iterations"] > 0 and s["residual"] <= 1e-5 and s["wall_s"] > 0
+        assert s["cg_iterations"] > 0 and s["residual"] <= 1e-4 and s["wall_s"] > 0  # float32 default tolerance
         assert s["kinetic_energy"] >= 0 and s["elastic_energy"] >= 0
     assert (out / "post" / "von_mises.png").stat().st_size > 5000
     assert (out / "post" / "energy.png").stat().st_size > 5000

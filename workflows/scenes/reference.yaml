@@ -30,7 +30,7 @@ solver:
   dt: 0.01                           # [s]
   steps: 30                          # or t_end: 0.3
   rayleigh: {alpha: 0.5, beta: 0.001}   # C = alpha M + beta K
-  tolerance: 1.0e-5                  # PCG relative residual (default 1e-5 float32, 1e-8 float64)
+  tolerance: 1.0e-4                  # PCG relative residual (default 1e-4 float32, 1e-8 float64)
   max_iterations: 1000
   nonlinear_iterations: 10           # static co-rotational only
   nonlinear_tolerance: 1.0e-6
