@@ -4,7 +4,8 @@
     python -m benchmarks.bench_step --device cpu             # up to what runs in about a minute
 
 Scene: an n^3 heterogeneous steak-like block (bone 9e8, muscle 3e7, fat 3e7 Pa; nu 0.333), clamped at
-zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32 at the scene default PCG tolerance (1e-4).
+zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32 at
+the scene default PCG tolerance (1e-4).
 Per size: median step time and CG iterations over the timed steps, peak device memory, the error of
 the float32 run against a float64 run at PCG tolerance 1e-10 after the same steps, and the
 bandwidth floor of one CG iteration (the bytes it must move / measured device copy bandwidth).
