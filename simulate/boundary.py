@@ -139,10 +139,6 @@ class ResolvedBoundary:
         w = np.array([c(t) for c in self.force_curves])
         return np.einsum("p,pni->ni", w, self.force_patterns) if len(w) else np.zeros(self.free_mask.shape)
 
-    def targets_at(self, t: float) -> np.ndarray:
-        w = np.array([c(t) for c in self.target_curves])
-        return np.einsum("q,qni->ni", w, self.target_patterns) if len(w) else np.zeros(self.free_mask.shape)
-
 
 def boundary_faces(hexes: np.ndarray) -> np.ndarray:
     """(F, 4) node ids of the faces that belong to exactly one hexahedron, outward ordered."""

@@ -19,7 +19,7 @@ Elements of several sizes share one reference shape, so the per-(material, level
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
@@ -62,8 +62,6 @@ class HexMesh:
         """(E,) float64 size factor of each element relative to the reference hex."""
         return np.ldexp(1.0, self.level.astype(np.int64))
 
-    def with_nodes(self, nodes: np.ndarray) -> HexMesh:
-        return replace(self, nodes=nodes)
 
 
 @dataclass(frozen=True, eq=False)

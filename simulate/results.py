@@ -144,8 +144,3 @@ def partial_digest(path: Path) -> str | None:
             return d.decode() if isinstance(d, bytes) else d
     except Exception:
         return None
-
-
-def read_series(path: Path) -> dict[str, np.ndarray]:
-    with h5py.File(path, "r") as f:
-        return {k: f["series"][k][()] for k in f["series"]}

@@ -23,7 +23,3 @@ class SolverSettings:
     nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
     precision: str = "float32"
     device: str = "auto"
-
-    @property
-    def t_end(self) -> float:
-        return self.dt * self.steps
