@@ -68,14 +68,16 @@ def test_vti_keeps_direction(tmp_path, labels, rng):
     _check(read_volume(tmp_path / "l.vti"), labels, SPACING, ORIGIN, D)
 
 
-def test_metaimage(tmp_path, labels):
+def test_metaimage_keeps_transform_matrix(tmp_path, labels, rng):
     import vtk
 
+    D = random_rotation(rng)
     w = vtk.vtkMetaImageWriter()
     w.SetFileName(str(tmp_path / "l.mha"))
-    w.SetInputData(_vtk_image(labels, SPACING, ORIGIN))
+    w.SetInputData(_vtk_image(labels, SPACING, ORIGIN, D))
     w.Write()
-    _check(read_volume(tmp_path / "l.mha"), labels, SPACING, ORIGIN, np.eye(3))
+    assert b"TransformMatrix" in (tmp_path / "l.mha").read_bytes()[:400]
+    _check(read_volume(tmp_path / "l.mha"), labels, SPACING, ORIGIN, D)
 
 
 def test_nifti_sform(tmp_path, labels, rng):
