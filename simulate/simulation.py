@@ -11,8 +11,9 @@ co-rotational; exact in one solve when linear).
 
 Prescribed DoFs are eliminated by lifting: with g the prescribed increment, the solver works on
 P (A) P y = P (b - A g) over the free DoFs (P the free mask) and the increment is y + g. The
-operator is matrix-free (simulate.kernels.elastic) and solved by Warp's PCG with a Jacobi
-preconditioner; the state is element-centric so DoFs can be added (cutting) by reallocating it.
+operator is matrix-free (simulate.kernels.elastic) and solved by the Jacobi PCG of
+simulate.kernels.pcg, warm-started from the previous increment. All state is per node or per
+element, so cutting can add DoFs by growing these arrays.
 """
 
 from __future__ import annotations
