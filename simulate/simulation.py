@@ -111,6 +111,7 @@ class Simulation:
         zeros = [vec(np.zeros((self.n_nodes, 3))) for _ in range(12)]
         (self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g, self._Ag,
          self._y, self._du, self._scatter, self._diag) = zeros
+        self._dx = vec(np.zeros((self.n_nodes, 3)))  # the step's increment, P y + g
         self._inv_diag = vec(np.ones((self.n_nodes, 3)))
         self._elem_energy = wp.zeros(self.n_elements, dtype=scalar, device=dev)
         self._node_kinetic = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
@@ -161,7 +162,7 @@ class Simulation:
                        self.f_int, self.kv, self._elem_energy)
 
     def _solve(self, t_new: float) -> tuple[int, float]:
-        """Assemble the right-hand side for time t_new, lift the prescribed DoFs, run PCG into self._y + g."""
+        """Assemble the right-hand side for time t_new, lift the prescribed DoFs, solve; increment in self._dx."""
         k, dev, s = self.k, self.device, self.settings
         if self.dynamic:
             wp.launch(k.dynamic_rhs, dim=self.n_nodes, device=dev,
@@ -181,7 +182,7 @@ class Simulation:
                   inputs=[self._diag, self.mass, self.free, k.scalar(self.c_mass), k.scalar(self.c_stiff),
                           self._inv_diag])
         result = self._pcg.solve(self._A, self._inv_diag, self._b, self._y, s.tolerance, s.max_iterations)
-        wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.free])
+        wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.free, self._dx])
         return result.iterations, result.relative_residual
 
     # ----------------------------------------------------------------- API
@@ -196,7 +197,7 @@ class Simulation:
             iters, rel = self._solve(t_new)
             cg_total, nonlinear = iters, 1
             wp.launch(k.advance_dynamic, dim=self.n_nodes, device=dev,
-                      inputs=[self._y, k.scalar(s.dt), self.u, self.v, self._du])
+                      inputs=[self._dx, k.scalar(s.dt), self.u, self.v, self._du])
             self._refresh()
         else:
             self._du.zero_()
@@ -204,11 +205,11 @@ class Simulation:
             for nonlinear in range(1, s.nonlinear_iterations + 1):  # noqa: B007 (the count is reported)
                 iters, rel = self._solve(t_new)
                 cg_total += iters
-                wp.launch(k.advance_static, dim=self.n_nodes, device=dev, inputs=[self._y, self.u, self._du])
+                wp.launch(k.advance_static, dim=self.n_nodes, device=dev, inputs=[self._dx, self.u, self._du])
                 self._refresh()
                 if not s.corotational:
                     break  # linear: one solve is exact
-                inc = float(np.sqrt(wp.utils.array_inner(self._y, self._y)))
+                inc = float(np.sqrt(wp.utils.array_inner(self._dx, self._dx)))
                 u_norm = float(np.sqrt(wp.utils.array_inner(self.u, self.u)))
                 if inc <= s.nonlinear_tolerance * max(u_norm, 1e-300) or (u_norm_prev == u_norm):
                     break

@@ -265,9 +265,13 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         b[i] = wp.cw_mul(mask[i], b[i] - Ag[i])
 
     @wp.kernel(module="unique", enable_backward=False)
-    def add_lift(y: wp.array(dtype=vec3), g: wp.array(dtype=vec3), mask: wp.array(dtype=vec3)):
+    def add_lift(y: wp.array(dtype=vec3), g: wp.array(dtype=vec3), mask: wp.array(dtype=vec3),
+                 dx: wp.array(dtype=vec3)):
+        # dx = P y + g; y keeps only its free part, the warm start of the next solve
         i = wp.tid()
-        y[i] = wp.cw_mul(mask[i], y[i]) + g[i]
+        yi = wp.cw_mul(mask[i], y[i])
+        y[i] = yi
+        dx[i] = yi + g[i]
 
     @wp.kernel(module="unique", enable_backward=False)
     def advance_dynamic(
