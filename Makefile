@@ -38,6 +38,7 @@ test: lint
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
+	$(PY) -m benchmarks.plot
 
 bench-gpu:
 	$(PYTHON) -m benchmarks.bench_step --device cuda --sweep-n 64
