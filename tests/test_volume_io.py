@@ -57,25 +57,24 @@ def test_hdf5_with_geometry_attributes(tmp_path, labels, rng):
     _check(read_volume(tmp_path / "l.h5"), labels, SPACING, ORIGIN, D)
 
 
-def test_vti_keeps_direction(tmp_path, labels, rng):
+def _write_with_vtk(writer_name: str, path, labels, direction):
     import vtk
 
-    D = random_rotation(rng)
-    w = vtk.vtkXMLImageDataWriter()
-    w.SetFileName(str(tmp_path / "l.vti"))
-    w.SetInputData(_vtk_image(labels, SPACING, ORIGIN, D))
+    w = getattr(vtk, writer_name)()
+    w.SetFileName(str(path))
+    w.SetInputData(_vtk_image(labels, SPACING, ORIGIN, direction))
     w.Write()
+
+
+def test_vti_keeps_direction(tmp_path, labels, rng):
+    D = random_rotation(rng)
+    _write_with_vtk("vtkXMLImageDataWriter", tmp_path / "l.vti", labels, D)
     _check(read_volume(tmp_path / "l.vti"), labels, SPACING, ORIGIN, D)
 
 
 def test_metaimage_keeps_transform_matrix(tmp_path, labels, rng):
-    import vtk
-
     D = random_rotation(rng)
-    w = vtk.vtkMetaImageWriter()
-    w.SetFileName(str(tmp_path / "l.mha"))
-    w.SetInputData(_vtk_image(labels, SPACING, ORIGIN, D))
-    w.Write()
+    _write_with_vtk("vtkMetaImageWriter", tmp_path / "l.mha", labels, D)
     assert b"TransformMatrix" in (tmp_path / "l.mha").read_bytes()[:400]
     _check(read_volume(tmp_path / "l.mha"), labels, SPACING, ORIGIN, D)
 

@@ -18,8 +18,7 @@ from types import SimpleNamespace
 
 import warp as wp
 
-#: Polar-iteration cap (same as simulate.corotation.POLAR_MAX_ITERATIONS).
-POLAR_MAX_ITERATIONS = 12
+from simulate.corotation import POLAR_MAX_ITERATIONS  # the NumPy twin's cap: one number for both
 
 
 @functools.cache
