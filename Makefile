@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
-.PHONY: help demo test lint bench bench-gpu scenes clean distclean FORCE
+.PHONY: help demo test lint bench bench-gpu mni152 scenes clean distclean FORCE
 .DEFAULT_GOAL := help
 
 help:
@@ -16,14 +16,16 @@ help:
 	@echo "  make lint       ruff over the code and tests"
 	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
+	@echo "  make mni152     real segmentation: MNI152 tissue templates (from nilearn) -> labels -> indentation run"
 	@echo "  make scenes     run every scene in workflows/scenes into runs/<file name>/ (make -j for a batch)"
 	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
 	@echo "The first target that needs it creates $(VENV) from requirements-test.txt (pinned)."
 
-$(STAMP): requirements.txt requirements-test.txt
+$(STAMP): requirements.txt requirements-test.txt requirements-workflows.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -r requirements-test.txt
+	$(PY) -m pip install --quiet --no-deps -r requirements-workflows.txt
 	$(PY) -m pip install --quiet --no-deps -e .
 	touch $(STAMP)
 
@@ -38,12 +40,20 @@ test: lint
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
+	$(PY) -m benchmarks.bench_preprocess --n 512
 	$(PY) -m benchmarks.plot
+
+workflows/data/mni152_tissues.nii.gz: workflows/mni152.py $(STAMP)
+	$(PY) -m workflows.mni152 --out $@
+
+mni152: workflows/data/mni152_tissues.nii.gz
+	$(PY) -m pipeline run workflows/scenes/mni152.yaml
 
 bench-gpu:
 	$(PYTHON) -m benchmarks.bench_step --device cuda --sweep-n 64
 
 SCENES  := $(wildcard workflows/scenes/*.yaml)
+runs/mni152/report.json: workflows/data/mni152_tissues.nii.gz
 REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))
 
 scenes: $(REPORTS)   ## `make -j2 scenes` runs two at a time; hexcut itself skips stages that are up to date
@@ -54,7 +64,7 @@ runs/%/report.json: workflows/scenes/%.yaml $(STAMP) FORCE
 FORCE:
 
 clean:
-	rm -rf runs .warp-cache .pytest_cache .hypothesis
+	rm -rf runs workflows/data .warp-cache .pytest_cache .hypothesis
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
 distclean: clean

@@ -1,5 +1,8 @@
-"""The stages, as functions of explicit paths: mesh -> model.h5, simulate -> results.h5, post -> VTU/PNG/report.
+"""The stages, as functions of explicit paths: preprocess -> volume.h5, mesh -> model.h5,
+simulate -> results.h5, post -> VTU/PNG/report.
 
+    runs/<scene>/volume.h5        preprocess stage (labels, index-to-world, segments; preprocess.volume)
+    runs/<scene>/preprocess.json  preprocess stage (input hash, every operation and what it changed)
     runs/<scene>/model.h5      mesh stage      (nodes, hexes, materials, levels; simulate.model)
     runs/<scene>/results.h5    simulate stage  (full time series; simulate.results)
     runs/<scene>/post/         post stage      (step_NNNNN.vtu, results.pvd, von_mises.png, energy.png)
@@ -20,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
-from pipeline.artifacts import atomic_file, digest, stored_digest
+from pipeline.artifacts import atomic_file, digest, stored_digest, write_json
 from pipeline.errors import InputError
 from pipeline.scene import Scene
-from preprocess.volume import Volume, file_sha256, make_volume, read_volume
+from preprocess.volume import Volume, file_sha256, make_volume, read_volume, write_volume
 
 Log = Callable[[str], None]
 
@@ -52,45 +55,113 @@ def load_volume(scene: Scene) -> Volume:
 
         fn = PHANTOMS[spec.phantom]
         labels = fn(spec.size) if spec.size is not None else fn()
-        return make_volume(labels, spec.spacing, spec.origin, spec.direction, path=scene.path,
+        from preprocess.volume import UNITS
+
+        scale = UNITS[spec.unit or "m"]
+        return make_volume(labels, np.asarray(spec.spacing) * scale,
+                           None if spec.origin is None else np.asarray(spec.origin) * scale, spec.direction,
+                           path=scene.path,
                            provenance={"source": f"phantom:{spec.phantom}", "size": list(labels.shape)})
-    return read_volume(spec.path, spec.spacing, spec.origin, spec.direction)
+    return read_volume(spec.path, spec.spacing, spec.origin, spec.direction, unit=spec.unit)
 
 
-def mesh_digest(scene: Scene) -> str:
+def preprocess_digest(scene: Scene) -> str:
     spec = scene.volume
     source = file_sha256(spec.path) if spec.path is not None and spec.path.is_file() else "phantom"
-    return digest("mesh", scene.section_digest("volume", "materials", "void_labels", "mesh"), source)
+    # materials' properties do not change the labels: only which labels are materials does
+    material_labels = sorted(m.label for m in scene.materials)
+    return digest("preprocess", scene.section_digest("volume", "preprocess", "unknown_labels"), source,
+                  str(material_labels), str(sorted(scene.void_labels)))
+
+
+def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
+    """Read the scene's volume, apply its ``preprocess:`` operations, check labels against materials,
+    write ``volume.h5`` and ``preprocess.json`` (provenance)."""
+    from preprocess.cleanup import label_counts
+    from preprocess.operations import apply_operations
+
+    target = out_dir / "volume.h5"
+    if scene.volume.path is not None and not scene.volume.path.is_file():
+        raise InputError(scene.volume.path, "volume.path", "file not found")
+    want = preprocess_digest(scene)
+    if not force and stored_digest(target) == want:
+        log(f"preprocess: {target} is up to date")
+        return target
+    t0 = time.perf_counter()
+    vol = load_volume(scene)
+    source = scene.volume.path or scene.path
+    seconds_read = time.perf_counter() - t0
+    record_in = {**vol.provenance, "shape": list(vol.labels.shape), "spacing": vol.spacing.tolist(),
+                 "origin": vol.origin.tolist(), "direction": vol.direction.tolist(), "space": vol.space,
+                 "segments": [s.__dict__ for s in vol.segments], "label_counts": label_counts(vol.labels),
+                 "seconds": round(seconds_read, 4)}
+    vol, records = apply_operations(vol, scene.preprocess, scene.void_labels, scene.path, log)
+    known = {m.label for m in scene.materials}
+    present = set(np.unique(vol.labels).tolist()) - scene.void_labels
+    unknown = sorted(present - known)
+    if unknown and scene.unknown_labels == "error":
+        raise InputError(scene.path, "materials",
+                         f"label {unknown[0]} occurs in {source} but has no material (add it, list it in "
+                         "void_labels, or set unknown_labels: void)")
+    if unknown:
+        from preprocess.operations import Drop, apply_operations as _apply
+
+        vol, more = _apply(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log)
+        more[0]["operation"] = "unknown_labels: void"
+        records += more
+    if not (set(np.unique(vol.labels).tolist()) - scene.void_labels):
+        raise InputError(source, "labels", "every voxel is void: nothing to simulate")
+    absent = sorted(known - present)
+    for label in absent:
+        log(f"preprocess: material label {label} does not occur in the volume")
+    provenance = {
+        "hexcut_version": __version__, "git_commit": git_commit(), "inputs_digest": want,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "scene": str(scene.path), "input": record_in, "operations": records,
+        "materials": {str(m.label): m.name for m in scene.materials}, "void_labels": sorted(scene.void_labels),
+        "materials_absent": absent,
+        "output": {"shape": list(vol.labels.shape), "spacing": vol.spacing.tolist(), "origin": vol.origin.tolist(),
+                   "direction": vol.direction.tolist(), "index_to_world": vol.affine().tolist(),
+                   "label_counts": label_counts(vol.labels)},
+    }
+    import json
+
+    write_json(out_dir / "preprocess.json", provenance)
+    with atomic_file(target) as tmp:  # volume.h5 last: its digest says the stage is complete
+        write_volume(tmp, vol, {"inputs_digest": want, "provenance": json.dumps(provenance, default=str)})
+    log(f"preprocess: {'x'.join(map(str, vol.labels.shape))} voxels, {len(records)} operations -> {target}")
+    return target
+
+
+def mesh_digest(scene: Scene, volume_digest: str | None) -> str:
+    return digest("mesh", str(volume_digest), scene.section_digest("materials", "mesh"),
+                  str(sorted(scene.void_labels)), str(scene.materials))
 
 
 def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
     from simulate.model import Model, write_model
     from simulate.voxel_mesh import voxel_hex_mesh
 
+    volume_path = out_dir / "volume.h5"
     target = out_dir / "model.h5"
-    if scene.volume.path is not None and not scene.volume.path.is_file():
-        raise InputError(scene.volume.path, "volume.path", "file not found")
-    want = mesh_digest(scene)
+    volume_digest = stored_digest(volume_path)
+    if volume_digest is None:
+        raise InputError(volume_path, "volume.h5", "missing or incomplete: run `hexcut preprocess` first")
+    if volume_digest != preprocess_digest(scene):
+        raise InputError(volume_path, "volume.h5", "out of date for this scene: run `hexcut preprocess` "
+                         "(or `hexcut run`)")
+    want = mesh_digest(scene, volume_digest)
     if not force and stored_digest(target) == want:
         log(f"mesh: {target} is up to date")
         return target
-    vol = load_volume(scene)
-    source = scene.volume.path or scene.path
-    present = set(np.unique(vol.labels).tolist()) - scene.void_labels
-    known = {m.label for m in scene.materials}
-    unknown = sorted(present - known)
-    if unknown:
-        raise InputError(scene.path, "materials",
-                         f"label {unknown[0]} occurs in {source} but has no material "
-                         "(add it, or list it in void_labels)")
-    if not present:
-        raise InputError(source, "labels", "every voxel is void: nothing to simulate")
+    vol = read_volume(volume_path)
     label_to_material = {m.label: i for i, m in enumerate(scene.materials)}
     mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
                           scene.void_labels, scene.mesh.coarsen)
     meta = {"hexcut_version": __version__, "inputs_digest": want, "voxel_spacing": vol.spacing,
-            "origin": vol.origin, "direction": vol.direction, "coarsen": scene.mesh.coarsen,
-            "volume_source": str(vol.provenance.get("source", "")), "volume_shape": np.array(vol.labels.shape)}
+            "origin": vol.origin, "direction": vol.direction, "index_to_world": vol.affine(), "space": vol.space,
+            "coarsen": scene.mesh.coarsen, "volume_source": str(scene.volume.path or scene.volume.phantom),
+            "volume_shape": np.array(vol.labels.shape)}
     with atomic_file(target) as tmp:
         write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
@@ -121,7 +192,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     model_digest = stored_digest(model_path)
     if model_digest is None:
         raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")
-    if model_digest != mesh_digest(scene):
+    if model_digest != mesh_digest(scene, stored_digest(out_dir / "volume.h5")):
         raise InputError(model_path, "model.h5", "out of date for this scene: run `hexcut mesh` (or `hexcut run`)")
     want = simulate_digest(scene, model_digest)
     if not force and stored_digest(target) == want:
@@ -185,6 +256,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                 "precision": settings.precision, "analysis": settings.analysis,
                 "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
                 "started": started, "inputs_digest": want,
+                **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
                 "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             })
         except SimulationFailed:
@@ -236,6 +308,7 @@ def post_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
 
 def run_all(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None, progress: bool = True,
             log: Log = print, resume: bool = False) -> Path:
+    preprocess_stage(scene, out_dir, force, log)
     mesh_stage(scene, out_dir, force, log)
     simulate_stage(scene, out_dir, force, device, progress, log, resume=resume)
     return post_stage(scene, out_dir, force, log)

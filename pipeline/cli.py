@@ -1,4 +1,4 @@
-"""``hexcut mesh|simulate|post|run SCENE.yaml``: one command per stage, plus ``run`` for all.
+"""``hexcut preprocess|mesh|simulate|post|run SCENE.yaml``: one command per stage, plus ``run`` for all.
 
 Exit codes: 0 ok, 2 bad input (one line naming the file and field), 1 internal error or failed run.
 """
@@ -22,7 +22,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     helps = {
-        "mesh": "labelled volume -> model.h5 (hexahedra, materials)",
+        "preprocess": "label file -> volume.h5 + preprocess.json (clean-up, label checks, provenance)",
+        "mesh": "volume.h5 -> model.h5 (hexahedra, materials)",
         "simulate": "model.h5 -> results.h5 (time series of displacement, stress, energies)",
         "post": "results.h5 -> per-step VTU + PVD, PNG previews, report.json",
         "run": "all stages, each skipped when its output is up to date",
@@ -53,7 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         scene = load_scene(args.scene)
         out = api.run_dir(scene, args.out)
         _quiet_warp()
-        if args.stage == "mesh":
+        if args.stage == "preprocess":
+            api.preprocess_stage(scene, out, args.force)
+        elif args.stage == "mesh":
             api.mesh_stage(scene, out, args.force)
         elif args.stage == "simulate":
             api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)

@@ -26,6 +26,8 @@ from simulate.boundary import (
     Selection,
     Traction,
 )
+from preprocess import operations as ops
+from preprocess.volume import Segment, segments_in
 from simulate.model import Material
 from simulate.settings import ANALYSES, DEVICES, PRECISIONS, SolverSettings
 
@@ -44,6 +46,8 @@ class VolumeSpec:
     spacing: tuple[float, float, float] | None = None
     origin: tuple[float, float, float] | None = None
     direction: tuple[tuple[float, ...], ...] | None = None
+    #: length unit of the file (and of spacing/origin here): m, mm or um; default the file's, else m
+    unit: str | None = None
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,10 @@ class Scene:
     volume: VolumeSpec
     materials: tuple[Material, ...]
     void_labels: frozenset[int]
+    unknown_labels: str  #: "error": a label with no material stops the run; "void": it becomes void
+    preprocess: tuple[ops.Operation, ...]
+    segments: tuple[Segment, ...]  #: named segments of the volume file (Slicer .seg.nrrd)
+    label_table: Path | None  #: the materials file, when materials come from one
     mesh: MeshSpec
     boundary: BoundaryConditions
     solver: SolverSettings
@@ -84,7 +92,9 @@ class Scene:
         return json.dumps({k: self.raw.get(k) for k in keys}, sort_keys=True, default=str)
 
 
-TOP_KEYS = {"name", "volume", "materials", "void_labels", "mesh", "boundary", "loads", "solver", "output", "initial"}
+TOP_KEYS = {"name", "volume", "materials", "void_labels", "unknown_labels", "preprocess", "mesh", "boundary", "loads",
+            "solver", "output", "initial"}
+UNKNOWN_LABEL_POLICIES = ("error", "void")
 
 
 class _Section:
@@ -229,14 +239,19 @@ def load_scene(path: Path | str) -> Scene:
         top.fail(f"must be a plain name (used as a folder), got {name!r}", "name")
 
     volume = _volume(top.sub("volume"), path)
-    materials = _materials(top, path)
+    segments = segments_in(volume.path) if volume.path is not None else ()
+    labels = _LabelNames(segments, volume.path)
     void = top.data.get("void_labels", [0])
-    if not isinstance(void, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in void):
-        top.fail(f"must be a list of integer labels, got {void!r}", "void_labels")
-    void_labels = frozenset(void)
+    if not isinstance(void, list):
+        top.fail(f"must be a list of labels, got {void!r}", "void_labels")
+    void_labels = {labels.value(top, "void_labels", v) for v in void}
+    materials, table_void, table = _materials(top, path, labels)
+    void_labels = frozenset(void_labels | table_void)
     for m in materials:
         if m.label in void_labels:
             top.fail(f"label {m.label} is both a material and void", "void_labels")
+    unknown_labels = top.choice("unknown_labels", UNKNOWN_LABEL_POLICIES, "error")
+    preprocess = _preprocess(top, labels)
 
     msec = top.sub("mesh")
     msec.allow({"coarsen"})
@@ -258,14 +273,16 @@ def load_scene(path: Path | str) -> Scene:
     isec.allow({"velocity"})
     initial = InitialSpec(velocity=isec.vec3("velocity", (0.0, 0.0, 0.0)))
     return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
-                 void_labels=void_labels, mesh=mesh, boundary=boundary, solver=solver, output=output,
+                 void_labels=void_labels, unknown_labels=unknown_labels, preprocess=preprocess, segments=segments,
+                 label_table=table, mesh=mesh, boundary=boundary, solver=solver, output=output,
                  initial=initial)
 
 
 def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
     from workflows.phantoms import PHANTOMS
 
-    sec.allow({"path", "phantom", "size", "spacing", "origin", "direction"})
+    sec.allow({"path", "phantom", "size", "spacing", "origin", "direction", "unit"})
+    unit = sec.choice("unit", ("m", "mm", "um"), "m") if sec.has("unit") else None
     if sec.has("path") == sec.has("phantom"):
         sec.fail("give exactly one of 'path' (a label file) or 'phantom' (built-in)")
     spacing = sec.vec3("spacing", None, positive=True) if sec.has("spacing") else None
@@ -287,33 +304,150 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
             if not whole or len(s) != 3:
                 sec.fail(f"must be 3 positive integers, got {s!r}", "size")
             size = tuple(s)
-        return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction)
+        return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction, unit=unit)
     if sec.has("size"):
         sec.fail("size is for phantoms only", "size")
     p = Path(sec.string("path"))
     if not p.is_absolute():
         p = scene_path.parent / p
-    return VolumeSpec(path=p, spacing=spacing, origin=origin, direction=direction)
+    return VolumeSpec(path=p, spacing=spacing, origin=origin, direction=direction, unit=unit)
 
 
-def _materials(top: _Section, path: Path) -> tuple[Material, ...]:
-    sec = top.sub("materials")
-    if not sec.data:
-        sec.fail("give at least one material: materials: {LABEL: {name, E, nu, density}}")
-    out = []
-    for label in sec.data:
-        if isinstance(label, bool) or not isinstance(label, int):
-            sec.fail(f"material keys are integer label values, got {label!r}", label)
-        m = sec.sub(label)
+class _LabelNames:
+    """Label values as the scene may write them: integers, or the names of a Slicer file's segments."""
+
+    def __init__(self, segments: tuple[Segment, ...], volume_path: Path | None):
+        self.by_name = {s.name: s for s in segments}
+        self.by_label = {s.label: s for s in segments}
+        self.volume_path = volume_path
+
+    def value(self, sec: _Section, key, v) -> int:
+        if isinstance(v, bool):
+            sec.fail(f"a label is an integer or a segment name, got {v!r}", key)
+        if isinstance(v, int):
+            return v
+        if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+            return int(v)
+        if isinstance(v, str) and v in self.by_name:
+            return self.by_name[v].label
+        if isinstance(v, str):
+            names = ", ".join(sorted(self.by_name)) or "none: the volume file names no segments"
+            sec.fail(f"no segment named {v!r} (segments: {names})", key)
+        sec.fail(f"a label is an integer or a segment name, got {v!r}", key)
+
+    def default_name(self, label: int) -> str:
+        s = self.by_label.get(label)
+        return s.name if s is not None else f"label{label}"
+
+    def values(self, sec: _Section, key) -> tuple[int, ...]:
+        v = sec.data.get(key)
+        if not isinstance(v, list) or not v:
+            sec.fail(f"must be a non-empty list of labels, got {v!r}", key)
+        return tuple(self.value(sec, key, x) for x in v)
+
+
+def _materials(top: _Section, path: Path, labels: _LabelNames):
+    """Materials inline (``materials: {LABEL: {...}}``) or from a label table file (``materials: table.csv``)."""
+    from preprocess.label_table import read_label_table
+
+    raw = top.data.get("materials")
+    table = None
+    if isinstance(raw, str) and raw.strip():
+        table = Path(raw)
+        if not table.is_absolute():
+            table = path.parent / table
+        rows = [(_Section(table, None, where), key, fields) for where, key, fields in read_label_table(table)]
+    else:
+        sec = top.sub("materials")
+        if not sec.data:
+            sec.fail("give at least one material: materials: {LABEL: {name, E, nu, density}}, or a label table file")
+        rows = [(sec, key, fields) for key, fields in sec.data.items()]
+    out, void, seen = [], set(), {}
+    for owner, key, fields in rows:
+        label_key = "label" if table is not None else key
+        label = labels.value(owner, label_key, key)
+        where = owner.where if table is not None else owner.key(key)
+        if label in seen:
+            owner.fail(f"label {label} is given twice (also at {seen[label]})", label_key)
+        seen[label] = where
+        if fields == "void":
+            void.add(label)
+            continue
+        m = _Section(owner.path, fields, where)
         m.allow({"name", "E", "nu", "density"})
         out.append(Material(
-            name=m.string("name", default=f"label{label}"),
+            name=m.string("name", default=labels.default_name(label)),
             label=int(label),
             E=m.number("E", gt=0.0, required=True),
             nu=m.number("nu", gt=-1.0, lt=0.5, required=True),
             density=m.number("density", gt=0.0, required=True),
         ))
-    return tuple(sorted(out, key=lambda m: m.label))
+    if not out:
+        if table is not None:
+            raise InputError(table, "<file>", "no material: every row is void")
+        top.fail("no material: every entry is void", "materials")
+    return tuple(sorted(out, key=lambda m: m.label)), void, table
+
+
+def _preprocess(top: _Section, labels: _LabelNames) -> tuple[ops.Operation, ...]:
+    entries = _entries(top, "preprocess")
+    out = []
+    for e in entries:
+        if len(e.data) != 1:
+            e.fail(f"each entry is one operation ({', '.join(ops.OPERATION_NAMES)}), e.g. '- crop: {{margin: 2}}'")
+        name = next(iter(e.data))
+        if name not in ops.OPERATION_NAMES:
+            e.fail(f"unknown operation (one of {', '.join(ops.OPERATION_NAMES)})", name)
+        p = e.sub(name)
+        out.append(_operation(name, p, labels))
+    return tuple(out)
+
+
+def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
+    def radius():
+        return p.integer("radius", 1, ge=1)
+
+    def label_list():
+        return labels.values(p, "labels") if p.has("labels") else None
+
+    def connectivity():
+        c = p.integer("connectivity", 6)
+        if c not in (6, 18, 26):
+            p.fail(f"must be 6, 18 or 26, got {c}", "connectivity")
+        return c
+
+    if name == "merge":
+        p.allow({"labels", "into"})
+        return ops.Merge(labels=labels.values(p, "labels"), into=labels.value(p, "into", p.data.get("into")))
+    if name == "drop":
+        p.allow({"labels"})
+        return ops.Drop(labels=labels.values(p, "labels"))
+    if name == "remove_islands":
+        p.allow({"min_voxels", "labels", "connectivity"})
+        mv = p.data.get("min_voxels")
+        if isinstance(mv, dict):
+            if p.has("labels"):
+                p.fail("give labels inside min_voxels ({LABEL: N}) or as a list, not both", "labels")
+            per = p.sub("min_voxels")
+            pairs = tuple(sorted((labels.value(per, k, k), per.integer(k, ge=1)) for k in per.data))
+            return ops.RemoveIslands(min_voxels=pairs, connectivity=connectivity())
+        return ops.RemoveIslands(min_voxels=p.integer("min_voxels", ge=1), labels=label_list(),
+                                 connectivity=connectivity())
+    if name == "fill_holes":
+        p.allow({"max_voxels", "connectivity"})
+        return ops.FillHoles(max_voxels=p.integer("max_voxels", ge=1) if p.has("max_voxels") else None,
+                             connectivity=connectivity())
+    if name in ("open", "close"):
+        p.allow({"radius", "labels"})
+        cls = ops.Open if name == "open" else ops.Close
+        return cls(radius=radius(), labels=label_list())
+    if name == "crop":
+        p.allow({"margin"})
+        return ops.Crop(margin=p.integer("margin", 0, ge=0))
+    p.allow({"spacing"})
+    if p.data.get("spacing", "isotropic") == "isotropic":
+        return ops.Resample(spacing=None)
+    return ops.Resample(spacing=p.number("spacing", gt=0.0))
 
 
 def _solver(sec: _Section) -> SolverSettings:

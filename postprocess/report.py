@@ -70,6 +70,9 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         "run": meta,
         "problem": {"elements": mesh.n_elements, "nodes": mesh.n_nodes, "dofs": 3 * mesh.n_nodes,
                     "materials": [m.name for m in model.materials]},
+        # the source image's voxel -> world map (the VTU points are already world coordinates)
+        "model": {k: np.asarray(model.metadata[k]).tolist() for k in ("index_to_world", "space", "volume_source")
+                  if k in model.metadata},
         "summary": {
             "steps": int(len(wall)),
             "total_wall_s": float(wall.sum()),

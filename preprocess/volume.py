@@ -1,29 +1,53 @@
 """A labelled voxel volume and its index-to-world map, and the readers for the formats users bring.
 
 ``world = origin + direction @ (spacing * index)`` for a voxel centre at integer ``index`` (i, j, k);
-``labels[i, j, k]`` is indexed x-fastest-last (i along the first image axis). The readers use VTK's
-image readers (VTI, MetaImage, NRRD, NIfTI), NumPy and h5py; none parses a format by hand.
+``labels[i, j, k]`` has i along the first image axis. World coordinates are the file's own physical
+space (``Volume.space``: NIfTI is RAS, NRRD says, MetaImage/VTI are LPS by ITK/Slicer convention), kept
+exactly, so outputs overlay the original image.
+
+Readers: NIfTI through nibabel (sform, else qform, exactly as nibabel's ``affine``), NRRD and Slicer
+``.seg.nrrd`` through pynrrd, VTI and MetaImage through VTK, NumPy and h5py. None parses image data by
+hand; MetaImage and VTI payloads are checked against their headers because VTK reads a short or
+lying file without complaint. Every failure is an :class:`InputError` naming the file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-from dataclasses import dataclass, field
+import os
+import tempfile
+import zlib
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import InputError
 
-#: Refuse label volumes larger than this many voxels (memory guard; 512^3 * 4 = 2 GiB of int32).
-MAX_VOXELS = 512**3 * 2
+#: Default memory guard: 2 * 512^3 voxels (1 GiB of int32 labels). Override with HEXCUT_MAX_VOXELS.
+DEFAULT_MAX_VOXELS = 2 * 512**3
 
-VTK_SUFFIXES = {".vti": "vtkXMLImageDataReader", ".mha": "vtkMetaImageReader", ".mhd": "vtkMetaImageReader",
-                ".nii": "vtkNIFTIImageReader", ".nii.gz": "vtkNIFTIImageReader"}
-#: vtkNrrdReader (VTK 9.7) reads a 3-D NRRD's first axis as vector components, so NRRD goes through pynrrd.
+NIFTI_SUFFIXES = (".nii", ".nii.gz")
 NRRD_SUFFIXES = (".nrrd", ".nhdr")
+VTK_SUFFIXES = {".vti": "vtkXMLImageDataReader", ".mha": "vtkMetaImageReader", ".mhd": "vtkMetaImageReader"}
 NUMPY_SUFFIXES = (".npy", ".npz")
 HDF5_SUFFIXES = (".h5", ".hdf5")
+
+
+def max_voxels() -> int:
+    value = os.environ.get("HEXCUT_MAX_VOXELS")
+    return int(value) if value else DEFAULT_MAX_VOXELS
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One segment of a Slicer segmentation (``.seg.nrrd``)."""
+
+    name: str
+    label: int  #: its value in the returned label map
+    layer: int = 0  #: layer in the file (4-D files keep overlapping segments in separate layers)
+    file_value: int = 0  #: its value within that layer in the file
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,18 +57,49 @@ class Volume:
     origin: np.ndarray  #: (3,) float64 world position of voxel (0, 0, 0)'s centre [m]
     direction: np.ndarray  #: (3, 3) float64, columns are the image axes in world coordinates
     provenance: dict = field(default_factory=dict)
+    segments: tuple[Segment, ...] = ()  #: named segments (Slicer), empty for plain label maps
+    space: str = ""  #: the world frame's name when the file gives one ("RAS", "LPS")
 
     def index_to_world(self, index: np.ndarray) -> np.ndarray:
         return self.origin + (np.asarray(index, dtype=np.float64) * self.spacing) @ self.direction.T
 
+    def affine(self) -> np.ndarray:
+        """(4, 4) index-to-world matrix, as NIfTI/nibabel write it."""
+        a = np.eye(4)
+        a[:3, :3] = self.direction * self.spacing
+        a[:3, 3] = self.origin
+        return a
+
+
+@dataclass(frozen=True, eq=False)
+class Image:
+    """What a reader returns before label checks: the voxel array in any dtype and its geometry."""
+
+    array: np.ndarray
+    spacing: np.ndarray | None
+    origin: np.ndarray | None
+    direction: np.ndarray | None
+    space: str = ""
+    segments: tuple[Segment, ...] = ()
+    unit: str = ""  #: length unit the file declares ("mm", "m", "um"), "" when it declares none
+
+
+#: metres per length unit; a volume's world coordinates are in metres once read
+UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}
+_UNIT_NAMES = {"mm": "mm", "millimeter": "mm", "millimetre": "mm", "m": "m", "meter": "m", "metre": "m",
+               "um": "um", "micron": "um", "micrometer": "um", "µm": "um"}
+
 
 def suffix_of(path: Path) -> str:
     name = path.name.lower()
-    return ".nii.gz" if name.endswith(".nii.gz") else path.suffix.lower()
+    for double in (".nii.gz", ".seg.nrrd"):
+        if name.endswith(double):
+            return ".nrrd" if double == ".seg.nrrd" else double
+    return path.suffix.lower()
 
 
 def supported_suffixes() -> tuple[str, ...]:
-    return tuple(VTK_SUFFIXES) + NRRD_SUFFIXES + NUMPY_SUFFIXES + HDF5_SUFFIXES
+    return NIFTI_SUFFIXES + NRRD_SUFFIXES + tuple(VTK_SUFFIXES) + NUMPY_SUFFIXES + HDF5_SUFFIXES
 
 
 def file_sha256(path: Path) -> str:
@@ -55,50 +110,102 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def read_volume(path: Path, spacing=None, origin=None, direction=None, field_name: str = "volume.path") -> Volume:
-    """Read a label volume. ``spacing``/``origin``/``direction`` are needed for NumPy files only.
-
-    Raises InputError naming the file and what is wrong with it.
-    """
+def read_image(path: Path, field_name: str = "volume.path") -> Image:
+    """Read any supported image (labels or not) with its geometry. Raises InputError."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, field_name, "file not found")
     suffix = suffix_of(path)
-    if suffix in NUMPY_SUFFIXES:
-        labels = _read_numpy(path)
-        geometry = (spacing, origin, direction)
-    elif suffix in HDF5_SUFFIXES:
-        labels, geometry = _read_hdf5(path)
-        geometry = tuple(g if o is None else o for g, o in zip(geometry, (spacing, origin, direction), strict=False))
-    elif suffix in VTK_SUFFIXES or suffix in NRRD_SUFFIXES:
-        labels, geometry = _read_nrrd(path) if suffix in NRRD_SUFFIXES else _read_vtk(path, VTK_SUFFIXES[suffix])
-        if spacing is not None:
-            raise InputError(path, "volume.spacing", f"{suffix} files carry their spacing; remove volume.spacing")
-    else:
+    readers = {**dict.fromkeys(NIFTI_SUFFIXES, _read_nifti), **dict.fromkeys(NRRD_SUFFIXES, _read_nrrd),
+               **dict.fromkeys(VTK_SUFFIXES, _read_vtk), **dict.fromkeys(NUMPY_SUFFIXES, _read_numpy),
+               **dict.fromkeys(HDF5_SUFFIXES, _read_hdf5)}
+    if suffix not in readers:
         known = ", ".join(supported_suffixes())
         raise InputError(path, field_name, f"unsupported format {suffix!r}; use one of {known}")
-    sp, org, dirn = geometry
+    try:
+        return readers[suffix](path)
+    except InputError:
+        raise
+    except MemoryError:
+        raise InputError(path, "labels", "not enough memory to read this volume") from None
+    except Exception as exc:  # every library has its own errors for broken files
+        raise InputError(path, field_name, f"cannot read as {suffix}: {_one_line(exc)}") from None
+
+
+def segments_in(path: Path) -> tuple[Segment, ...]:
+    """The named segments a file declares (Slicer .seg.nrrd, or a hexcut volume.h5), read from its header;
+    empty for other files and for files that cannot be read (the reader reports those)."""
+    path = Path(path)
+    try:
+        if suffix_of(path) in NRRD_SUFFIXES:
+            import nrrd
+
+            header = nrrd.read_header(str(path))
+            segments = _slicer_segments(path, header)
+            if int(header.get("dimension", 3)) == 4 and segments:
+                values = [s.file_value for s in segments]
+                if len(set(values)) < len(values):  # as _flatten_layers renumbers them
+                    segments = tuple(replace(s, label=k + 1) for k, s in enumerate(segments))
+            return segments
+        if suffix_of(path) in HDF5_SUFFIXES:
+            import json
+
+            import h5py
+
+            with h5py.File(path, "r") as f:
+                d = f.get("labels")
+                if d is not None and "segments" in d.attrs:
+                    return tuple(Segment(**s) for s in json.loads(d.attrs["segments"]))
+    except InputError:
+        raise
+    except Exception:
+        return ()
+    return ()
+
+
+def read_volume(path: Path, spacing=None, origin=None, direction=None, field_name: str = "volume.path",
+                unit: str | None = None) -> Volume:
+    """Read a label volume, its geometry in metres.
+
+    ``spacing``/``origin``/``direction`` are for NumPy files (or HDF5 without them), in ``unit``.
+    ``unit`` (m, mm, um) overrides the unit the file declares; with neither, metres.
+    """
+    path = Path(path)
+    image = read_image(path, field_name)
+    unit = unit or image.unit or "m"
+    scale = UNITS[unit]
+    suffix = suffix_of(path)
+    carries_geometry = suffix not in NUMPY_SUFFIXES + HDF5_SUFFIXES
+    if carries_geometry and spacing is not None:
+        raise InputError(path, "volume.spacing", f"{suffix} files carry their spacing; remove volume.spacing")
+    sp = spacing if spacing is not None else image.spacing
+    org = origin if origin is not None else image.origin
+    dirn = direction if direction is not None else image.direction
     if sp is None:
         raise InputError(path, "volume.spacing", f"{suffix} files carry no voxel size: give volume.spacing")
-    return make_volume(labels, sp, org, dirn, path=path,
-                       provenance={"source": str(path), "format": suffix, "sha256": file_sha256(path)})
+    sp = _vector(sp, path, "spacing") * scale
+    org = None if org is None else _vector(org, path, "origin") * scale
+    return make_volume(image.array, sp, org, dirn, path=path, segments=image.segments, space=image.space,
+                       provenance={"source": str(path), "format": suffix, "sha256": file_sha256(path),
+                                   "unit": unit, "unit_declared_by_file": image.unit, "metres_per_unit": scale})
 
 
 def make_volume(labels, spacing, origin=None, direction=None, path: Path | str = "<volume>",
-                provenance: dict | None = None) -> Volume:
+                provenance: dict | None = None, segments=(), space: str = "") -> Volume:
     """Validate and normalise a label array and its geometry into a Volume."""
     labels = np.asarray(labels)
     if labels.ndim != 3:
         raise InputError(path, "labels", f"a label volume must be 3-D, got {labels.ndim}-D shape {labels.shape}")
     if labels.size == 0:
         raise InputError(path, "labels", f"the volume is empty (shape {labels.shape})")
-    if labels.size > MAX_VOXELS:
-        raise InputError(path, "labels", f"{labels.size} voxels exceed the limit of {MAX_VOXELS}")
+    if min(labels.shape) < 2:
+        raise InputError(path, "labels", f"shape {labels.shape} is a 2-D image (one slice): give a 3-D label volume")
+    _check_size(path, labels.shape)
     if labels.dtype.kind == "b":
         labels = labels.astype(np.int32)
     if labels.dtype.kind not in "iu":
         raise InputError(path, "labels", f"labels must be integers, got {labels.dtype} (a probability map?)")
-    if labels.dtype.kind == "u" and labels.dtype.itemsize >= 4 and labels.max() > np.iinfo(np.int32).max:
+    if labels.dtype.itemsize >= 4 and (labels.max() > np.iinfo(np.int32).max or labels.min() < np.iinfo(np.int32).min):
         raise InputError(path, "labels", "label values exceed int32")
     spacing = _vector(spacing, path, "spacing")
     if np.any(spacing <= 0.0):
@@ -112,7 +219,36 @@ def make_volume(labels, spacing, origin=None, direction=None, path: Path | str =
     if abs(np.linalg.det(direction)) < 1e-9:
         raise InputError(path, "direction", "direction matrix is singular")
     return Volume(labels=np.ascontiguousarray(labels, dtype=np.int32), spacing=spacing, origin=origin,
-                  direction=direction, provenance=dict(provenance or {}))
+                  direction=direction, provenance=dict(provenance or {}), segments=tuple(segments), space=space)
+
+
+def write_volume(path: Path, volume: Volume, attrs: dict | None = None) -> None:
+    """hexcut's own volume file (``volume.h5``), readable by :func:`read_volume` with its geometry."""
+    import json
+
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        d = f.create_dataset("labels", data=volume.labels, compression="gzip", compression_opts=1, shuffle=True,
+                             chunks=True)
+        d.attrs["spacing"] = volume.spacing
+        d.attrs["origin"] = volume.origin
+        d.attrs["direction"] = volume.direction
+        d.attrs["index_to_world"] = volume.affine()
+        d.attrs["space"] = volume.space
+        d.attrs["axes"] = "labels[i, j, k]; world = origin + direction @ (spacing * [i, j, k])"
+        seg = [{"name": s.name, "label": s.label, "layer": s.layer, "file_value": s.file_value}
+               for s in volume.segments]
+        d.attrs["segments"] = json.dumps(seg)
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
+
+
+def _check_size(path, shape) -> None:
+    n = int(np.prod(np.asarray(shape, dtype=np.int64)))
+    if n > max_voxels():
+        raise InputError(path, "labels", f"{'x'.join(map(str, shape))} = {n} voxels exceed the limit of "
+                         f"{max_voxels()} (HEXCUT_MAX_VOXELS); crop or downsample it first")
 
 
 def _vector(value, path, name: str) -> np.ndarray:
@@ -127,64 +263,120 @@ def _vector(value, path, name: str) -> np.ndarray:
     return v
 
 
-def _read_numpy(path: Path) -> np.ndarray:
-    try:
-        data = np.load(path, allow_pickle=False)
-        if isinstance(data, np.lib.npyio.NpzFile):
-            with data:
-                keys = list(data.keys())
-                key = "labels" if "labels" in keys else (keys[0] if len(keys) == 1 else None)
-                if key is None:
-                    raise InputError(path, "labels", f"npz holds {keys}; name the label array 'labels'")
-                return data[key]
-        return data
-    except InputError:
-        raise
-    except Exception as exc:  # numpy raises ValueError/EOFError/OSError/BadZipFile on broken files
-        raise InputError(path, "labels", f"cannot read as {path.suffix}: {_one_line(exc)}") from None
+def _geometry_from_matrix(path, matrix: np.ndarray, origin) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a (3, 3) matrix whose columns are one index step along each axis into spacing and direction."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if not np.all(np.isfinite(matrix)):
+        raise InputError(path, "direction", "the index-to-world matrix is not finite")
+    spacing = np.linalg.norm(matrix, axis=0)
+    if np.any(spacing <= 0.0):
+        raise InputError(path, "spacing", f"voxel spacing must be positive, got {spacing.tolist()}")
+    return spacing, np.asarray(origin, dtype=np.float64), matrix / spacing
 
 
-def _read_hdf5(path: Path):
-    import h5py
+# ----------------------------------------------------------------------------------------- NIfTI
+def _read_nifti(path: Path) -> Image:
+    import logging
 
-    try:
-        with h5py.File(path, "r") as f:
-            if "labels" not in f:
-                raise InputError(path, "labels", "HDF5 file has no 'labels' dataset")
-            d = f["labels"]
-            labels = d[()]
-            attrs = {k: d.attrs.get(k, f.attrs.get(k)) for k in ("spacing", "origin", "direction")}
-    except InputError:
-        raise
+    import nibabel as nib
+    from nibabel.openers import ImageOpener
+
+    quiet = logging.getLogger("hexcut.nifti")
+    quiet.propagate = False
+    quiet.addHandler(logging.NullHandler())
+    logging.getLogger("nibabel").setLevel(logging.ERROR)  # its header fix-ups are reported here, as errors
+    img = nib.load(str(path))
+    header_class = type(img.header)
+    with ImageOpener(str(path)) as f:
+        raw = f.read(header_class.sizeof_hdr)
+    try:  # nibabel repairs a damaged header on load; a damaged header is a damaged file here
+        header_class(raw, check=False).check_fix(logger=quiet, error_level=30)
     except Exception as exc:
-        raise InputError(path, "labels", f"cannot read HDF5: {_one_line(exc)}") from None
-    direction = attrs["direction"]
-    if direction is not None:
-        direction = np.asarray(direction, dtype=np.float64).reshape(3, 3)
-    return labels, (attrs["spacing"], attrs["origin"], direction)
+        raise InputError(path, "header", f"damaged NIfTI header: {_one_line(exc)}") from None
+    shape = tuple(int(s) for s in img.shape)
+    while len(shape) > 3 and shape[-1] == 1:  # (x, y, z, 1): a 3-D volume stored with a time axis
+        shape = shape[:-1]
+    if len(shape) != 3:
+        raise InputError(path, "labels", f"a label volume must be 3-D, got shape {tuple(img.shape)}")
+    _check_size(path, shape)
+    data = np.asanyarray(img.dataobj).reshape(shape)
+    a = img.affine
+    spacing, origin, direction = _geometry_from_matrix(path, a[:3, :3], a[:3, 3])
+    unit = _UNIT_NAMES.get(str(img.header.get_xyzt_units()[0]), "")
+    return Image(data, spacing, origin, direction, space="RAS", unit=unit)
 
 
-def _read_nrrd(path: Path):
+# ------------------------------------------------------------------------------------------ NRRD
+NRRD_SPACES = {"left-posterior-superior": "LPS", "right-anterior-superior": "RAS", "LPS": "LPS", "RAS": "RAS"}
+
+
+def _read_nrrd(path: Path) -> Image:
     import nrrd
 
-    try:
-        data, header = nrrd.read(str(path), index_order="F")
-    except Exception as exc:  # pynrrd raises NRRDError, ValueError, OSError on broken files
-        raise InputError(path, "volume.path", f"cannot read NRRD: {_one_line(exc)}") from None
-    if data.ndim != 3:
-        raise InputError(path, "labels", f"a label volume must be 3-D, got {data.ndim}-D shape {data.shape}")
+    header = nrrd.read_header(str(path))
+    sizes = tuple(int(s) for s in header.get("sizes", ()))
+    if int(header.get("dimension", len(sizes))) not in (3, 4) or len(sizes) not in (3, 4):
+        raise InputError(path, "labels", f"a label volume must be 3-D, got sizes {list(sizes)}")
+    _check_size(path, sizes)
+    data, header = nrrd.read(str(path), index_order="F")
+    if data.shape != sizes:
+        raise InputError(path, "labels", f"header says sizes {list(sizes)} but the data has shape {data.shape}")
+    segments = _slicer_segments(path, header)
     dirs = header.get("space directions")
+    if data.ndim == 4:
+        # Slicer writes overlapping segments as layers along a leading 'list' axis
+        if not segments:
+            raise InputError(path, "labels", f"4-D NRRD {data.shape} is not a Slicer segmentation")
+        data, segments = _flatten_layers(path, data, segments)
+        if dirs is not None:
+            dirs = np.asarray(dirs, dtype=np.float64)[1:]
     if dirs is not None:
-        dirs = np.asarray(dirs, dtype=np.float64)  # rows: world vector of one index step per axis
-        spacing = np.linalg.norm(dirs, axis=1)
-        direction = (dirs / spacing[:, None]).T
+        dirs = np.asarray(dirs, dtype=np.float64)  # rows: world step of one index along each axis
+        spacing, origin, direction = _geometry_from_matrix(path, dirs.T, header.get("space origin", np.zeros(3)))
     else:
-        spacing = np.asarray(header.get("spacings", [1.0, 1.0, 1.0]), dtype=np.float64)
-        direction = np.eye(3)
-    origin = np.asarray(header.get("space origin", np.zeros(3)), dtype=np.float64)
-    return data, (spacing, origin, direction)
+        spacing = np.asarray(header.get("spacings", [1.0, 1.0, 1.0]), dtype=np.float64)[-3:]
+        origin, direction = np.zeros(3), np.eye(3)
+    units = {_UNIT_NAMES.get(str(u).strip().lower(), "?") for u in header.get("space units", [])}
+    unit = units.pop() if len(units) == 1 else ""
+    if unit == "?":
+        raise InputError(path, "space units", f"unknown length unit {header.get('space units')}; use mm, m or um")
+    return Image(data, spacing, origin, direction, space=NRRD_SPACES.get(str(header.get("space", "")), ""),
+                 segments=segments, unit=unit)
 
 
+def _slicer_segments(path: Path, header: dict) -> tuple[Segment, ...]:
+    out = []
+    k = 0
+    while f"Segment{k}_Name" in header or f"Segment{k}_ID" in header:
+        name = str(header.get(f"Segment{k}_Name") or header.get(f"Segment{k}_ID")).strip()
+        try:
+            value = int(str(header.get(f"Segment{k}_LabelValue", 1)).strip())
+            layer = int(str(header.get(f"Segment{k}_Layer", k)).strip())
+        except ValueError:
+            raise InputError(path, f"Segment{k}_LabelValue", "Slicer segment label value/layer is not an integer") \
+                from None
+        out.append(Segment(name=name, label=value, layer=layer, file_value=value))
+        k += 1
+    return tuple(out)
+
+
+def _flatten_layers(path, data: np.ndarray, segments: tuple[Segment, ...]):
+    """One label map from Slicer's layers: segment k gets label k + 1 where the layers' values collide."""
+    n_layers = data.shape[0]
+    values = [(s.layer, s.file_value) for s in segments]
+    labels_clash = len({v for _, v in values}) < len(values)
+    out = np.zeros(data.shape[1:], dtype=np.int32)
+    flat = []
+    for k, s in enumerate(segments):
+        if not 0 <= s.layer < n_layers:
+            raise InputError(path, f"Segment{k}_Layer", f"layer {s.layer} outside the {n_layers} layers")
+        label = k + 1 if labels_clash else s.file_value
+        out[data[s.layer] == s.file_value] = label  # a voxel in two segments keeps the later one
+        flat.append(Segment(name=s.name, label=label, layer=s.layer, file_value=s.file_value))
+    return out, tuple(flat)
+
+
+# ------------------------------------------------------------------------------- VTI and MetaImage
 class _VtkErrors:
     """Collects VTK error events so a broken file becomes an InputError, not console noise."""
 
@@ -195,27 +387,67 @@ class _VtkErrors:
         self.messages.append(event)
 
 
-def _read_vtk(path: Path, reader_name: str):
+@contextlib.contextmanager
+def _native_stderr_to(sink):
+    """Send the C++ libraries' std::cerr (MetaIO prints there) to ``sink`` for the duration."""
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        os.dup2(sink.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _read_vtk(path: Path) -> Image:
     import vtk
     from vtk.util.numpy_support import vtk_to_numpy
 
+    reader_name = VTK_SUFFIXES[suffix_of(path)]
     vtk.vtkObject.GlobalWarningDisplayOff()
     reader = getattr(vtk, reader_name)()
     errors = _VtkErrors()
     reader.AddObserver("ErrorEvent", errors)
     reader.AddObserver("WarningEvent", errors)
-    if hasattr(reader, "CanReadFile") and reader_name != "vtkXMLImageDataReader" and not reader.CanReadFile(str(path)):
+    if reader_name == "vtkXMLImageDataReader":
+        _check_vti_complete(path)
+    elif not reader.CanReadFile(str(path)):
         raise InputError(path, "volume.path", f"not a readable {path.suffix} file")
+    else:
+        fields = _metaimage_header(path)[0]
+        missing = [k for k in ("NDims", "DimSize", "ElementType", "ElementDataFile") if k not in fields]
+        if missing:
+            raise InputError(path, missing[0], "MetaImage header lacks it (truncated or not a MetaImage file?)")
+        for key in ("ElementSpacing", "ElementSize"):  # VTK silently takes |spacing|, losing a mirror
+            try:
+                values = [float(v) for v in fields.get(key, "1 1 1").split()]
+            except ValueError:
+                raise InputError(path, key, f"must be numbers, got {fields[key]!r}") from None
+            if any(not v > 0 for v in values):
+                raise InputError(path, key, f"voxel spacing must be positive, got {values}")
     reader.SetFileName(str(path))
-    try:
-        reader.Update()
-    except Exception as exc:
-        raise InputError(path, "volume.path", f"cannot read: {_one_line(exc)}") from None
+    with tempfile.TemporaryFile(mode="w+") as native:
+        with _native_stderr_to(native):
+            reader.UpdateInformation()
+            extent = reader.GetOutputInformation(0).Get(vtk.vtkStreamingDemandDrivenPipeline.WHOLE_EXTENT())
+            if errors.messages or extent is None or extent[1] < extent[0]:
+                raise InputError(path, "volume.path", "cannot read the header (truncated or corrupted file?)")
+            dims = tuple(int(extent[2 * a + 1] - extent[2 * a] + 1) for a in range(3))
+            _check_size(path, dims)
+            if reader_name == "vtkMetaImageReader":
+                _check_metaimage_payload(path, dims, reader)
+            reader.Update()
+        native.seek(0)
+        said = native.read().strip().splitlines()
+    if errors.messages:
+        detail = f": {said[0].strip()}" if said else ""
+        raise InputError(path, "volume.path", f"VTK reader reported an error (truncated or corrupted?){detail}")
     img = reader.GetOutput()
     if img is None or img.GetPointData() is None or img.GetPointData().GetScalars() is None:
         raise InputError(path, "labels", "file holds no image scalars (truncated or corrupted?)")
-    if errors.messages and reader.GetErrorCode() != 0:
-        raise InputError(path, "volume.path", "VTK reader reported an error (truncated or corrupted file?)")
     dims = img.GetDimensions()
     scalars = img.GetPointData().GetScalars()
     if scalars.GetNumberOfComponents() != 1:
@@ -223,18 +455,120 @@ def _read_vtk(path: Path, reader_name: str):
     flat = vtk_to_numpy(scalars)
     if flat.size != dims[0] * dims[1] * dims[2]:
         raise InputError(path, "labels", f"header says {dims} voxels but the file holds {flat.size} values")
-    labels = flat.reshape(dims[2], dims[1], dims[0]).transpose(2, 1, 0).copy()
+    data = flat.reshape(dims[2], dims[1], dims[0]).transpose(2, 1, 0).copy()
+    m = img.GetDirectionMatrix()
+    direction = np.array([[m.GetElement(i, j) for j in range(3)] for i in range(3)])
     spacing = np.array(img.GetSpacing(), dtype=np.float64)
-    origin = np.array(img.GetOrigin(), dtype=np.float64)
-    direction = np.array([[img.GetDirectionMatrix().GetElement(i, j) for j in range(3)] for i in range(3)])
-    if reader_name == "vtkNIFTIImageReader":
-        # VTK keeps the NIfTI sform (else qform) apart from the image: world = M (origin + spacing * index)
-        m = reader.GetSFormMatrix() or reader.GetQFormMatrix()
-        if m is not None:
-            M = np.array([[m.GetElement(i, j) for j in range(4)] for i in range(4)])
-            origin = M[:3, :3] @ origin + M[:3, 3]
-            direction = M[:3, :3] @ direction
-    return labels, (spacing, origin, direction)
+    if np.any(spacing <= 0.0) or not np.all(np.isfinite(spacing)):
+        raise InputError(path, "spacing", f"voxel spacing must be positive, got {spacing.tolist()}")
+    return Image(data, spacing, np.array(img.GetOrigin(), dtype=np.float64), direction, space="LPS")
+
+
+def _check_vti_complete(path: Path) -> None:
+    # vtkXMLImageDataReader returns zeros for a truncated appended-data section without an error event
+    with open(path, "rb") as f:
+        head = f.read(64)
+        f.seek(max(0, path.stat().st_size - 64))
+        tail = f.read()
+    if b"<VTKFile" not in head and b"<?xml" not in head:
+        raise InputError(path, "volume.path", "not a VTK XML file")
+    if not tail.rstrip().endswith(b"</VTKFile>"):
+        raise InputError(path, "volume.path", "file ends before </VTKFile> (truncated?)")
+
+
+def _metaimage_header(path: Path) -> tuple[dict[str, str], int]:
+    """MetaImage's ``Key = Value`` header lines up to ElementDataFile, and where the data starts."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    fields, offset = {}, 0
+    for line in head.split(b"\n"):
+        offset += len(line) + 1
+        key, sep, value = line.decode("latin-1").partition("=")
+        if sep:
+            fields[key.strip()] = value.strip()
+        if key.strip() == "ElementDataFile":
+            break
+    return fields, offset
+
+
+def _check_metaimage_payload(path: Path, dims, reader) -> None:
+    """MetaIO fills a compressed volume whose header promises more voxels than its data holds with
+    whatever memory it had, without an error: check the decompressed size against the header."""
+    import vtk
+
+    fields, offset = _metaimage_header(path)
+    element = vtk.vtkDataArray.CreateDataArray(reader.GetDataScalarType())
+    want = int(np.prod(dims)) * element.GetDataTypeSize() * max(1, reader.GetNumberOfScalarComponents())
+    source = fields.get("ElementDataFile", "")
+    if source.upper() == "LOCAL":
+        data_path, start = path, offset
+    elif source and " " not in source and "%" not in source:
+        data_path, start = path.parent / source, 0
+    else:
+        return  # file lists and patterns: MetaIO checks those itself
+    if not data_path.is_file():
+        raise InputError(path, "ElementDataFile", f"data file {data_path.name} not found")
+    compressed = fields.get("CompressedData", "False").lower() == "true"
+    if not compressed:
+        have = data_path.stat().st_size - start
+        if have < want:
+            raise InputError(path, "DimSize", f"header says {dims} voxels ({want} bytes) but the file holds {have}")
+        return
+    inflate, have = zlib.decompressobj(), 0
+    with open(data_path, "rb") as f:
+        f.seek(start)
+        try:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                while chunk and have <= want:  # bounded output per call: a zip bomb costs no memory
+                    have += len(inflate.decompress(chunk, 1 << 24))
+                    chunk = inflate.unconsumed_tail
+                if have > want or inflate.eof:
+                    break
+        except zlib.error as exc:
+            raise InputError(path, "ElementDataFile", f"compressed data is corrupted: {exc}") from None
+    if have != want:
+        raise InputError(path, "DimSize", f"header says {dims} voxels ({want} bytes) but the compressed data "
+                         f"holds {have} bytes")
+
+
+# ----------------------------------------------------------------------------------- NumPy, HDF5
+def _read_numpy(path: Path) -> Image:
+    if path.suffix.lower() == ".npy":
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)  # reads the header only
+        if arr.ndim == 3:
+            _check_size(path, arr.shape)
+        return Image(np.array(arr), None, None, None)
+    with np.load(path, allow_pickle=False) as data:
+        keys = list(data.keys())
+        key = "labels" if "labels" in keys else (keys[0] if len(keys) == 1 else None)
+        if key is None:
+            raise InputError(path, "labels", f"npz holds {keys}; name the label array 'labels'")
+        info = data.zip.getinfo(key + ".npy")
+        if info.file_size > 8 * max_voxels() + 4096:
+            raise InputError(path, "labels", f"array of {info.file_size} bytes exceeds the voxel limit "
+                             f"{max_voxels()} (HEXCUT_MAX_VOXELS)")
+        return Image(data[key], None, None, None)
+
+
+def _read_hdf5(path: Path) -> Image:
+    import json
+
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "labels" not in f or not isinstance(f["labels"], h5py.Dataset):
+            raise InputError(path, "labels", "HDF5 file has no 'labels' dataset")
+        d = f["labels"]
+        if d.ndim == 3:
+            _check_size(path, d.shape)
+        labels = d[()]
+        attrs = {k: d.attrs.get(k, f.attrs.get(k)) for k in ("spacing", "origin", "direction")}
+        space = str(d.attrs.get("space", ""))
+        segments = tuple(Segment(**s) for s in json.loads(d.attrs["segments"])) if "segments" in d.attrs else ()
+    direction = attrs["direction"]
+    if direction is not None:
+        direction = np.asarray(direction, dtype=np.float64).reshape(3, 3)
+    return Image(labels, attrs["spacing"], attrs["origin"], direction, space=space, segments=segments)
 
 
 def _one_line(exc: BaseException) -> str:

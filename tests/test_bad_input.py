@@ -46,7 +46,7 @@ CASES = {
     "unknown top key": (BASE + "colour: red\n", _volume, "scene.yaml", "colour"),
     "unknown solver key": (BASE.replace("dt: 0.01", "dtt: 0.01"), _volume, "scene.yaml", "solver.dtt"),
     "missing volume file": (BASE, None, "vol.npy", "volume.path"),
-    "truncated volume": (BASE, _truncated, "vol.npy", "labels"),
+    "truncated volume": (BASE, _truncated, "vol.npy", "volume.path"),
     "label without material": (BASE, lambda t: _volume(t, np.full((4, 2, 2), 7, np.int32)), "scene.yaml",
                                "materials"),
     "nu at 0.5": (BASE.replace("nu: 0.3", "nu: 0.5"), _volume, "scene.yaml", "materials.1.nu"),

@@ -1,0 +1,76 @@
+"""Label tables: which label value is which material, from a CSV or YAML file beside the scene.
+
+CSV (a header row; ``role`` and ``name`` optional; ``label`` a value or a Slicer segment name)::
+
+    label,name,E,nu,density,role
+    1,grey matter,1500,0.45,1040,
+    2,white matter,2000,0.45,1040,
+    3,,,,,void
+
+YAML: the same mapping the scene's inline ``materials:`` takes (``LABEL: {name, E, nu, density}`` or
+``LABEL: void``). Rows come back as ``(where, key, fields)`` for the scene loader to validate, with
+``where`` naming the row (``row 3``) so errors point into the table file.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import yaml
+
+from pipeline.errors import InputError
+
+COLUMNS = ("label", "name", "E", "nu", "density", "role")
+
+
+def read_label_table(path: Path) -> list[tuple[str, object, object]]:
+    if not path.is_file():
+        raise InputError(path, "materials", "label table not found")
+    suffix = path.suffix.lower()
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(path, "<file>", "label table is not UTF-8 text") from None
+    if suffix == ".csv":
+        return _csv_rows(path, text)
+    if suffix in (".yaml", ".yml"):
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            raise InputError(path, f"line {mark.line + 1}" if mark else "<file>", "not valid YAML") from None
+        if not isinstance(data, dict) or not data:
+            raise InputError(path, "<top>", "a YAML label table maps LABEL: {name, E, nu, density} or LABEL: void")
+        return [(str(k), k, v) for k, v in data.items()]
+    raise InputError(path, "materials", f"label table must be .csv, .yaml or .yml, got {suffix!r}")
+
+
+def _csv_rows(path: Path, text: str) -> list[tuple[str, object, object]]:
+    reader = csv.DictReader(text.splitlines())
+    header = [h.strip() for h in (reader.fieldnames or [])]
+    if "label" not in header:
+        raise InputError(path, "header", f"needs a 'label' column; columns are {', '.join(COLUMNS)}")
+    unknown = [h for h in header if h not in COLUMNS]
+    if unknown:
+        raise InputError(path, "header", f"unknown column {unknown[0]!r}; columns are {', '.join(COLUMNS)}")
+    rows = []
+    for n, raw in enumerate(reader, start=2):  # row 1 is the header
+        row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
+        if None in raw:
+            raise InputError(path, f"row {n}", "more cells than columns")
+        if not any(row.values()):
+            continue
+        key = row.pop("label")
+        key = int(key) if key.lstrip("-").isdigit() else key
+        role = row.pop("role", "")
+        if role not in ("", "material", "void"):
+            raise InputError(path, f"row {n}.role", f"must be material or void, got {role!r}")
+        if role == "void":
+            rows.append((f"row {n}", key, "void"))
+            continue
+        fields = {k: v for k, v in row.items() if v != ""}
+        rows.append((f"row {n}", key, fields))
+    if not rows:
+        raise InputError(path, "<file>", "label table has no rows")
+    return rows

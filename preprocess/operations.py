@@ -1,0 +1,165 @@
+"""The scene's ``preprocess:`` list: typed operations applied to a Volume in the order given, each
+leaving a provenance record (what it was asked, what it changed, how long it took).
+
+    preprocess:
+      - merge: {labels: [3, 4], into: 2}
+      - drop: {labels: [7]}                      # to void
+      - remove_islands: {min_voxels: 50}         # or {1: 50, 2: 200}; labels: [...]; connectivity: 6|18|26
+      - fill_holes: {max_voxels: 1000}           # enclosed void; max_voxels optional
+      - open: {radius: 1, labels: [1]}
+      - close: {radius: 1}
+      - crop: {margin: 2}
+      - resample: {spacing: 0.001}               # or {spacing: isotropic}: the finest axis' spacing
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from pipeline.errors import InputError
+from preprocess import cleanup
+from preprocess.volume import Volume, max_voxels
+
+
+@dataclass(frozen=True)
+class Merge:
+    labels: tuple[int, ...]
+    into: int
+
+
+@dataclass(frozen=True)
+class Drop:
+    labels: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class RemoveIslands:
+    min_voxels: int | tuple[tuple[int, int], ...]  #: one threshold for every label, or (label, threshold) pairs
+    labels: tuple[int, ...] | None = None  #: None: every non-void label
+    connectivity: int = 6
+
+
+@dataclass(frozen=True)
+class FillHoles:
+    max_voxels: int | None = None
+    connectivity: int = 6
+
+
+@dataclass(frozen=True)
+class Open:
+    radius: int
+    labels: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Close:
+    radius: int
+    labels: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Crop:
+    margin: int = 0
+
+
+@dataclass(frozen=True)
+class Resample:
+    spacing: float | None = None  #: None: isotropic at the finest input spacing
+
+
+Operation = Merge | Drop | RemoveIslands | FillHoles | Open | Close | Crop | Resample
+OPERATION_NAMES = {"merge": Merge, "drop": Drop, "remove_islands": RemoveIslands, "fill_holes": FillHoles,
+                   "open": Open, "close": Close, "crop": Crop, "resample": Resample}
+NAME_OF = {cls: name for name, cls in OPERATION_NAMES.items()}
+
+
+def _material_labels(labels: np.ndarray, void_labels) -> list[int]:
+    return [int(v) for v in np.unique(labels) if int(v) not in void_labels]
+
+
+def apply_operation(volume: Volume, op: Operation, void_labels: frozenset[int], where: str, scene_path) -> Volume:
+    """One operation. ``where`` (e.g. ``preprocess[2]``) names it in errors."""
+    labels = volume.labels
+    void = min(void_labels) if void_labels else 0
+    if isinstance(op, Merge):
+        return replace(volume, labels=cleanup.merge_labels(labels, op.labels, op.into))
+    if isinstance(op, Drop):
+        return replace(volume, labels=cleanup.drop_labels(labels, op.labels, void))
+    if isinstance(op, RemoveIslands):
+        chosen = op.labels if op.labels is not None else _material_labels(labels, void_labels)
+        if isinstance(op.min_voxels, int):
+            thresholds = {lab: op.min_voxels for lab in chosen}
+        else:
+            thresholds = dict(op.min_voxels)
+        return replace(volume, labels=cleanup.remove_islands(labels, thresholds, op.connectivity))
+    if isinstance(op, FillHoles):
+        return replace(volume, labels=cleanup.fill_holes(labels, void_labels or {0}, op.max_voxels, op.connectivity))
+    if isinstance(op, Open | Close):
+        out = labels
+        for lab in op.labels if op.labels is not None else _material_labels(labels, void_labels):
+            if isinstance(op, Open):
+                out = cleanup.open_label(out, lab, op.radius)
+            else:
+                out = cleanup.close_label(out, lab, op.radius, void_labels or {0})
+        return replace(volume, labels=out)
+    if isinstance(op, Crop):
+        box = cleanup.crop_box(labels, void_labels, op.margin)
+        if box is None:
+            raise InputError(scene_path, where, "every voxel is void: nothing to crop to")
+        lo, hi = box
+        return replace(volume, labels=np.ascontiguousarray(labels[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]),
+                       origin=volume.index_to_world(lo))
+    if isinstance(op, Resample):
+        target = float(op.spacing) if op.spacing is not None else float(volume.spacing.min())
+        idx = [cleanup.resample_indices(n, h, target) for n, h in zip(labels.shape, volume.spacing, strict=True)]
+        shape = tuple(len(i) for i in idx)
+        if int(np.prod(shape, dtype=np.int64)) > max_voxels():
+            raise InputError(scene_path, where, f"resampling to {target:g} gives {shape} = "
+                             f"{int(np.prod(shape, dtype=np.int64))} voxels, over the limit of {max_voxels()}")
+        new_spacing = np.full(3, target)
+        # the first new voxel's centre, measured from the old first voxel's centre along each axis
+        first = -0.5 * volume.spacing + 0.5 * new_spacing
+        origin = volume.origin + volume.direction @ first
+        return replace(volume, labels=np.ascontiguousarray(labels[np.ix_(*idx)]), spacing=new_spacing, origin=origin)
+    raise TypeError(f"unknown operation {op!r}")
+
+
+def apply_operations(volume: Volume, ops, void_labels: frozenset[int], scene_path, log=print):
+    """Apply ``ops`` in order; returns the new Volume and one provenance record per operation."""
+    records = []
+    for i, op in enumerate(ops):
+        name = NAME_OF[type(op)]
+        before = volume
+        t0 = time.perf_counter()
+        volume = apply_operation(volume, op, void_labels, f"preprocess[{i}].{name}", scene_path)
+        seconds = time.perf_counter() - t0
+        counts_before, counts_after = cleanup.label_counts(before.labels), cleanup.label_counts(volume.labels)
+        record = {"operation": name, "parameters": _parameters(op), "seconds": round(seconds, 4),
+                  "shape_before": list(before.labels.shape), "shape_after": list(volume.labels.shape),
+                  "label_counts_before": counts_before, "label_counts_after": counts_after}
+        if before.labels.shape == volume.labels.shape and np.array_equal(before.origin, volume.origin):
+            moves = cleanup.transitions(before.labels, volume.labels)
+            record["voxels_changed"] = int(sum(moves.values()))
+            record["changes"] = moves
+            changed = sum(moves.values())
+        else:
+            record["spacing_after"] = volume.spacing.tolist()
+            record["origin_after"] = volume.origin.tolist()
+            changed = None
+        record["per_label"] = {str(k): counts_after.get(k, 0) - counts_before.get(k, 0)
+                               for k in sorted(set(counts_before) | set(counts_after))
+                               if counts_after.get(k, 0) != counts_before.get(k, 0)}
+        records.append(record)
+        what = f"{changed} voxels changed" if changed is not None else \
+            f"{tuple(before.labels.shape)} -> {tuple(volume.labels.shape)}"
+        log(f"preprocess: {name}: {what} ({seconds:.2f} s)")
+    return volume, records
+
+
+def _parameters(op) -> dict:
+    from dataclasses import asdict
+
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(op).items()}
