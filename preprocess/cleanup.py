@@ -27,35 +27,28 @@ def ball(radius: int) -> np.ndarray:
     return (x[:, None, None] ** 2 + x[None, :, None] ** 2 + x[None, None, :] ** 2) <= r * r
 
 
-def _shifted(a: np.ndarray, offset) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
-    """Slices (here, there) with a[there] the face neighbour of a[here] at ``offset``."""
-    here, there = [], []
-    for o in offset:
-        here.append(slice(0, -1) if o > 0 else slice(1, None) if o < 0 else slice(None))
-        there.append(slice(1, None) if o > 0 else slice(0, -1) if o < 0 else slice(None))
-    return tuple(here), tuple(there)
-
-
-def neighbour_majority(labels: np.ndarray, pieces: np.ndarray, n_pieces: int, excluded: np.ndarray) -> np.ndarray:
-    """For pieces 1..n of ``pieces`` (0 = not a piece): the label most of their outside faces touch.
-
-    ``excluded[v]`` marks voxels whose label does not vote (the pieces' own voxels, and whatever the
-    caller wants left out). Returns (n + 1,) int64 with -1 for a piece that touches no voter; ties go to
-    the smaller label.
-    """
+def neighbour_majority(labels: np.ndarray, coords: np.ndarray, piece: np.ndarray, n_pieces: int,
+                       excluded_labels) -> np.ndarray:
+    """For pieces 1..n given as voxels ``coords`` (K, 3) with ids ``piece`` (K,): the label most of
+    their outside faces touch, counting only neighbours whose label is not in ``excluded_labels``
+    (the pieces' own label, or void). Returns (n + 1,) int64, -1 for a piece touching no voter; ties go
+    to the smaller label. Work is O(K): pieces are small against the volume."""
+    excluded = np.fromiter(excluded_labels, dtype=np.int64)
+    shape = np.array(labels.shape)
     keys_piece, keys_label = [], []
-    voter = ~excluded
     for off in FACE_OFFSETS:
-        here, there = _shifted(labels, off)
-        sel = (pieces[here] > 0) & voter[there]
-        keys_piece.append(pieces[here][sel])
-        keys_label.append(labels[there][sel])
+        nb = coords + np.array(off)
+        inside = np.all((nb >= 0) & (nb < shape), axis=1)
+        lab = labels[nb[inside, 0], nb[inside, 1], nb[inside, 2]]
+        vote = ~np.isin(lab, excluded)
+        keys_piece.append(piece[inside][vote])
+        keys_label.append(lab[vote])
     winner = np.full(n_pieces + 1, -1, dtype=np.int64)
-    if not keys_piece or sum(k.size for k in keys_piece) == 0:
+    piece_ids = np.concatenate(keys_piece).astype(np.int64)
+    if piece_ids.size == 0:
         return winner
-    piece = np.concatenate(keys_piece).astype(np.int64)
     label = np.concatenate(keys_label).astype(np.int64)
-    pairs, counts = np.unique(np.stack([piece, label]), axis=1, return_counts=True)
+    pairs, counts = np.unique(np.stack([piece_ids, label]), axis=1, return_counts=True)
     # sort by piece, then count descending, then label ascending; the first row of each piece wins
     order = np.lexsort((pairs[1], -counts, pairs[0]))
     p_sorted = pairs[0][order]
@@ -77,23 +70,25 @@ def _bounding_slices(mask: np.ndarray, pad: int = 0) -> tuple[slice, ...] | None
     return tuple(out)
 
 
-def _reassign(labels: np.ndarray, piece_mask: np.ndarray, connectivity: int = 6,
-              exclude: np.ndarray | None = None) -> np.ndarray:
-    """A copy of ``labels`` where each connected piece of ``piece_mask`` takes its neighbours' majority
-    label; voxels in ``exclude`` do not vote, and a piece touching no voter keeps its label."""
-    box = _bounding_slices(piece_mask, pad=1)
-    if box is None:
+def _reassign(labels: np.ndarray, pieces: np.ndarray, chosen: np.ndarray, offset, excluded_labels) -> np.ndarray:
+    """A copy of ``labels`` where each chosen piece (``pieces`` a component map of a box starting at
+    ``offset``, ``chosen[id]`` True for the pieces to move) takes its neighbours' majority label."""
+    in_piece = chosen[pieces]
+    local = np.argwhere(in_piece)
+    if local.size == 0:
         return labels
-    sub_labels = labels[box]
-    sub_mask = piece_mask[box]
-    pieces, n = ndimage.label(sub_mask, structure(connectivity))
-    excluded = sub_mask.copy() if exclude is None else (sub_mask | exclude[box])
-    winner = neighbour_majority(sub_labels, pieces, n, excluded)
-    target = winner[pieces]
-    change = sub_mask & (target >= 0)
+    piece = pieces[in_piece]  # same (C) order as argwhere
+    coords = local + np.asarray(offset)
+    winner = neighbour_majority(labels, coords, piece, len(chosen) - 1, excluded_labels)
+    target = winner[piece]
+    move = target >= 0
     out = labels.copy()
-    out[box][change] = target[change]
+    out[coords[move, 0], coords[move, 1], coords[move, 2]] = target[move]
     return out
+
+
+def _box_offset(box) -> tuple[int, int, int]:
+    return tuple(s.start for s in box)
 
 
 # ------------------------------------------------------------------------------------ operations
@@ -116,16 +111,11 @@ def remove_islands(labels: np.ndarray, min_voxels: dict[int, int], connectivity:
         if box is None or threshold <= 1:
             continue
         pieces, n = ndimage.label(mask[box], structure(connectivity))
-        if n == 0:
-            continue
         sizes = np.bincount(pieces.ravel(), minlength=n + 1)
         small = sizes < threshold
         small[0] = False
-        if not small.any():
-            continue
-        island = np.zeros_like(mask)
-        island[box] = small[pieces]
-        out = _reassign(out, island, connectivity)
+        if small.any():
+            out = _reassign(out, pieces, small, _box_offset(box), {label})
     return out
 
 
@@ -139,14 +129,13 @@ def fill_holes(labels: np.ndarray, void_labels, max_voxels: int | None = None, c
     for axis in range(3):
         for end in (0, -1):
             border[np.take(pieces, end, axis=axis).ravel()] = True
-    sizes = np.bincount(pieces.ravel(), minlength=n + 1)
     hole = ~border
     hole[0] = False
     if max_voxels is not None:
-        hole &= sizes <= max_voxels
+        hole &= np.bincount(pieces.ravel(), minlength=n + 1) <= max_voxels
     if not hole.any():
         return labels
-    return _reassign(labels, hole[pieces], connectivity, exclude=void)
+    return _reassign(labels, pieces, hole, (0, 0, 0), void_labels)
 
 
 def _padded_morphology(mask: np.ndarray, op, radius: int) -> np.ndarray:
@@ -167,7 +156,13 @@ def open_label(labels: np.ndarray, label: int, radius: int) -> np.ndarray:
     mask = labels == label
     opened = _padded_morphology(mask, ndimage.binary_opening, radius)
     removed = mask & ~opened
-    return _reassign(labels, removed, 6, exclude=mask)
+    box = _bounding_slices(removed)
+    if box is None:
+        return labels
+    pieces, n = ndimage.label(removed[box], structure(6))
+    chosen = np.ones(n + 1, dtype=bool)
+    chosen[0] = False
+    return _reassign(labels, pieces, chosen, _box_offset(box), {label})
 
 
 def close_label(labels: np.ndarray, label: int, radius: int, void_labels) -> np.ndarray:
@@ -209,5 +204,9 @@ def transitions(before: np.ndarray, after: np.ndarray) -> dict[str, int]:
 
 
 def label_counts(labels: np.ndarray) -> dict[int, int]:
+    lo, hi = int(labels.min()), int(labels.max())
+    if hi - lo < 1 << 20:  # the usual case: a histogram, not a sort of every voxel
+        counts = np.bincount((labels.ravel() - lo).astype(np.intp, copy=False), minlength=hi - lo + 1)
+        return {lo + int(v): int(counts[v]) for v in np.flatnonzero(counts)}
     values, counts = np.unique(labels, return_counts=True)
     return {int(v): int(c) for v, c in zip(values, counts, strict=True)}
