@@ -41,6 +41,7 @@ test: lint
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
 	$(PY) -m benchmarks.bench_preprocess --n 512
+	$(PY) -m benchmarks.bench_octree --device cpu
 	$(PY) -m benchmarks.plot
 
 workflows/data/mni152_tissues.nii.gz: workflows/mni152.py $(STAMP)

@@ -134,8 +134,10 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
 
 
 def mesh_digest(scene: Scene, volume_digest: str | None) -> str:
+    # an octree refines where boundary conditions act, so it also depends on them
+    regions = scene.section_digest("boundary", "loads") if scene.mesh.max_level > 0 else ""
     return digest("mesh", str(volume_digest), scene.section_digest("materials", "mesh"),
-                  str(sorted(scene.void_labels)), str(scene.materials))
+                  str(sorted(scene.void_labels)), str(scene.materials), regions)
 
 
 def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
@@ -156,16 +158,70 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
         return target
     vol = read_volume(volume_path)
     label_to_material = {m.label: i for i, m in enumerate(scene.materials)}
-    mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
-                          scene.void_labels, scene.mesh.coarsen)
+    constraints, domains = None, {}
+    if scene.mesh.max_level == 0:
+        mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
+                              scene.void_labels, scene.mesh.coarsen)
+    else:
+        mesh, constraints, domains = _octree_mesh(scene, vol, label_to_material, log)
     meta = {"hexcut_version": __version__, "inputs_digest": want, "voxel_spacing": vol.spacing,
             "origin": vol.origin, "direction": vol.direction, "index_to_world": vol.affine(), "space": vol.space,
             "coarsen": scene.mesh.coarsen, "volume_source": str(scene.volume.path or scene.volume.phantom),
             "volume_shape": np.array(vol.labels.shape)}
+    extra = {"constraints": constraints} if constraints is not None else {}
     with atomic_file(target) as tmp:
-        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta))
+        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta, domains=domains, **extra))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
     return target
+
+
+def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
+    """Sub-domains and a 2:1 balanced octree per sub-domain (simulate.octree), with refine regions:
+    the scene's boxes, and the boxes of its fixed/displaced/loaded selections."""
+    from simulate.octree import OctreeError, octree_hex_mesh
+    from simulate.voxel_mesh import block_majority_labels
+
+    k = scene.mesh.coarsen
+    void_fill = min(scene.void_labels) if scene.void_labels else -1
+    labels = block_majority_labels(vol.labels, k, void_fill)
+    spacing = vol.spacing * k
+    origin = vol.origin + vol.direction @ (0.5 * (k - 1) * vol.spacing)  # centre of block (0, 0, 0)
+    lut = np.full(int(labels.max()) - int(labels.min()) + 1, -1, dtype=np.int32)
+    for label, m in label_to_material.items():
+        if labels.min() <= label <= labels.max():
+            lut[label - int(labels.min())] = m
+    material_of_voxel = lut[labels - int(labels.min())]
+    boxes = list(scene.mesh.refine)
+    bc = scene.boundary
+    for sel in [c.selection for c in bc.constraints] + [t.selection for t in bc.tractions]:
+        if sel.box is not None:
+            boxes.append(sel.box)
+    refine = None
+    if boxes:
+        idx = np.stack(np.meshgrid(*[np.arange(n) for n in labels.shape], indexing="ij"), -1).reshape(-1, 3)
+        centres = origin + (idx * spacing) @ vol.direction.T
+        half = 0.5 * np.abs(vol.direction * spacing).sum(axis=1)  # a voxel's half-extent along each world axis
+        hit = np.zeros(len(idx), bool)
+        for lo, hi in boxes:
+            hit |= np.all((centres >= np.asarray(lo) - half) & (centres <= np.asarray(hi) + half), axis=1)
+        refine = hit.reshape(labels.shape)
+    try:
+        om = octree_hex_mesh(material_of_voxel, labels, spacing, origin, vol.direction, scene.mesh.max_level,
+                             refine=refine, min_voxels=scene.mesh.min_subdomain_voxels,
+                             small=scene.mesh.small_subdomains)
+    except OctreeError as exc:
+        raise InputError(scene.path, "mesh.max_level" if "max_level" in str(exc) else "mesh", str(exc)) from None
+    sd = om.subdomains
+    if sd.merged_voxels:
+        log(f"mesh: {sd.merged_voxels} voxels of pieces under {scene.mesh.min_subdomain_voxels} voxels were "
+            f"{'merged into their neighbours' if scene.mesh.small_subdomains == 'merge' else 'dropped'}")
+    levels = np.bincount(om.mesh.level, minlength=scene.mesh.max_level + 1)
+    log(f"mesh: octree of {sd.count} sub-domains, elements per level {levels.tolist()}, "
+        f"{om.constraints.count} hanging nodes")
+    domains = {"subdomain": om.subdomain, "material": sd.material, "voxels": sd.voxels,
+               "adjacency": sd.adjacency, "interface_faces": sd.interface_faces,
+               "boundary_elements": om.boundary_elements}
+    return om.mesh, om.constraints, domains
 
 
 # --------------------------------------------------------------------------------------- simulate

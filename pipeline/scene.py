@@ -53,6 +53,10 @@ class VolumeSpec:
 @dataclass(frozen=True)
 class MeshSpec:
     coarsen: int = 1  #: one hexahedron per coarsen^3 voxels
+    max_level: int = 0  #: octree: leaves of up to 2^max_level voxels a side (0: uniform grid)
+    min_subdomain_voxels: int = 1  #: smaller connected pieces of one material are merged or dropped
+    small_subdomains: str = "merge"  #: "merge" into the neighbour holding most faces, or "drop"
+    refine: tuple = ()  #: boxes ((lo, hi), ...) [m] kept at the finest level
 
 
 @dataclass(frozen=True)
@@ -254,8 +258,15 @@ def load_scene(path: Path | str) -> Scene:
     preprocess = _preprocess(top, labels)
 
     msec = top.sub("mesh")
-    msec.allow({"coarsen"})
-    mesh = MeshSpec(coarsen=msec.integer("coarsen", 1, ge=1))
+    msec.allow({"coarsen", "max_level", "min_subdomain_voxels", "small_subdomains", "refine"})
+    refine = []
+    for e in _entries(msec, "refine"):
+        e.allow({"box"})
+        refine.append(_selection(e, set()).box)
+    mesh = MeshSpec(coarsen=msec.integer("coarsen", 1, ge=1), max_level=msec.integer("max_level", 0, ge=0),
+                    min_subdomain_voxels=msec.integer("min_subdomain_voxels", 1, ge=1),
+                    small_subdomains=msec.choice("small_subdomains", ("merge", "drop"), "merge"),
+                    refine=tuple(refine))
 
     solver = _solver(top.sub("solver"))
     boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})

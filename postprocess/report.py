@@ -43,6 +43,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                     point_data["velocity"] = f["fields/velocity"][k]
                 cell_data = {"material_id": mesh.material.astype(np.int32), "label": mesh.label.astype(np.int32),
                              "level": mesh.level.astype(np.int32)}
+                if "subdomain" in model.domains:
+                    cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
                 if "von_mises" in fields:
                     cell_data["von_mises"] = f["fields/von_mises"][k]
                 if "stress" in fields:
@@ -69,6 +71,9 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         "inputs_digest": digest,
         "run": meta,
         "problem": {"elements": mesh.n_elements, "nodes": mesh.n_nodes, "dofs": 3 * mesh.n_nodes,
+                    "hanging_nodes": model.constraints.count,
+                    "elements_per_level": np.bincount(mesh.level.astype(np.int64)).tolist(),
+                    "subdomains": int(len(model.domains["material"])) if "material" in model.domains else None,
                     "materials": [m.name for m in model.materials]},
         # the source image's voxel -> world map (the VTU points are already world coordinates)
         "model": {k: np.asarray(model.metadata[k]).tolist() for k in ("index_to_world", "space", "volume_source")

@@ -10,8 +10,10 @@
     /mesh/node_grid_index  (N, 3) int32     integer lattice position of each node (finest level units)
     /mesh/reference_hex    (8, 3) float64   node offsets of a level-0 element (its shape, any orientation)
     /materials             compound rows (name, label, E, nu, density)
-    /constraints           reserved for hanging-node/cut constraints (empty on a uniform grid)
-    attrs: hexcut_version, inputs_digest, voxel_spacing, origin, direction, coarsen
+    /constraints/{node, row_ptr, master, weight}   hanging-node rows u[node] = sum w u[master] (CSR)
+    /domains/subdomain     (E,)   int32     sub-domain of each element (octree meshes)
+    /domains/{material, voxels, adjacency, interface_faces, boundary_elements}   sub-domain table
+    attrs: hexcut_version, inputs_digest, voxel_spacing, origin, direction, coarsen, index_to_world
 
 Elements of several sizes share one reference shape, so the per-(material, level) stiffness is
 ``2**level * K_ref[material]``: the table has one entry per material (paper Section 5.1).
@@ -65,10 +67,44 @@ class HexMesh:
 
 
 @dataclass(frozen=True, eq=False)
+class Constraints:
+    """Hanging-node rows ``u[node[r]] = sum_k weight[k] u[master[k]]`` for k in row_ptr[r]:row_ptr[r+1];
+    masters are independent nodes (chains are closed when the rows are built)."""
+
+    node: np.ndarray  #: (H,) int32 constrained (hanging) node ids
+    row_ptr: np.ndarray  #: (H + 1,) int32
+    master: np.ndarray  #: (nnz,) int32 independent node ids
+    weight: np.ndarray  #: (nnz,) float64, each row sums to 1
+
+    @staticmethod
+    def empty() -> Constraints:
+        return Constraints(np.zeros(0, np.int32), np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0))
+
+    @property
+    def count(self) -> int:
+        return int(self.node.shape[0])
+
+    def matrix(self, n_nodes: int):
+        """(N, N) scipy CSR P with u = P u: identity rows for independent nodes, the rows above for hanging."""
+        from scipy import sparse
+
+        is_hanging = np.zeros(n_nodes, bool)
+        is_hanging[self.node] = True
+        keep = np.flatnonzero(~is_hanging)
+        counts = np.diff(self.row_ptr)
+        r = np.concatenate([keep, np.repeat(self.node, counts)])
+        c = np.concatenate([keep, self.master])
+        w = np.concatenate([np.ones(keep.size), self.weight])
+        return sparse.csr_matrix((w, (r, c)), shape=(n_nodes, n_nodes))
+
+
+@dataclass(frozen=True, eq=False)
 class Model:
     mesh: HexMesh
     materials: tuple[Material, ...]
     metadata: dict = field(default_factory=dict)
+    constraints: Constraints = field(default_factory=Constraints.empty)
+    domains: dict = field(default_factory=dict)  #: subdomain (E,), material, voxels, adjacency, ... (octree)
 
     def reference_stiffness(self) -> np.ndarray:
         """(M, 8, 8, 3, 3) nodal stiffness blocks of the level-0 element for each material."""
@@ -111,7 +147,12 @@ def write_model(path: Path, model: Model) -> None:
         g.create_dataset("reference_hex", data=m.reference_hex.astype(np.float64))
         rows = np.array([(x.name, x.label, x.E, x.nu, x.density) for x in model.materials], dtype=_MATERIAL_DTYPE)
         f.create_dataset("materials", data=rows)
-        f.create_group("constraints")
+        c = f.create_group("constraints")
+        for k in ("node", "row_ptr", "master", "weight"):
+            c.create_dataset(k, data=getattr(model.constraints, k))
+        d = f.create_group("domains")
+        for k, v in model.domains.items():
+            d.create_dataset(k, data=v)
         for k, v in model.metadata.items():
             f.attrs[k] = v
 
@@ -139,4 +180,8 @@ def read_model(path: Path) -> Model:
             for r in f["materials"][()]
         )
         meta = {k: f.attrs[k] for k in f.attrs}
-    return Model(mesh=mesh, materials=mats, metadata=meta)
+        c = f.get("constraints")
+        constraints = Constraints(*(c[k][()] for k in ("node", "row_ptr", "master", "weight"))) \
+            if c is not None and "node" in c else Constraints.empty()
+        domains = {k: v[()] for k, v in f["domains"].items()} if "domains" in f else {}
+    return Model(mesh=mesh, materials=mats, metadata=meta, constraints=constraints, domains=domains)

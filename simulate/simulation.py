@@ -55,7 +55,11 @@ def pick_device(requested: str) -> str:
 
 
 class _WarpedStiffnessOperator:
-    """out = P (c_mass M + c_stiff K_R) P x + (I - P) x, P the free mask (ones: the raw operator)."""
+    """out = P (c_mass M + c_stiff K_R) P x + (I - P) x, P the free mask (ones: the raw operator).
+
+    With hanging nodes the stiffness part is C^T K_R C (C the constraint interpolation): the masked
+    x is expanded onto the hanging nodes, multiplied element by element, and the hanging rows of the
+    product are gathered back onto their masters (M is the row-sum lumped C^T M C)."""
 
     def __init__(self, sim: Simulation, mask: wp.array):
         self._sim = sim
@@ -64,8 +68,15 @@ class _WarpedStiffnessOperator:
     def __call__(self, x: wp.array, out: wp.array) -> None:
         s, k = self._sim, self._sim.k
         s._scatter.zero_()
-        wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
-                  inputs=[x, self._mask, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
+        if s.n_hanging:
+            wp.launch(k.masked_copy, dim=s.n_nodes, device=s.device, inputs=[x, self._mask, s._expanded])
+            s.expand(s._expanded)
+            wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
+                      inputs=[s._expanded, s.ones, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
+            s.gather(s._scatter)
+        else:
+            wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
+                      inputs=[x, self._mask, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
         wp.launch(k.operator_finalize, dim=s.n_nodes, device=s.device,
                   inputs=[x, x, s._scatter, s.mass, self._mask, k.scalar(s.c_mass), k.scalar(s.c_stiff),
                           k.scalar(1.0), k.scalar(0.0), out])
@@ -95,8 +106,23 @@ class Simulation:
         self.K_table = wp.array(model.reference_stiffness().astype(self.np_dtype), dtype=k.mat33, device=dev)
         self.G_ref = vec(model.reference_center_gradients())
         self.nodal_mass = model.lumped_mass()
+        c = model.constraints
+        self.n_hanging = c.count
+        free_mask = np.asarray(boundary.free_mask, dtype=np.float64).copy()
+        if self.n_hanging:
+            # hanging nodes follow their masters: never prescribed, never solved for; their mass and
+            # loads go to the masters (row-sum lumped C^T M C, C^T f)
+            free_mask[c.node] = 1.0
+            self.nodal_mass = c.matrix(self.n_nodes).T @ self.nodal_mass
+            self.c_node = wp.array(c.node.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_row_ptr = wp.array(c.row_ptr.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_master = wp.array(c.master.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_weight = wp.array(c.weight.astype(self.np_dtype), dtype=scalar, device=dev)
+        independent = free_mask.copy()
+        independent[c.node] = 0.0
         self.mass = wp.array(self.nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
-        self.free = vec(boundary.free_mask)
+        self.free = vec(free_mask)  #: 0 on prescribed DoFs
+        self.independent = vec(independent)  #: 0 on prescribed and hanging DoFs: what PCG solves for
         self.ones = vec(np.ones((self.n_nodes, 3)))
 
         n_p = max(len(boundary.force_curves), 1)
@@ -112,13 +138,14 @@ class Simulation:
         (self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g, self._Ag,
          self._y, self._du, self._scatter, self._diag) = zeros
         self._dx = vec(np.zeros((self.n_nodes, 3)))  # the step's increment, P y + g
+        self._expanded = vec(np.zeros((self.n_nodes, 3)))
         self._inv_diag = vec(np.ones((self.n_nodes, 3)))
         self._elem_energy = wp.zeros(self.n_elements, dtype=scalar, device=dev)
         self._node_kinetic = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
         self._node_work = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
 
         self.c_mass, self.c_stiff = self._coefficients()
-        self._A = _WarpedStiffnessOperator(self, self.free)
+        self._A = _WarpedStiffnessOperator(self, self.independent)
         self._A_raw = _WarpedStiffnessOperator(self, self.ones)
         self._pcg = JacobiPCG(self.n_nodes, scalar, dev, check_every=8 if self.device.is_cuda else 1)
         self.step_index = 0
@@ -130,6 +157,18 @@ class Simulation:
         self._refresh()
 
     # ----------------------------------------------------------------- helpers
+    def expand(self, x: wp.array) -> None:
+        """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
+        if self.n_hanging:
+            wp.launch(self.k.constraint_expand, dim=self.n_hanging, device=self.device,
+                      inputs=[x, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+
+    def gather(self, f: wp.array) -> None:
+        """f <- C^T f: hanging nodes' forces to their masters (no-op without hanging nodes)."""
+        if self.n_hanging:
+            wp.launch(self.k.constraint_gather, dim=self.n_hanging, device=self.device,
+                      inputs=[f, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+
     def _vec3_array(self, a: np.ndarray) -> wp.array:
         return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
 
@@ -170,19 +209,21 @@ class Simulation:
                               k.scalar(s.rayleigh_alpha), k.scalar(s.rayleigh_beta), self._b])
         else:
             wp.launch(k.static_rhs, dim=self.n_nodes, device=dev, inputs=[self.f_ext, self.f_int, self._b])
+        self.gather(self._b)
         self._combine(self._target_patterns, self._target_weights, self.boundary.target_curves, t_new, self._target)
         wp.launch(k.constraint_increment, dim=self.n_nodes, device=dev,
                   inputs=[self._target, self.u, self.v, self.free, k.scalar(1.0 / s.dt), int(self.dynamic), self._g])
         self._A_raw(self._g, self._Ag)
-        wp.launch(k.lift_rhs, dim=self.n_nodes, device=dev, inputs=[self._b, self._Ag, self.free])
+        wp.launch(k.lift_rhs, dim=self.n_nodes, device=dev, inputs=[self._b, self._Ag, self.independent])
         self._diag.zero_()
         wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=dev,
                   inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, self._diag])
         wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=dev,
-                  inputs=[self._diag, self.mass, self.free, k.scalar(self.c_mass), k.scalar(self.c_stiff),
+                  inputs=[self._diag, self.mass, self.independent, k.scalar(self.c_mass), k.scalar(self.c_stiff),
                           self._inv_diag])
         result = self._pcg.solve(self._A, self._inv_diag, self._b, self._y, s.tolerance, s.max_iterations)
-        wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.free, self._dx])
+        wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent, self._dx])
+        self.expand(self._dx)
         return result.iterations, result.relative_residual
 
     # ----------------------------------------------------------------- API
@@ -258,4 +299,6 @@ class Simulation:
             self.u.assign(np.ascontiguousarray(u, dtype=self.np_dtype))
         if v is not None:
             self.v.assign(np.ascontiguousarray(v, dtype=self.np_dtype))
+        self.expand(self.u)
+        self.expand(self.v)
         self._refresh()

@@ -307,8 +307,47 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         kinetic[i] = scalar(0.5) * mass[i] * wp.dot(v[i], v[i])
         work[i] = scalar(0.5) * wp.dot(f_old[i] + f_new[i], du[i])
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def masked_copy(x: wp.array(dtype=vec3), mask: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
+        i = wp.tid()
+        out[i] = wp.cw_mul(mask[i], x[i])
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def constraint_expand(
+        x: wp.array(dtype=vec3),
+        node: wp.array(dtype=wp.int32),
+        row_ptr: wp.array(dtype=wp.int32),
+        master: wp.array(dtype=wp.int32),
+        weight: wp.array(dtype=scalar),
+    ):
+        # x[hanging] = sum_k w_k x[master_k]  (u = P u on the hanging rows; masters are independent)
+        r = wp.tid()
+        acc = vec3()
+        for k in range(row_ptr[r], row_ptr[r + 1]):
+            acc += weight[k] * x[master[k]]
+        x[node[r]] = acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def constraint_gather(
+        f: wp.array(dtype=vec3),
+        node: wp.array(dtype=wp.int32),
+        row_ptr: wp.array(dtype=wp.int32),
+        master: wp.array(dtype=wp.int32),
+        weight: wp.array(dtype=scalar),
+    ):
+        # f <- P^T f: a hanging node's force goes to its masters by the same weights, and it keeps none
+        r = wp.tid()
+        h = node[r]
+        fh = f[h]
+        for k in range(row_ptr[r], row_ptr[r + 1]):
+            wp.atomic_add(f, master[k], weight[k] * fh)
+        f[h] = vec3()
+
     return SimpleNamespace(
         scalar=scalar,
+        masked_copy=masked_copy,
+        constraint_expand=constraint_expand,
+        constraint_gather=constraint_gather,
         vec3=vec3,
         mat33=mat33,
         rotations=rotations,
