@@ -107,14 +107,19 @@ def plot(rows: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for case in dict.fromkeys(r["case"] for r in rows):
         rs = [r for r in rows if r["case"] == case]
-        base = rs[0]["step_s"]
-        ax.plot([r["step_s"] / base for r in rs], [max(r["rel_l2_error"], 1e-6) for r in rs], "o-", label=case)
-        for r in rs:
-            ax.annotate(r["mesh"].replace("octree ", ""), (r["step_s"] / base, max(r["rel_l2_error"], 1e-6)),
-                        fontsize=7)
+        base = next(r for r in rs if r["mesh"] == "uniform")
+        octs = [r for r in rs if r["mesh"] != "uniform"]
+        x = [r["step_s"] / base["step_s"] for r in octs]
+        y = [r["rel_l2_error"] for r in octs]
+        ax.plot(x, y, "o", label=f"{case}: {octs[-1]['elements'] / base['elements']:.0%} of the elements")
+        for r, xi, yi in zip(octs, x, y, strict=True):
+            ax.annotate(r["mesh"].replace("octree ", ""), (xi, yi), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")
+    ax.axvline(1.0, color="grey", ls="--", lw=1)
+    ax.text(1.0, ax.get_ylim()[0], " uniform grid\n (reference)", fontsize=7, va="bottom")
     ax.set_xlabel("static solve time / uniform grid's")
     ax.set_ylabel("relative L2 displacement error vs uniform")
-    ax.set_yscale("log")
+    ax.set_xlim(0.4, 1.2)
     ax.set_title("octree vs uniform grid (same voxels)")
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -126,7 +131,13 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--build-n", type=int, default=256)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results.jsonl"))
+    ap.add_argument("--plot-only", action="store_true", help="redraw the PNG from the records in --out")
     args = ap.parse_args(argv)
+    if args.plot_only:
+        rows = [r for r in map(json.loads, args.out.read_text().splitlines()) if r.get("bench") == "octree_vs_uniform"]
+        latest = rows[-len({(r["case"], r["mesh"]) for r in rows}):]
+        plot(latest, Path("benchmarks/octree_speed_vs_error.png"))
+        return 0
     import warp as wp
 
     wp.config.quiet = True
