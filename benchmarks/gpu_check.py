@@ -4,7 +4,10 @@
 
 1. element forces and rotations on cuda vs the NumPy reference (float32 and float64, random large motion);
 2. the tiled float64 inner product vs NumPy on a size that is not a multiple of the block;
-3. a static cantilever solved on cuda vs the same solve on the CPU (float64).
+3. a static cantilever solved on cuda vs a SciPy sparse direct solve of the assembled system (float64);
+4. the constant-strain patch test on an octree mesh with hanging nodes, on cuda (float64).
+
+References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
 
 from __future__ import annotations
@@ -74,18 +77,55 @@ def check_dot(device, rng) -> float:
 
 
 def check_static_solve(device) -> float:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.linalg import spsolve
+
     model = block((20, 4, 4), (0.01, 0.01, 0.01))
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
                             tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -1e4)),))
     rb = resolve(model.mesh, bc, model.lumped_mass())
     s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-12,
                        max_iterations=5000, precision="float64")
-    out = []
-    for dev in ("cpu", device):
-        sim = Simulation(model, rb, s, device=dev)
-        sim.step()
-        out.append(sim.displacement())
-    return float(np.linalg.norm(out[1] - out[0]) / np.linalg.norm(out[0]))
+    sim = Simulation(model, rb, s, device=device)
+    sim.step()
+    u = sim.displacement()
+    m = model.mesh
+    Ke = model.reference_stiffness()[0].transpose(0, 2, 1, 3).reshape(24, 24)
+    dofs = (3 * m.hexes[:, :, None] + np.arange(3)).reshape(len(m.hexes), 24)
+    K = coo_matrix((np.broadcast_to(Ke, (len(m.hexes), 24, 24)).reshape(-1),
+                    (np.repeat(dofs, 24, axis=1).reshape(-1), np.tile(dofs, (1, 24)).reshape(-1))),
+                   shape=(3 * m.n_nodes,) * 2).tocsr()
+    free = np.flatnonzero(rb.free_mask.reshape(-1) > 0)
+    f = rb.force_patterns.sum(axis=0).reshape(-1)
+    ref = np.zeros(3 * m.n_nodes)
+    ref[free] = spsolve(K[free][:, free].tocsc(), f[free])
+    ref = ref.reshape(-1, 3)
+    return float(np.linalg.norm(u - ref) / np.linalg.norm(ref))
+
+
+def check_octree_patch(device, rng) -> float:
+    from simulate.boundary import LoadCurve, ResolvedBoundary
+    from simulate.octree import octree_hex_mesh
+
+    mat = np.zeros((16, 16, 16), np.int32)
+    mat[:4, :4, :4] = 1
+    om = octree_hex_mesh(mat, mat + 1, np.array([0.01, 0.007, 0.013]), np.zeros(3), np.eye(3), 2)
+    mats = (Material("a", 1, 1e6, 0.3, 1000.0), Material("b", 2, 1e6, 0.3, 1000.0))
+    model = Model(om.mesh, mats, constraints=om.constraints)
+    A = rng.normal(scale=1e-3, size=(3, 3))
+    exact = model.mesh.nodes @ A.T
+    g = model.mesh.node_grid_index
+    on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
+    free = np.ones((model.mesh.n_nodes, 3))
+    free[on] = 0.0
+    bc = ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], exact, 0.0)[None],
+                          target_curves=(LoadCurve(),), force_patterns=np.zeros((0, model.mesh.n_nodes, 3)),
+                          force_curves=())
+    s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-13,
+                       max_iterations=20000, precision="float64")
+    sim = Simulation(model, bc, s, device=device)
+    sim.step()
+    return float(np.max(np.abs(sim.displacement() - exact)) / np.max(np.abs(exact)))
 
 
 def main() -> int:
@@ -97,16 +137,23 @@ def main() -> int:
     device = "cuda:0"
     rng = np.random.default_rng(7)
     checks = {
-        "forces float64 vs numpy": (check_forces(device, wp.float64, rng), 1e-10),
-        "forces float32 vs numpy": (check_forces(device, wp.float32, rng), 2e-4),
-        "tiled dot vs numpy": (check_dot(device, rng), 1e-6),
-        "static cantilever cuda vs cpu (fp64)": (check_static_solve(device), 1e-9),
+        "forces float64 vs numpy": (lambda: check_forces(device, wp.float64, rng), 1e-10),
+        "forces float32 vs numpy": (lambda: check_forces(device, wp.float32, rng), 2e-4),
+        "tiled dot vs numpy": (lambda: check_dot(device, rng), 1e-6),
+        "static cantilever cuda vs scipy (fp64)": (lambda: check_static_solve(device), 1e-8),
+        "octree patch test, hanging nodes (fp64)": (lambda: check_octree_patch(device, rng), 1e-10),
     }
     ok = True
-    for name, (err, tol) in checks.items():
+    for name, (run, tol) in checks.items():
+        try:
+            err = run()
+        except Exception as exc:  # report every check, not just the first that breaks
+            print(f"gpu_check: {name:42s} ERROR {type(exc).__name__}: {str(exc).splitlines()[0][:120]}")
+            ok = False
+            continue
         good = np.isfinite(err) and err <= tol
         ok &= good
-        print(f"gpu_check: {name:40s} rel err {err:.2e} (tol {tol:.0e}) {'ok' if good else 'FAIL'}")
+        print(f"gpu_check: {name:42s} rel err {err:.2e} (tol {tol:.0e}) {'ok' if good else 'FAIL'}")
     return 0 if ok else 1
 
 

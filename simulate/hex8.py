@@ -97,9 +97,9 @@ def isotropic_elasticity(E: float, nu: float) -> np.ndarray:
 
 
 def strain_displacement(G: np.ndarray) -> np.ndarray:
-    """B matrix (..., 6, 24) from shape gradients G (..., 8, 3); DoF order [u0x, u0y, u0z, u1x, ...]."""
+    """B matrix (..., 6, 3n) from shape gradients G (..., n, 3); DoF order [u0x, u0y, u0z, u1x, ...]."""
     G = np.asarray(G)
-    B = np.zeros(G.shape[:-2] + (6, 24))
+    B = np.zeros(G.shape[:-2] + (6, 3 * G.shape[-2]))  # any number of nodes (EFG supports too)
     gx, gy, gz = G[..., 0], G[..., 1], G[..., 2]
     B[..., 0, 0::3] = gx
     B[..., 1, 1::3] = gy
