@@ -1,0 +1,191 @@
+"""The overlapping meshless (EFG) domain between material sub-domains (paper Section 3, Figure 3).
+
+Built from the elements within ``layers`` element rings of the sub-domain interfaces (the octree keeps
+them at the finest level). Its sampling points are those elements' vertices, its background
+integration grid their hexahedra (2x2x2 Gauss points, each with its element's material stiffness).
+``Overlap`` holds, over the overlap's local node ids:
+
+    E    (n, n)   sparse   phi_I(x_J): EFG parameters -> field values at the FE nodes (eq. 6's map)
+    K    (3n, 3n) sparse   EFG stiffness  sum_q B_q^T C_q B_q w_q
+    M    (n,)              row-sum lumped EFG mass  sum_q rho_q phi_I(x_q) w_q
+
+and which nodes are the overlap's boundary (nodes shared with elements outside it), where the EFG
+correction must vanish because the FE solution there is the boundary condition.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from simulate import hex8, meshless
+from simulate.model import Model
+
+#: Support radius in units of (material distance / local element size): 2.2 gives every point of a
+#: regular grid at least 4 non-coplanar supporting points with weights well above round-off.
+SUPPORT_FACTOR = 2.2
+
+
+@dataclass(frozen=True, eq=False)
+class Overlap:
+    elements: np.ndarray  #: (B,) int32 global element ids of the overlap's hexahedra
+    nodes: np.ndarray  #: (n,) int32 global node ids of its sampling points
+    boundary: np.ndarray  #: (n,) bool: also a node of an element outside the overlap
+    interface: np.ndarray  #: (n,) bool: a node shared by elements of two or more sub-domains
+    m: np.ndarray  #: (B,) material parameter of each overlap element
+    radius: np.ndarray  #: (n,) support radius (material distance units) of each sampling point
+    E: sparse.csr_matrix
+    K: sparse.csr_matrix
+    M: np.ndarray
+    supports_per_point: float  #: mean number of sampling points supporting a Gauss point
+    seconds: dict  #: build times: distances, shape functions, assembly
+
+    @property
+    def n(self) -> int:
+        return int(self.nodes.shape[0])
+
+
+def element_subdomains(model: Model) -> np.ndarray:
+    """(E,) sub-domain of each element: connected components of same-material elements sharing a face
+    (what the octree mesher stores in model.domains; computed here for meshes that lack it)."""
+    from scipy.sparse.csgraph import connected_components
+
+    if "subdomain" in model.domains:
+        return np.asarray(model.domains["subdomain"])
+    hexes = model.mesh.hexes
+    faces = np.array(((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)))
+    f = np.sort(hexes[:, faces], axis=2).reshape(-1, 4).astype(np.int64)
+    owner = np.repeat(np.arange(len(hexes)), 6)
+    _, inv = np.unique(f, axis=0, return_inverse=True)
+    order = np.argsort(inv, kind="stable")
+    inv_s, own_s = inv[order], owner[order]
+    pair = inv_s[1:] == inv_s[:-1]
+    a, b = own_s[:-1][pair], own_s[1:][pair]
+    same = model.mesh.material[a] == model.mesh.material[b]
+    g = sparse.csr_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(len(hexes), len(hexes)))
+    return connected_components(g, directed=False)[1].astype(np.int32)
+
+
+def interface_nodes(model: Model) -> np.ndarray:
+    """(N,) bool: nodes whose elements belong to two or more sub-domains."""
+    sub = element_subdomains(model)
+    n = model.mesh.n_nodes
+    lo = np.full(n, np.iinfo(np.int32).max)
+    hi = np.full(n, -1)
+    flat = model.mesh.hexes.reshape(-1)
+    np.minimum.at(lo, flat, np.repeat(sub, 8))
+    np.maximum.at(hi, flat, np.repeat(sub, 8))
+    return hi > lo
+
+
+def overlap_elements(model: Model, layers: int) -> np.ndarray:
+    """Elements within ``layers`` rings of the interface (ring 1: elements touching an interface node)."""
+    hexes = model.mesh.hexes
+    marked = interface_nodes(model)
+    chosen = np.zeros(model.mesh.n_elements, bool)
+    for _ in range(layers):
+        ring = marked[hexes].any(axis=1) & ~chosen
+        chosen |= ring
+        marked = np.zeros_like(marked)
+        marked[hexes[chosen].reshape(-1)] = True
+    return np.flatnonzero(chosen).astype(np.int32)
+
+
+def build_overlap(model: Model, layers: int = 2) -> Overlap:
+    mesh = model.mesh
+    t0 = time.perf_counter()
+    elems = overlap_elements(model, layers)
+    if elems.size == 0:
+        raise ValueError("no interface between sub-domains: a homogeneous scene needs no overlap")
+    g_nodes, local = np.unique(mesh.hexes[elems].reshape(-1), return_inverse=True)
+    hexes = local.reshape(-1, 8)
+    X = mesh.nodes[g_nodes]
+    n = len(g_nodes)
+    outside = np.ones(mesh.n_elements, bool)
+    outside[elems] = False
+    in_outside = np.zeros(mesh.n_nodes, bool)
+    in_outside[mesh.hexes[outside].reshape(-1)] = True
+    boundary = in_outside[g_nodes]
+    interface = interface_nodes(model)[g_nodes]
+
+    E_mod = np.array([mt.E for mt in model.materials])
+    m_mat = meshless.material_parameter(E_mod)
+    mat = mesh.material[elems]
+    m = m_mat[mat]
+    h_elem = np.linalg.norm(mesh.reference_hex[6] - mesh.reference_hex[0]) / np.sqrt(3.0) * mesh.scale[elems]
+    m_node = np.zeros(n)
+    h_node = np.zeros(n)
+    np.maximum.at(m_node, hexes.reshape(-1), np.repeat(m, 8))
+    np.maximum.at(h_node, hexes.reshape(-1), np.repeat(h_elem, 8))
+    radius = SUPPORT_FACTOR * h_node * m_node
+
+    indptr, indices, weights = meshless.element_graph(hexes, X, m)
+    src, dst, dist = meshless.node_distances(indptr, indices, weights, radius)
+    D = sparse.csr_matrix((dist + 1e-300, (dst, src)), shape=(n, n))  # D[J, I]: distance from I to node J
+    t1 = time.perf_counter()
+
+    # phi at the FE nodes (E) and at the Gauss points (K, M)
+    E_rows, E_cols, E_vals = [], [], []
+    for J in range(n):
+        lo, hi = D.indptr[J], D.indptr[J + 1]
+        I = D.indices[lo:hi]
+        d = D.data[lo:hi] - 1e-300
+        phi, _ = meshless.mls_shape_functions(X[J], X[I], d, radius[I], None, scale=h_node[J])
+        E_rows.append(np.full(I.size, J))
+        E_cols.append(I)
+        E_vals.append(phi)
+    Emat = sparse.csr_matrix((np.concatenate(E_vals), (np.concatenate(E_rows), np.concatenate(E_cols))),
+                             shape=(n, n))
+
+    pts, wts = hex8.gauss_2x2x2()
+    N = hex8.shape_functions(pts)  # (8 q, 8 a)
+    Cs = [hex8.isotropic_elasticity(mt.E, mt.nu) for mt in model.materials]
+    rho = np.array([mt.density for mt in model.materials])
+    Kr, Kc, Kv = [], [], []
+    Mv = np.zeros(n)
+    n_support = 0
+    Dc = D.tocsc()  # column I: nodes reached from I; we need, per element vertex v, the I reaching v: rows of D
+    for e_local in range(len(elems)):
+        verts = hexes[e_local]
+        Xe = X[verts]
+        _, detJ = hex8.physical_gradients(Xe, pts)
+        xq = N @ Xe  # (8, 3) Gauss points
+        # candidate supports: every I that reached a vertex of this element
+        cand = {}
+        for a, v in enumerate(verts):
+            lo, hi = D.indptr[v], D.indptr[v + 1]
+            for I, dv in zip(D.indices[lo:hi], D.data[lo:hi] - 1e-300, strict=True):
+                cand.setdefault(int(I), [np.inf] * 8)[a] = dv
+        I_all = np.fromiter(cand, dtype=np.int64)
+        Dv = np.array([cand[i] for i in I_all])  # (s, 8) distance from I to each vertex
+        C = Cs[mat[e_local]]
+        for q in range(8):
+            via = Dv + m[e_local] * np.linalg.norm(xq[q][None, :] - Xe, axis=1)[None, :]  # (s, 8)
+            best = np.argmin(via, axis=1)
+            d = via[np.arange(len(I_all)), best]
+            keep = d < radius[I_all]
+            I = I_all[keep]
+            d = d[keep]
+            vec = xq[q] - Xe[best[keep]]
+            length = np.linalg.norm(vec, axis=1)
+            dd = m[e_local] * vec / np.where(length > 0, length, 1.0)[:, None]
+            phi, dphi = meshless.mls_shape_functions(xq[q], X[I], d, radius[I], dd, scale=h_elem[e_local])
+            n_support += I.size
+            B = hex8.strain_displacement(dphi[None])[0]  # (6, 3 s)
+            wq = wts[q] * detJ[q]
+            Kq = B.T @ C @ B * wq
+            dofs = (3 * I[:, None] + np.arange(3)[None, :]).reshape(-1)
+            Kr.append(np.repeat(dofs, dofs.size))
+            Kc.append(np.tile(dofs, dofs.size))
+            Kv.append(Kq.reshape(-1))
+            Mv[I] += rho[mat[e_local]] * phi * wq
+    del Dc
+    K = sparse.csr_matrix((np.concatenate(Kv), (np.concatenate(Kr), np.concatenate(Kc))), shape=(3 * n, 3 * n))
+    t2 = time.perf_counter()
+    return Overlap(elements=elems, nodes=g_nodes.astype(np.int32), boundary=boundary, interface=interface, m=m,
+                   radius=radius, E=Emat, K=K, M=Mv, supports_per_point=n_support / (8 * len(elems)),
+                   seconds={"distances": t1 - t0, "shape_functions_and_assembly": t2 - t1})
+

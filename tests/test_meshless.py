@@ -1,0 +1,116 @@
+"""Material-aware EFG building blocks: the cubic spline, MLS partition of unity and linear reproduction,
+the material distance's direction, and the overlap's EFG matrices (groundwork of the coupling issue)."""
+
+import numpy as np
+import pytest
+
+from simulate import meshless as ml
+from simulate.model import Material, Model
+from simulate.overlap import build_overlap, element_subdomains, interface_nodes
+from simulate.voxel_mesh import voxel_hex_mesh
+
+
+def test_cubic_spline_is_eq4_smooth_and_compact():
+    r = np.linspace(0, 1.2, 1201)
+    w = ml.cubic_spline(r)
+    assert w[0] == pytest.approx(2 / 3) and np.all(w[r > 1] == 0) and np.all(np.diff(w) <= 1e-15)
+    # C1 at r = 1/2 and r = 1 (values and slopes meet), derivative matches finite differences
+    for r0 in (0.5, 1.0):
+        lo, hi = ml.cubic_spline(np.array([r0 - 1e-9, r0 + 1e-9]))
+        assert abs(lo - hi) < 1e-8
+    fd = np.gradient(w, r)
+    assert np.allclose(fd[5:-5], ml.cubic_spline_derivative(r)[5:-5], atol=2e-3)
+
+
+def _grid(n=5, h=1.0):
+    return np.stack(np.meshgrid(*[np.arange(n) * h] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_mls_partition_of_unity_and_linear_reproduction_at_random_points(rng):
+    pts = _grid(6, 0.01) + rng.normal(scale=1e-3, size=(216, 3))  # irregular sampling points
+    radius = np.full(len(pts), 0.025)
+    for _ in range(20):
+        x = 0.01 + rng.random(3) * 0.03
+        d = np.linalg.norm(pts - x, axis=1)
+        s = d < radius
+        phi, dphi = ml.mls_shape_functions(x, pts[s], d[s], radius[s], (x - pts[s]) / d[s][:, None], scale=0.01)
+        assert abs(phi.sum() - 1.0) < 1e-10
+        assert np.max(np.abs(phi @ pts[s] - x)) < 1e-10 * 0.01
+        assert np.max(np.abs(dphi.sum(axis=0))) < 1e-8  # gradients of a constant vanish
+        assert np.max(np.abs(dphi.T @ pts[s] - np.eye(3))) < 1e-8  # gradient of x is the identity
+
+
+def test_mls_gradients_match_finite_differences(rng):
+    pts = _grid(5)
+    radius = np.full(len(pts), 2.2)
+    x = np.array([1.7, 2.2, 1.4])
+    d = np.linalg.norm(pts - x, axis=1)
+    s = d < radius
+    _, dphi = ml.mls_shape_functions(x, pts[s], d[s], radius[s], (x - pts[s]) / d[s][:, None])
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        dp = np.linalg.norm(pts[s] - (x + e), axis=1)
+        dm = np.linalg.norm(pts[s] - (x - e), axis=1)
+        fp, _ = ml.mls_shape_functions(x + e, pts[s], dp, radius[s])
+        fm, _ = ml.mls_shape_functions(x - e, pts[s], dm, radius[s])
+        assert np.allclose((fp - fm) / 2e-6, dphi[:, k], atol=1e-7)
+
+
+def test_material_parameter_is_compliance_weighted_and_capped():
+    m = ml.material_parameter(np.array([1e9, 1e9 / 16, 1e3]))
+    assert m[0] == 1.0 and m[1] == pytest.approx(2.0) and m[2] == ml.M_CAP
+
+
+def _bar(contrast: float, n=12):
+    labels = np.ones((n, 4, 4), np.int32)
+    labels[n // 2:] = 2  # soft left half, stiff right half
+    mats = (Material("soft", 1, 1e6, 0.3, 1000.0), Material("stiff", 2, 1e6 * contrast, 0.3, 1000.0))
+    return Model(voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1}), mats)
+
+
+def test_kernel_reaches_further_through_stiff_material():
+    model = _bar(contrast=256.0)  # m: stiff 1, soft 256^(1/4) = 4 -> capped at 2.5
+    mesh = model.mesh
+    m_elem = ml.material_parameter(np.array([1e6, 2.56e8]))[mesh.material]
+    ip, ind, w = ml.element_graph(mesh.hexes, mesh.nodes, m_elem)
+    x = mesh.nodes
+    mid = np.flatnonzero((np.isclose(x[:, 0], 0.055)) & np.isclose(x[:, 1], 0.015) & np.isclose(x[:, 2], 0.015))
+    assert mid.size == 1  # a node on the interface plane
+    radius = np.full(mesh.n_nodes, 0.05)
+    src, dst, dist = ml.bounded_dijkstra(ip, ind, w, mid.astype(np.int64), radius[mid])
+    reached = x[dst]
+    along = reached[:, 0] - x[mid[0], 0]
+    reach_stiff, reach_soft = along.max(), -along.min()
+    assert reach_stiff == pytest.approx(0.05, abs=1e-9)  # m = 1: material distance = Euclidean
+    assert reach_soft == pytest.approx(0.02, abs=1e-9)  # m = 2.5: 0.05 / 2.5
+    # on the axis, distance grows 2.5x faster into the soft side
+    on_axis = np.isclose(reached[:, 1], 0.015) & np.isclose(reached[:, 2], 0.015)
+    for dx, d in zip(along[on_axis], dist[on_axis], strict=True):
+        assert d == pytest.approx(abs(dx) * (1.0 if dx >= 0 else 2.5), abs=1e-12)
+
+
+def test_overlap_matrices_reproduce_linear_fields_and_have_rigid_null_space(rng):
+    model = _bar(contrast=30.0)
+    assert len(np.unique(element_subdomains(model))) == 2
+    ov = build_overlap(model, layers=2)
+    assert interface_nodes(model)[ov.nodes].sum() == ov.interface.sum() > 0
+    X = model.mesh.nodes[ov.nodes]
+    # E maps EFG parameters to FE node values; parameters of a linear field are the field itself
+    A = rng.normal(size=(3, 3))
+    assert np.allclose(ov.E @ (X @ A.T), X @ A.T, atol=1e-12)
+    assert np.allclose(np.asarray(ov.E.sum(axis=1)).ravel(), 1.0, atol=1e-12)
+    # the EFG stiffness does no work on rigid motions
+    W = rng.normal(size=3)
+    Wx = np.array([[0, -W[2], W[1]], [W[2], 0, -W[0]], [-W[1], W[0], 0]])
+    rigid = (X @ Wx.T + rng.normal(size=3)).reshape(-1)
+    assert np.linalg.norm(ov.K @ rigid) <= 1e-9 * abs(ov.K).sum(axis=1).max() * np.linalg.norm(rigid)
+    # a uniform strain's EFG energy equals the exact integral over the overlap's hexahedra
+    eps_field = (X @ np.diag([1e-3, 0, 0]).T).reshape(-1)
+    energy = 0.5 * eps_field @ (ov.K @ eps_field)
+    from simulate import hex8
+
+    vol = hex8.element_volume(model.mesh.reference_hex)
+    C = [hex8.isotropic_elasticity(m.E, m.nu)[0, 0] for m in model.materials]
+    exact = 0.5 * 1e-6 * vol * sum(C[k] for k in model.mesh.material[ov.elements])
+    assert energy == pytest.approx(exact, rel=1e-8)
