@@ -181,3 +181,153 @@ def mls_shape_functions(x: np.ndarray, support_points: np.ndarray, d: np.ndarray
         dgamma = -np.linalg.solve(A, dA @ gamma)
         dphi[:, k] = dw[:, k] * (P @ gamma) + w * (dP @ gamma) + w * (P @ dgamma)
     return phi, dphi
+
+
+# ------------------------------------------------------------------ compiled twins (numba), batched
+@njit(cache=True)
+def _cubic(r):  # pragma: no cover - compiled
+    if r <= 0.5:
+        return 2.0 / 3.0 - 4.0 * r * r + 4.0 * r * r * r, -8.0 * r + 12.0 * r * r
+    if r <= 1.0:
+        return 4.0 / 3.0 - 4.0 * r + 4.0 * r * r - 4.0 / 3.0 * r * r * r, -4.0 + 8.0 * r - 4.0 * r * r
+    return 0.0, 0.0
+
+
+@njit(cache=True)
+def _mls_one(x, pts, d, rad, dd, scale, with_grad, phi_out, dphi_out):  # pragma: no cover - compiled
+    """The numba twin of mls_shape_functions for one point; writes phi (s,) and dphi (s, 3)."""
+    s = d.size
+    w = np.empty(s)
+    dw = np.empty(s)
+    P = np.empty((s, 4))
+    A = np.zeros((4, 4))
+    for i in range(s):
+        w[i], dw[i] = _cubic(d[i] / rad[i])
+        dw[i] /= rad[i]
+        P[i, 0] = 1.0
+        for k in range(3):
+            P[i, 1 + k] = (pts[i, k] - x[k]) / scale
+        for a in range(4):
+            for b in range(4):
+                A[a, b] += w[i] * P[i, a] * P[i, b]
+    e0 = np.zeros(4)
+    e0[0] = 1.0
+    gamma = np.linalg.solve(A, e0)
+    Pg = P @ gamma
+    for i in range(s):
+        phi_out[i] = w[i] * Pg[i]
+    if not with_grad:
+        return
+    for k in range(3):
+        dA = np.zeros((4, 4))
+        for i in range(s):
+            dwk = dw[i] * dd[i, k]
+            for a in range(4):
+                for b in range(4):
+                    dA[a, b] += dwk * P[i, a] * P[i, b]
+            # the shifted basis: d P[i, 1 + k] / dx_k = -1 / scale
+            for a in range(4):
+                dA[a, 1 + k] += -w[i] * P[i, a] / scale
+                dA[1 + k, a] += -w[i] * P[i, a] / scale
+        dgamma = -np.linalg.solve(A, dA @ gamma)
+        Pdg = P @ dgamma
+        for i in range(s):
+            dphi_out[i, k] = dw[i] * dd[i, k] * Pg[i] + w[i] * (-gamma[1 + k] / scale) + w[i] * Pdg[i]
+
+
+@njit(cache=True)
+def node_shape_functions(indptr, indices, dist, X, radius, h):  # pragma: no cover - compiled
+    """phi_I(x_J) for every node J (rows of the distance CSR: the I reaching J). Returns values aligned
+    with ``indices``."""
+    n = indptr.size - 1
+    out = np.empty(indices.size)
+    dummy = np.empty((0, 3))
+    for J in range(n):
+        lo, hi = indptr[J], indptr[J + 1]
+        I = indices[lo:hi]
+        pts = np.empty((hi - lo, 3))
+        for t in range(hi - lo):
+            pts[t] = X[I[t]]
+        phi = np.empty(hi - lo)
+        _mls_one(X[J], pts, dist[lo:hi], radius[I], dummy, h[J], False, phi, dummy)
+        out[lo:hi] = phi
+    return out
+
+
+@njit(cache=True)
+def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N):  # pragma: no cover
+    """Shape functions and gradients at the 8 Gauss points of every element.
+
+    Returns (gp_ptr (8E + 1,), support (nnz,), phi (nnz,), dphi (nnz, 3), xq (8E, 3)).
+    Distance from I to a Gauss point x of element e: min over e's vertices v of D(I, v) + m_e |x - x_v|.
+    """
+    n_el = hexes.shape[0]
+    n = X.shape[0]
+    via = np.full((n, 8), np.inf)
+    seen = np.zeros(n, np.bool_)
+    touched = np.empty(n, np.int64)
+    sup, ph, dph = [], [], []
+    gp_ptr = np.zeros(8 * n_el + 1, np.int64)
+    xq_all = np.empty((8 * n_el, 3))
+    count = 0
+    for e in range(n_el):
+        nt = 0
+        for a in range(8):
+            v = hexes[e, a]
+            for k in range(indptr[v], indptr[v + 1]):
+                I = indices[k]
+                if not seen[I]:
+                    seen[I] = True
+                    touched[nt] = I
+                    nt += 1
+                via[I, a] = dist[k]
+        Xe = np.empty((8, 3))
+        for a in range(8):
+            Xe[a] = X[hexes[e, a]]
+        for q in range(8):
+            xq = N[q] @ Xe
+            xq_all[8 * e + q] = xq
+            cand = np.empty(nt, np.int64)
+            dq = np.empty(nt)
+            ddq = np.empty((nt, 3))
+            s = 0
+            for t in range(nt):
+                I = touched[t]
+                best = np.inf
+                ba = -1
+                for a in range(8):
+                    if via[I, a] < np.inf:
+                        dx = xq - Xe[a]
+                        val = via[I, a] + m[e] * np.sqrt(dx @ dx)
+                        if val < best:
+                            best = val
+                            ba = a
+                if best < radius[I]:
+                    cand[s] = I
+                    dq[s] = best
+                    dx = xq - Xe[ba]
+                    length = np.sqrt(dx @ dx)
+                    for k in range(3):
+                        ddq[s, k] = m[e] * dx[k] / length if length > 0 else 0.0
+                    s += 1
+            pts = np.empty((s, 3))
+            for t in range(s):
+                pts[t] = X[cand[t]]
+            phi = np.empty(s)
+            dphi = np.empty((s, 3))
+            _mls_one(xq, pts, dq[:s], radius[cand[:s]], ddq[:s], h_elem[e], True, phi, dphi)
+            for t in range(s):
+                sup.append(cand[t])
+                ph.append(phi[t])
+                dph.append((dphi[t, 0], dphi[t, 1], dphi[t, 2]))
+            count += s
+            gp_ptr[8 * e + q + 1] = count
+        for t in range(nt):
+            I = touched[t]
+            seen[I] = False
+            for a in range(8):
+                via[I, a] = np.inf
+    d_out = np.empty((len(dph), 3))
+    for t in range(len(dph)):
+        d_out[t, 0], d_out[t, 1], d_out[t, 2] = dph[t]
+    return gp_ptr, np.array(sup, np.int64), np.array(ph), d_out, xq_all

@@ -38,8 +38,8 @@ class Overlap:
     m: np.ndarray  #: (B,) material parameter of each overlap element
     radius: np.ndarray  #: (n,) support radius (material distance units) of each sampling point
     E: sparse.csr_matrix
-    K: sparse.csr_matrix
-    M: np.ndarray
+    K: sparse.csr_matrix | None
+    M: np.ndarray | None
     supports_per_point: float  #: mean number of sampling points supporting a Gauss point
     seconds: dict  #: build times: distances, shape functions, assembly
 
@@ -94,7 +94,8 @@ def overlap_elements(model: Model, layers: int) -> np.ndarray:
     return np.flatnonzero(chosen).astype(np.int32)
 
 
-def build_overlap(model: Model, layers: int = 2) -> Overlap:
+def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overlap:
+    """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large overlaps)."""
     mesh = model.mesh
     t0 = time.perf_counter()
     elems = overlap_elements(model, layers)
@@ -124,68 +125,49 @@ def build_overlap(model: Model, layers: int = 2) -> Overlap:
 
     indptr, indices, weights = meshless.element_graph(hexes, X, m)
     src, dst, dist = meshless.node_distances(indptr, indices, weights, radius)
-    D = sparse.csr_matrix((dist + 1e-300, (dst, src)), shape=(n, n))  # D[J, I]: distance from I to node J
+    # D[J, I]: distance from sampling point I to node J (explicit zeros kept by the offset)
+    D = sparse.csr_matrix((dist + 1e-300, (dst, src)), shape=(n, n))
+    D.sort_indices()
+    d_data = D.data - 1e-300
     t1 = time.perf_counter()
-
-    # phi at the FE nodes (E) and at the Gauss points (K, M)
-    E_rows, E_cols, E_vals = [], [], []
-    for J in range(n):
-        lo, hi = D.indptr[J], D.indptr[J + 1]
-        I = D.indices[lo:hi]
-        d = D.data[lo:hi] - 1e-300
-        phi, _ = meshless.mls_shape_functions(X[J], X[I], d, radius[I], None, scale=h_node[J])
-        E_rows.append(np.full(I.size, J))
-        E_cols.append(I)
-        E_vals.append(phi)
-    Emat = sparse.csr_matrix((np.concatenate(E_vals), (np.concatenate(E_rows), np.concatenate(E_cols))),
-                             shape=(n, n))
-
+    E_vals = meshless.node_shape_functions(D.indptr.astype(np.int64), D.indices.astype(np.int64), d_data, X,
+                                           radius, h_node)
+    Emat = sparse.csr_matrix((E_vals, D.indices, D.indptr), shape=(n, n))
     pts, wts = hex8.gauss_2x2x2()
     N = hex8.shape_functions(pts)  # (8 q, 8 a)
+    gp_ptr, support, phi, dphi, _ = meshless.gauss_shape_functions(
+        hexes.astype(np.int64), X, m, radius, h_elem, D.indptr.astype(np.int64), D.indices.astype(np.int64),
+        d_data, N)
+    t2 = time.perf_counter()
+    K, Mv = (_assemble(model, elems, hexes, X, mat, gp_ptr, support, phi, dphi, n) if assemble
+             else (None, None))
+    t3 = time.perf_counter()
+    n_support = int(gp_ptr[-1])
+    return Overlap(elements=elems, nodes=g_nodes.astype(np.int32), boundary=boundary, interface=interface, m=m,
+                   radius=radius, E=Emat, K=K, M=Mv, supports_per_point=n_support / (8 * len(elems)),
+                   seconds={"distances": t1 - t0, "shape_functions": t2 - t1, "assembly": t3 - t2})
+
+
+def _assemble(model, elems, hexes, X, mat, gp_ptr, support, phi, dphi, n):
+    """EFG stiffness sum_q B_q^T C_q B_q w_q (3n, 3n) and row-sum lumped mass (n,) on the background hexes."""
+    pts, wts = hex8.gauss_2x2x2()
     Cs = [hex8.isotropic_elasticity(mt.E, mt.nu) for mt in model.materials]
     rho = np.array([mt.density for mt in model.materials])
     Kr, Kc, Kv = [], [], []
     Mv = np.zeros(n)
-    n_support = 0
-    Dc = D.tocsc()  # column I: nodes reached from I; we need, per element vertex v, the I reaching v: rows of D
     for e_local in range(len(elems)):
-        verts = hexes[e_local]
-        Xe = X[verts]
-        _, detJ = hex8.physical_gradients(Xe, pts)
-        xq = N @ Xe  # (8, 3) Gauss points
-        # candidate supports: every I that reached a vertex of this element
-        cand = {}
-        for a, v in enumerate(verts):
-            lo, hi = D.indptr[v], D.indptr[v + 1]
-            for I, dv in zip(D.indices[lo:hi], D.data[lo:hi] - 1e-300, strict=True):
-                cand.setdefault(int(I), [np.inf] * 8)[a] = dv
-        I_all = np.fromiter(cand, dtype=np.int64)
-        Dv = np.array([cand[i] for i in I_all])  # (s, 8) distance from I to each vertex
+        _, detJ = hex8.physical_gradients(X[hexes[e_local]], pts)
         C = Cs[mat[e_local]]
         for q in range(8):
-            via = Dv + m[e_local] * np.linalg.norm(xq[q][None, :] - Xe, axis=1)[None, :]  # (s, 8)
-            best = np.argmin(via, axis=1)
-            d = via[np.arange(len(I_all)), best]
-            keep = d < radius[I_all]
-            I = I_all[keep]
-            d = d[keep]
-            vec = xq[q] - Xe[best[keep]]
-            length = np.linalg.norm(vec, axis=1)
-            dd = m[e_local] * vec / np.where(length > 0, length, 1.0)[:, None]
-            phi, dphi = meshless.mls_shape_functions(xq[q], X[I], d, radius[I], dd, scale=h_elem[e_local])
-            n_support += I.size
-            B = hex8.strain_displacement(dphi[None])[0]  # (6, 3 s)
+            lo, hi = gp_ptr[8 * e_local + q], gp_ptr[8 * e_local + q + 1]
+            I = support[lo:hi]
+            B = hex8.strain_displacement(dphi[lo:hi][None])[0]  # (6, 3 s)
             wq = wts[q] * detJ[q]
-            Kq = B.T @ C @ B * wq
             dofs = (3 * I[:, None] + np.arange(3)[None, :]).reshape(-1)
             Kr.append(np.repeat(dofs, dofs.size))
             Kc.append(np.tile(dofs, dofs.size))
-            Kv.append(Kq.reshape(-1))
-            Mv[I] += rho[mat[e_local]] * phi * wq
-    del Dc
+            Kv.append((B.T @ C @ B * wq).reshape(-1))
+            Mv[I] += rho[mat[e_local]] * phi[lo:hi] * wq
     K = sparse.csr_matrix((np.concatenate(Kv), (np.concatenate(Kr), np.concatenate(Kc))), shape=(3 * n, 3 * n))
-    t2 = time.perf_counter()
-    return Overlap(elements=elems, nodes=g_nodes.astype(np.int32), boundary=boundary, interface=interface, m=m,
-                   radius=radius, E=Emat, K=K, M=Mv, supports_per_point=n_support / (8 * len(elems)),
-                   seconds={"distances": t1 - t0, "shape_functions_and_assembly": t2 - t1})
+    return K, Mv
 

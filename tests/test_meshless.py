@@ -114,3 +114,17 @@ def test_overlap_matrices_reproduce_linear_fields_and_have_rigid_null_space(rng)
     C = [hex8.isotropic_elasticity(m.E, m.nu)[0, 0] for m in model.materials]
     exact = 0.5 * 1e-6 * vol * sum(C[k] for k in model.mesh.material[ov.elements])
     assert energy == pytest.approx(exact, rel=1e-8)
+
+
+def test_numba_twin_agrees_with_the_numpy_reference(rng):
+    pts = _grid(5) + rng.normal(scale=0.05, size=(125, 3))
+    radius = np.full(len(pts), 2.3)
+    for _ in range(5):
+        x = 1.0 + 2.0 * rng.random(3)
+        d = np.linalg.norm(pts - x, axis=1)
+        s = d < radius
+        dd = (x - pts[s]) / d[s][:, None]
+        phi, dphi = ml.mls_shape_functions(x, pts[s], d[s], radius[s], dd, scale=1.3)
+        phi2, dphi2 = np.empty(s.sum()), np.empty((s.sum(), 3))
+        ml._mls_one(x, pts[s], d[s], radius[s], dd, 1.3, True, phi2, dphi2)
+        assert np.allclose(phi2, phi, atol=1e-13) and np.allclose(dphi2, dphi, atol=1e-12)
