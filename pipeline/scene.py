@@ -29,7 +29,7 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, segments_in
 from simulate.model import Material
-from simulate.settings import ANALYSES, DEVICES, PRECISIONS, SolverSettings
+from simulate.settings import ANALYSES, COUPLINGS, DEVICES, PRECISIONS, SolverSettings
 
 OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
 
@@ -463,7 +463,8 @@ def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
 
 def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
-               "nonlinear_iterations", "nonlinear_tolerance", "precision", "device"})
+               "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
+               "coupling_iterations", "coupling_tolerance"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -489,6 +490,10 @@ def _solver(sec: _Section) -> SolverSettings:
         nonlinear_tolerance=sec.number("nonlinear_tolerance", d.nonlinear_tolerance, gt=0.0),
         precision=precision,
         device=sec.choice("device", DEVICES, d.device),
+        coupling=sec.choice("coupling", COUPLINGS, d.coupling),
+        overlap_layers=sec.integer("overlap_layers", d.overlap_layers, ge=1),
+        coupling_iterations=sec.integer("coupling_iterations", d.coupling_iterations, ge=0),
+        coupling_tolerance=sec.number("coupling_tolerance", d.coupling_tolerance, ge=0.0),
     )
 
 

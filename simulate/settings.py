@@ -7,6 +7,7 @@ from dataclasses import dataclass
 ANALYSES = ("dynamic", "static")
 PRECISIONS = ("float32", "float64")
 DEVICES = ("auto", "cpu", "cuda")
+COUPLINGS = ("monolithic", "hybrid")
 
 
 @dataclass(frozen=True)
@@ -23,3 +24,7 @@ class SolverSettings:
     nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
     precision: str = "float32"
     device: str = "auto"
+    coupling: str = "monolithic"  #: "hybrid": sub-domains solved apart, coupled through the EFG overlap
+    overlap_layers: int = 2  #: element rings on each side of an interface that form the overlap
+    coupling_iterations: int = 20  #: interface CG iterations per solve (each one more domain-parallel solve)
+    coupling_tolerance: float = 1e-6  #: stop them when the interface residual ||r_G|| <= this * ||b||

@@ -148,6 +148,7 @@ class Simulation:
         self._A = _WarpedStiffnessOperator(self, self.independent)
         self._A_raw = _WarpedStiffnessOperator(self, self.ones)
         self._pcg = JacobiPCG(self.n_nodes, scalar, dev, check_every=8 if self.device.is_cuda else 1)
+        self.coupling = self._build_coupling()
         self.step_index = 0
         self.time = 0.0
         self.external_work = 0.0
@@ -157,6 +158,19 @@ class Simulation:
         self._refresh()
 
     # ----------------------------------------------------------------- helpers
+    def _build_coupling(self):
+        """The hybrid FEM/EFG coupling, when asked for and the model has two or more sub-domains."""
+        s = self.settings
+        if s.coupling != "hybrid":
+            return None
+        from simulate.hybrid import HybridCoupling
+        from simulate.overlap import build_overlap, element_subdomains
+
+        if len(np.unique(element_subdomains(self.model))) < 2:
+            return None  # a homogeneous scene: no interface, no meshless layer
+        self.overlap = build_overlap(self.model, s.overlap_layers)
+        return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance)
+
     def expand(self, x: wp.array) -> None:
         """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
         if self.n_hanging:
@@ -221,6 +235,13 @@ class Simulation:
         wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=dev,
                   inputs=[self._diag, self.mass, self.independent, k.scalar(self.c_mass), k.scalar(self.c_stiff),
                           self._inv_diag])
+        if self.coupling is not None:
+            iterations, residual = self.coupling.solve(self._b, self._inv_diag, self._y, s.tolerance,
+                                                       s.max_iterations)
+            wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent,
+                                                                        self._dx])
+            self.expand(self._dx)
+            return iterations, residual
         result = self._pcg.solve(self._A, self._inv_diag, self._b, self._y, s.tolerance, s.max_iterations)
         wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent, self._dx])
         self.expand(self._dx)

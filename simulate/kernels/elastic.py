@@ -343,8 +343,21 @@ def elastic_kernels(scalar) -> SimpleNamespace:
             wp.atomic_add(f, master[k], weight[k] * fh)
         f[h] = vec3()
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def residual_of(b: wp.array(dtype=vec3), Ay: wp.array(dtype=vec3), mask: wp.array(dtype=vec3)):
+        # Ay <- mask * (b - Ay), in place
+        i = wp.tid()
+        Ay[i] = wp.cw_mul(mask[i], b[i] - Ay[i])
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def axpy_vec3(x: wp.array(dtype=vec3), a: scalar, y: wp.array(dtype=vec3)):
+        i = wp.tid()
+        y[i] = y[i] + a * x[i]
+
     return SimpleNamespace(
         scalar=scalar,
+        residual_of=residual_of,
+        axpy_vec3=axpy_vec3,
         masked_copy=masked_copy,
         constraint_expand=constraint_expand,
         constraint_gather=constraint_gather,
