@@ -77,50 +77,65 @@ def element_graph(hexes: np.ndarray, nodes: np.ndarray, m_elem: np.ndarray):
 
 
 @njit(cache=True)
+def _grow(a, size):  # pragma: no cover - compiled
+    out = np.empty(max(2 * a.shape[0], size), a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+@njit(cache=True)
+def _grow2(a, size):  # pragma: no cover - compiled
+    out = np.empty((max(2 * a.shape[0], size), a.shape[1]), a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+@njit(cache=True)
 def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no cover - compiled
     """For each source s: every node within graph distance radius[s], as (source, node, distance) triples."""
     n = indptr.size - 1
     dist = np.full(n, np.inf)
     touched = np.empty(n, np.int64)
-    out_s, out_n, out_d = [], [], []
+    heap_d = np.empty(1024)
+    heap_n = np.empty(1024, np.int64)
+    cap = 1 << 16
+    out_s = np.empty(cap, np.int64)
+    out_n = np.empty(cap, np.int64)
+    out_d = np.empty(cap)
+    count = 0
     for si in range(sources.size):
         s = sources[si]
         rad = radius[si]
-        n_touched = 0
-        heap_d = [0.0]
-        heap_n = [s]
+        n_touched = 1
+        touched[0] = s
         dist[s] = 0.0
-        touched[n_touched] = s
-        n_touched += 1
-        while len(heap_d) > 0:
-            # pop the minimum (binary heap on two parallel lists)
+        size = 1
+        heap_d[0] = 0.0
+        heap_n[0] = s
+        while size > 0:
             d = heap_d[0]
             u = heap_n[0]
-            last_d = heap_d.pop()
-            last_n = heap_n.pop()
-            if len(heap_d) > 0:
-                heap_d[0] = last_d
-                heap_n[0] = last_n
+            size -= 1
+            if size > 0:  # move the last entry to the root and sift it down
+                ld, ln = heap_d[size], heap_n[size]
                 i = 0
-                size = len(heap_d)
                 while True:
-                    left = 2 * i + 1
-                    right = left + 1
-                    small = i
-                    if left < size and heap_d[left] < heap_d[small]:
-                        small = left
-                    if right < size and heap_d[right] < heap_d[small]:
-                        small = right
-                    if small == i:
+                    c = 2 * i + 1
+                    if c >= size:
                         break
-                    heap_d[i], heap_d[small] = heap_d[small], heap_d[i]
-                    heap_n[i], heap_n[small] = heap_n[small], heap_n[i]
-                    i = small
+                    if c + 1 < size and heap_d[c + 1] < heap_d[c]:
+                        c += 1
+                    if heap_d[c] >= ld:
+                        break
+                    heap_d[i], heap_n[i] = heap_d[c], heap_n[c]
+                    i = c
+                heap_d[i], heap_n[i] = ld, ln
             if d > dist[u]:
                 continue
-            out_s.append(si)
-            out_n.append(u)
-            out_d.append(d)
+            if count >= out_s.size:
+                out_s, out_n, out_d = _grow(out_s, count + 1), _grow(out_n, count + 1), _grow(out_d, count + 1)
+            out_s[count], out_n[count], out_d[count] = si, u, d
+            count += 1
             for k in range(indptr[u], indptr[u + 1]):
                 v = indices[k]
                 nd = d + weights[k]
@@ -129,19 +144,20 @@ def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no c
                         touched[n_touched] = v
                         n_touched += 1
                     dist[v] = nd
-                    heap_d.append(nd)
-                    heap_n.append(v)
-                    j = len(heap_d) - 1
-                    while j > 0:
+                    if size >= heap_d.size:
+                        heap_d, heap_n = _grow(heap_d, size + 1), _grow(heap_n, size + 1)
+                    j = size
+                    size += 1
+                    while j > 0:  # sift up
                         parent = (j - 1) // 2
-                        if heap_d[parent] <= heap_d[j]:
+                        if heap_d[parent] <= nd:
                             break
-                        heap_d[parent], heap_d[j] = heap_d[j], heap_d[parent]
-                        heap_n[parent], heap_n[j] = heap_n[j], heap_n[parent]
+                        heap_d[j], heap_n[j] = heap_d[parent], heap_n[parent]
                         j = parent
+                    heap_d[j], heap_n[j] = nd, v
         for t in range(n_touched):
             dist[touched[t]] = np.inf
-    return np.array(out_s, np.int64), np.array(out_n, np.int64), np.array(out_d)
+    return out_s[:count].copy(), out_n[:count].copy(), out_d[:count].copy()
 
 
 def node_distances(indptr, indices, weights, radius: np.ndarray):
@@ -194,6 +210,35 @@ def _cubic(r):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _chol4(A, L):  # pragma: no cover - compiled
+    """Cholesky factor of a 4x4 SPD matrix into L (lower)."""
+    for i in range(4):
+        for j in range(i + 1):
+            acc = A[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                L[i, i] = np.sqrt(acc) if acc > 0.0 else 1e-300
+            else:
+                L[i, j] = acc / L[j, j]
+
+
+@njit(cache=True)
+def _chol4_solve(L, b, x):  # pragma: no cover - compiled
+    y = np.empty(4)
+    for i in range(4):
+        acc = b[i]
+        for k in range(i):
+            acc -= L[i, k] * y[k]
+        y[i] = acc / L[i, i]
+    for i in range(3, -1, -1):
+        acc = y[i]
+        for k in range(i + 1, 4):
+            acc -= L[k, i] * x[k]
+        x[i] = acc / L[i, i]
+
+
+@njit(cache=True)
 def _mls_one(x, pts, d, rad, dd, scale, with_grad, phi_out, dphi_out):  # pragma: no cover - compiled
     """The numba twin of mls_shape_functions for one point; writes phi (s,) and dphi (s, 3)."""
     s = d.size
@@ -207,32 +252,44 @@ def _mls_one(x, pts, d, rad, dd, scale, with_grad, phi_out, dphi_out):  # pragma
         P[i, 0] = 1.0
         for k in range(3):
             P[i, 1 + k] = (pts[i, k] - x[k]) / scale
+        wi = w[i]
         for a in range(4):
-            for b in range(4):
-                A[a, b] += w[i] * P[i, a] * P[i, b]
+            pa = wi * P[i, a]
+            for b in range(a + 1):
+                A[a, b] += pa * P[i, b]
+    for a in range(4):
+        for b in range(a + 1, 4):
+            A[a, b] = A[b, a]
+    L = np.zeros((4, 4))
+    _chol4(A, L)
     e0 = np.zeros(4)
     e0[0] = 1.0
-    gamma = np.linalg.solve(A, e0)
-    Pg = P @ gamma
+    gamma = np.empty(4)
+    _chol4_solve(L, e0, gamma)
+    Pg = np.empty(s)
     for i in range(s):
+        Pg[i] = P[i, 0] * gamma[0] + P[i, 1] * gamma[1] + P[i, 2] * gamma[2] + P[i, 3] * gamma[3]
         phi_out[i] = w[i] * Pg[i]
     if not with_grad:
         return
+    dAg = np.empty(4)
+    dgamma = np.empty(4)
     for k in range(3):
-        dA = np.zeros((4, 4))
+        # dA @ gamma without forming dA: sum_i dw_ik P_i (P_i . gamma) + the shifted-basis terms
+        for a in range(4):
+            dAg[a] = 0.0
         for i in range(s):
             dwk = dw[i] * dd[i, k]
             for a in range(4):
-                for b in range(4):
-                    dA[a, b] += dwk * P[i, a] * P[i, b]
-            # the shifted basis: d P[i, 1 + k] / dx_k = -1 / scale
+                dAg[a] += dwk * P[i, a] * Pg[i]
+            # d P[i, 1 + k] / dx_k = -1 / scale, in both factors of w P P^T
             for a in range(4):
-                dA[a, 1 + k] += -w[i] * P[i, a] / scale
-                dA[1 + k, a] += -w[i] * P[i, a] / scale
-        dgamma = -np.linalg.solve(A, dA @ gamma)
-        Pdg = P @ dgamma
+                dAg[a] += -w[i] / scale * (P[i, a] * gamma[1 + k])
+            dAg[1 + k] += -w[i] / scale * Pg[i]
+        _chol4_solve(L, dAg, dgamma)
         for i in range(s):
-            dphi_out[i, k] = dw[i] * dd[i, k] * Pg[i] + w[i] * (-gamma[1 + k] / scale) + w[i] * Pdg[i]
+            Pdg = P[i, 0] * dgamma[0] + P[i, 1] * dgamma[1] + P[i, 2] * dgamma[2] + P[i, 3] * dgamma[3]
+            dphi_out[i, k] = dw[i] * dd[i, k] * Pg[i] + w[i] * (-gamma[1 + k] / scale) - w[i] * Pdg
 
 
 @njit(cache=True)
@@ -266,9 +323,14 @@ def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N)
     via = np.full((n, 8), np.inf)
     seen = np.zeros(n, np.bool_)
     touched = np.empty(n, np.int64)
-    sup, ph, dph = [], [], []
+    cap = 1 << 16
+    sup = np.empty(cap, np.int64)
+    ph = np.empty(cap)
+    dph = np.empty((cap, 3))
     gp_ptr = np.zeros(8 * n_el + 1, np.int64)
     xq_all = np.empty((8 * n_el, 3))
+    Xe = np.empty((8, 3))
+    xq = np.empty(3)
     count = 0
     for e in range(n_el):
         nt = 0
@@ -281,45 +343,50 @@ def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N)
                     touched[nt] = I
                     nt += 1
                 via[I, a] = dist[k]
-        Xe = np.empty((8, 3))
         for a in range(8):
             Xe[a] = X[hexes[e, a]]
+        cand = np.empty(nt, np.int64)
+        dq = np.empty(nt)
+        ddq = np.empty((nt, 3))
+        pts = np.empty((nt, 3))
+        rad = np.empty(nt)
+        phi = np.empty(nt)
+        dphi = np.empty((nt, 3))
+        me = m[e]
         for q in range(8):
-            xq = N[q] @ Xe
+            for k in range(3):
+                xq[k] = 0.0
+                for a in range(8):
+                    xq[k] += N[q, a] * Xe[a, k]
             xq_all[8 * e + q] = xq
-            cand = np.empty(nt, np.int64)
-            dq = np.empty(nt)
-            ddq = np.empty((nt, 3))
             s = 0
             for t in range(nt):
                 I = touched[t]
                 best = np.inf
                 ba = -1
                 for a in range(8):
-                    if via[I, a] < np.inf:
-                        dx = xq - Xe[a]
-                        val = via[I, a] + m[e] * np.sqrt(dx @ dx)
+                    if via[I, a] < best:
+                        dx0, dx1, dx2 = xq[0] - Xe[a, 0], xq[1] - Xe[a, 1], xq[2] - Xe[a, 2]
+                        val = via[I, a] + me * np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
                         if val < best:
                             best = val
                             ba = a
                 if best < radius[I]:
                     cand[s] = I
                     dq[s] = best
-                    dx = xq - Xe[ba]
-                    length = np.sqrt(dx @ dx)
-                    for k in range(3):
-                        ddq[s, k] = m[e] * dx[k] / length if length > 0 else 0.0
+                    dx0, dx1, dx2 = xq[0] - Xe[ba, 0], xq[1] - Xe[ba, 1], xq[2] - Xe[ba, 2]
+                    length = np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+                    inv = me / length if length > 0 else 0.0
+                    ddq[s, 0], ddq[s, 1], ddq[s, 2] = dx0 * inv, dx1 * inv, dx2 * inv
+                    pts[s] = X[I]
+                    rad[s] = radius[I]
                     s += 1
-            pts = np.empty((s, 3))
-            for t in range(s):
-                pts[t] = X[cand[t]]
-            phi = np.empty(s)
-            dphi = np.empty((s, 3))
-            _mls_one(xq, pts, dq[:s], radius[cand[:s]], ddq[:s], h_elem[e], True, phi, dphi)
-            for t in range(s):
-                sup.append(cand[t])
-                ph.append(phi[t])
-                dph.append((dphi[t, 0], dphi[t, 1], dphi[t, 2]))
+            _mls_one(xq, pts[:s], dq[:s], rad[:s], ddq[:s], h_elem[e], True, phi, dphi)
+            if count + s > sup.size:
+                sup, ph, dph = _grow(sup, count + s), _grow(ph, count + s), _grow2(dph, count + s)
+            sup[count:count + s] = cand[:s]
+            ph[count:count + s] = phi[:s]
+            dph[count:count + s] = dphi[:s]
             count += s
             gp_ptr[8 * e + q + 1] = count
         for t in range(nt):
@@ -327,7 +394,4 @@ def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N)
             seen[I] = False
             for a in range(8):
                 via[I, a] = np.inf
-    d_out = np.empty((len(dph), 3))
-    for t in range(len(dph)):
-        d_out[t, 0], d_out[t, 1], d_out[t, 2] = dph[t]
-    return gp_ptr, np.array(sup, np.int64), np.array(ph), d_out, xq_all
+    return gp_ptr, sup[:count].copy(), ph[:count].copy(), dph[:count].copy(), xq_all
