@@ -104,7 +104,7 @@ def check_static_solve(device) -> float:
 
 
 def check_octree_patch(device, rng) -> float:
-    from simulate.boundary import LoadCurve, ResolvedBoundary
+    from simulate.boundary import prescribed_on_hull
     from simulate.octree import octree_hex_mesh
 
     mat = np.zeros((16, 16, 16), np.int32)
@@ -114,13 +114,7 @@ def check_octree_patch(device, rng) -> float:
     model = Model(om.mesh, mats, constraints=om.constraints)
     A = rng.normal(scale=1e-3, size=(3, 3))
     exact = model.mesh.nodes @ A.T
-    g = model.mesh.node_grid_index
-    on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
-    free = np.ones((model.mesh.n_nodes, 3))
-    free[on] = 0.0
-    bc = ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], exact, 0.0)[None],
-                          target_curves=(LoadCurve(),), force_patterns=np.zeros((0, model.mesh.n_nodes, 3)),
-                          force_curves=())
+    bc = prescribed_on_hull(model.mesh, exact)
     s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-13,
                        max_iterations=20000, precision="float64")
     sim = Simulation(model, bc, s, device=device)

@@ -140,6 +140,18 @@ class ResolvedBoundary:
         return np.einsum("p,pni->ni", w, self.force_patterns) if len(w) else np.zeros(self.free_mask.shape)
 
 
+def prescribed_on_hull(mesh: HexMesh, values: np.ndarray) -> ResolvedBoundary:
+    """Every node on the lattice hull held at ``values`` (N, 3), nothing else loaded: the boundary of
+    a patch test (the interior must then reproduce a linear ``values`` field exactly)."""
+    g = mesh.node_grid_index
+    on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
+    free = np.ones((mesh.n_nodes, 3))
+    free[on] = 0.0
+    return ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], values, 0.0)[None],
+                            target_curves=(LoadCurve(),), force_patterns=np.zeros((0, mesh.n_nodes, 3)),
+                            force_curves=())
+
+
 def boundary_faces(hexes: np.ndarray) -> np.ndarray:
     """(F, 4) node ids of the faces that belong to exactly one hexahedron, outward ordered."""
     faces = hexes[:, HEX_FACES].reshape(-1, 4)

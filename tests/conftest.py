@@ -44,3 +44,13 @@ def random_rotation(rng) -> np.ndarray:
     if np.linalg.det(q) < 0:
         q[:, 0] = -q[:, 0]
     return q
+
+
+def constant_strain_stress(A: np.ndarray, E: float = 1e6, nu: float = 0.3) -> np.ndarray:
+    """(3, 3) Cauchy stress of the displacement field u = A x (+ c) in an isotropic material."""
+    from simulate import hex8
+
+    eps = 0.5 * (A + A.T)
+    s = hex8.isotropic_elasticity(E, nu) @ np.array([eps[0, 0], eps[1, 1], eps[2, 2], 2 * eps[0, 1],
+                                                     2 * eps[1, 2], 2 * eps[2, 0]])
+    return np.array([[s[0], s[3], s[5]], [s[3], s[1], s[4]], [s[5], s[4], s[2]]])

@@ -5,8 +5,7 @@ linear field across the overlap."""
 import numpy as np
 import pytest
 
-from simulate.boundary import BoundaryConditions, Constraint, LoadCurve, ResolvedBoundary, Selection, Traction
-from simulate.boundary import resolve
+from simulate.boundary import BoundaryConditions, Constraint, Selection, Traction, prescribed_on_hull, resolve
 from simulate.model import Material, Model
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
@@ -27,13 +26,7 @@ def test_patch_test_across_the_overlap(rng):
     model = _bar(contrast=30.0)
     A = rng.normal(scale=1e-3, size=(3, 3))
     exact = model.mesh.nodes @ A.T
-    g = model.mesh.node_grid_index
-    on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
-    free = np.ones((model.mesh.n_nodes, 3))
-    free[on] = 0.0
-    bc = ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], exact, 0.0)[None],
-                          target_curves=(LoadCurve(),), force_patterns=np.zeros((0, model.mesh.n_nodes, 3)),
-                          force_curves=())
+    bc = prescribed_on_hull(model.mesh, exact)
     # heterogeneous: a linear field is an equilibrium only where the material is uniform, so use one E
     model = Model(model.mesh, (Material("a", 1, 1e6, 0.3, 1000.0), Material("b", 2, 1e6, 0.3, 1000.0)))
     sim = Simulation(model, bc, SolverSettings(**BASE, coupling="hybrid", coupling_iterations=200,

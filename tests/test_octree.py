@@ -4,9 +4,8 @@ two and three levels, and agreement with the uniform grid on the same voxels."""
 import numpy as np
 import pytest
 
-from conftest import random_rotation, test_devices
-from simulate import hex8
-from simulate.boundary import LoadCurve, ResolvedBoundary
+from conftest import constant_strain_stress, random_rotation, test_devices
+from simulate.boundary import prescribed_on_hull
 from simulate.model import Material, Model
 from simulate.octree import FACE_AND_EDGE_OFFSETS, OctreeError, decompose, leaf_levels, octree_hex_mesh
 from simulate.settings import SolverSettings
@@ -93,22 +92,12 @@ def test_patch_test_exact_with_hanging_nodes(device, max_level, rng):
     A = rng.normal(scale=1e-3, size=(3, 3))
     c = rng.normal(scale=1e-4, size=3)
     exact = model.mesh.nodes @ A.T + c
-    g = model.mesh.node_grid_index
-    on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
-    free = np.ones((model.mesh.n_nodes, 3))
-    free[on] = 0.0
-    bc = ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], exact, 0.0)[None],
-                          target_curves=(LoadCurve(),), force_patterns=np.zeros((0, model.mesh.n_nodes, 3)),
-                          force_curves=())
-    sim = Simulation(model, bc, STATIC64, device=device)
+    sim = Simulation(model, prescribed_on_hull(model.mesh, exact), STATIC64, device=device)
     sim.step()
     u = sim.displacement()
     assert np.max(np.abs(u - exact)) <= 1e-10 * np.max(np.abs(exact))
     sigma = element_stress(model, u, corotational=False)
-    eps = 0.5 * (A + A.T)
-    C = hex8.isotropic_elasticity(1e6, 0.3)
-    s = C @ np.array([eps[0, 0], eps[1, 1], eps[2, 2], 2 * eps[0, 1], 2 * eps[1, 2], 2 * eps[2, 0]])
-    want = np.array([[s[0], s[3], s[5]], [s[3], s[1], s[4]], [s[5], s[4], s[2]]])
+    want = constant_strain_stress(A)
     assert np.max(np.abs(sigma - want)) <= 1e-9 * np.max(np.abs(want))  # stress output unaffected
 
 

@@ -3,24 +3,14 @@
 import numpy as np
 import pytest
 
-from conftest import block_model, random_rotation, test_devices
-from simulate import hex8
-from simulate.boundary import BoundaryConditions, Constraint, ResolvedBoundary, Selection, Traction, resolve
+from conftest import block_model, constant_strain_stress, random_rotation, test_devices
+from simulate.boundary import BoundaryConditions, Constraint, Selection, Traction, prescribed_on_hull, resolve
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
 from simulate.stress import element_stress
 
 STATIC64 = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-13,
                           max_iterations=5000, precision="float64")
-
-
-def boundary_nodes(model) -> np.ndarray:
-    x = model.mesh.nodes
-    lo, hi = x.min(0), x.max(0)
-    tol = 1e-9 * np.max(hi - lo)
-    # nodes on the hull of a box-shaped (possibly rotated) grid: check lattice extremes instead
-    g = model.mesh.node_grid_index
-    return np.any((g == g.min(0)) | (g == g.max(0)), axis=1) if tol > 0 else None
 
 
 @pytest.mark.parametrize("device", test_devices())
@@ -31,24 +21,15 @@ def test_constant_strain_patch_test_exact(device, rng):
     A = rng.normal(scale=1e-3, size=(3, 3))
     c = rng.normal(scale=1e-4, size=3)
     exact = model.mesh.nodes @ A.T + c
-    on = boundary_nodes(model)
-    assert 0 < on.sum() < model.mesh.n_nodes  # the patch has interior nodes
-    free = np.ones((model.mesh.n_nodes, 3))
-    free[on] = 0.0
-    target = np.where(on[:, None], exact, 0.0)
-    from simulate.boundary import LoadCurve
-
-    bc = ResolvedBoundary(free_mask=free, target_patterns=target[None], target_curves=(LoadCurve(),),
-                          force_patterns=np.zeros((0, model.mesh.n_nodes, 3)), force_curves=())
+    bc = prescribed_on_hull(model.mesh, exact)
+    held = (bc.free_mask == 0).all(axis=1)
+    assert 0 < held.sum() < model.mesh.n_nodes  # the patch has interior nodes
     sim = Simulation(model, bc, STATIC64, device=device)
     sim.step()
     u = sim.displacement()
     assert np.max(np.abs(u - exact)) <= 1e-10 * np.max(np.abs(exact))
     sigma = element_stress(model, u, corotational=False)
-    eps = 0.5 * (A + A.T)
-    C = hex8.isotropic_elasticity(1e6, 0.3)
-    s = C @ np.array([eps[0, 0], eps[1, 1], eps[2, 2], 2 * eps[0, 1], 2 * eps[1, 2], 2 * eps[2, 0]])
-    want = np.array([[s[0], s[3], s[5]], [s[3], s[1], s[4]], [s[5], s[4], s[2]]])
+    want = constant_strain_stress(A)
     assert np.max(np.abs(sigma - want)) <= 1e-9 * np.max(np.abs(want))
 
 
