@@ -78,7 +78,7 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
     """Read the scene's volume, apply its ``preprocess:`` operations, check labels against materials,
     write ``volume.h5`` and ``preprocess.json`` (provenance)."""
     from preprocess.cleanup import label_counts
-    from preprocess.operations import apply_operations
+    from preprocess.operations import Drop, apply_operations
 
     target = out_dir / "volume.h5"
     if scene.volume.path is not None and not scene.volume.path.is_file():
@@ -104,9 +104,7 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
                          f"label {unknown[0]} occurs in {source} but has no material (add it, list it in "
                          "void_labels, or set unknown_labels: void)")
     if unknown:
-        from preprocess.operations import Drop, apply_operations as _apply
-
-        vol, more = _apply(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log)
+        vol, more = apply_operations(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log)
         more[0]["operation"] = "unknown_labels: void"
         records += more
     if not (set(np.unique(vol.labels).tolist()) - scene.void_labels):
