@@ -6,11 +6,27 @@ volume:
   spacing: [0.01, 0.01, 0.01]        # required for phantoms and .npy/.npz; read from the header otherwise
   origin: [0.0, 0.0, 0.0]            # centre of voxel (0,0,0) in world coordinates (npy/npz/phantoms)
   direction: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]   # image axes as columns (npy/npz/phantoms)
-materials:                           # label value -> material; every non-void label needs one
+  unit: m                            # m | mm | um for the file and these numbers (default: the file's, else m)
+materials:                           # label value (or .seg.nrrd segment name) -> material, or: void
   1: {name: tissue, E: 5.0e5, nu: 0.45, density: 1050.0}
+# materials: tissues.csv             # or a label table: columns label,name,E,nu,density,role (.csv or .yaml)
 void_labels: [0]                     # labels that are empty space (default [0])
+unknown_labels: error                # error | void: what a label without a material does
+preprocess: []                       # operations in order, e.g.
+#  - merge: {labels: [3, 4], into: 2}
+#  - drop: {labels: [7]}
+#  - remove_islands: {min_voxels: 50}          # or {min_voxels: {1: 50, 2: 200}}; labels; connectivity 6|18|26
+#  - fill_holes: {max_voxels: 1000}
+#  - open: {radius: 1, labels: [1]}
+#  - close: {radius: 1}
+#  - crop: {margin: 2}
+#  - resample: {spacing: isotropic}            # or a spacing in the volume's unit
 mesh:
   coarsen: 1                         # one hexahedron per coarsen^3 voxels (block majority label)
+  max_level: 0                       # > 0: material-aware octree, leaves of up to 2^max_level voxels
+  min_subdomain_voxels: 1            # smaller connected pieces of one material are ...
+  small_subdomains: merge            # ... merged into their neighbour, or dropped
+  refine: []                         # boxes kept at the finest level: [{box: [[x0, y0, z0], [x1, y1, z1]]}]
 boundary:
   fixed:                             # each entry: exactly one of label / box / face; optional components
     - {face: xmin}
@@ -36,6 +52,10 @@ solver:
   nonlinear_tolerance: 1.0e-6
   precision: float32                 # float32 | float64
   device: auto                       # auto | cpu | cuda
+  coupling: monolithic               # monolithic | hybrid (experimental: sub-domains coupled by the EFG overlap)
+  overlap_layers: 2                  # hybrid: element rings each side of an interface
+  coupling_iterations: 20            # hybrid: interface CG iterations per solve
+  coupling_tolerance: 1.0e-6         # hybrid: stop when the interface residual is this small
 output:
   every: 5                           # fields every N steps (and the last)
   fields: [displacement, velocity, stress, von_mises, material_id]
