@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.records import append_records
+
 
 def run(model, rb, steps, **kw):
     from simulate.settings import SolverSettings
@@ -76,9 +78,7 @@ def main(argv=None) -> int:
                 records.append({**base, "mode": f"hybrid k={it}", "step_s": t, "time_ratio": t / t_ref,
                                 "rel_l2_error": err, "init_s": init})
                 print(json.dumps(records[-1]), flush=True)
-    with open(args.out, "a") as f:
-        for r in records:
-            f.write(json.dumps(r) + "\n")
+    append_records(args.out, records)
     return 0
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.records import append_records
+
 
 def _cases():
     from workflows.phantoms import PHANTOMS
@@ -145,10 +147,7 @@ def main(argv=None) -> int:
     print(json.dumps(b))
     rows = compare(args.device)
     meta = {"device": args.device, "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
-    with open(args.out, "a") as f:
-        f.write(json.dumps({**b, **meta}) + "\n")
-        for r in rows:
-            f.write(json.dumps({"bench": "octree_vs_uniform", **r, **meta}) + "\n")
+    append_records(args.out, [{**b, **meta}] + [{"bench": "octree_vs_uniform", **r, **meta} for r in rows])
     plot(rows, Path("benchmarks/octree_speed_vs_error.png"))
     return 0
 

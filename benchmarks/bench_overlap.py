@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.records import append_records
+
 
 def main(argv=None) -> int:
     from simulate.model import Material, Model
@@ -46,9 +48,7 @@ def main(argv=None) -> int:
                "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
         print(json.dumps(rec), flush=True)
         records.append(rec)
-    with open(args.out, "a") as f:
-        for r in records:
-            f.write(json.dumps(r) + "\n")
+    append_records(args.out, records)
     return 0
 
 

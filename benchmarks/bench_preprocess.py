@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.records import append_records
+
 SCENE = """\
 name: bench_preprocess
 volume: {{path: {path}}}
@@ -99,8 +101,7 @@ def main(argv=None) -> int:
               "volume_write_s": round(made, 1),
               "date": time.strftime("%Y-%m-%d")}
     print(json.dumps(record, indent=1))
-    with open(args.out, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    append_records(args.out, [record])
     return 0
 
 

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.records import append_records
+
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("WARP_CACHE_PATH", str(HERE.parent / ".warp-cache"))
 
@@ -198,8 +200,7 @@ def main(argv=None) -> int:
         rec = run_size(n, device, args.steps, args.error_steps)
         rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                    git_commit=git_commit(), command=command)
-        with open(args.out, "a") as f:
-            f.write(json.dumps(rec) + "\n")
+        append_records(args.out, [rec])
         err = f"{rec['rel_error']:.1e}" if rec["rel_error"] is not None else "-"
         print(f"{n:>4} {rec['elements']:>9} {rec['steps_per_s']:>8.2f} {rec['cg_iterations']:>6.0f} "
               f"{1e3 * rec['cg_iteration_s']:>8.3f} {1e3 * rec['cg_iteration_floor_s']:>10.4f} {err:>8} "
