@@ -4,10 +4,13 @@ stiffness contrast and by coupling (interface CG) iterations.
     python -m benchmarks.bench_hybrid [--steps 10] [--out benchmarks/results.jsonl]
 
 Scenes: the paper's heterogeneous bar (phantom `bar`, 3 sections 6:1:3, 40x4x4) and the two coupled
-beams (phantom `beams`, 32x4x4), clamped at xmin, gravity plus a tip traction, dynamic backward Euler
-at dt = 1/60 s, float64, corotational. The stiff material is E = 8e8 Pa; the other has 8e8 / contrast.
-Error: relative L2 norm of the final displacement against the monolithic run; time: median wall time
-per step (same machine, same run: compare as ratios).
+beams (phantom `beams`, 32x4x4), clamped at xmin, gravity plus a tip traction (`--traction`, Pa; the
+default 2e4 bends the contrast-30 beams to about 5 degrees of element rotation, 2e5 to 35), dynamic
+backward Euler at dt = 1/60 s, float64, corotational, PCG to 1e-12. The stiff material is E = 8e8 Pa;
+label 2 has 8e8 / contrast. Error: relative L2 norm of the displacement against the monolithic run,
+at the last step and the worst step; time: mean and median wall time per step over the monolithic
+one's (same machine, same run: compare as ratios). k = coupling iterations per step (each one more
+domain-parallel solve); "relearnt" counts the steps whose interface memory was found stale.
 """
 
 from __future__ import annotations
@@ -23,17 +26,43 @@ import numpy as np
 from benchmarks.records import append_records
 
 
-def run(model, rb, steps, **kw):
+#: (label, corotational, coupling_iterations, coupling_tolerance): Algorithm 1 as the paper runs it (one
+#: correction per step) in small-strain and co-rotational form, and the adaptive default (up to 20
+#: iterations until the interface residual fell 1000x)
+MODES = (("linear k=1", False, 1, 1e-3), ("corotational k=1", True, 1, 1e-3),
+         ("corotational adaptive", True, 20, 1e-3))
+
+
+def settings(steps, corotational, **kw):
     from simulate.settings import SolverSettings
+
+    return SolverSettings(analysis="dynamic", corotational=corotational, dt=1 / 60, steps=steps, tolerance=1e-12,
+                          max_iterations=20000, precision="float64", rayleigh_alpha=0.5, rayleigh_beta=5e-4,
+                          **kw)
+
+
+def run_pair(model, rb, steps, corotational, **kw):
+    """Advance the monolithic and the coupled simulation side by side; errors per step and times."""
     from simulate.simulation import Simulation
 
-    s = SolverSettings(analysis="dynamic", corotational=True, dt=1 / 60, steps=steps, tolerance=1e-12,
-                       max_iterations=20000, precision="float64", rayleigh_alpha=0.5, rayleigh_beta=5e-4, **kw)
+    ref = Simulation(model, rb, settings(steps, corotational), device="cpu")
     t = time.perf_counter()
-    sim = Simulation(model, rb, s, device="cpu")
+    sim = Simulation(model, rb, settings(steps, corotational, **kw), device="cpu")
     init = time.perf_counter() - t
-    walls = [sim.step().wall_s for _ in range(steps)]
-    return sim.displacement(), float(np.median(walls)), init
+    t_ref, t_sim, errors, relearnt, iters, cg_ref, cg_sim = [], [], [], 0, [], [], []
+    for _ in range(steps):
+        a, b = ref.step(), sim.step()
+        t_ref.append(a.wall_s)
+        t_sim.append(b.wall_s)
+        cg_ref.append(a.cg_iterations)
+        cg_sim.append(b.cg_iterations)
+        u_ref = ref.displacement()
+        errors.append(float(np.linalg.norm(sim.displacement() - u_ref) / max(np.linalg.norm(u_ref), 1e-300)))
+        if sim.coupling is not None:
+            relearnt += sim.coupling.stats.forgotten
+            iters.append(sim.coupling.stats.iterations)
+    return dict(errors=errors, t_ref=t_ref, t_sim=t_sim, init=init, relearnt=relearnt, iterations=iters,
+                cg_ratio=sum(cg_sim) / sum(cg_ref))
 
 
 def main(argv=None) -> int:
@@ -43,16 +72,17 @@ def main(argv=None) -> int:
     from workflows.phantoms import PHANTOMS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--contrasts", type=float, nargs="+", default=[1, 30, 1000, 1e4])
-    ap.add_argument("--iterations", type=int, nargs="+", default=[2, 5, 10, 20])
+    ap.add_argument("--traction", type=float, default=2e4)
+    ap.add_argument("--scenes", nargs="+", default=["bar", "beams"])
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results.jsonl"))
     args = ap.parse_args(argv)
     import warp as wp
 
     wp.config.quiet = True
     records = []
-    for scene in ("bar", "beams"):
+    for scene in args.scenes:
         labels = PHANTOMS[scene]()
         present = sorted(int(v) for v in np.unique(labels) if v > 0)
         for contrast in args.contrasts:
@@ -62,21 +92,23 @@ def main(argv=None) -> int:
             model = Model(voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3),
                                          {lab: i for i, lab in enumerate(present)}), mats)
             bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
-                                    tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -2e5)),),
+                                    tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -args.traction)),),
                                     gravity=Gravity((0.0, 0.0, -9.81)))
             rb = resolve(model.mesh, bc, model.lumped_mass())
-            u_ref, t_ref, _ = run(model, rb, args.steps)
             base = {"bench": "hybrid", "scene": scene, "contrast": contrast, "elements": model.mesh.n_elements,
-                    "steps": args.steps, "cpu": platform.processor() or platform.machine(),
+                    "steps": args.steps, "traction": args.traction, "cpu": platform.processor() or platform.machine(),
                     "date": time.strftime("%Y-%m-%d")}
-            records.append({**base, "mode": "monolithic", "step_s": t_ref, "rel_l2_error": 0.0})
-            print(json.dumps(records[-1]), flush=True)
-            for it in args.iterations:
-                u, t, init = run(model, rb, args.steps, coupling="hybrid", coupling_iterations=it,
-                                 coupling_tolerance=1e-10)
-                err = float(np.linalg.norm(u - u_ref) / np.linalg.norm(u_ref))
-                records.append({**base, "mode": f"hybrid k={it}", "step_s": t, "time_ratio": t / t_ref,
-                                "rel_l2_error": err, "init_s": init})
+            for label, corot, k, tol in MODES:
+                r = run_pair(model, rb, args.steps, corot, coupling="hybrid", coupling_iterations=k,
+                             coupling_tolerance=tol)
+                records.append({**base, "mode": label, "corotational": corot, "coupling_iterations": k,
+                                "coupling_tolerance": tol, "rel_l2_error": r["errors"][-1],
+                                "max_rel_l2_error": max(r["errors"]),
+                                "mean_time_ratio": float(np.mean(r["t_sim"]) / np.mean(r["t_ref"])),
+                                "median_time_ratio": float(np.median(r["t_sim"]) / np.median(r["t_ref"])),
+                                "cg_ratio": r["cg_ratio"], "monolithic_step_s": float(np.median(r["t_ref"])),
+                                "relearnt": r["relearnt"], "mean_coupling_iterations": float(np.mean(r["iterations"])),
+                                "init_s": r["init"]})
                 print(json.dumps(records[-1]), flush=True)
     append_records(args.out, records)
     return 0

@@ -277,7 +277,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         u = sim.displacement()
         sigma = element_stress(model, u, settings.corotational)
         writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
-                          sim.solver_guess())
+                          sim.solver_guess(),
+                          sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None)
 
     with atomic_file(target) as tmp:
         if resuming:
@@ -288,7 +289,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             log(f"simulate: resuming {partial.name} at step {ck.step}")
         else:
             partial.unlink(missing_ok=True)
-            writer = ResultsWriter(tmp, model, field_dtype, want)
+            writer = ResultsWriter(tmp, model, field_dtype, want,
+                                   overlap=sim.overlap if sim.coupling is not None else None)
         try:
             if not resuming:
                 output(writer, 0, 0.0)
@@ -309,6 +311,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                 "git_commit": git_commit(), "device": str(sim.device), "device_name": _device_name(sim.device),
                 "precision": settings.precision, "analysis": settings.analysis,
                 "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
+                "coupling": "hybrid" if sim.coupling is not None else "monolithic",
                 "started": started, "inputs_digest": want,
                 **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
                 "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -464,7 +464,7 @@ def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
 def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
-               "coupling_iterations", "coupling_tolerance"})
+               "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -494,6 +494,8 @@ def _solver(sec: _Section) -> SolverSettings:
         overlap_layers=sec.integer("overlap_layers", d.overlap_layers, ge=1),
         coupling_iterations=sec.integer("coupling_iterations", d.coupling_iterations, ge=0),
         coupling_tolerance=sec.number("coupling_tolerance", d.coupling_tolerance, ge=0.0),
+        coupling_memory=sec.integer("coupling_memory", d.coupling_memory, ge=0),
+        coupling_warmup=sec.integer("coupling_warmup", d.coupling_warmup, ge=0),
     )
 
 

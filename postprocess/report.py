@@ -31,8 +31,13 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         times = f["fields/time"][()]
         series = {k: f["series"][k][()] for k in f["series"]}
         meta = {k: _attr(f, k) for k in ("device", "device_name", "precision", "analysis", "corotational",
-                                         "hexcut_version", "git_commit", "started", "finished", "dt", "steps")}
+                                         "coupling", "hexcut_version", "git_commit", "started", "finished", "dt",
+                                         "steps")}
         vtus, pvd_entries = [], []
+        overlap = None
+        if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
+            overlap = np.zeros(mesh.n_elements, np.int32)
+            overlap[f["overlap/elements"][()]] = 1
         with atomic_dir(post_dir) as tmp:
             for k, (step, t) in enumerate(zip(steps, times, strict=False)):
                 if not scene.output.vtu:
@@ -45,6 +50,9 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                              "level": mesh.level.astype(np.int32)}
                 if "subdomain" in model.domains:
                     cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
+                if overlap is not None:
+                    cell_data["overlap"] = overlap
+                    point_data["efg_correction"] = f["fields/efg_correction"][k]
                 if "von_mises" in fields:
                     cell_data["von_mises"] = f["fields/von_mises"][k]
                 if "stress" in fields:
@@ -74,7 +82,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                     "hanging_nodes": model.constraints.count,
                     "elements_per_level": np.bincount(mesh.level.astype(np.int64)).tolist(),
                     "subdomains": int(len(model.domains["material"])) if "material" in model.domains else None,
-                    "materials": [m.name for m in model.materials]},
+                    "materials": [m.name for m in model.materials],
+                    "overlap_elements": int(overlap.sum()) if overlap is not None else 0},
         # the source image's voxel -> world map (the VTU points are already world coordinates)
         "model": {k: np.asarray(model.metadata[k]).tolist() for k in ("index_to_world", "space", "volume_source")
                   if k in model.metadata},

@@ -2,18 +2,31 @@
 
 The step's linear system A y = b over the independent DoFs splits into the sub-domains' interior DoFs
 I (block-diagonal: the domains do not touch) and the interface DoFs G shared by two or more domains.
-Eliminating I leaves the interface problem S y_G = g, S = A_GG - A_GI A_II^-1 A_IG. It is solved by
-preconditioned CG in which
+Holding the interface at x_G, one **domain-parallel solve** (all domains in one PCG launch over the
+block-diagonal A_II) gives the interiors; what is left is the interface residual
+r_G = (b - A y)_G = g - S x_G, with S = A_GG - A_GI A_II^-1 A_IG the interface Schur complement.
 
-* every application of S is **one domain-parallel solve** (Algorithm 1 steps 1 and 4): all domains at
-  once, their interface values held, one PCG launch over the block-diagonal A_II;
-* the preconditioner is the **material-aware EFG correction** (steps 2-3): the interface residual drives
-  the overlap's EFG system, (c_M M_efg + c_K K_efg) delta = E^T r, delta = 0 on the overlap's outer
-  boundary where the FE solution stands (eq. 6's role), and E delta on the interface is the correction.
+Algorithm 1 as implemented, per coupling iteration:
 
-``coupling_iterations`` bounds the CG iterations (each costs one more domain solve); the result tends
-to the monolithic solution as they grow, and a linear field, which the monolithic solution reproduces,
-is reproduced at convergence.
+1. domain-parallel solve around the predicted interface values (the warm start: last increment);
+2. the interface residual drives the overlap's **material-aware EFG system**,
+   (c_M M_efg + c_K K_efg) delta = E^T r_G, delta = 0 on the overlap's outer boundary where the FE
+   solution stands (eq. 6's role); E delta on the interface is the correction (``efg_correction``);
+3. the correction moves the interface, which is what the domains feel as a corrective force;
+4. domain-parallel solve again: the final solution of this iteration.
+
+A local correction cannot move a floating sub-domain by itself (benchmarks/NOTES.md), so the
+correction is two-level: every iteration measures, for free, the interface's response to its own
+correction (S delta = r_before - r_after, from the two solves it does anyway) and keeps the pair in an
+S-orthonormal **memory** carried across iterations and time steps. The correction is the exact
+Galerkin solve in the remembered directions plus the EFG correction of what is left, made S-orthogonal
+to them (deflation). Within a step this is a Krylov method with full memory (GCR); across steps the
+memory keeps what the interface learned, so one coupling iteration per step (two domain solves, as in
+the paper) follows the monolithic solution. S changes slowly with the element rotations; the oldest
+pairs are dropped first.
+
+The result tends to the monolithic solution as the iterations grow, and a linear field, which the
+monolithic solution reproduces, is reproduced at convergence (tests/test_hybrid.py).
 """
 
 from __future__ import annotations
@@ -22,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+from scipy.sparse import coo_matrix as sparse_matrix
 from scipy.sparse import diags, kron
 from scipy.sparse import eye as speye
 from scipy.sparse.linalg import splu
@@ -31,47 +45,73 @@ from simulate.overlap import Overlap
 
 @dataclass
 class CouplingStats:
-    iterations: int = 0  #: interface CG iterations of the last solve (domain solves = iterations + 1)
+    iterations: int = 0  #: coupling iterations of the last solve (domain solves = iterations + 1)
     domain_cg_iterations: int = 0  #: inner PCG iterations of all its domain solves
     residual: float = 0.0  #: ||r_G|| / ||b|| when it stopped
+    initial_residual: float = 0.0  #: ||r_G|| / ||b|| after the first domain solve
+    memory: int = 0  #: remembered interface directions
+    forgotten: int = 0  #: 1 when the memory was found stale and learnt again in this solve
 
 
 class HybridCoupling:
     def __init__(self, sim, overlap: Overlap, iterations: int, tolerance: float = 0.0,
-                 preconditioner: str = "efg"):
+                 preconditioner: str = "efg", memory: int = 100, warmup: int = 60):
         from simulate.simulation import _WarpedStiffnessOperator
 
+        if preconditioner not in ("efg", "none"):
+            raise ValueError(f"preconditioner must be 'efg' or 'none', not {preconditioner!r}")
         self.sim = sim
         self.overlap = overlap
         self.iterations = int(iterations)
         self.tolerance = float(tolerance)
+        self.memory_size = int(memory)
+        self.warmup = int(warmup)
+        self.drift_limit = 0.3  #: relative mismatch of the memory's predicted response that makes it stale
+        self.preconditioner = preconditioner
         self.ids = overlap.nodes.astype(np.int64)
         independent = sim.independent.numpy().astype(np.float64)
         gamma = np.zeros((sim.n_nodes, 3))
         gamma[self.ids[overlap.interface]] = 1.0
         gamma *= independent
-        self.gamma = gamma.reshape(-1) > 0  # (3N,) interface DoFs
+        self.gamma_dofs = np.flatnonzero(gamma.reshape(-1) > 0)  # interface DoFs in the (3N,) layout
         self.domain_mask = sim._vec3_array(independent * (1.0 - gamma))
         self.gamma_mask = sim._vec3_array(gamma)
         self._A_dom = _WarpedStiffnessOperator(sim, self.domain_mask)
-        self.preconditioner = preconditioner
         # the overlap's EFG system over its free parameters (the outer boundary's stay zero)
         free = np.flatnonzero(np.repeat(~overlap.boundary, 3))
         S = sim.c_stiff * overlap.K + sim.c_mass * diags(np.repeat(overlap.M, 3))
-        self.free_param = free
         self.lu = splu(S.tocsr()[free][:, free].tocsc())
         E3 = kron(overlap.E, speye(3), format="csr")
-        local_gamma = self.gamma.reshape(-1, 3)[self.ids].reshape(-1)
-        self.E3_free = E3[:, free].tocsr()  # FE values at overlap nodes from free parameters
-        self.local_gamma = local_gamma
+        self.E3_free = E3[:, free].tocsr()  # FE values at the overlap nodes from its free parameters
+        # interface DoF j <-> row of the overlap's (3n,) local layout
+        local_of_global = np.full(sim.n_nodes * 3, -1, np.int64)
+        local_of_global[(self.ids[:, None] * 3 + np.arange(3)).reshape(-1)] = np.arange(3 * len(self.ids))
+        self.gamma_local = local_of_global[self.gamma_dofs]
+        n_g = len(self.gamma_dofs)
+        # interface nodes and the elements around them: the memory is kept in their co-rotated frame
+        nodes = np.unique(self.gamma_dofs // 3)
+        node_row = np.full(sim.n_nodes, -1, np.int64)
+        node_row[nodes] = np.arange(len(nodes))
+        self._slot = node_row[self.gamma_dofs // 3] * 3 + self.gamma_dofs % 3  # gamma DoF -> (node, axis)
+        hexes = sim.model.mesh.hexes
+        touch = np.isin(hexes, nodes)
+        e, corner = np.nonzero(touch)
+        self._around = sparse_matrix((np.ones(len(e)), (node_row[hexes[e, corner]], e)),
+                                     shape=(len(nodes), len(hexes))).tocsr()
+        self._around_elements = np.unique(e)
+        self._around = self._around[:, self._around_elements]
+        self._n_gnodes = len(nodes)
+        self.W = np.zeros((n_g, 0))  # remembered directions, S-orthonormal: W^T S W = I
+        self.SW = np.zeros((n_g, 0))  # and their measured responses S W
         zeros = np.zeros((sim.n_nodes, 3))
-        self._z, self._rhs, self._Az, self._r, self._yd, self._p = (sim._vec3_array(zeros) for _ in range(6))
-        self._zero_b = sim._vec3_array(zeros)
+        self._rhs, self._Az, self._r, self._yd, self._xg, self._y1, self._z, self._zero_b, self._corr = (
+            sim._vec3_array(zeros) for _ in range(9))
         self.stats = CouplingStats()
 
     # ------------------------------------------------------------------------------ pieces
     def _domain_solve(self, b: wp.array, x_gamma: wp.array, out: wp.array, inv_diag, tol, max_iter) -> int:
-        """out = (A_II^-1 (b_I - A_IG x_G), x_G): every domain at once, interface values held."""
+        """out = (A_II^-1 (b_I - A_IG x_G), x_G): every domain in one PCG launch, the interface held;
+        out's interior is the warm start."""
         s, k, dev = self.sim, self.sim.k, self.sim.device
         s._A(x_gamma, self._Az)
         wp.copy(self._rhs, b)
@@ -81,59 +121,142 @@ class HybridCoupling:
         wp.launch(k.add_lift, dim=s.n_nodes, device=dev, inputs=[self._yd, x_gamma, self.domain_mask, out])
         return res.iterations
 
+    def _response(self, z: wp.array) -> np.ndarray:
+        """S d from the domains' response z to interface values d under zero load: (A z)_G."""
+        s = self.sim
+        s._A(z, self._r)
+        return self._r.numpy().astype(np.float64).reshape(-1)[self.gamma_dofs]
+
+    def _scatter(self, d: np.ndarray) -> np.ndarray:
+        x = np.zeros(self.sim.n_nodes * 3)
+        x[self.gamma_dofs] = d
+        return x.reshape(-1, 3).astype(self.sim.np_dtype)
+
     def _interface_residual(self, b: wp.array, y: wp.array) -> np.ndarray:
-        """(b - A y) on the interface DoFs, as a (3N,) host vector (zero elsewhere)."""
+        """(b - A y) on the interface DoFs, (n_G,) float64."""
         s, k = self.sim, self.sim.k
         s._A(y, self._r)
         wp.launch(k.residual_of, dim=s.n_nodes, device=s.device, inputs=[b, self._r, self.gamma_mask])
-        return self._r.numpy().astype(np.float64).reshape(-1)
+        return self._r.numpy().astype(np.float64).reshape(-1)[self.gamma_dofs]
 
-    def _precondition(self, r: np.ndarray) -> np.ndarray:
+    def _efg(self, r: np.ndarray) -> np.ndarray:
+        """The material-aware EFG correction of an interface residual (steps 2-3)."""
         if self.preconditioner == "none":
             return r.copy()
-        r_local = r.reshape(-1, 3)[self.ids].reshape(-1) * self.local_gamma
+        r_local = np.zeros(self.E3_free.shape[0])
+        r_local[self.gamma_local] = r
         delta = self.lu.solve(self.E3_free.T @ r_local)
-        z_local = (self.E3_free @ delta) * self.local_gamma
-        z = np.zeros_like(r)
-        z.reshape(-1, 3)[self.ids] = z_local.reshape(-1, 3)
-        return z
+        return (self.E3_free @ delta)[self.gamma_local]
 
-    def _set(self, arr: wp.array, host: np.ndarray) -> None:
-        arr.assign(host.reshape(-1, 3).astype(self.sim.np_dtype))
+    def _correction(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Two-level correction d: Galerkin in the remembered directions, EFG for the rest (deflated).
+        Also returns what the memory predicts for W^T S d, (S W)^T d."""
+        c = self.W.T @ r
+        fine = self._efg(r - self.SW @ c)
+        fine -= self.W @ (self.SW.T @ fine)
+        d = self.W @ c + fine
+        return d, self.SW.T @ d
+
+    def _node_rotations(self) -> np.ndarray:
+        """(n, 3, 3) rotation of each interface node: the polar factor of its elements' mean rotation."""
+        R = self.sim.R.numpy().astype(np.float64).reshape(-1, 9)[self._around_elements]
+        mean = (self._around @ R).reshape(-1, 3, 3)
+        u, _, vt = np.linalg.svd(mean)
+        q = u @ vt
+        flip = np.linalg.det(q) < 0
+        if flip.any():
+            u[flip, :, -1] *= -1
+            q = u @ vt
+        return q
+
+    def _rotate(self, Q: np.ndarray, V: np.ndarray, transpose: bool = False) -> np.ndarray:
+        """Rotate columns of interface vectors V (n_G, m) node by node: Q v (or Q^T v)."""
+        if V.shape[1] == 0:
+            return V
+        full = np.zeros((self._n_gnodes * 3, V.shape[1]))
+        full[self._slot] = V
+        full = full.reshape(self._n_gnodes, 3, -1)
+        out = np.einsum("nji,njm->nim" if transpose else "nij,njm->nim", Q, full)
+        return out.reshape(-1, V.shape[1])[self._slot]
+
+    def _remember(self, d: np.ndarray, Sd: np.ndarray) -> None:
+        """Add a measured pair (d, S d), S-orthonormalised against the memory (twice, for round-off).
+        A pair whose new part is small is left out: normalising would amplify its round-off."""
+        energy = float(d @ Sd)
+        if not energy > 0.0:
+            return
+        for _ in range(2):
+            c = self.SW.T @ d
+            d = d - self.W @ c
+            Sd = Sd - self.SW @ c
+        new = float(d @ Sd)
+        if not new > 1e-3 * energy:
+            return  # already known (or S's change since then is all that is left)
+        scale = 1.0 / np.sqrt(new)
+        keep = max(self.memory_size - 1, 0)
+        self.W = np.column_stack([self.W[:, -keep:] if keep else self.W[:, :0], d * scale])
+        self.SW = np.column_stack([self.SW[:, -keep:] if keep else self.SW[:, :0], Sd * scale])
+
+    def forget(self) -> None:
+        """Drop the memory (after a change of the operator that is not slow, e.g. new DoFs)."""
+        self.W = self.W[:, :0]
+        self.SW = self.SW[:, :0]
 
     # ------------------------------------------------------------------------------- solve
     def solve(self, b: wp.array, inv_diag: wp.array, y: wp.array, tol: float, max_iter: int):
         """Solve A y = b (b lifted and masked to the independent DoFs); y holds the warm start."""
         s, k = self.sim, self.sim.k
         b_norm = float(np.sqrt(wp.utils.array_inner(b, b))) or 1.0
-        inner = 0
-        # x_G from the warm start; y = domain solve around it (step 1)
-        wp.launch(k.masked_copy, dim=s.n_nodes, device=s.device, inputs=[y, self.gamma_mask, self._z])
-        inner += self._domain_solve(b, self._z, y, inv_diag, tol, max_iter)
+        Q = self._node_rotations() if s.settings.corotational else None
+        if Q is not None:  # the remembered pairs, from their co-rotated frame into today's
+            self.W, self.SW = self._rotate(Q, self.W), self._rotate(Q, self.SW)
+        # step 1: domain solve around the predicted interface values (the warm start)
+        wp.launch(k.masked_copy, dim=s.n_nodes, device=s.device, inputs=[y, self.gamma_mask, self._xg])
+        inner = self._domain_solve(b, self._xg, y, inv_diag, tol, max_iter)
+        wp.copy(self._y1, y)
         r = self._interface_residual(b, y)
-        rel = float(np.linalg.norm(r)) / b_norm
-        z = self._precondition(r)
-        p = z.copy()
-        rz = float(r @ z)
-        it = 0
-        while it < self.iterations and rel > self.tolerance and rz > 0.0:
-            # S p: the domains' response to interface values p (zero load), steps 2-4 in one
-            self._set(self._p, p)
-            inner += self._domain_solve(self._zero_b, self._p, self._z, inv_diag, tol, max_iter)
-            s._A(self._z, self._Az)
-            Sp = self._Az.numpy().astype(np.float64).reshape(-1) * self.gamma
-            pSp = float(p @ Sp)
-            if pSp <= 0.0:
+        rel = first = float(np.linalg.norm(r)) / b_norm
+        it, forgotten = 0, 0
+        # with nothing remembered yet, iterate until converged (at most `warmup`): the memory starts good
+        cap = self.iterations if self.W.shape[1] else max(self.iterations, self.warmup)
+        # an interface already balanced to the PCG tolerance against the loads needs nothing (at rest, a
+        # relative target would chase round-off and teach the memory noise)
+        floor = tol * s.c_stiff * float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext))) / b_norm
+        # the memory's pairs must be exact: the responses are solved tighter than the step (float64)
+        tight = min(tol, 1e-12) if s.np_dtype == np.float64 else tol
+        while it < cap and rel > max(self.tolerance * first, floor):
+            d, promised = self._correction(r)  # steps 2-3: the material-aware correction
+            # step 4: the domains' response to the corrected interface, all domains in one solve
+            self._xg.assign(self._scatter(d))
+            inner += self._domain_solve(self._zero_b, self._xg, self._z, inv_diag, tight, max_iter)
+            Sd = self._response(self._z)
+            dSd = float(d @ Sd)
+            if not dSd > 0.0:
                 break
-            alpha = rz / pSp
-            # y += alpha * (the whole response to p): interior and interface move together
+            # the memory predicts its own part of the response, W^T S d = (S W)^T d; far from it at the
+            # first correction, S has moved on since (the rotations): learn it again, with the warm-up's
+            # budget
+            if it == 0 and promised.size:
+                drift = np.linalg.norm(self.W.T @ Sd - promised) / np.sqrt(dSd)  # in energy units
+                if drift > self.drift_limit:
+                    self.forget()
+                    forgotten = 1
+                    cap = max(cap, 1 + self.warmup)
+            self._remember(d, Sd)
+            alpha = float(d @ r) / dSd  # the energy-optimal step along d
             wp.launch(k.axpy_vec3, dim=s.n_nodes, device=s.device, inputs=[self._z, k.scalar(alpha), y])
-            r = r - alpha * Sp
+            r = r - alpha * Sd
             rel = float(np.linalg.norm(r)) / b_norm
-            z = self._precondition(r)
-            rz_new = float(r @ z)
-            p = z + (rz_new / rz) * p
-            rz = rz_new
             it += 1
-        self.stats = CouplingStats(iterations=it, domain_cg_iterations=inner, residual=rel)
+        if Q is not None:
+            self.W, self.SW = self._rotate(Q, self.W, True), self._rotate(Q, self.SW, True)
+        wp.copy(self._corr, y)
+        wp.launch(k.axpy_vec3, dim=s.n_nodes, device=s.device, inputs=[self._y1, k.scalar(-1.0), self._corr])
+        self.stats = CouplingStats(iterations=it, domain_cg_iterations=inner, residual=rel,
+                                   initial_residual=first, memory=self.W.shape[1], forgotten=forgotten)
         return inner, rel
+
+    def correction_field(self) -> np.ndarray:
+        """(N, 3) what the coupling changed in the last solve's increment: final minus the step-1 domain
+        solve (zero away from the interfaces' reach; the EFG correction spread by the domains)."""
+        return self._corr.numpy().astype(np.float64)

@@ -2,10 +2,13 @@
 
     /mesh/nodes (N, 3) float64, /mesh/hexes (E, 8) int32, /mesh/material_id (E,) int32, /mesh/label (E,)
     /series/<stat>       (S,)  one entry per time step: step, time, wall_s, cg_iterations, residual,
-                               nonlinear_iterations, kinetic_energy, elastic_energy, external_work
+                               nonlinear_iterations, kinetic_energy, elastic_energy, external_work,
+                               coupling_iterations, coupling_residual
     /fields/step (K,) int32, /fields/time (K,) float64      the output steps (step 0 = initial state)
     /fields/displacement (K, N, 3), /fields/velocity (K, N, 3)        point data [m], [m/s]
     /fields/stress (K, E, 3, 3) [Pa], /fields/von_mises (K, E) [Pa]     cell data (Cauchy, centre)
+    /overlap/elements (B,) int32, /overlap/nodes (n,) int32, /overlap/interface (n,) bool   hybrid runs
+    /fields/efg_correction (K, N, 3)   hybrid runs: what the coupling changed in the step's increment [m]
     /checkpoint          the state at the last output step: u, v, guess (float64), attrs step, time, external_work
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished)
@@ -43,11 +46,11 @@ class ResultsWriter:
     """Streams one run into an HDF5 file. ``resume=True`` reopens a partial file at its checkpoint."""
 
     def __init__(self, path: Path, model: Model, field_dtype=np.float32, inputs_digest: str = "",
-                 resume: bool = False):
+                 resume: bool = False, overlap=None):
         self.path = Path(path)
         if resume:
             self.f = h5py.File(self.path, "a")
-            self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES}
+            self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
             self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
             self._truncate(self.checkpoint().step)
             return
@@ -76,8 +79,15 @@ class ResultsWriter:
             "stress": grow(fg, "stress", (e, 3, 3), np.float32),
             "von_mises": grow(fg, "von_mises", (e,), np.float32),
         }
+        if overlap is not None:
+            og = self.f.create_group("overlap")
+            og.create_dataset("elements", data=overlap.elements.astype(np.int32))
+            og.create_dataset("nodes", data=overlap.nodes.astype(np.int32))
+            og.create_dataset("interface", data=overlap.interface.astype(bool))
+            self._d["efg_correction"] = grow(fg, "efg_correction", (n, 3), field_dtype)
         sg = self.f.create_group("series")
-        kinds = {"step": np.int32, "cg_iterations": np.int32, "nonlinear_iterations": np.int32}
+        kinds = {"step": np.int32, "cg_iterations": np.int32, "nonlinear_iterations": np.int32,
+                 "coupling_iterations": np.int32}
         self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
 
     @staticmethod
@@ -94,10 +104,13 @@ class ResultsWriter:
         for d in self._s.values():
             d.resize(keep_s, axis=0)
 
-    def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess) -> None:
+    def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess,
+                   efg_correction=None) -> None:
         for name, value in (("step", step), ("time", time), ("displacement", u), ("velocity", v),
                             ("stress", stress), ("von_mises", von_mises)):
             self._append(self._d[name], value)
+        if "efg_correction" in self._d:
+            self._append(self._d["efg_correction"], np.zeros_like(u) if efg_correction is None else efg_correction)
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
         c = self.f.create_group("checkpoint")

@@ -26,5 +26,7 @@ class SolverSettings:
     device: str = "auto"
     coupling: str = "monolithic"  #: "hybrid": sub-domains solved apart, coupled through the EFG overlap
     overlap_layers: int = 2  #: element rings on each side of an interface that form the overlap
-    coupling_iterations: int = 20  #: interface CG iterations per solve (each one more domain-parallel solve)
-    coupling_tolerance: float = 1e-6  #: stop them when the interface residual ||r_G|| <= this * ||b||
+    coupling_iterations: int = 20  #: most coupling iterations per solve (each one more domain-parallel solve)
+    coupling_tolerance: float = 1e-3  #: stop them when the interface residual fell by this factor in the solve
+    coupling_memory: int = 100  #: interface directions remembered across iterations and steps
+    coupling_warmup: int = 60  #: most iterations of a solve that starts (or restarts) with no memory

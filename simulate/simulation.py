@@ -42,6 +42,8 @@ class StepStats:
     kinetic_energy: float
     elastic_energy: float
     external_work: float  #: cumulative work of the external forces (not of prescribed motion)
+    coupling_iterations: int = 0  #: hybrid: coupling iterations of the step's last solve
+    coupling_residual: float = 0.0  #: hybrid: interface residual ||r_G|| / ||b|| when they stopped
 
 
 def pick_device(requested: str) -> str:
@@ -169,7 +171,8 @@ class Simulation:
         if len(np.unique(element_subdomains(self.model))) < 2:
             return None  # a homogeneous scene: no interface, no meshless layer
         self.overlap = build_overlap(self.model, s.overlap_layers)
-        return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance)
+        return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
+                              memory=s.coupling_memory, warmup=s.coupling_warmup)
 
     def expand(self, x: wp.array) -> None:
         """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
@@ -290,6 +293,8 @@ class Simulation:
             step=self.step_index, time=t_new, wall_s=time.perf_counter() - start, cg_iterations=cg_total,
             residual=rel, nonlinear_iterations=nonlinear, kinetic_energy=kinetic, elastic_energy=elastic,
             external_work=self.external_work,
+            coupling_iterations=self.coupling.stats.iterations if self.coupling is not None else 0,
+            coupling_residual=self.coupling.stats.residual if self.coupling is not None else 0.0,
         )
 
     def displacement(self) -> np.ndarray:

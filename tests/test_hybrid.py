@@ -1,6 +1,7 @@
-"""Hybrid FEM/EFG coupling (simulate.hybrid): the interface CG over domain-parallel solves, with the
-material-aware EFG overlap as its preconditioner, tends to the monolithic solution and reproduces a
-linear field across the overlap."""
+"""Hybrid FEM/EFG coupling (simulate.hybrid): coupling iterations over domain-parallel solves, with the
+material-aware EFG overlap and the interface memory as their correction, tend to the monolithic
+solution, reproduce a linear field across the overlap, carry what they learnt across time steps (also
+through a rigid rotation), and the pipeline writes the overlap and the correction field."""
 
 import numpy as np
 import pytest
@@ -47,8 +48,9 @@ def test_hybrid_tends_to_the_monolithic_solution(contrast):
     u_ref = ref.displacement()
     errors = []
     for iterations in (2, 8, 60):
+        # no warm-up: the first solve runs exactly `iterations` (with memory empty it would converge)
         sim = Simulation(model, rb, SolverSettings(**BASE, coupling="hybrid", coupling_iterations=iterations,
-                                                   coupling_tolerance=1e-12), device="cpu")
+                                                   coupling_tolerance=1e-12, coupling_warmup=0), device="cpu")
         sim.step()
         errors.append(np.linalg.norm(sim.displacement() - u_ref) / np.linalg.norm(u_ref))
     assert errors[-1] < 1e-8, errors  # converged: the monolithic solution
@@ -63,3 +65,97 @@ def test_a_homogeneous_scene_builds_no_meshless_layer():
                  model.lumped_mass())
     sim = Simulation(model, bc, SolverSettings(**BASE, coupling="hybrid"), device="cpu")
     assert sim.coupling is None and not hasattr(sim, "overlap")
+
+
+def _dynamic_bar(contrast: float, corotational: bool):
+    model = _bar(contrast, shape=(12, 3, 3))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -2e3)),))
+    rb = resolve(model.mesh, bc, model.lumped_mass())
+    base = dict(BASE, analysis="dynamic", corotational=corotational, dt=1 / 60, rayleigh_alpha=0.5,
+                rayleigh_beta=5e-4)
+    return model, rb, base
+
+
+def test_one_coupling_iteration_per_step_follows_the_monolithic_run():
+    """Algorithm 1 as the paper runs it (one correction per step) stays on the monolithic trajectory
+    once the first solve has filled the memory: small strain, contrast 30, 12 steps. Measured: worst
+    step 3.7e-3 (step 6), last 1.6e-4 (benchmarks/RESULTS.md has the larger scenes); the bound is the
+    issue's 1%."""
+    model, rb, base = _dynamic_bar(30.0, corotational=False)
+    ref = Simulation(model, rb, SolverSettings(**base), device="cpu")
+    sim = Simulation(model, rb, SolverSettings(**base, coupling="hybrid", coupling_iterations=1,
+                                               coupling_tolerance=1e-3), device="cpu")
+    worst = 0.0
+    for n in range(12):
+        ref.step()
+        sim.step()
+        u = ref.displacement()
+        worst = max(worst, np.linalg.norm(sim.displacement() - u) / np.linalg.norm(u))
+        if n > 0:  # the memory is used, not relearnt
+            assert sim.coupling.stats.iterations <= 1 and sim.coupling.stats.forgotten == 0
+    assert worst < 1e-2, worst
+
+
+def test_the_memory_is_kept_in_the_corotated_frame(rng):
+    """A rigid rotation of the whole state rotates S node by node (S' = Q S Q^T): the remembered pairs,
+    carried in the co-rotated frame, predict the rotated operator as well as the unrotated one."""
+    model, rb, base = _dynamic_bar(30.0, corotational=True)
+    sim = Simulation(model, rb, SolverSettings(**base, coupling="hybrid", coupling_iterations=1,
+                                               coupling_tolerance=1e-3), device="cpu")
+    sim.step()
+    cpl = sim.coupling
+    assert cpl.W.shape[1] > 3
+    zero = sim._vec3_array(np.zeros((sim.n_nodes, 3)))
+    z = sim._vec3_array(np.zeros((sim.n_nodes, 3)))
+
+    def apply_S(d):
+        cpl._xg.assign(cpl._scatter(d))
+        z.zero_()
+        cpl._domain_solve(zero, cpl._xg, z, sim._inv_diag, 1e-13, 20000)
+        return cpl._response(z)
+
+    X, u0 = model.mesh.nodes, sim.displacement()
+    mismatch = []
+    for angle in (0.0, 0.5):
+        c, s_ = np.cos(angle), np.sin(angle)
+        Q = np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])
+        sim.set_state(u=(X + u0) @ Q.T - X)
+        q = cpl._node_rotations()
+        W, SW = cpl._rotate(q, cpl.W), cpl._rotate(q, cpl.SW)
+        mismatch.append(max(np.linalg.norm(apply_S(W[:, j]) - SW[:, j]) / np.linalg.norm(SW[:, j])
+                            for j in range(W.shape[1])))
+    assert mismatch[1] <= 1.01 * mismatch[0] + 1e-9, mismatch
+
+
+def test_pipeline_writes_the_overlap_and_the_correction_field(tmp_path):
+    import meshio
+    import h5py
+
+    from pipeline.cli import main
+
+    scene = tmp_path / "two.yaml"
+    scene.write_text("""name: two
+volume: {phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e7, nu: 0.3, density: 1000.0}
+  2: {name: b, E: 3.0e5, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {traction: [{face: xmax, value: [0, 0, -1.0e3]}]}
+solver: {dt: 0.01, steps: 3, coupling: hybrid, corotational: false, precision: float64, tolerance: 1.0e-10}
+output: {every: 1, png: false}
+""")
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    with h5py.File(out / "results.h5") as f:
+        assert f.attrs["coupling"] == "hybrid"
+        elements = f["overlap/elements"][()]
+        assert 0 < len(elements) < f["mesh/hexes"].shape[0]
+        corr = f["fields/efg_correction"][()]
+        assert corr.shape == f["fields/displacement"].shape and np.abs(corr[1:]).max() > 0
+        assert np.all(corr[0] == 0)  # the initial state has had no correction
+        assert f["series/coupling_iterations"][0] > 0
+    vtu = meshio.read(out / "post" / "step_00003.vtu")
+    overlap = vtu.cell_data["overlap"][0]
+    assert sorted(np.flatnonzero(overlap)) == sorted(elements)
+    assert "efg_correction" in vtu.point_data

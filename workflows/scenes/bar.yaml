@@ -1,5 +1,6 @@
 # The paper's heterogeneous bar (Figure 4): three materials along x in the ratio 6:1:3, clamped at
-# one end and sagging under gravity. Monolithic for now; the EFG coupling adds `coupling: hybrid`.
+# one end and sagging under gravity; three sub-domains solved apart and coupled through the EFG
+# overlap (Algorithm 1). Compare with bar_homogeneous.yaml (the same bar in one material).
 name: bar
 volume:
   phantom: bar
@@ -18,5 +19,11 @@ solver:
   dt: 0.01
   steps: 60
   rayleigh: {alpha: 1.0, beta: 0.001}
+  coupling: hybrid
+  # small strain: under co-rotation the coupling's interface memory goes stale every few steps and
+  # costs 10-60x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); these loads stay below 3% strain
+  corotational: false
+  precision: float64
+  tolerance: 1.0e-8
 output:
   every: 10

@@ -1,4 +1,5 @@
-# Two coupled beams (Figure 10): E 8e8 and 6e8 Pa, nu 0.33, clamped at x = 0, end load at the tip.
+# Two coupled beams (Figure 10): E 8e8 and 6e8 Pa, nu 0.33, clamped at x = 0, end load at the tip;
+# the two sub-domains are solved apart and coupled through the EFG overlap (Algorithm 1).
 name: beams
 volume:
   phantom: beams
@@ -12,10 +13,16 @@ boundary:
     - {face: xmin}
 loads:
   traction:
-    - {face: xmax, value: [0, 0, -2.0e6], curve: {ramp: 0.05}}
+    - {face: xmax, value: [0, 0, -2.0e5], curve: {ramp: 0.05}}
 solver:
   dt: 0.0166666667
   steps: 30
   rayleigh: {alpha: 0.5, beta: 0.0005}
+  coupling: hybrid
+  # small strain: under co-rotation the coupling's interface memory goes stale every few steps and
+  # costs 10-60x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); these loads stay below 3% strain
+  corotational: false
+  precision: float64
+  tolerance: 1.0e-8
 output:
   every: 5

@@ -54,8 +54,10 @@ solver:
   device: auto                       # auto | cpu | cuda
   coupling: monolithic               # monolithic | hybrid (experimental: sub-domains coupled by the EFG overlap)
   overlap_layers: 2                  # hybrid: element rings each side of an interface
-  coupling_iterations: 20            # hybrid: interface CG iterations per solve
-  coupling_tolerance: 1.0e-6         # hybrid: stop when the interface residual is this small
+  coupling_iterations: 20            # hybrid: most coupling iterations per solve (each one domain-parallel solve)
+  coupling_tolerance: 1.0e-3         # hybrid: stop when the interface residual fell by this factor
+  coupling_memory: 100               # hybrid: interface directions remembered across steps
+  coupling_warmup: 60                # hybrid: most iterations of a solve that starts with no memory
 output:
   every: 5                           # fields every N steps (and the last)
   fields: [displacement, velocity, stress, von_mises, material_id]
