@@ -41,13 +41,13 @@ def settings(steps, corotational, **kw):
                           **kw)
 
 
-def run_pair(model, rb, steps, corotational, **kw):
+def run_pair(model, rb, steps, corotational, device="cpu", **kw):
     """Advance the monolithic and the coupled simulation side by side; errors per step and times."""
     from simulate.simulation import Simulation
 
-    ref = Simulation(model, rb, settings(steps, corotational), device="cpu")
+    ref = Simulation(model, rb, settings(steps, corotational), device=device)
     t = time.perf_counter()
-    sim = Simulation(model, rb, settings(steps, corotational, **kw), device="cpu")
+    sim = Simulation(model, rb, settings(steps, corotational, **kw), device=device)
     init = time.perf_counter() - t
     t_ref, t_sim, errors, relearnt, iters, cg_ref, cg_sim = [], [], [], 0, [], [], []
     for _ in range(steps):
@@ -76,6 +76,8 @@ def main(argv=None) -> int:
     ap.add_argument("--contrasts", type=float, nargs="+", default=[1, 30, 1000, 1e4])
     ap.add_argument("--traction", type=float, default=2e4)
     ap.add_argument("--scenes", nargs="+", default=["bar", "beams"])
+    ap.add_argument("--modes", nargs="+", default=[m[0] for m in MODES], choices=[m[0] for m in MODES])
+    ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results.jsonl"))
     args = ap.parse_args(argv)
     import warp as wp
@@ -96,10 +98,11 @@ def main(argv=None) -> int:
                                     gravity=Gravity((0.0, 0.0, -9.81)))
             rb = resolve(model.mesh, bc, model.lumped_mass())
             base = {"bench": "hybrid", "scene": scene, "contrast": contrast, "elements": model.mesh.n_elements,
-                    "steps": args.steps, "traction": args.traction, "cpu": platform.processor() or platform.machine(),
+                    "steps": args.steps, "traction": args.traction, "device": args.device,
+                    "cpu": platform.processor() or platform.machine(),
                     "date": time.strftime("%Y-%m-%d")}
-            for label, corot, k, tol in MODES:
-                r = run_pair(model, rb, args.steps, corot, coupling="hybrid", coupling_iterations=k,
+            for label, corot, k, tol in (m for m in MODES if m[0] in args.modes):
+                r = run_pair(model, rb, args.steps, corot, args.device, coupling="hybrid", coupling_iterations=k,
                              coupling_tolerance=tol)
                 records.append({**base, "mode": label, "corotational": corot, "coupling_iterations": k,
                                 "coupling_tolerance": tol, "rel_l2_error": r["errors"][-1],

@@ -24,6 +24,7 @@ from benchmarks.records import append_records
 
 def main(argv=None) -> int:
     from simulate.model import Material, Model
+    from simulate import meshless
     from simulate.overlap import build_overlap
     from simulate.voxel_mesh import voxel_hex_mesh
 
@@ -45,7 +46,8 @@ def main(argv=None) -> int:
                "supports_per_gauss_point": round(ov.supports_per_point, 1), "wall_s": round(wall, 3),
                "distances_s": round(ov.seconds["distances"], 3),
                "shape_functions_s": round(ov.seconds["shape_functions"], 3),
-               "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
+               "threads": meshless._threads(), "cpu": platform.processor() or platform.machine(),
+               "date": time.strftime("%Y-%m-%d")}
         print(json.dumps(rec), flush=True)
         records.append(rec)
     append_records(args.out, records)

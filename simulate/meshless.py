@@ -17,6 +17,9 @@ so within one element the distance is m_e times Euclidean. A point x inside elem
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from numba import njit
 
@@ -90,11 +93,30 @@ def _grow2(a, size):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _sift_up(heap_d, heap_n, pos, j):  # pragma: no cover - compiled
+    d, v = heap_d[j], heap_n[j]
+    while j > 0:
+        parent = (j - 1) // 2
+        if heap_d[parent] <= d:
+            break
+        heap_d[j], heap_n[j] = heap_d[parent], heap_n[parent]
+        pos[heap_n[j]] = j
+        j = parent
+    heap_d[j], heap_n[j] = d, v
+    pos[v] = j
+
+
+@njit(cache=True, nogil=True)
 def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no cover - compiled
-    """For each source s: every node within graph distance radius[s], as (source, node, distance) triples."""
+    """For each source s: every node within graph distance radius[s], as (source, node, distance) triples.
+
+    An indexed binary heap (decrease-key): each node is in it at most once, so it never holds more
+    than the ball being searched (a lazy heap pushed each node once per improving neighbour, up to 26
+    times on the hexahedral graph)."""
     n = indptr.size - 1
     dist = np.full(n, np.inf)
+    pos = np.full(n, -1, np.int64)  # heap slot, -1 not queued, -2 settled
     touched = np.empty(n, np.int64)
     heap_d = np.empty(1024)
     heap_n = np.empty(1024, np.int64)
@@ -112,9 +134,11 @@ def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no c
         size = 1
         heap_d[0] = 0.0
         heap_n[0] = s
+        pos[s] = 0
         while size > 0:
             d = heap_d[0]
             u = heap_n[0]
+            pos[u] = -2
             size -= 1
             if size > 0:  # move the last entry to the root and sift it down
                 ld, ln = heap_d[size], heap_n[size]
@@ -128,10 +152,10 @@ def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no c
                     if heap_d[c] >= ld:
                         break
                     heap_d[i], heap_n[i] = heap_d[c], heap_n[c]
+                    pos[heap_n[i]] = i
                     i = c
                 heap_d[i], heap_n[i] = ld, ln
-            if d > dist[u]:
-                continue
+                pos[ln] = i
             if count >= out_s.size:
                 out_s, out_n, out_d = _grow(out_s, count + 1), _grow(out_n, count + 1), _grow(out_d, count + 1)
             out_s[count], out_n[count], out_d[count] = si, u, d
@@ -144,26 +168,59 @@ def bounded_dijkstra(indptr, indices, weights, sources, radius):  # pragma: no c
                         touched[n_touched] = v
                         n_touched += 1
                     dist[v] = nd
-                    if size >= heap_d.size:
-                        heap_d, heap_n = _grow(heap_d, size + 1), _grow(heap_n, size + 1)
-                    j = size
-                    size += 1
-                    while j > 0:  # sift up
-                        parent = (j - 1) // 2
-                        if heap_d[parent] <= nd:
-                            break
-                        heap_d[j], heap_n[j] = heap_d[parent], heap_n[parent]
-                        j = parent
+                    j = pos[v]
+                    if j < 0:  # not queued (a settled node is never improved: weights are >= 0)
+                        if size >= heap_d.size:
+                            heap_d, heap_n = _grow(heap_d, size + 1), _grow(heap_n, size + 1)
+                        j = size
+                        size += 1
                     heap_d[j], heap_n[j] = nd, v
+                    _sift_up(heap_d, heap_n, pos, j)
         for t in range(n_touched):
             dist[touched[t]] = np.inf
+            pos[touched[t]] = -1
     return out_s[:count].copy(), out_n[:count].copy(), out_d[:count].copy()
 
 
-def node_distances(indptr, indices, weights, radius: np.ndarray):
+def _threads() -> int:
+    return max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
+def _in_chunks(fn, n: int, min_chunk: int = 2048):
+    """Run fn(lo, hi) over [0, n) in one chunk per core, on threads (the compiled kernels release the
+    GIL); returns the results in order."""
+    k = max(1, min(_threads(), n // min_chunk))
+    bounds = np.linspace(0, n, k + 1).astype(np.int64)
+    if k == 1:
+        return [fn(0, n)]
+    with ThreadPoolExecutor(k) as pool:
+        return list(pool.map(fn, bounds[:-1], bounds[1:]))
+
+
+def node_distances(indptr, indices, weights, radius: np.ndarray, min_chunk: int = 2048):
     """Material distances between all node pairs closer than the source's radius: (src, dst, d) arrays."""
-    sources = np.arange(len(radius), dtype=np.int64)
-    return bounded_dijkstra(indptr, indices, weights, sources, np.asarray(radius, dtype=np.float64))
+    radius = np.asarray(radius, dtype=np.float64)
+
+    def chunk(lo, hi):
+        s, t, d = bounded_dijkstra(indptr, indices, weights, np.arange(lo, hi, dtype=np.int64), radius[lo:hi])
+        return s + lo, t, d
+
+    parts = _in_chunks(chunk, len(radius), min_chunk)
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+
+def gauss_shape_functions_parallel(hexes, X, m, radius, h_elem, indptr, indices, dist, N, min_chunk=512):
+    """gauss_shape_functions over chunks of elements on all cores; the same arrays, in element order."""
+
+    def chunk(lo, hi):
+        return gauss_shape_functions(hexes[lo:hi], X, m[lo:hi], radius, h_elem[lo:hi], indptr, indices, dist, N)
+
+    parts = _in_chunks(chunk, len(hexes), min_chunk)
+    if len(parts) == 1:
+        return parts[0]
+    offsets = np.cumsum([0] + [int(p[0][-1]) for p in parts])
+    gp_ptr = np.concatenate([[0]] + [p[0][1:] + off for p, off in zip(parts, offsets[:-1], strict=True)])
+    return (gp_ptr,) + tuple(np.concatenate([p[i] for p in parts]) for i in range(1, 5))
 
 
 # --------------------------------------------------------------------------------------------- MLS
@@ -292,7 +349,7 @@ def _mls_one(x, pts, d, rad, dd, scale, with_grad, phi_out, dphi_out):  # pragma
             dphi_out[i, k] = dw[i] * dd[i, k] * Pg[i] + w[i] * (-gamma[1 + k] / scale) - w[i] * Pdg
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def node_shape_functions(indptr, indices, dist, X, radius, h):  # pragma: no cover - compiled
     """phi_I(x_J) for every node J (rows of the distance CSR: the I reaching J). Returns values aligned
     with ``indices``."""
@@ -311,7 +368,7 @@ def node_shape_functions(indptr, indices, dist, X, radius, h):  # pragma: no cov
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N):  # pragma: no cover
     """Shape functions and gradients at the 8 Gauss points of every element.
 
@@ -331,6 +388,7 @@ def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N)
     xq_all = np.empty((8 * n_el, 3))
     Xe = np.empty((8, 3))
     xq = np.empty(3)
+    leg = np.empty(8)
     count = 0
     for e in range(n_el):
         nt = 0
@@ -359,18 +417,19 @@ def gauss_shape_functions(hexes, X, m, radius, h_elem, indptr, indices, dist, N)
                 for a in range(8):
                     xq[k] += N[q, a] * Xe[a, k]
             xq_all[8 * e + q] = xq
+            for a in range(8):  # m_e |x_q - x_a|, the same for every candidate I
+                dx0, dx1, dx2 = xq[0] - Xe[a, 0], xq[1] - Xe[a, 1], xq[2] - Xe[a, 2]
+                leg[a] = me * np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
             s = 0
             for t in range(nt):
                 I = touched[t]
                 best = np.inf
                 ba = -1
                 for a in range(8):
-                    if via[I, a] < best:
-                        dx0, dx1, dx2 = xq[0] - Xe[a, 0], xq[1] - Xe[a, 1], xq[2] - Xe[a, 2]
-                        val = via[I, a] + me * np.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                        if val < best:
-                            best = val
-                            ba = a
+                    val = via[I, a] + leg[a]
+                    if val < best:
+                        best = val
+                        ba = a
                 if best < radius[I]:
                     cand[s] = I
                     dq[s] = best

@@ -135,7 +135,7 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
     Emat = sparse.csr_matrix((E_vals, D.indices, D.indptr), shape=(n, n))
     pts, wts = hex8.gauss_2x2x2()
     N = hex8.shape_functions(pts)  # (8 q, 8 a)
-    gp_ptr, support, phi, dphi, _ = meshless.gauss_shape_functions(
+    gp_ptr, support, phi, dphi, _ = meshless.gauss_shape_functions_parallel(
         hexes.astype(np.int64), X, m, radius, h_elem, D.indptr.astype(np.int64), D.indices.astype(np.int64),
         d_data, N)
     t2 = time.perf_counter()

@@ -128,3 +128,45 @@ def test_numba_twin_agrees_with_the_numpy_reference(rng):
         phi2, dphi2 = np.empty(s.sum()), np.empty((s.sum(), 3))
         ml._mls_one(x, pts[s], d[s], radius[s], dd, 1.3, True, phi2, dphi2)
         assert np.allclose(phi2, phi, atol=1e-13) and np.allclose(dphi2, dphi, atol=1e-12)
+
+
+def test_bounded_dijkstra_matches_scipy_within_each_radius(rng):
+    """The numba search (indexed heap, threads over chunks of sources) finds exactly the nodes that
+    scipy.sparse.csgraph.dijkstra puts within each source's radius, at the same distances."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import dijkstra
+
+    labels = np.ones((12, 10, 9), np.int32)
+    mesh = voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0})
+    m = rng.uniform(1.0, 2.5, mesh.n_elements)
+    ip, ind, w = ml.element_graph(mesh.hexes, mesh.nodes, m)
+    radius = rng.uniform(0.01, 0.05, mesh.n_nodes)
+    src, dst, dist = ml.node_distances(ip, ind, w, radius, min_chunk=300)  # several chunks on threads
+    G = sparse.csr_matrix((w, ind, ip), shape=(mesh.n_nodes, mesh.n_nodes))
+    picked = rng.choice(mesh.n_nodes, 40, replace=False)
+    D = dijkstra(G, indices=picked)
+    for k, i in enumerate(picked):
+        mine = src == i
+        assert set(dst[mine]) == set(np.flatnonzero(D[k] <= radius[i]))
+        assert np.allclose(dist[mine], D[k][dst[mine]], rtol=1e-12, atol=0)
+
+
+def test_gauss_shape_functions_on_threads_equal_the_serial_ones():
+    from simulate import hex8
+
+    labels = np.ones((8, 6, 5), np.int32)
+    mesh = voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0})
+    m = np.linspace(1.0, 2.0, mesh.n_elements)
+    ip, ind, w = ml.element_graph(mesh.hexes, mesh.nodes, m)
+    radius = np.full(mesh.n_nodes, 0.025)
+    src, dst, dist = ml.node_distances(ip, ind, w, radius)
+    order = np.lexsort((src, dst))
+    src, dst, dist = src[order], dst[order], dist[order]
+    indptr = np.searchsorted(dst, np.arange(mesh.n_nodes + 1)).astype(np.int64)
+    N = hex8.shape_functions(hex8.gauss_2x2x2()[0])
+    h = np.full(mesh.n_elements, 0.01)
+    args = (mesh.hexes.astype(np.int64), mesh.nodes, m, radius, h, indptr, src, dist, N)
+    serial = ml.gauss_shape_functions(*args)
+    threaded = ml.gauss_shape_functions_parallel(*args, min_chunk=50)
+    for a, b in zip(serial, threaded, strict=True):
+        assert np.array_equal(a, b)

@@ -1,0 +1,117 @@
+"""Long-run stability of the hybrid coupling: the two-beam scene (workflows/scenes/beams.yaml, Figure
+10) for 5,000 steps at dt = 1/60 s, checking for NaN and for energy growth.
+
+    python -m benchmarks.bench_stability [--steps 5000] [--scene workflows/scenes/beams.yaml]
+
+Energy: H = kinetic + elastic - work of the external forces. The loads are conservative (a traction
+ramped in, then held) and backward Euler with Rayleigh damping only dissipates, so H must not rise;
+"growth" is the largest rise of H over its running minimum, relative to the largest |work|. Also
+reports the final displacement against the monolithic run of the same scene, the time per step and
+the coupling iterations, and draws benchmarks/stability_energy.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.records import append_records
+
+
+def simulate(model, boundary, settings, steps):
+    from simulate.simulation import Simulation
+
+    sim = Simulation(model, boundary, settings, device="cpu")
+    energy, walls, coupling, cg = [], [], [], []
+    for _ in range(steps):
+        st = sim.step()
+        energy.append((st.kinetic_energy, st.elastic_energy, st.external_work))
+        walls.append(st.wall_s)
+        coupling.append(st.coupling_iterations)
+        cg.append(st.cg_iterations)
+        if not (np.isfinite(st.kinetic_energy) and np.isfinite(st.elastic_energy)):
+            break
+    return sim, np.array(energy), np.array(walls), np.array(coupling), np.array(cg)
+
+
+def growth(energy: np.ndarray) -> float:
+    h = energy[:, 0] + energy[:, 1] - energy[:, 2]
+    rise = h - np.minimum.accumulate(h)
+    return float(rise.max() / max(np.abs(energy[:, 2]).max(), 1e-300))
+
+
+def main(argv=None) -> int:
+    from pipeline.api import mesh_stage, preprocess_stage
+    from pipeline.scene import load_scene
+    from simulate.boundary import resolve
+    from simulate.model import read_model
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scene", type=Path, default=Path("workflows/scenes/beams.yaml"))
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/results.jsonl"))
+    ap.add_argument("--png", type=Path, default=Path("benchmarks/stability_energy.png"))
+    args = ap.parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = True
+    scene = load_scene(args.scene)
+    with tempfile.TemporaryDirectory() as tmp:
+        preprocess_stage(scene, Path(tmp), log=lambda *_: None)
+        model = read_model(mesh_stage(scene, Path(tmp), log=lambda *_: None))
+    boundary = resolve(model.mesh, scene.boundary, model.lumped_mass())
+    runs = {}
+    for mode in ("hybrid", "monolithic"):
+        settings = dataclasses.replace(scene.solver, coupling=mode, steps=args.steps)
+        t = time.perf_counter()
+        sim, energy, walls, coupling, cg = simulate(model, boundary, settings, args.steps)
+        runs[mode] = dict(u=sim.displacement(), energy=energy, walls=walls, coupling=coupling, cg=cg,
+                          total=time.perf_counter() - t)
+    h, m = runs["hybrid"], runs["monolithic"]
+    record = {
+        "bench": "stability", "scene": scene.name, "steps_asked": args.steps, "steps_done": int(len(h["walls"])),
+        "dt": scene.solver.dt, "elements": model.mesh.n_elements, "corotational": scene.solver.corotational,
+        "precision": scene.solver.precision, "finite": bool(np.isfinite(h["energy"]).all()),
+        "energy_growth": growth(h["energy"]), "energy_growth_monolithic": growth(m["energy"]),
+        "final_rel_l2_vs_monolithic": float(np.linalg.norm(h["u"] - m["u"]) / np.linalg.norm(m["u"])),
+        "hybrid_total_s": h["total"], "monolithic_total_s": m["total"],
+        "hybrid_median_step_s": float(np.median(h["walls"])), "monolithic_median_step_s": float(np.median(m["walls"])),
+        "coupling_iterations_total": int(h["coupling"].sum()),
+        "steps_with_coupling_iterations": int(np.count_nonzero(h["coupling"])),
+        "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
+    }
+    print(json.dumps(record), flush=True)
+    append_records(args.out, [record])
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return 0
+    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    t = np.arange(1, len(h["walls"]) + 1) * scene.solver.dt
+    for mode, run in runs.items():
+        e = run["energy"]
+        axes[0].plot(t[: len(e)], e[:, 0] + e[:, 1] - e[:, 2], label=f"{mode}: kinetic + elastic - work")
+    axes[0].set_ylabel("H [J]")
+    axes[0].legend(fontsize=8)
+    axes[1].semilogy(t[: len(h["walls"])], np.maximum(h["walls"], 1e-6), label="hybrid step [s]")
+    axes[1].semilogy(t[: len(m["walls"])], np.maximum(m["walls"], 1e-6), label="monolithic step [s]")
+    axes[1].set_xlabel("t [s]")
+    axes[1].legend(fontsize=8)
+    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s")
+    fig.tight_layout()
+    fig.savefig(args.png, dpi=110)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
