@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
-.PHONY: help demo test lint bench bench-gpu mni152 scenes clean distclean FORCE
+.PHONY: help demo test lint bench bench-gpu bench-coupling mni152 scenes clean distclean FORCE
 .DEFAULT_GOAL := help
 
 help:
@@ -16,6 +16,7 @@ help:
 	@echo "  make lint       ruff over the code and tests"
 	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
+	@echo "  make bench-coupling  hybrid vs monolithic (error, time), 5,000-step stability, overlap set-up (CPU, ~1 h)"
 	@echo "  make mni152     real segmentation: MNI152 tissue templates (from nilearn) -> labels -> indentation run"
 	@echo "  make scenes     run every scene in workflows/scenes into runs/<file name>/ (make -j for a batch)"
 	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
@@ -49,6 +50,12 @@ workflows/data/mni152_tissues.nii.gz: workflows/mni152.py $(STAMP)
 
 mni152: workflows/data/mni152_tissues.nii.gz
 	$(PY) -m pipeline run workflows/scenes/mni152.yaml
+
+bench-coupling: $(STAMP)
+	$(PY) -m benchmarks.bench_hybrid --steps 20
+	$(PY) -m benchmarks.bench_stability --steps 5000
+	$(PY) -m benchmarks.bench_overlap
+	$(PY) -m benchmarks.plot_kernels
 
 bench-gpu:
 	$(PYTHON) -m benchmarks.bench_step --device cuda --sweep-n 64

@@ -7,9 +7,9 @@ volume:
   size: [40, 4, 4]
   spacing: [0.005, 0.005, 0.005]
 materials:
-  1: {name: soft,   E: 1.0e6, nu: 0.3, density: 1000.0}
-  2: {name: stiff,  E: 3.0e7, nu: 0.3, density: 1000.0}
-  3: {name: medium, E: 5.0e6, nu: 0.3, density: 1000.0}
+  1: {name: soft,   E: 1.0e7, nu: 0.3, density: 1000.0}
+  2: {name: stiff,  E: 3.0e8, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e7, nu: 0.3, density: 1000.0}
 boundary:
   fixed:
     - {face: xmin}
@@ -20,8 +20,9 @@ solver:
   steps: 60
   rayleigh: {alpha: 1.0, beta: 0.001}
   coupling: hybrid
+  coupling_iterations: 1             # Algorithm 1 as the paper runs it: one correction per step
   # small strain: under co-rotation the coupling's interface memory goes stale every few steps and
-  # costs 10-60x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); these loads stay below 3% strain
+  # costs 3-30x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); this load bends it by < 4% of its length
   corotational: false
   precision: float64
   tolerance: 1.0e-8

@@ -19,8 +19,9 @@ solver:
   steps: 30
   rayleigh: {alpha: 0.5, beta: 0.0005}
   coupling: hybrid
+  coupling_iterations: 1             # Algorithm 1 as the paper runs it: one correction per step
   # small strain: under co-rotation the coupling's interface memory goes stale every few steps and
-  # costs 10-60x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); these loads stay below 3% strain
+  # costs 3-30x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); this load bends it by < 4% of its length
   corotational: false
   precision: float64
   tolerance: 1.0e-8
