@@ -101,8 +101,9 @@ class HybridCoupling:
         self._around_elements = np.unique(e)
         self._around = self._around[:, self._around_elements]
         self._n_gnodes = len(nodes)
-        self.W = np.zeros((n_g, 0))  # remembered directions, S-orthonormal: W^T S W = I
+        self.W = np.zeros((n_g, 0))  # remembered directions, S-orthonormal when learnt: W^T S W ~ I
         self.SW = np.zeros((n_g, 0))  # and their measured responses S W
+        self._ginv = None  # (W^T S W)^+, recomputed when the memory changes
         zeros = np.zeros((sim.n_nodes, 3))
         self._rhs, self._Az, self._r, self._yd, self._xg, self._y1, self._z, self._zero_b, self._corr = (
             sim._vec3_array(zeros) for _ in range(9))
@@ -148,12 +149,23 @@ class HybridCoupling:
         delta = self.lu.solve(self.E3_free.T @ r_local)
         return (self.E3_free @ delta)[self.gamma_local]
 
+    def _gram_inverse(self) -> np.ndarray:
+        """(W^T S W)^+ of the memory as measured, symmetrised: pairs learnt at different times (before
+        and after the rotations moved) are not exactly S-orthonormal to each other, so do not assume I."""
+        if self._ginv is None:
+            G = self.W.T @ self.SW
+            lam, V = np.linalg.eigh(0.5 * (G + G.T))
+            keep = lam > 1e-8 * (lam.max() if lam.size else 0.0)
+            self._ginv = (V[:, keep] / lam[keep]) @ V[:, keep].T
+        return self._ginv
+
     def _correction(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Two-level correction d: Galerkin in the remembered directions, EFG for the rest (deflated).
         Also returns what the memory predicts for W^T S d, (S W)^T d."""
-        c = self.W.T @ r
+        Gi = self._gram_inverse()
+        c = Gi @ (self.W.T @ r)
         fine = self._efg(r - self.SW @ c)
-        fine -= self.W @ (self.SW.T @ fine)
+        fine -= self.W @ (Gi @ (self.SW.T @ fine))
         d = self.W @ c + fine
         return d, self.SW.T @ d
 
@@ -180,13 +192,13 @@ class HybridCoupling:
         return out.reshape(-1, V.shape[1])[self._slot]
 
     def _remember(self, d: np.ndarray, Sd: np.ndarray) -> None:
-        """Add a measured pair (d, S d), S-orthonormalised against the memory (twice, for round-off).
-        A pair whose new part is small is left out: normalising would amplify its round-off."""
+        """Add a measured pair (d, S d), made S-orthogonal to the memory (for its conditioning) and of
+        unit energy. A pair whose new part is small is left out: normalising would amplify round-off."""
         energy = float(d @ Sd)
         if not energy > 0.0:
             return
         for _ in range(2):
-            c = self.SW.T @ d
+            c = self._gram_inverse() @ (self.SW.T @ d)
             d = d - self.W @ c
             Sd = Sd - self.SW @ c
         new = float(d @ Sd)
@@ -196,11 +208,13 @@ class HybridCoupling:
         keep = max(self.memory_size - 1, 0)
         self.W = np.column_stack([self.W[:, -keep:] if keep else self.W[:, :0], d * scale])
         self.SW = np.column_stack([self.SW[:, -keep:] if keep else self.SW[:, :0], Sd * scale])
+        self._ginv = None
 
     def forget(self) -> None:
         """Drop the memory (after a change of the operator that is not slow, e.g. new DoFs)."""
         self.W = self.W[:, :0]
         self.SW = self.SW[:, :0]
+        self._ginv = None
 
     # ------------------------------------------------------------------------------- solve
     def solve(self, b: wp.array, inv_diag: wp.array, y: wp.array, tol: float, max_iter: int):
