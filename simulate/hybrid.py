@@ -6,24 +6,27 @@ Holding the interface at x_G, one **domain-parallel solve** (all domains in one 
 block-diagonal A_II) gives the interiors; what is left is the interface residual
 r_G = (b - A y)_G = g - S x_G, with S = A_GG - A_GI A_II^-1 A_IG the interface Schur complement.
 
-Algorithm 1 as implemented, per coupling iteration:
+Algorithm 1 as implemented: (1) one domain-parallel solve around the predicted interface values
+(the warm start: the last increment); then per coupling iteration
 
-1. domain-parallel solve around the predicted interface values (the warm start: last increment);
 2. the interface residual drives the overlap's **material-aware EFG system**,
    (c_M M_efg + c_K K_efg) delta = E^T r_G, delta = 0 on the overlap's outer boundary where the FE
-   solution stands (eq. 6's role); E delta on the interface is the correction (``efg_correction``);
-3. the correction moves the interface, which is what the domains feel as a corrective force;
-4. domain-parallel solve again: the final solution of this iteration.
+   solution stands (eq. 6's role); E delta on the interface is the correction d;
+3. d moves the interface, which the domains feel as the corrective force -A_IG d;
+4. the domains' response z to d (one more domain-parallel solve, zero load), and y += alpha z with
+   the energy-optimal alpha: the final solution of this iteration. ``correction_field`` is what the
+   iterations changed in the step's increment (written as ``efg_correction``).
 
 A local correction cannot move a floating sub-domain by itself (benchmarks/NOTES.md), so the
-correction is two-level: every iteration measures, for free, the interface's response to its own
-correction (S delta = r_before - r_after, from the two solves it does anyway) and keeps the pair in an
-S-orthonormal **memory** carried across iterations and time steps. The correction is the exact
-Galerkin solve in the remembered directions plus the EFG correction of what is left, made S-orthogonal
-to them (deflation). Within a step this is a Krylov method with full memory (GCR); across steps the
-memory keeps what the interface learned, so one coupling iteration per step (two domain solves, as in
-the paper) follows the monolithic solution. S changes slowly with the element rotations; the oldest
-pairs are dropped first.
+correction is two-level: each pair (d, S d = (A z)_G) is kept in a **memory** (S-orthonormal when
+learnt) carried across iterations and time steps, and a correction is the Galerkin solve in the
+remembered directions (with their measured Gram matrix) plus the EFG correction of what is left, made
+S-orthogonal to them (deflation). Within a step this is a Krylov method with full memory (GCR);
+across steps the memory keeps what the interface learned, so in small strain one coupling iteration
+per step (two domain solves, as in the paper) follows the monolithic solution. The memory is kept in
+each interface node's co-rotated frame (exact for rigid rotation); when its predicted response misses
+the measured one (bending changes S), it is dropped and learnt again with the warm-up's budget.
+The first solve, with nothing remembered, iterates until converged (at most ``warmup``).
 
 The result tends to the monolithic solution as the iterations grow, and a linear field, which the
 monolithic solution reproduces, is reproduced at convergence (tests/test_hybrid.py).
