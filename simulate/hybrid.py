@@ -236,9 +236,10 @@ class HybridCoupling:
         it, forgotten = 0, 0
         # with nothing remembered yet, iterate until converged (at most `warmup`): the memory starts good
         cap = self.iterations if self.W.shape[1] else max(self.iterations, self.warmup)
-        # an interface already balanced to the PCG tolerance against the loads needs nothing (at rest, a
-        # relative target would chase round-off and teach the memory noise)
-        floor = tol * s.c_stiff * float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext))) / b_norm
+        # an interface already balanced to 1e-6 of the loads (or the PCG tolerance) needs nothing: at
+        # rest a relative target chases round-off and teaches the memory noise (a 5,000-step run of
+        # the beams diverged that way)
+        floor = max(tol, 1e-6) * s.c_stiff * float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext))) / b_norm
         # the memory's pairs must be exact: the responses are solved tighter than the step (float64)
         tight = min(tol, 1e-12) if s.np_dtype == np.float64 else tol
         while it < cap and rel > max(self.tolerance * first, floor):
