@@ -298,7 +298,11 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                        disable=not progress, file=sys.stderr, dynamic_ncols=True, initial=sim.step_index,
                        total=settings.steps)
             for step in bar:
-                stats = sim.step()
+                try:
+                    stats = sim.step()
+                except FloatingPointError as exc:  # the solver met a non-finite state
+                    raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
+                                           f"or more damping") from None
                 writer.add_step(stats)
                 if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)):
                     raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
