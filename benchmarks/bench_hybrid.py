@@ -27,9 +27,9 @@ from benchmarks.records import append_records
 
 
 #: (label, corotational, coupling_iterations, coupling_tolerance): Algorithm 1 as the paper runs it (one
-#: correction per step) in small-strain and co-rotational form, and the adaptive default (up to 20
-#: iterations until the interface residual fell 1000x)
-MODES = (("linear k=1", False, 1, 1e-3), ("corotational k=1", True, 1, 1e-3),
+#: correction per step) in small-strain and co-rotational form, co-rotational with up to 3, and the
+#: adaptive default (up to 20 iterations until the interface residual fell 1000x)
+MODES = (("linear k=1", False, 1, 1e-3), ("corotational k=1", True, 1, 1e-3), ("corotational k<=3", True, 3, 1e-3),
          ("corotational adaptive", True, 20, 1e-3))
 
 

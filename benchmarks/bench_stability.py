@@ -26,11 +26,13 @@ from benchmarks.records import append_records
 
 
 def simulate(model, boundary, settings, steps):
+    from tqdm import tqdm
+
     from simulate.simulation import Simulation
 
     sim = Simulation(model, boundary, settings, device="cpu")
     energy, walls, coupling, cg = [], [], [], []
-    for _ in range(steps):
+    for _ in tqdm(range(steps), desc=settings.coupling, unit="step", mininterval=5.0):
         st = sim.step()
         energy.append((st.kinetic_energy, st.elastic_energy, st.external_work))
         walls.append(st.wall_s)
@@ -96,18 +98,24 @@ def main(argv=None) -> int:
         import matplotlib.pyplot as plt
     except ImportError:
         return 0
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7.5), sharex=True)
     t = np.arange(1, len(h["walls"]) + 1) * scene.solver.dt
     for mode, run in runs.items():
         e = run["energy"]
-        axes[0].plot(t[: len(e)], e[:, 0] + e[:, 1] - e[:, 2], label=f"{mode}: kinetic + elastic - work")
-    axes[0].set_ylabel("H [J]")
-    axes[0].legend(fontsize=8)
-    axes[1].semilogy(t[: len(h["walls"])], np.maximum(h["walls"], 1e-6), label="hybrid step [s]")
-    axes[1].semilogy(t[: len(m["walls"])], np.maximum(m["walls"], 1e-6), label="monolithic step [s]")
-    axes[1].set_xlabel("t [s]")
-    axes[1].legend(fontsize=8)
-    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s")
+        n = len(e)
+        axes[0].semilogy(t[:n], np.maximum(e[:, 0], 1e-300), label=f"{mode}: kinetic")
+        H = e[:, 0] + e[:, 1] - e[:, 2]
+        rise = (H - np.minimum.accumulate(H)) / max(np.abs(e[:, 2]).max(), 1e-300)
+        axes[1].semilogy(t[:n], np.maximum(rise, 1e-18), label=f"{mode}: rise of H over its running minimum")
+        axes[2].semilogy(t[:n], np.maximum(run["walls"], 1e-6), label=f"{mode} step [s]", lw=0.6)
+    axes[0].set_ylabel("J")
+    axes[1].set_ylabel("/ max |work|")
+    axes[2].set_ylabel("s")
+    axes[2].set_xlabel("t [s]")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s "
+                      "(H = kinetic + elastic - work; 1e-18 = none)")
     fig.tight_layout()
     fig.savefig(args.png, dpi=110)
     return 0

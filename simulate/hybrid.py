@@ -18,8 +18,8 @@ Algorithm 1 as implemented: (1) one domain-parallel solve around the predicted i
    iterations changed in the step's increment (written as ``efg_correction``).
 
 A local correction cannot move a floating sub-domain by itself (benchmarks/NOTES.md), so the
-correction is two-level: each pair (d, S d = (A z)_G) is kept in a **memory** (S-orthonormal when
-learnt) carried across iterations and time steps, and a correction is the Galerkin solve in the
+correction is two-level: each pair (d, S d = (A z)_G) is kept in a **memory** (as measured, at unit
+energy) carried across iterations and time steps, and a correction is the Galerkin solve in the
 remembered directions (with their measured Gram matrix) plus the EFG correction of what is left, made
 S-orthogonal to them (deflation). Within a step this is a Krylov method with full memory (GCR);
 across steps the memory keeps what the interface learned, so in small strain one coupling iteration
@@ -104,7 +104,7 @@ class HybridCoupling:
         self._around_elements = np.unique(e)
         self._around = self._around[:, self._around_elements]
         self._n_gnodes = len(nodes)
-        self.W = np.zeros((n_g, 0))  # remembered directions, S-orthonormal when learnt: W^T S W ~ I
+        self.W = np.zeros((n_g, 0))  # remembered directions, as measured, unit energy: diag(W^T S W) = 1
         self.SW = np.zeros((n_g, 0))  # and their measured responses S W
         self._ginv = None  # (W^T S W)^+, recomputed when the memory changes
         zeros = np.zeros((sim.n_nodes, 3))
@@ -153,8 +153,8 @@ class HybridCoupling:
         return (self.E3_free @ delta)[self.gamma_local]
 
     def _gram_inverse(self) -> np.ndarray:
-        """(W^T S W)^+ of the memory as measured, symmetrised: pairs learnt at different times (before
-        and after the rotations moved) are not exactly S-orthonormal to each other, so do not assume I."""
+        """(W^T S W)^+ of the memory as measured, symmetrised (the pairs are not orthogonalised; the
+        pseudo-inverse drops combinations of nearly dependent ones)."""
         if self._ginv is None:
             G = self.W.T @ self.SW
             lam, V = np.linalg.eigh(0.5 * (G + G.T))
@@ -195,19 +195,19 @@ class HybridCoupling:
         return out.reshape(-1, V.shape[1])[self._slot]
 
     def _remember(self, d: np.ndarray, Sd: np.ndarray) -> None:
-        """Add a measured pair (d, S d), made S-orthogonal to the memory (for its conditioning) and of
-        unit energy. A pair whose new part is small is left out: normalising would amplify round-off."""
+        """Add a measured pair (d, S d), scaled to unit energy, unless the memory already spans it (its
+        energy outside the memory's span, from the Gram matrix, under 1e-3 of its energy: it would add
+        only round-off). The pair is kept as measured, not orthogonalised against the memory: subtracting
+        remembered pairs would add their measurement errors to it, and over hundreds of steps those
+        errors compound (a bar at rest relearnt its memory every step that way)."""
         energy = float(d @ Sd)
         if not energy > 0.0:
             return
-        for _ in range(2):
-            c = self._gram_inverse() @ (self.SW.T @ d)
-            d = d - self.W @ c
-            Sd = Sd - self.SW @ c
-        new = float(d @ Sd)
+        proj = self.SW.T @ d
+        new = energy - float(proj @ (self._gram_inverse() @ proj))
         if not new > 1e-3 * energy:
-            return  # already known (or S's change since then is all that is left)
-        scale = 1.0 / np.sqrt(new)
+            return
+        scale = 1.0 / np.sqrt(energy)
         keep = max(self.memory_size - 1, 0)
         self.W = np.column_stack([self.W[:, -keep:] if keep else self.W[:, :0], d * scale])
         self.SW = np.column_stack([self.SW[:, -keep:] if keep else self.SW[:, :0], Sd * scale])
@@ -236,10 +236,13 @@ class HybridCoupling:
         it, forgotten = 0, 0
         # with nothing remembered yet, iterate until converged (at most `warmup`): the memory starts good
         cap = self.iterations if self.W.shape[1] else max(self.iterations, self.warmup)
-        # an interface already balanced to 1e-6 of the loads (or the PCG tolerance) needs nothing: at
-        # rest a relative target chases round-off and teaches the memory noise (a 5,000-step run of
-        # the beams diverged that way)
-        floor = max(tol, 1e-6) * s.c_stiff * float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext))) / b_norm
+        # an interface already balanced to 1e-6 of the loads (a tighter coupling tolerance if asked,
+        # never below the PCG's) needs nothing: at rest a relative target chases round-off and teaches
+        # the memory noise (a 5,000-step run of the beams diverged that way). The loads in b's units:
+        # the step's impulse dt f_ext (dynamic; f_ext static) plus the prescribed motion's A g.
+        f_ext = float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext)))
+        loads = (s.settings.dt * f_ext if s.dynamic else f_ext) + float(np.sqrt(wp.utils.array_inner(s._Ag, s._Ag)))
+        floor = max(tol, min(1e-6, self.tolerance)) * loads / b_norm
         # the memory's pairs must be exact: the responses are solved tighter than the step (float64)
         tight = min(tol, 1e-12) if s.np_dtype == np.float64 else tol
         while it < cap and rel > max(self.tolerance * first, floor):

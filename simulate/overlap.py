@@ -59,10 +59,12 @@ def element_subdomains(model: Model) -> np.ndarray:
     faces = np.array(((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)))
     f = np.sort(hexes[:, faces], axis=2).reshape(-1, 4).astype(np.int64)
     owner = np.repeat(np.arange(len(hexes)), 6)
-    _, inv = np.unique(f, axis=0, return_inverse=True)
-    order = np.argsort(inv, kind="stable")
-    inv_s, own_s = inv[order], owner[order]
-    pair = inv_s[1:] == inv_s[:-1]
+    # a face as two int64 keys (sorted node pairs); equal faces sort next to each other
+    n = np.int64(model.mesh.n_nodes)
+    k1, k2 = f[:, 0] * n + f[:, 1], f[:, 2] * n + f[:, 3]
+    order = np.lexsort((k2, k1))
+    k1, k2, own_s = k1[order], k2[order], owner[order]
+    pair = (k1[1:] == k1[:-1]) & (k2[1:] == k2[:-1])
     a, b = own_s[:-1][pair], own_s[1:][pair]
     same = model.mesh.material[a] == model.mesh.material[b]
     g = sparse.csr_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(len(hexes), len(hexes)))
@@ -81,10 +83,11 @@ def interface_nodes(model: Model) -> np.ndarray:
     return hi > lo
 
 
-def overlap_elements(model: Model, layers: int) -> np.ndarray:
-    """Elements within ``layers`` rings of the interface (ring 1: elements touching an interface node)."""
+def overlap_elements(model: Model, layers: int, interface: np.ndarray | None = None) -> np.ndarray:
+    """Elements within ``layers`` rings of the interface (ring 1: elements touching an interface node);
+    ``interface``: interface_nodes(model), when the caller has it."""
     hexes = model.mesh.hexes
-    marked = interface_nodes(model)
+    marked = interface_nodes(model) if interface is None else interface.copy()
     chosen = np.zeros(model.mesh.n_elements, bool)
     for _ in range(layers):
         ring = marked[hexes].any(axis=1) & ~chosen
@@ -98,7 +101,8 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
     """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large overlaps)."""
     mesh = model.mesh
     t0 = time.perf_counter()
-    elems = overlap_elements(model, layers)
+    interface_all = interface_nodes(model)
+    elems = overlap_elements(model, layers, interface_all)
     if elems.size == 0:
         raise ValueError("no interface between sub-domains: a homogeneous scene needs no overlap")
     g_nodes, local = np.unique(mesh.hexes[elems].reshape(-1), return_inverse=True)
@@ -110,7 +114,7 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
     in_outside = np.zeros(mesh.n_nodes, bool)
     in_outside[mesh.hexes[outside].reshape(-1)] = True
     boundary = in_outside[g_nodes]
-    interface = interface_nodes(model)[g_nodes]
+    interface = interface_all[g_nodes]
 
     E_mod = np.array([mt.E for mt in model.materials])
     m_mat = meshless.material_parameter(E_mod)
@@ -135,7 +139,7 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
     Emat = sparse.csr_matrix((E_vals, D.indices, D.indptr), shape=(n, n))
     pts, wts = hex8.gauss_2x2x2()
     N = hex8.shape_functions(pts)  # (8 q, 8 a)
-    gp_ptr, support, phi, dphi, _ = meshless.gauss_shape_functions_parallel(
+    gp_ptr, support, phi, dphi, _ = meshless.gauss_shape_functions(
         hexes.astype(np.int64), X, m, radius, h_elem, D.indptr.astype(np.int64), D.indices.astype(np.int64),
         d_data, N)
     t2 = time.perf_counter()
@@ -151,23 +155,13 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
 def _assemble(model, elems, hexes, X, mat, gp_ptr, support, phi, dphi, n):
     """EFG stiffness sum_q B_q^T C_q B_q w_q (3n, 3n) and row-sum lumped mass (n,) on the background hexes."""
     pts, wts = hex8.gauss_2x2x2()
-    Cs = [hex8.isotropic_elasticity(mt.E, mt.nu) for mt in model.materials]
+    dN = hex8.shape_gradients_reference(pts)  # (8 q, 8 a, 3)
+    J = np.einsum("eai,qak->eqik", X[hexes], dN)
+    wq = (wts[None, :] * np.linalg.det(J)).reshape(-1)  # (8B,) in Gauss point order
+    lame = np.array([hex8.lame_parameters(mt.E, mt.nu) for mt in model.materials])
     rho = np.array([mt.density for mt in model.materials])
-    Kr, Kc, Kv = [], [], []
-    Mv = np.zeros(n)
-    for e_local in range(len(elems)):
-        _, detJ = hex8.physical_gradients(X[hexes[e_local]], pts)
-        C = Cs[mat[e_local]]
-        for q in range(8):
-            lo, hi = gp_ptr[8 * e_local + q], gp_ptr[8 * e_local + q + 1]
-            I = support[lo:hi]
-            B = hex8.strain_displacement(dphi[lo:hi][None])[0]  # (6, 3 s)
-            wq = wts[q] * detJ[q]
-            dofs = (3 * I[:, None] + np.arange(3)[None, :]).reshape(-1)
-            Kr.append(np.repeat(dofs, dofs.size))
-            Kc.append(np.tile(dofs, dofs.size))
-            Kv.append((B.T @ C @ B * wq).reshape(-1))
-            Mv[I] += rho[mat[e_local]] * phi[lo:hi] * wq
-    K = sparse.csr_matrix((np.concatenate(Kv), (np.concatenate(Kr), np.concatenate(Kc))), shape=(3 * n, 3 * n))
+    per_q = np.repeat(mat, 8)
+    indptr, cols, blocks, Mv = meshless.efg_stiffness(gp_ptr, support, phi, dphi, wq, lame[per_q, 0],
+                                                      lame[per_q, 1], rho[per_q], n)
+    K = sparse.bsr_matrix((blocks, cols, indptr), shape=(3 * n, 3 * n)).tocsr()
     return K, Mv
-

@@ -97,6 +97,22 @@ def test_one_coupling_iteration_per_step_follows_the_monolithic_run():
     assert worst < 1e-2, worst
 
 
+def test_the_memory_stays_exact_over_a_long_run():
+    """Measured pairs of a symmetric S have a symmetric Gram matrix W^T S W. Kept as measured, the
+    memory's stays symmetric to round-off over 120 steps and is never found stale (measured: 1.4e-10).
+    Orthogonalising each new pair against the memory (the previous version) compounded the pairs'
+    errors: the asymmetry grew to 4e-1 by step 100 and the memory was relearnt at steps 101 and 143."""
+    model, rb, base = _dynamic_bar(30.0, corotational=False)
+    sim = Simulation(model, rb, SolverSettings(**base, coupling="hybrid", coupling_iterations=1,
+                                               coupling_tolerance=1e-3), device="cpu")
+    for _ in range(120):
+        sim.step()
+        assert sim.coupling.stats.forgotten == 0
+    G = sim.coupling.W.T @ sim.coupling.SW
+    assert G.shape[0] > 20
+    assert np.abs(G - G.T).max() <= 1e-6 * np.abs(np.diag(G)).max()
+
+
 def test_the_memory_is_kept_in_the_corotated_frame(rng):
     """A rigid rotation of the whole state rotates S node by node (S' = Q S Q^T): the remembered pairs,
     carried in the co-rotated frame, predict the rotated operator as well as the unrotated one."""

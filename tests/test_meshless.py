@@ -166,7 +166,37 @@ def test_gauss_shape_functions_on_threads_equal_the_serial_ones():
     N = hex8.shape_functions(hex8.gauss_2x2x2()[0])
     h = np.full(mesh.n_elements, 0.01)
     args = (mesh.hexes.astype(np.int64), mesh.nodes, m, radius, h, indptr, src, dist, N)
-    serial = ml.gauss_shape_functions(*args)
-    threaded = ml.gauss_shape_functions_parallel(*args, min_chunk=50)
+    serial = ml.gauss_shape_functions(*args, min_chunk=10**9)
+    threaded = ml.gauss_shape_functions(*args, min_chunk=50)
     for a, b in zip(serial, threaded, strict=True):
         assert np.array_equal(a, b)
+
+
+def test_efg_stiffness_blocks_equal_the_voigt_product_at_every_gauss_point(rng):
+    """The block assembly (lam g_I g_J^T + mu g_J g_I^T + mu g_I.g_J 1, straight into sparse form)
+    equals sum_q B_q^T C_q B_q w_q formed with the FE strain-displacement matrix, for two isotropic
+    materials of different Poisson ratio; the lumped mass equals sum_q rho_q phi_q w_q."""
+    from scipy import sparse
+
+    from simulate import hex8
+
+    n, q_count = 30, 12
+    sup_lists = [np.sort(rng.choice(n, rng.integers(5, 12), replace=False)) for _ in range(q_count)]
+    gp_ptr = np.concatenate([[0], np.cumsum([len(s) for s in sup_lists])]).astype(np.int64)
+    sup = np.concatenate(sup_lists).astype(np.int64)
+    phi, dphi = rng.random(sup.size), rng.normal(size=(sup.size, 3))
+    wq, rho = rng.uniform(0.5, 2.0, q_count), rng.uniform(900, 1100, q_count)
+    E, nu = rng.uniform(1e6, 1e8, q_count), rng.choice([0.25, 0.45], q_count)
+    lam_mu = np.array([hex8.lame_parameters(e, v) for e, v in zip(E, nu, strict=True)])
+    indptr, cols, blocks, mass = ml.efg_stiffness(gp_ptr, sup, phi, dphi, wq, lam_mu[:, 0], lam_mu[:, 1], rho, n,
+                                                  min_chunk=7)  # several chunks on threads
+    K = sparse.bsr_matrix((blocks, cols, indptr), shape=(3 * n, 3 * n)).toarray()
+    K_ref, M_ref = np.zeros((3 * n, 3 * n)), np.zeros(n)
+    for g in range(q_count):
+        lo, hi = gp_ptr[g], gp_ptr[g + 1]
+        B = hex8.strain_displacement(dphi[lo:hi][None])[0]
+        dofs = (3 * sup[lo:hi, None] + np.arange(3)).reshape(-1)
+        K_ref[np.ix_(dofs, dofs)] += B.T @ hex8.isotropic_elasticity(E[g], nu[g]) @ B * wq[g]
+        M_ref[sup[lo:hi]] += rho[g] * phi[lo:hi] * wq[g]
+    assert np.abs(K - K_ref).max() <= 1e-12 * np.abs(K_ref).max()
+    assert np.allclose(mass, M_ref, rtol=1e-13, atol=0)
