@@ -20,8 +20,9 @@ solver:
   rayleigh: {alpha: 0.5, beta: 0.0005}
   coupling: hybrid
   coupling_iterations: 1             # Algorithm 1 as the paper runs it: one correction per step
-  # small strain: under co-rotation the coupling's interface memory goes stale every few steps and
-  # costs 3-30x (benchmarks/RESULTS.md, "Hybrid FEM/EFG coupling"); this load bends it by < 4% of its length
+  # small strain: under co-rotation the coupling's interface memory goes stale; one correction per
+  # step then lets 8-53% errors through, converging costs 5-9x (benchmarks/RESULTS.md, "Hybrid
+  # FEM/EFG coupling"); this load bends it by < 4% of its length
   corotational: false
   precision: float64
   tolerance: 1.0e-8
