@@ -11,6 +11,7 @@ label 2 has 8e8 / contrast. Error: relative L2 norm of the displacement against 
 at the last step and the worst step; time: mean and median wall time per step over the monolithic
 one's (same machine, same run: compare as ratios). k = coupling iterations per step (each one more
 domain-parallel solve); "relearnt" counts the steps whose interface memory was found stale.
+The sweep (`--sweep`): one static small-strain solve from an empty memory, error after k iterations.
 """
 
 from __future__ import annotations
@@ -65,6 +66,29 @@ def run_pair(model, rb, steps, corotational, device="cpu", **kw):
                 cg_ratio=sum(cg_sim) / sum(cg_ref))
 
 
+def iteration_sweep(model, rb, counts, device="cpu"):
+    """One static solve, small strain, the memory empty (no warm-up): error against the monolithic
+    solve and time after k coupling iterations, for each k in counts: how the coupling approaches the
+    monolithic solution from nothing remembered."""
+    from simulate.settings import SolverSettings
+    from simulate.simulation import Simulation
+
+    base = dict(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-12, max_iterations=20000,
+                precision="float64")
+    ref = Simulation(model, rb, SolverSettings(**base), device=device)
+    t_ref = ref.step().wall_s
+    u_ref = ref.displacement()
+    rows = []
+    for k in counts:
+        sim = Simulation(model, rb, SolverSettings(**base, coupling="hybrid", coupling_iterations=k,
+                                                   coupling_tolerance=1e-14, coupling_warmup=0), device=device)
+        st = sim.step()
+        rows.append({"coupling_iterations": k, "iterations_done": sim.coupling.stats.iterations,
+                     "rel_l2_error": float(np.linalg.norm(sim.displacement() - u_ref) / np.linalg.norm(u_ref)),
+                     "interface_residual": sim.coupling.stats.residual, "time_ratio": st.wall_s / t_ref})
+    return rows
+
+
 def main(argv=None) -> int:
     from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, Traction, resolve
     from simulate.model import Material, Model
@@ -72,12 +96,14 @@ def main(argv=None) -> int:
     from workflows.phantoms import PHANTOMS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=30, help="time steps of the side-by-side runs (0: sweep only)")
     ap.add_argument("--contrasts", type=float, nargs="+", default=[1, 30, 1000, 1e4])
     ap.add_argument("--traction", type=float, default=2e4)
     ap.add_argument("--scenes", nargs="+", default=["bar", "beams"])
     ap.add_argument("--modes", nargs="+", default=[m[0] for m in MODES], choices=[m[0] for m in MODES])
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--sweep", type=int, nargs="*", default=[1, 2, 4, 8, 16, 32, 64],
+                    help="coupling iterations of the static sweep (none: skip it)")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results.jsonl"))
     args = ap.parse_args(argv)
     import warp as wp
@@ -101,7 +127,10 @@ def main(argv=None) -> int:
                     "steps": args.steps, "traction": args.traction, "device": args.device,
                     "cpu": platform.processor() or platform.machine(),
                     "date": time.strftime("%Y-%m-%d")}
-            for label, corot, k, tol in (m for m in MODES if m[0] in args.modes):
+            for row in iteration_sweep(model, rb, args.sweep, args.device) if args.sweep else ():
+                records.append({**base, "bench": "hybrid_sweep", **row})
+                print(json.dumps(records[-1]), flush=True)
+            for label, corot, k, tol in (m for m in MODES if m[0] in args.modes and args.steps > 0):
                 r = run_pair(model, rb, args.steps, corot, args.device, coupling="hybrid", coupling_iterations=k,
                              coupling_tolerance=tol)
                 records.append({**base, "mode": label, "corotational": corot, "coupling_iterations": k,

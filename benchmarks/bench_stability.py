@@ -114,8 +114,8 @@ def main(argv=None) -> int:
     axes[2].set_xlabel("t [s]")
     for ax in axes:
         ax.legend(fontsize=8)
-    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s "
-                      "(H = kinetic + elastic - work; 1e-18 = none)")
+    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s\n"
+                      "H = kinetic + elastic - work; a rise of 1e-18 is none", fontsize=10)
     fig.tight_layout()
     fig.savefig(args.png, dpi=110)
     return 0

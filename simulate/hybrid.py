@@ -107,6 +107,7 @@ class HybridCoupling:
         self.W = np.zeros((n_g, 0))  # remembered directions, as measured, unit energy: diag(W^T S W) = 1
         self.SW = np.zeros((n_g, 0))  # and their measured responses S W
         self._ginv = None  # (W^T S W)^+, recomputed when the memory changes
+        self._Q = None  # (n, 3, 3) interface node rotations of the current solve (co-rotational)
         zeros = np.zeros((sim.n_nodes, 3))
         self._rhs, self._Az, self._r, self._yd, self._xg, self._y1, self._z, self._zero_b, self._corr = (
             sim._vec3_array(zeros) for _ in range(9))
@@ -144,13 +145,19 @@ class HybridCoupling:
         return self._r.numpy().astype(np.float64).reshape(-1)[self.gamma_dofs]
 
     def _efg(self, r: np.ndarray) -> np.ndarray:
-        """The material-aware EFG correction of an interface residual (steps 2-3)."""
+        """The material-aware EFG correction of an interface residual (steps 2-3). Under co-rotation
+        the overlap's (unrotated) EFG system is applied in each interface node's co-rotated frame,
+        as the warped FE stiffness is: Q E(Q^T r)."""
         if self.preconditioner == "none":
             return r.copy()
+        Q = self._Q
+        if Q is not None:
+            r = self._rotate(Q, r[:, None], transpose=True)[:, 0]
         r_local = np.zeros(self.E3_free.shape[0])
         r_local[self.gamma_local] = r
         delta = self.lu.solve(self.E3_free.T @ r_local)
-        return (self.E3_free @ delta)[self.gamma_local]
+        d = (self.E3_free @ delta)[self.gamma_local]
+        return d if Q is None else self._rotate(Q, d[:, None])[:, 0]
 
     def _gram_inverse(self) -> np.ndarray:
         """(W^T S W)^+ of the memory as measured, symmetrised (the pairs are not orthogonalised; the
@@ -224,7 +231,7 @@ class HybridCoupling:
         """Solve A y = b (b lifted and masked to the independent DoFs); y holds the warm start."""
         s, k = self.sim, self.sim.k
         b_norm = float(np.sqrt(wp.utils.array_inner(b, b))) or 1.0
-        Q = self._node_rotations() if s.settings.corotational else None
+        Q = self._Q = self._node_rotations() if s.settings.corotational else None
         if Q is not None:  # the remembered pairs, from their co-rotated frame into today's
             self.W, self.SW = self._rotate(Q, self.W), self._rotate(Q, self.SW)
         # step 1: domain solve around the predicted interface values (the warm start)
