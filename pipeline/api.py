@@ -263,6 +263,14 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     except RuntimeError as exc:
         raise InputError(scene.path, "solver.device" if device is None else "--device", str(exc)) from None
     sim = Simulation(model, boundary, settings, device=dev)
+    if sim.coupling is not None and settings.corotational and settings.coupling_iterations < 20:
+        log(f"simulate: note: hybrid coupling under co-rotation with coupling_iterations "
+            f"{settings.coupling_iterations}: in the bar and beams benchmarks 1 per step strayed up to 53% "
+            "from the monolithic run, 3 up to 15% (benchmarks/RESULTS.md); use 20, or corotational: false "
+            "for small strain")
+    if sim.coupling is not None and settings.precision == "float32":
+        log("simulate: note: hybrid coupling in float32: the interface memory needs exact responses; "
+            "use precision: float64")
     if any(scene.initial.velocity):
         # prescribed DoFs follow their targets: they start at rest
         sim.set_state(v=np.asarray(scene.initial.velocity)[None, :] * boundary.free_mask)

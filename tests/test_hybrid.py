@@ -175,3 +175,23 @@ output: {every: 1, png: false}
     overlap = vtu.cell_data["overlap"][0]
     assert sorted(np.flatnonzero(overlap)) == sorted(elements)
     assert "efg_correction" in vtu.point_data
+
+
+def test_the_simulate_stage_warns_of_co_rotation_with_few_coupling_iterations(tmp_path, capsys):
+    """Co-rotational hybrid runs with 1 or 3 coupling iterations per step strayed up to 53% and 15%
+    from the monolithic ones (benchmarks/RESULTS.md): the stage says so, once, and still runs."""
+    from pipeline.cli import main
+
+    scene = tmp_path / "rot.yaml"
+    scene.write_text("""name: rot
+volume: {phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e7, nu: 0.3, density: 1000.0}
+  2: {name: b, E: 3.0e5, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+solver: {dt: 0.01, steps: 1, coupling: hybrid, coupling_iterations: 1, precision: float64}
+output: {every: 1, png: false}
+""")
+    assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("hybrid coupling under co-rotation with coupling_iterations 1") == 1
