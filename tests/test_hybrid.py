@@ -144,23 +144,30 @@ def test_the_memory_is_kept_in_the_corotated_frame(rng):
     assert mismatch[1] <= 1.01 * mismatch[0] + 1e-9, mismatch
 
 
+def _two_beams_scene(path, solver: str, loads: str = "{}"):
+    """A small two-material scene file (8x2x2 beams phantom) with the given solver keys."""
+    path.write_text(f"""name: {path.stem}
+volume: {{phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}}
+materials:
+  1: {{name: a, E: 1.0e7, nu: 0.3, density: 1000.0}}
+  2: {{name: b, E: 3.0e5, nu: 0.3, density: 1000.0}}
+boundary: {{fixed: [{{face: xmin}}]}}
+loads: {loads}
+solver: {{dt: 0.01, {solver}}}
+output: {{every: 1, png: false}}
+""")
+    return path
+
+
 def test_pipeline_writes_the_overlap_and_the_correction_field(tmp_path):
     import meshio
     import h5py
 
     from pipeline.cli import main
 
-    scene = tmp_path / "two.yaml"
-    scene.write_text("""name: two
-volume: {phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}
-materials:
-  1: {name: a, E: 1.0e7, nu: 0.3, density: 1000.0}
-  2: {name: b, E: 3.0e5, nu: 0.3, density: 1000.0}
-boundary: {fixed: [{face: xmin}]}
-loads: {traction: [{face: xmax, value: [0, 0, -1.0e3]}]}
-solver: {dt: 0.01, steps: 3, coupling: hybrid, corotational: false, precision: float64, tolerance: 1.0e-10}
-output: {every: 1, png: false}
-""")
+    scene = _two_beams_scene(tmp_path / "two.yaml", "steps: 3, coupling: hybrid, corotational: false, "
+                             "precision: float64, tolerance: 1.0e-10",
+                             loads="{traction: [{face: xmax, value: [0, 0, -1.0e3]}]}")
     out = tmp_path / "out"
     assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
     with h5py.File(out / "results.h5") as f:
@@ -182,16 +189,8 @@ def test_the_simulate_stage_warns_of_co_rotation_with_few_coupling_iterations(tm
     from the monolithic ones (benchmarks/RESULTS.md): the stage says so, once, and still runs."""
     from pipeline.cli import main
 
-    scene = tmp_path / "rot.yaml"
-    scene.write_text("""name: rot
-volume: {phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}
-materials:
-  1: {name: a, E: 1.0e7, nu: 0.3, density: 1000.0}
-  2: {name: b, E: 3.0e5, nu: 0.3, density: 1000.0}
-boundary: {fixed: [{face: xmin}]}
-solver: {dt: 0.01, steps: 1, coupling: hybrid, coupling_iterations: 1, precision: float64}
-output: {every: 1, png: false}
-""")
+    scene = _two_beams_scene(tmp_path / "rot.yaml", "steps: 1, coupling: hybrid, coupling_iterations: 1, "
+                             "precision: float64")
     assert main(["run", str(scene), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert out.count("hybrid coupling under co-rotation with coupling_iterations 1") == 1
