@@ -87,7 +87,7 @@ def overlap_elements(model: Model, layers: int, interface: np.ndarray | None = N
     """Elements within ``layers`` rings of the interface (ring 1: elements touching an interface node);
     ``interface``: interface_nodes(model), when the caller has it."""
     hexes = model.mesh.hexes
-    marked = interface_nodes(model) if interface is None else interface.copy()
+    marked = interface_nodes(model) if interface is None else interface
     chosen = np.zeros(model.mesh.n_elements, bool)
     for _ in range(layers):
         ring = marked[hexes].any(axis=1) & ~chosen
@@ -143,7 +143,7 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
         hexes.astype(np.int64), X, m, radius, h_elem, D.indptr.astype(np.int64), D.indices.astype(np.int64),
         d_data, N)
     t2 = time.perf_counter()
-    K, Mv = (_assemble(model, elems, hexes, X, mat, gp_ptr, support, phi, dphi, n) if assemble
+    K, Mv = (_assemble(model, hexes, X, mat, gp_ptr, support, phi, dphi, n) if assemble
              else (None, None))
     t3 = time.perf_counter()
     n_support = int(gp_ptr[-1])
@@ -152,7 +152,7 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overl
                    seconds={"distances": t1 - t0, "shape_functions": t2 - t1, "assembly": t3 - t2})
 
 
-def _assemble(model, elems, hexes, X, mat, gp_ptr, support, phi, dphi, n):
+def _assemble(model, hexes, X, mat, gp_ptr, support, phi, dphi, n):
     """EFG stiffness sum_q B_q^T C_q B_q w_q (3n, 3n) and row-sum lumped mass (n,) on the background hexes."""
     pts, wts = hex8.gauss_2x2x2()
     dN = hex8.shape_gradients_reference(pts)  # (8 q, 8 a, 3)
