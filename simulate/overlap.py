@@ -97,11 +97,13 @@ def overlap_elements(model: Model, layers: int, interface: np.ndarray | None = N
     return np.flatnonzero(chosen).astype(np.int32)
 
 
-def build_overlap(model: Model, layers: int = 2, assemble: bool = True) -> Overlap:
-    """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large overlaps)."""
+def build_overlap(model: Model, layers: int = 2, assemble: bool = True,
+                  interface: np.ndarray | None = None) -> Overlap:
+    """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large
+    overlaps); ``interface``: interface_nodes(model), when the caller has it."""
     mesh = model.mesh
     t0 = time.perf_counter()
-    interface_all = interface_nodes(model)
+    interface_all = interface_nodes(model) if interface is None else interface
     elems = overlap_elements(model, layers, interface_all)
     if elems.size == 0:
         raise ValueError("no interface between sub-domains: a homogeneous scene needs no overlap")

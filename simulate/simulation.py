@@ -161,16 +161,17 @@ class Simulation:
 
     # ----------------------------------------------------------------- helpers
     def _build_coupling(self):
-        """The hybrid FEM/EFG coupling, when asked for and the model has two or more sub-domains."""
+        """The hybrid FEM/EFG coupling, when asked for and two sub-domains meet somewhere."""
         s = self.settings
         if s.coupling != "hybrid":
             return None
         from simulate.hybrid import HybridCoupling
-        from simulate.overlap import build_overlap, element_subdomains
+        from simulate.overlap import build_overlap, interface_nodes
 
-        if len(np.unique(element_subdomains(self.model))) < 2:
-            return None  # a homogeneous scene: no interface, no meshless layer
-        self.overlap = build_overlap(self.model, s.overlap_layers)
+        interface = interface_nodes(self.model)
+        if not interface.any():
+            return None  # homogeneous, or pieces that do not touch: no interface, no meshless layer
+        self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface)
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
 

@@ -67,6 +67,20 @@ def test_a_homogeneous_scene_builds_no_meshless_layer():
     assert sim.coupling is None and not hasattr(sim, "overlap")
 
 
+def test_sub_domains_that_do_not_touch_build_no_meshless_layer():
+    """Two materials a voxel apart: two sub-domains but no interface, so nothing to couple (this
+    raised 'no interface between sub-domains' before)."""
+    labels = np.zeros((7, 3, 3), np.int32)
+    labels[:3], labels[4:] = 1, 2
+    model = Model(voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1}),
+                  (Material("a", 1, 1e6, 0.3, 1000.0), Material("b", 2, 3e7, 0.3, 1000.0)))
+    bc = resolve(model.mesh, BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),
+                                                             Constraint(Selection(face="xmax")))),
+                 model.lumped_mass())
+    sim = Simulation(model, bc, SolverSettings(**BASE, coupling="hybrid"), device="cpu")
+    assert sim.coupling is None and not hasattr(sim, "overlap")
+
+
 def _dynamic_bar(contrast: float, corotational: bool):
     model = _bar(contrast, shape=(12, 3, 3))
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
