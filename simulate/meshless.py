@@ -344,19 +344,20 @@ def _mls_into(x, X, sup, off, d, radius, dd, s, scale, with_grad, phi_out, dphi_
     v4 (5, 4) e0, gamma, dA gamma, dgamma, y."""
     A = AL[0]
     L = AL[1]
+    inv_scale = 1.0 / scale
     for a in range(4):
         for b in range(4):
             A[a, b] = 0.0
             L[a, b] = 0.0
     for i in range(s):
         I = sup[off + i]
-        ri = radius[I]
-        w, dw = _cubic(d[i] / ri)
+        inv_r = 1.0 / radius[I]
+        w, dw = _cubic(d[i] * inv_r)
         wdp[0, i] = w
-        wdp[1, i] = dw / ri
+        wdp[1, i] = dw * inv_r
         P[i, 0] = 1.0
         for k in range(3):
-            P[i, 1 + k] = (X[I, k] - x[k]) / scale
+            P[i, 1 + k] = (X[I, k] - x[k]) * inv_scale
         for a in range(4):
             pa = w * P[i, a]
             for b in range(a + 1):
@@ -378,20 +379,21 @@ def _mls_into(x, X, sup, off, d, radius, dd, s, scale, with_grad, phi_out, dphi_
         # dA @ gamma without forming dA: sum_i dw_ik P_i (P_i . gamma) + the shifted-basis terms
         for a in range(4):
             dAg[a] = 0.0
+        gk = gamma[1 + k]
         for i in range(s):
             w, pg = wdp[0, i], wdp[2, i]
             dwk = wdp[1, i] * dd[i, k]
-            for a in range(4):
-                dAg[a] += dwk * P[i, a] * pg
             # d P[i, 1 + k] / dx_k = -1 / scale, in both factors of w P P^T
+            ws = w * inv_scale
+            c = dwk * pg - ws * gk
             for a in range(4):
-                dAg[a] += -w / scale * (P[i, a] * gamma[1 + k])
-            dAg[1 + k] += -w / scale * pg
+                dAg[a] += c * P[i, a]
+            dAg[1 + k] -= ws * pg
         _chol4_solve(L, dAg, dgamma, y)
         for i in range(s):
             Pdg = P[i, 0] * dgamma[0] + P[i, 1] * dgamma[1] + P[i, 2] * dgamma[2] + P[i, 3] * dgamma[3]
             w = wdp[0, i]
-            dphi_out[off + i, k] = wdp[1, i] * dd[i, k] * wdp[2, i] + w * (-gamma[1 + k] / scale) - w * Pdg
+            dphi_out[off + i, k] = wdp[1, i] * dd[i, k] * wdp[2, i] - w * (gk * inv_scale + Pdg)
 
 
 @njit(cache=True)
