@@ -14,6 +14,7 @@ Each stage skips its work when its artifact's stored digest matches its inputs (
 from __future__ import annotations
 
 import datetime
+import shutil
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ import numpy as np
 from pipeline import __version__
 from pipeline.artifacts import atomic_file, digest, stored_digest, write_json
 from pipeline.errors import InputError
+from pipeline.pieces import check_pieces
 from pipeline.scene import Scene
 from preprocess.volume import Volume, file_sha256, make_volume, read_volume, write_volume
 
@@ -70,7 +72,11 @@ def preprocess_digest(scene: Scene) -> str:
     source = file_sha256(spec.path) if spec.path is not None and spec.path.is_file() else "phantom"
     # materials' properties do not change the labels: only which labels are materials does
     material_labels = sorted(m.label for m in scene.materials)
-    return digest("preprocess", scene.section_digest("volume", "preprocess", "unknown_labels"), source,
+    # remove_unheld keeps the pieces the boundary touches: then the labels depend on the boundary too
+    from preprocess.operations import RemoveUnheld
+
+    held = ("boundary",) if any(isinstance(op, RemoveUnheld) for op in scene.preprocess) else ()
+    return digest("preprocess", scene.section_digest("volume", "preprocess", "unknown_labels", *held), source,
                   str(material_labels), str(sorted(scene.void_labels)))
 
 
@@ -229,6 +235,14 @@ def simulate_digest(scene: Scene, model_digest: str) -> str:
                   str(scene.output.every))
 
 
+def resume_digest(scene: Scene, model_digest: str) -> str:
+    """What a partial run may be resumed under: the same model, loads, boundary, initial state and time
+    axis; the solver's other settings (tolerance, iterations, precision, policy) may change."""
+    s = scene.solver
+    return digest("resume", model_digest, scene.section_digest("boundary", "loads", "initial"),
+                  str(scene.output.every), s.analysis, repr(s.dt), str(s.corotational), s.coupling)
+
+
 def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str | None = None,
                    progress: bool = True, log: Log = print, resume: bool = False) -> Path:
     import h5py
@@ -237,6 +251,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     from simulate.boundary import SelectionError, resolve
     from simulate.model import read_model
     from simulate.results import ResultsWriter, partial_digest
+    from simulate.kernels.pcg import NON_FINITE
     from simulate.simulation import Simulation, pick_device
     from simulate.stress import element_stress, von_mises
 
@@ -257,6 +272,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         boundary = resolve(model.mesh, scene.boundary, model.lumped_mass())
     except SelectionError as exc:
         raise InputError(scene.path, exc.source, str(exc)) from None
+    check_pieces(scene, model, boundary, log)  # a static piece nothing holds is an InputError (pipeline.pieces)
     settings = scene.solver
     try:
         dev = pick_device(device or settings.device)
@@ -269,15 +285,15 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             "from the monolithic run, 3 up to 15% (benchmarks/RESULTS.md); use 20, or corotational: false "
             "for small strain")
     if sim.coupling is not None and settings.precision == "float32":
-        log("simulate: note: hybrid coupling in float32: the interface memory needs exact responses; "
-            "use precision: float64")
+        log("simulate: note: hybrid coupling solves in float64 (its interface memory needs exact responses)")
     if any(scene.initial.velocity):
         # prescribed DoFs follow their targets: they start at rest
         sim.set_state(v=np.asarray(scene.initial.velocity)[None, :] * boundary.free_mask)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     every = scene.output.every
     field_dtype = np.float32 if settings.precision == "float32" else np.float64
-    resuming = resume and partial.is_file() and partial_digest(partial) == want
+    resumable = resume_digest(scene, model_digest)
+    resuming = resume and partial.is_file() and partial_digest(partial) == resumable
     if resume and not resuming:
         log(f"simulate: no matching {partial.name} to resume; starting from step 0")
 
@@ -286,19 +302,23 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         sigma = element_stress(model, u, settings.corotational)
         writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
                           sim.solver_guess(),
-                          sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None)
+                          sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None,
+                          prescribed_work=sim.prescribed_work, float32_corrections=sim.float32_corrections)
 
+    failed: list = []
+    policy = settings.on_failure
     with atomic_file(target) as tmp:
         if resuming:
-            partial.replace(tmp)
+            shutil.copyfile(partial, tmp)  # the partial stays until the resumed run is complete
             writer = ResultsWriter(tmp, model, field_dtype, want, resume=True)
             ck = writer.checkpoint()
-            sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess)
+            sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
+                        ck.float32_corrections)
             log(f"simulate: resuming {partial.name} at step {ck.step}")
         else:
-            partial.unlink(missing_ok=True)
             writer = ResultsWriter(tmp, model, field_dtype, want,
-                                   overlap=sim.overlap if sim.coupling is not None else None)
+                                   overlap=sim.overlap if sim.coupling is not None else None,
+                                   resume_digest=resumable)
         try:
             if not resuming:
                 output(writer, 0, 0.0)
@@ -312,24 +332,46 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
                                            f"or more damping") from None
                 writer.add_step(stats)
-                if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)):
+                if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)) \
+                        or stats.failure == NON_FINITE:
+                    _keep_last_good(sim, writer)
                     raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
-                                           f"non-finite energy; try a smaller solver.dt or more damping")
+                                           f"non-finite state; try a smaller solver.dt or more damping")
+                if not stats.converged:
+                    failed.append(stats)
+                    what = _failure_line(stats, settings)
+                    if policy == "error":
+                        _keep_last_good(sim, writer)
+                        raise SimulationFailed(f"{what}; the state before it is kept in results.h5.partial "
+                                               "(change the solver settings and continue with --resume; "
+                                               "solver.on_failure: warn runs on)")
+                    if policy == "warn" and len(failed) <= 10:
+                        bar.write(f"simulate: warning: {what}", file=sys.stderr)
                 bar.set_postfix(cg=stats.cg_iterations, res=f"{stats.residual:.1e}")
                 if step % every == 0 or step == settings.steps:
                     output(writer, step, stats.time)
+            notes = list(sim.notes)
+            for note in notes[:5]:
+                log(f"simulate: note: {note}")
+            if failed:
+                log(f"simulate: {'warning: ' if policy == 'warn' else ''}{len(failed)} of {settings.steps} steps did "
+                    f"not converge (first: {_failure_line(failed[0], settings)}); marked in results.h5 "
+                    "series/converged and report.json")
             writer.close({
                 "scene": scene.text, "scene_path": str(scene.path), "hexcut_version": __version__,
                 "git_commit": git_commit(), "device": str(sim.device), "device_name": _device_name(sim.device),
                 "precision": settings.precision, "analysis": settings.analysis,
                 "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
                 "coupling": "hybrid" if sim.coupling is not None else "monolithic",
+                "element": getattr(model, "element", "hex8"), "on_failure": policy,
+                "failed_steps": len(failed), "notes": "\n".join(notes),
                 "started": started, "inputs_digest": want,
                 **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
                 "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             })
+            partial.unlink(missing_ok=True)
         except SimulationFailed:
-            writer.abort()  # a diverged state is no place to resume from
+            writer.abort(keep_as=partial)
             raise
         except BaseException:
             writer.abort(keep_as=partial)
@@ -340,6 +382,34 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         n_out = f["fields/step"].shape[0]
     log(f"simulate: {settings.steps} steps on {sim.device}, {n_out} output steps -> {target}")
     return target
+
+
+def _failure_line(stats, settings) -> str:
+    """One line: which step failed, why, and with what residual."""
+    from simulate.simulation import ENERGY_GROWTH, NONLINEAR_CAP, NONLINEAR_DIVERGED
+
+    why = {
+        "iteration_cap": f"PCG stopped at solver.max_iterations ({settings.max_iterations})",
+        "breakdown": "PCG broke down (p.Ap <= 0: the operator is not positive definite; a piece nothing holds, "
+                     "or a material out of range?)",
+        "stagnation": "PCG stagnated (the residual stopped falling)",
+        "non_finite": "the solve produced non-finite values",
+        NONLINEAR_CAP: f"the co-rotational fixed point did not settle in solver.nonlinear_iterations "
+                       f"({settings.nonlinear_iterations}) (try solver.load_step_halving or more steps)",
+        NONLINEAR_DIVERGED: "the co-rotational fixed point diverged (its increments kept growing; try "
+                            "solver.load_step_halving or more load steps)",
+        ENERGY_GROWTH: f"the elastic energy ({stats.elastic_energy:.3g} J) exceeds twice the work done "
+                       f"({stats.external_work + stats.prescribed_work:.3g} J): the fixed point ran away",
+    }.get(stats.failure, stats.failure)
+    return (f"step {stats.step} (t = {stats.time:g} s) did not converge: {why}; relative residual "
+            f"{stats.residual:.3g} (solver.tolerance {settings.tolerance:g})")
+
+
+def _keep_last_good(sim, writer) -> None:
+    """Put the state before the failed step into the checkpoint, so the partial file resumes from it."""
+    sim.rewind()
+    writer.write_checkpoint(sim.step_index, sim.time, sim.external_work, sim.displacement(), sim.velocity(),
+                            sim.solver_guess(), sim.prescribed_work, sim.float32_corrections)
 
 
 def _device_name(device) -> str:

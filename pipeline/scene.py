@@ -29,7 +29,10 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, segments_in
 from simulate.model import Material
-from simulate.settings import ANALYSES, COUPLINGS, DEVICES, PRECISIONS, SolverSettings
+from simulate.settings import ANALYSES, COUPLINGS, DEVICES, FAILURE_POLICIES, PRECISIONS, SolverSettings
+
+#: element formulations (simulate.hex8.element_stiffness)
+ELEMENTS = ("hex8", "hex8-bbar")
 
 OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
 
@@ -57,6 +60,7 @@ class MeshSpec:
     min_subdomain_voxels: int = 1  #: smaller connected pieces of one material are merged or dropped
     small_subdomains: str = "merge"  #: "merge" into the neighbour holding most faces, or "drop"
     refine: tuple = ()  #: boxes ((lo, hi), ...) [m] kept at the finest level
+    element: str = "hex8"  #: ELEMENTS: "hex8" (full integration) or "hex8-bbar" (locking-free, nu near 0.5)
 
 
 @dataclass(frozen=True)
@@ -255,10 +259,11 @@ def load_scene(path: Path | str) -> Scene:
         if m.label in void_labels:
             top.fail(f"label {m.label} is both a material and void", "void_labels")
     unknown_labels = top.choice("unknown_labels", UNKNOWN_LABEL_POLICIES, "error")
-    preprocess = _preprocess(top, labels)
+    boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})
+    preprocess = _preprocess(top, labels, boundary)  # remove_unheld judges pieces by the boundary
 
     msec = top.sub("mesh")
-    msec.allow({"coarsen", "max_level", "min_subdomain_voxels", "small_subdomains", "refine"})
+    msec.allow({"coarsen", "max_level", "min_subdomain_voxels", "small_subdomains", "refine", "element"})
     refine = []
     for e in _entries(msec, "refine"):
         e.allow({"box"})
@@ -266,10 +271,9 @@ def load_scene(path: Path | str) -> Scene:
     mesh = MeshSpec(coarsen=msec.integer("coarsen", 1, ge=1), max_level=msec.integer("max_level", 0, ge=0),
                     min_subdomain_voxels=msec.integer("min_subdomain_voxels", 1, ge=1),
                     small_subdomains=msec.choice("small_subdomains", ("merge", "drop"), "merge"),
-                    refine=tuple(refine))
+                    refine=tuple(refine), element=msec.choice("element", ELEMENTS, "hex8"))
 
     solver = _solver(top.sub("solver"))
-    boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})
     if solver.analysis == "static" and not boundary.constraints:
         top.fail("a static analysis needs at least one fixed or prescribed region", "boundary")
 
@@ -400,8 +404,11 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
     return tuple(sorted(out, key=lambda m: m.label)), void, table
 
 
-def _preprocess(top: _Section, labels: _LabelNames) -> tuple[ops.Operation, ...]:
-    entries = _entries(top, "preprocess")
+def _preprocess(top: _Section, labels: _LabelNames, boundary: BoundaryConditions) -> tuple[ops.Operation, ...]:
+    raw = top.data.get("preprocess")
+    if isinstance(raw, list):  # `- remove_unheld`: a bare name is that operation with no parameters
+        raw = [{item: {}} if isinstance(item, str) and item in ops.BARE_OPERATIONS else item for item in raw]
+    entries = _entries(_Section(top.path, {"preprocess": raw}, top.where), "preprocess")
     out = []
     for e in entries:
         if len(e.data) != 1:
@@ -410,19 +417,19 @@ def _preprocess(top: _Section, labels: _LabelNames) -> tuple[ops.Operation, ...]
         if name not in ops.OPERATION_NAMES:
             e.fail(f"unknown operation (one of {', '.join(ops.OPERATION_NAMES)})", name)
         p = e.sub(name)
-        out.append(_operation(name, p, labels))
+        out.append(_operation(name, p, labels, boundary))
     return tuple(out)
 
 
-def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
+def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryConditions) -> ops.Operation:
     def radius():
         return p.integer("radius", 1, ge=1)
 
     def label_list():
         return labels.values(p, "labels") if p.has("labels") else None
 
-    def connectivity():
-        c = p.integer("connectivity", 6)
+    def connectivity(default=6):
+        c = p.integer("connectivity", default)
         if c not in (6, 18, 26):
             p.fail(f"must be 6, 18 or 26, got {c}", "connectivity")
         return c
@@ -455,6 +462,18 @@ def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
     if name == "crop":
         p.allow({"margin"})
         return ops.Crop(margin=p.integer("margin", 0, ge=0))
+    if name == "keep":
+        p.allow({"largest", "connectivity"})
+        if not p.has("largest"):
+            p.fail("missing: how many of the largest connected pieces to keep, e.g. {largest: 1}", "largest")
+        return ops.Keep(largest=p.integer("largest", ge=1), connectivity=connectivity(26))
+    if name == "remove_unheld":
+        if p.data:
+            p.fail(f"takes no parameters, got {sorted(map(str, p.data))}; write '- remove_unheld'")
+        if not boundary.constraints:
+            p.fail("needs boundary.fixed or boundary.displacement entries: it drops the pieces none of them "
+                   "touches (here: every piece)")
+        return ops.RemoveUnheld(boundary=boundary)
     p.allow({"spacing"})
     if p.data.get("spacing", "isotropic") == "isotropic":
         return ops.Resample(spacing=None)
@@ -464,7 +483,8 @@ def _operation(name: str, p: _Section, labels: _LabelNames) -> ops.Operation:
 def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
-               "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup"})
+               "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
+               "load_step_halving"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -488,6 +508,8 @@ def _solver(sec: _Section) -> SolverSettings:
         max_iterations=sec.integer("max_iterations", d.max_iterations, ge=1),
         nonlinear_iterations=sec.integer("nonlinear_iterations", d.nonlinear_iterations, ge=1),
         nonlinear_tolerance=sec.number("nonlinear_tolerance", d.nonlinear_tolerance, gt=0.0),
+        load_step_halving=sec.integer("load_step_halving", d.load_step_halving, ge=0),
+        on_failure=sec.choice("on_failure", FAILURE_POLICIES, d.on_failure),
         precision=precision,
         device=sec.choice("device", DEVICES, d.device),
         coupling=sec.choice("coupling", COUPLINGS, d.coupling),

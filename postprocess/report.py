@@ -30,9 +30,12 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         steps = f["fields/step"][()]
         times = f["fields/time"][()]
         series = {k: f["series"][k][()] for k in f["series"]}
+        if "failure" in series:
+            series["failure"] = np.array([x.decode() if isinstance(x, bytes) else str(x) for x in series["failure"]],
+                                         dtype=object)
         meta = {k: _attr(f, k) for k in ("device", "device_name", "precision", "analysis", "corotational",
                                          "coupling", "hexcut_version", "git_commit", "started", "finished", "dt",
-                                         "steps")}
+                                         "steps", "element", "on_failure", "notes")}
         vtus, pvd_entries = [], []
         overlap = None
         if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
@@ -74,6 +77,11 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                     plot_series(tmp / "energy.png", series, f"{scene.name}: energy and solver effort")
                     pngs.append("energy.png")
     wall = series["wall_s"]
+    converged = series["converged"].astype(bool) if "converged" in series else np.ones(len(wall), bool)
+    work = series["external_work"][-1] + (series["prescribed_work"][-1] if "prescribed_work" in series else 0.0) \
+        if len(wall) else 0.0
+    failed = [{"step": int(series["step"][i]), "time": float(series["time"][i]), "reason": str(series["failure"][i]),
+               "residual": float(series["residual"][i])} for i in np.flatnonzero(~converged)]
     report = {
         "scene": scene.name,
         "inputs_digest": digest,
@@ -98,7 +106,17 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "final_kinetic_energy_j": float(series["kinetic_energy"][-1]) if len(wall) else 0.0,
             "final_elastic_energy_j": float(series["elastic_energy"][-1]) if len(wall) else 0.0,
             "external_work_j": float(series["external_work"][-1]) if len(wall) else 0.0,
+            # reactions times the prescribed increments: what driven supports put in
+            "prescribed_work_j": float(series["prescribed_work"][-1]) if "prescribed_work" in series and len(wall)
+            else 0.0,
+            # kinetic + elastic against all work done (damping and backward Euler only take energy out)
+            "energy_balance_j": float(series["kinetic_energy"][-1] + series["elastic_energy"][-1] - work)
+            if len(wall) else 0.0,
+            "converged_steps": int(converged.sum()),
+            "failed_steps": int((~converged).sum()),
+            "failures": failed[:100],
         },
+        "converged": converged.tolist(),
         "steps": [
             {k: (series[k][i].item() if hasattr(series[k][i], "item") else series[k][i]) for k in series}
             for i in range(len(wall))

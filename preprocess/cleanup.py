@@ -210,3 +210,27 @@ def label_counts(labels: np.ndarray) -> dict[int, int]:
         return {lo + int(v): int(counts[v]) for v in np.flatnonzero(counts)}
     values, counts = np.unique(labels, return_counts=True)
     return {int(v): int(c) for v, c in zip(values, counts, strict=True)}
+
+
+def solid_pieces(labels: np.ndarray, void_labels, connectivity: int = 26) -> tuple[np.ndarray, np.ndarray]:
+    """Connected pieces of the non-void voxels: (component map, 0 for void, 1..n; (n + 1,) voxel counts)."""
+    solid = ~np.isin(labels, list(void_labels))
+    pieces, n = ndimage.label(solid, structure(connectivity))
+    sizes = np.bincount(pieces.ravel(), minlength=n + 1)
+    sizes[0] = 0
+    return pieces, sizes
+
+
+def keep_largest(labels: np.ndarray, void_labels, count: int, connectivity: int = 26) -> np.ndarray:
+    """Only the ``count`` largest connected pieces of non-void voxels stay; the others become void
+    (ties: the piece met first in C order stays). 26-connectivity by default: the mesh's, where
+    hexahedra sharing a corner node are one piece."""
+    pieces, sizes = solid_pieces(labels, void_labels, connectivity)
+    n = sizes.size - 1
+    if n <= count:
+        return labels
+    order = np.lexsort((np.arange(1, n + 1), -sizes[1:])) + 1  # largest first
+    keep = np.zeros(n + 1, dtype=bool)
+    keep[order[:count]] = True
+    void = min(void_labels) if void_labels else 0
+    return np.where(keep[pieces] | (pieces == 0), labels, void).astype(labels.dtype)

@@ -10,6 +10,18 @@ leaving a provenance record (what it was asked, what it changed, how long it too
       - close: {radius: 1}
       - crop: {margin: 2}
       - resample: {spacing: 0.001}               # or {spacing: isotropic}: the finest axis' spacing
+      - keep: {largest: 1}                       # the N largest connected pieces; connectivity: 6|18|26
+      - remove_unheld                            # or remove_unheld: {}
+
+``keep`` keeps the ``largest`` N connected pieces of non-void voxels (the rest become void); its
+connectivity defaults to 26, the mesh's: voxels sharing only a corner share a node, one piece.
+``remove_unheld`` drops every connected piece (26-connectivity) that no ``boundary`` entry (fixed or
+displacement) touches, judged on the voxel corner nodes in world coordinates exactly as the simulate
+stage selects nodes (simulate.boundary.Selection: label, box, face within a quarter voxel of the solid's
+extreme plane); the scene loader hands it the scene's boundary. With ``mesh.coarsen`` > 1 the mesh's
+nodes differ from the voxel corners, so a selection at the edge of a piece may judge differently.
+Neither makes a piece *fully* held: the simulate stage still refuses a static run with a piece that is
+only partly held (pipeline.pieces).
 """
 
 from __future__ import annotations
@@ -70,9 +82,24 @@ class Resample:
     spacing: float | None = None  #: None: isotropic at the finest input spacing
 
 
-Operation = Merge | Drop | RemoveIslands | FillHoles | Open | Close | Crop | Resample
+@dataclass(frozen=True)
+class Keep:
+    largest: int  #: how many connected pieces of non-void voxels stay, the largest first
+    connectivity: int = 26
+
+
+@dataclass(frozen=True)
+class RemoveUnheld:
+    #: the scene's boundary conditions (simulate.boundary.BoundaryConditions), set by the scene loader
+    boundary: object = None
+
+
+Operation = Merge | Drop | RemoveIslands | FillHoles | Open | Close | Crop | Resample | Keep | RemoveUnheld
 OPERATION_NAMES = {"merge": Merge, "drop": Drop, "remove_islands": RemoveIslands, "fill_holes": FillHoles,
-                   "open": Open, "close": Close, "crop": Crop, "resample": Resample}
+                   "open": Open, "close": Close, "crop": Crop, "resample": Resample, "keep": Keep,
+                   "remove_unheld": RemoveUnheld}
+#: operations that take no parameters and may be written as a bare name (``- remove_unheld``)
+BARE_OPERATIONS = ("remove_unheld",)
 NAME_OF = {cls: name for name, cls in OPERATION_NAMES.items()}
 
 
@@ -124,7 +151,45 @@ def apply_operation(volume: Volume, op: Operation, void_labels: frozenset[int], 
         first = -0.5 * volume.spacing + 0.5 * new_spacing
         origin = volume.origin + volume.direction @ first
         return replace(volume, labels=np.ascontiguousarray(labels[np.ix_(*idx)]), spacing=new_spacing, origin=origin)
+    if isinstance(op, Keep):
+        return replace(volume, labels=cleanup.keep_largest(labels, void_labels or {0}, op.largest, op.connectivity))
+    if isinstance(op, RemoveUnheld):
+        return replace(volume, labels=_remove_unheld(volume, op, void_labels or frozenset({0}), where, scene_path))
     raise TypeError(f"unknown operation {op!r}")
+
+
+def _remove_unheld(volume: Volume, op: RemoveUnheld, void_labels, where: str, scene_path) -> np.ndarray:
+    """The labels without the 26-connected pieces that no fixed/displacement selection touches."""
+    from simulate.pieces import find_pieces
+    from simulate.voxel_mesh import voxel_hex_mesh
+
+    constraints = op.boundary.constraints if op.boundary is not None else ()
+    if not constraints:
+        raise InputError(scene_path, where, "no boundary.fixed or boundary.displacement entry: every piece would "
+                         "be removed")
+    labels = volume.labels
+    present = _material_labels(labels, void_labels)
+    if not present:
+        return labels
+    # the mesh of the voxels as they are: its nodes are the voxel corners in world coordinates
+    mesh = voxel_hex_mesh(labels, volume.spacing, volume.origin, volume.direction, dict.fromkeys(present, 0),
+                          frozenset(void_labels))
+    pieces = find_pieces(mesh)
+    touched = np.zeros(pieces.count, dtype=bool)
+    for c in constraints:
+        nodes = np.flatnonzero(c.selection.node_mask(mesh))
+        touched[pieces.node_piece[nodes][pieces.node_piece[nodes] >= 0]] = True
+    if not touched.any():
+        raise InputError(scene_path, where, "no boundary entry touches any voxel: every piece would be removed "
+                         "(check the selections' boxes and faces against the volume)")
+    drop = ~touched[pieces.element_piece]
+    if not drop.any():
+        return labels
+    solid = ~np.isin(labels, list(void_labels))
+    cells = np.argwhere(solid)[drop]  # voxel_hex_mesh numbers its elements in this (C) order
+    out = labels.copy()
+    out[cells[:, 0], cells[:, 1], cells[:, 2]] = min(void_labels)
+    return out
 
 
 def apply_operations(volume: Volume, ops, void_labels: frozenset[int], scene_path, log=print):
@@ -161,5 +226,9 @@ def apply_operations(volume: Volume, ops, void_labels: frozenset[int], scene_pat
 
 def _parameters(op) -> dict:
     from dataclasses import asdict
+
+    if isinstance(op, RemoveUnheld):  # the boundary it was judged against, as the scene names it
+        held = op.boundary.constraints if op.boundary is not None else ()
+        return {"held_by": [f"{c.source}: {c.selection.describe()}" for c in held]}
 
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(op).items()}

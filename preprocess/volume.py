@@ -9,6 +9,11 @@ Readers: NIfTI through nibabel (sform, else qform, exactly as nibabel's ``affine
 ``.seg.nrrd`` through pynrrd, VTI and MetaImage through VTK, NumPy and h5py. None parses image data by
 hand; MetaImage and VTI payloads are checked against their headers because VTK reads a short or
 lying file without complaint. Every failure is an :class:`InputError` naming the file.
+
+A 3-D array with an axis of one voxel is a thin object (a 10x1x1 bar, a plate one voxel thick), valid
+like any other; a 2-D image is refused only where the file says it is 2-D: a 2-D array (NumPy, HDF5),
+NIfTI ``dim[0] = 2``, NRRD ``dimension: 2``, MetaImage ``NDims = 2``. VTI has no such declaration (its
+extent always has 3 axes), so a one-slice VTI is a thin volume.
 """
 
 from __future__ import annotations
@@ -195,11 +200,10 @@ def make_volume(labels, spacing, origin=None, direction=None, path: Path | str =
     """Validate and normalise a label array and its geometry into a Volume."""
     labels = np.asarray(labels)
     if labels.ndim != 3:
-        raise InputError(path, "labels", f"a label volume must be 3-D, got {labels.ndim}-D shape {labels.shape}")
+        raise InputError(path, "labels", _not_3d(labels.shape))
     if labels.size == 0:
         raise InputError(path, "labels", f"the volume is empty (shape {labels.shape})")
-    if min(labels.shape) < 2:
-        raise InputError(path, "labels", f"shape {labels.shape} is a 2-D image (one slice): give a 3-D label volume")
+    # an axis of one voxel is a thin 3-D object (a bar, a plate): only a file that says 2-D is an image
     _check_size(path, labels.shape)
     if labels.dtype.kind == "b":
         labels = labels.astype(np.int32)
@@ -242,6 +246,18 @@ def write_volume(path: Path, volume: Volume, attrs: dict | None = None) -> None:
         d.attrs["segments"] = json.dumps(seg)
         for k, v in (attrs or {}).items():
             f.attrs[k] = v
+
+
+def _not_3d(shape, declared: str = "", ndim: int | None = None) -> str:
+    """The message for an array, or a header (``declared`` names it), that is not 3-D."""
+    shape = tuple(int(s) for s in shape)
+    ndim = len(shape) if ndim is None else ndim
+    what = f"{declared} declares" if declared else "got"
+    if ndim == 2:
+        thin = f", e.g. {shape + (1,)}" if len(shape) == 2 else ""
+        return (f"{what} a 2-D image {shape} (one slice): give a 3-D label volume (a one-voxel-thick object is "
+                f"3-D with an axis of size 1{thin})")
+    return f"a label volume must be 3-D, {what} {ndim}-D shape {shape}"
 
 
 def _check_size(path, shape) -> None:
@@ -296,8 +312,8 @@ def _read_nifti(path: Path) -> Image:
     shape = tuple(int(s) for s in img.shape)
     while len(shape) > 3 and shape[-1] == 1:  # (x, y, z, 1): a 3-D volume stored with a time axis
         shape = shape[:-1]
-    if len(shape) != 3:
-        raise InputError(path, "labels", f"a label volume must be 3-D, got shape {tuple(img.shape)}")
+    if len(shape) != 3:  # dim[0] = 2: the file says it is a 2-D image
+        raise InputError(path, "labels", _not_3d(img.shape, f"the header (dim[0] = {len(img.shape)})"))
     _check_size(path, shape)
     data = np.asanyarray(img.dataobj).reshape(shape)
     a = img.affine
@@ -316,7 +332,8 @@ def _read_nrrd(path: Path) -> Image:
     header = nrrd.read_header(str(path))
     sizes = tuple(int(s) for s in header.get("sizes", ()))
     if int(header.get("dimension", len(sizes))) not in (3, 4) or len(sizes) not in (3, 4):
-        raise InputError(path, "labels", f"a label volume must be 3-D, got sizes {list(sizes)}")
+        declared = f"the header (dimension: {header.get('dimension', len(sizes))})"
+        raise InputError(path, "labels", _not_3d(sizes, declared))
     _check_size(path, sizes)
     data, header = nrrd.read(str(path), index_order="F")
     if data.shape != sizes:
@@ -421,6 +438,11 @@ def _read_vtk(path: Path) -> Image:
         missing = [k for k in ("NDims", "DimSize", "ElementType", "ElementDataFile") if k not in fields]
         if missing:
             raise InputError(path, missing[0], "MetaImage header lacks it (truncated or not a MetaImage file?)")
+        if fields["NDims"].strip() != "3":  # VTK would read NDims = 2 as one slice of a 3-D volume
+            sizes, ndim = fields["DimSize"].split(), fields["NDims"].strip()
+            raise InputError(path, "NDims", _not_3d(sizes if all(v.isdigit() for v in sizes) else (),
+                                                    f"the header (NDims = {ndim})",
+                                                    int(ndim) if ndim.isdigit() else -1))
         for key in ("ElementSpacing", "ElementSize"):  # VTK silently takes |spacing|, losing a mirror
             try:
                 values = [float(v) for v in fields.get(key, "1 1 1").split()]

@@ -54,13 +54,12 @@ class CouplingStats:
     initial_residual: float = 0.0  #: ||r_G|| / ||b|| after the first domain solve
     memory: int = 0  #: remembered interface directions
     forgotten: int = 0  #: 1 when the memory was found stale and learnt again in this solve
+    domain_reason: str = "converged"  #: the first domain solve of the step that did not converge says why
 
 
 class HybridCoupling:
     def __init__(self, sim, overlap: Overlap, iterations: int, tolerance: float = 0.0,
                  preconditioner: str = "efg", memory: int = 100, warmup: int = 60):
-        from simulate.simulation import _WarpedStiffnessOperator
-
         if preconditioner not in ("efg", "none"):
             raise ValueError(f"preconditioner must be 'efg' or 'none', not {preconditioner!r}")
         self.sim = sim
@@ -79,7 +78,7 @@ class HybridCoupling:
         self.gamma_dofs = np.flatnonzero(gamma.reshape(-1) > 0)  # interface DoFs in the (3N,) layout
         self.domain_mask = sim._vec3_array(independent * (1.0 - gamma))
         self.gamma_mask = sim._vec3_array(gamma)
-        self._A_dom = _WarpedStiffnessOperator(sim, self.domain_mask)
+        self._A_dom = sim.operator(self.domain_mask)
         # the overlap's EFG system over its free parameters (the outer boundary's stay zero)
         free = np.flatnonzero(np.repeat(~overlap.boundary, 3))
         S = sim.c_stiff * overlap.K + sim.c_mass * diags(np.repeat(overlap.M, 3))
@@ -112,6 +111,7 @@ class HybridCoupling:
         self._rhs, self._Az, self._r, self._yd, self._xg, self._y1, self._z, self._zero_b, self._corr = (
             sim._vec3_array(zeros) for _ in range(9))
         self.stats = CouplingStats()
+        self._domain_reason = "converged"
 
     # ------------------------------------------------------------------------------ pieces
     def _domain_solve(self, b: wp.array, x_gamma: wp.array, out: wp.array, inv_diag, tol, max_iter) -> int:
@@ -124,6 +124,8 @@ class HybridCoupling:
         wp.launch(k.masked_copy, dim=s.n_nodes, device=dev, inputs=[out, self.domain_mask, self._yd])
         res = s._pcg.solve(self._A_dom, inv_diag, self._rhs, self._yd, tol, max_iter)
         wp.launch(k.add_lift, dim=s.n_nodes, device=dev, inputs=[self._yd, x_gamma, self.domain_mask, out])
+        if not res.converged and self._domain_reason == "converged":
+            self._domain_reason = res.reason
         return res.iterations
 
     def _response(self, z: wp.array) -> np.ndarray:
@@ -231,6 +233,7 @@ class HybridCoupling:
         """Solve A y = b (b lifted and masked to the independent DoFs); y holds the warm start."""
         s, k = self.sim, self.sim.k
         b_norm = float(np.sqrt(wp.utils.array_inner(b, b))) or 1.0
+        self._domain_reason = "converged"
         Q = self._Q = self._node_rotations() if s.settings.corotational else None
         if Q is not None:  # the remembered pairs, from their co-rotated frame into today's
             self.W, self.SW = self._rotate(Q, self.W), self._rotate(Q, self.SW)
@@ -281,7 +284,8 @@ class HybridCoupling:
         wp.copy(self._corr, y)
         wp.launch(k.axpy_vec3, dim=s.n_nodes, device=s.device, inputs=[self._y1, k.scalar(-1.0), self._corr])
         self.stats = CouplingStats(iterations=it, domain_cg_iterations=inner, residual=rel,
-                                   initial_residual=first, memory=self.W.shape[1], forgotten=forgotten)
+                                   initial_residual=first, memory=self.W.shape[1], forgotten=forgotten,
+                                   domain_reason=self._domain_reason)
         return inner, rel
 
     def correction_field(self) -> np.ndarray:

@@ -9,9 +9,13 @@
     /fields/stress (K, E, 3, 3) [Pa], /fields/von_mises (K, E) [Pa]     cell data (Cauchy, centre)
     /overlap/elements (B,) int32, /overlap/nodes (n,) int32, /overlap/interface (n,) bool   hybrid runs
     /fields/efg_correction (K, N, 3)   hybrid runs: what the coupling changed in the step's increment [m]
-    /checkpoint          the state at the last output step: u, v, guess (float64), attrs step, time, external_work
+    /checkpoint          the last good state: u, v, guess (float64), attrs step, time, external_work,
+                         prescribed_work (the last output step; a run stopped by a failed solve: the step before it)
+    /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
-           corotational, started, finished, inputs_digest, complete (True only once finished)
+           corotational, started, finished, inputs_digest, complete (True only once finished),
+           resume_digest (what a partial file may be resumed under: the model, loads, boundary, analysis, dt),
+           failed_steps, notes
 
 A run that stops early (an error, Ctrl-C) leaves ``results.h5.partial`` (complete = False) beside
 the final name; ``hexcut simulate --resume`` continues it from its checkpoint.
@@ -40,23 +44,27 @@ class Checkpoint:
     u: np.ndarray  #: (N, 3) float64
     v: np.ndarray  #: (N, 3) float64
     guess: np.ndarray  #: (N, 3) float64 the solver's warm start (last increment), for a bit-identical resume
+    prescribed_work: float = 0.0
+    float32_corrections: bool | None = None  #: the solver still corrected in float32 (None: not recorded)
 
 
 class ResultsWriter:
     """Streams one run into an HDF5 file. ``resume=True`` reopens a partial file at its checkpoint."""
 
     def __init__(self, path: Path, model: Model, field_dtype=np.float32, inputs_digest: str = "",
-                 resume: bool = False, overlap=None):
+                 resume: bool = False, overlap=None, resume_digest: str = ""):
         self.path = Path(path)
         if resume:
             self.f = h5py.File(self.path, "a")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
             self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
             self._truncate(self.checkpoint().step)
+            self.f.attrs["inputs_digest"] = inputs_digest
             return
         self.f = h5py.File(self.path, "w")
         self.f.attrs["complete"] = False
         self.f.attrs["inputs_digest"] = inputs_digest
+        self.f.attrs["resume_digest"] = resume_digest
         m = model.mesh
         g = self.f.create_group("mesh")
         g.create_dataset("nodes", data=m.nodes)
@@ -87,7 +95,8 @@ class ResultsWriter:
             self._d["efg_correction"] = grow(fg, "efg_correction", (n, 3), field_dtype)
         sg = self.f.create_group("series")
         kinds = {"step": np.int32, "cg_iterations": np.int32, "nonlinear_iterations": np.int32,
-                 "coupling_iterations": np.int32}
+                 "coupling_iterations": np.int32, "refinements": np.int32, "converged": np.bool_,
+                 "failure": h5py.string_dtype()}
         self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
 
     @staticmethod
@@ -105,12 +114,17 @@ class ResultsWriter:
             d.resize(keep_s, axis=0)
 
     def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess,
-                   efg_correction=None) -> None:
+                   efg_correction=None, prescribed_work: float = 0.0, float32_corrections: bool = False) -> None:
         for name, value in (("step", step), ("time", time), ("displacement", u), ("velocity", v),
                             ("stress", stress), ("von_mises", von_mises)):
             self._append(self._d[name], value)
         if "efg_correction" in self._d:
             self._append(self._d["efg_correction"], np.zeros_like(u) if efg_correction is None else efg_correction)
+        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, float32_corrections)
+
+    def write_checkpoint(self, step: int, time: float, external_work: float, u, v, guess,
+                         prescribed_work: float = 0.0, float32_corrections: bool = False) -> None:
+        """Replace the checkpoint: the state a resumed run starts from."""
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
         c = self.f.create_group("checkpoint")
@@ -118,6 +132,8 @@ class ResultsWriter:
         c.create_dataset("v", data=np.asarray(v, dtype=np.float64))
         c.create_dataset("guess", data=np.asarray(guess, dtype=np.float64))
         c.attrs["step"], c.attrs["time"], c.attrs["external_work"] = int(step), float(time), float(external_work)
+        c.attrs["prescribed_work"] = float(prescribed_work)
+        c.attrs["float32_corrections"] = bool(float32_corrections)
         self.f.flush()
 
     def add_step(self, stats: StepStats) -> None:
@@ -129,7 +145,9 @@ class ResultsWriter:
         c = self.f["checkpoint"]
         return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
                           external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
-                          guess=c["guess"][()])
+                          guess=c["guess"][()], prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
+                          float32_corrections=bool(c.attrs["float32_corrections"])
+                          if "float32_corrections" in c.attrs else None)
 
     def close(self, attrs: dict) -> None:
         for k, v in attrs.items():
@@ -148,12 +166,12 @@ class ResultsWriter:
 
 
 def partial_digest(path: Path) -> str | None:
-    """inputs_digest of a partial results file that holds a checkpoint (None otherwise)."""
+    """resume_digest of a partial results file that holds a checkpoint (None otherwise)."""
     try:
         with h5py.File(path, "r") as f:
             if "checkpoint" not in f:
                 return None
-            d = f.attrs.get("inputs_digest")
+            d = f.attrs.get("resume_digest")
             return d.decode() if isinstance(d, bytes) else d
     except Exception:
         return None

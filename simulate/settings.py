@@ -8,6 +8,9 @@ ANALYSES = ("dynamic", "static")
 PRECISIONS = ("float32", "float64")
 DEVICES = ("auto", "cpu", "cuda")
 COUPLINGS = ("monolithic", "hybrid")
+#: what a step whose solve did not converge does: stop the run (keeping the last good state as a
+#: resumable partial), record it and go on with a warning, or record it and go on quietly
+FAILURE_POLICIES = ("error", "warn", "continue")
 
 
 @dataclass(frozen=True)
@@ -22,6 +25,8 @@ class SolverSettings:
     max_iterations: int = 1000  #: PCG iterations per solve
     nonlinear_iterations: int = 10  #: static co-rotational fixed-point iterations per load step
     nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
+    load_step_halving: int = 0  #: static co-rotational: most times a failed load step is split in two (0: never)
+    on_failure: str = "error"  #: FAILURE_POLICIES: a solve that did not converge stops the run, or is marked
     precision: str = "float32"
     device: str = "auto"
     coupling: str = "monolithic"  #: "hybrid": sub-domains solved apart, coupled through the EFG overlap

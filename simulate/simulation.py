@@ -26,9 +26,16 @@ import warp as wp
 
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
-from simulate.kernels.pcg import JacobiPCG
+from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, JacobiPCG, inner_product
+from simulate.kernels.precision import add_scaled_single, scaled_to_single
 from simulate.model import Model
+from simulate.operator import ElementData, WarpedStiffnessOperator
 from simulate.settings import SolverSettings
+
+#: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
+NONLINEAR_CAP = "nonlinear_cap"  #: the co-rotational fixed point did not settle in nonlinear_iterations
+NONLINEAR_DIVERGED = "nonlinear_diverged"  #: its increments grew three times in a row
+ENERGY_GROWTH = "energy_growth"  #: the elastic energy exceeds twice the work done on the body
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,24 @@ class StepStats:
     external_work: float  #: cumulative work of the external forces (not of prescribed motion)
     coupling_iterations: int = 0  #: hybrid: coupling iterations of the step's last solve
     coupling_residual: float = 0.0  #: hybrid: interface residual ||r_G|| / ||b|| when they stopped
+    converged: bool = True  #: every solve of the step reached its tolerance (and the static fixed point)
+    failure: str = ""  #: why not, when not converged: simulate.kernels.pcg.REASONS or a nonlinear reason
+    prescribed_work: float = 0.0  #: cumulative work of the reactions on prescribed motion [J]
+    refinements: int = 0  #: outer float64 residual evaluations of the step's solves (defect correction)
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One linear solve of a step (all its refinements)."""
+
+    iterations: int  #: inner PCG iterations, summed
+    residual: float  #: ||P (b - A y)|| / ||b||, evaluated in float64 on the final y
+    reason: str  #: simulate.kernels.pcg.REASONS
+    refinements: int = 0  #: outer (defect-correction) iterations: float64 residual, lower-precision correction
+
+    @property
+    def converged(self) -> bool:
+        return self.reason == CONVERGED
 
 
 def pick_device(requested: str) -> str:
@@ -56,58 +81,47 @@ def pick_device(requested: str) -> str:
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
 
-class _WarpedStiffnessOperator:
-    """out = P (c_mass M + c_stiff K_R) P x + (I - P) x, P the free mask (ones: the raw operator).
-
-    With hanging nodes the stiffness part is C^T K_R C (C the constraint interpolation): the masked
-    x is expanded onto the hanging nodes, multiplied element by element, and the hanging rows of the
-    product are gathered back onto their masters (M is the row-sum lumped C^T M C)."""
-
-    def __init__(self, sim: Simulation, mask: wp.array):
-        self._sim = sim
-        self._mask = mask
-
-    def __call__(self, x: wp.array, out: wp.array) -> None:
-        s, k = self._sim, self._sim.k
-        s._scatter.zero_()
-        if s.n_hanging:
-            wp.launch(k.masked_copy, dim=s.n_nodes, device=s.device, inputs=[x, self._mask, s._expanded])
-            s.expand(s._expanded)
-            wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
-                      inputs=[s._expanded, s.ones, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
-            s.gather(s._scatter)
-        else:
-            wp.launch(k.stiffness_apply, dim=s.n_elements, device=s.device,
-                      inputs=[x, self._mask, s.hexes, s.material, s.scale, s.K_table, s.R, s._scatter])
-        wp.launch(k.operator_finalize, dim=s.n_nodes, device=s.device,
-                  inputs=[x, x, s._scatter, s.mass, self._mask, k.scalar(s.c_mass), k.scalar(s.c_stiff),
-                          k.scalar(1.0), k.scalar(0.0), out])
+#: a float32 correction must lower the float64 residual at least this much (or to within
+#: _REFINEMENT_SLACK of what it was asked for), else the solve goes on in float64
+_REFINEMENT_GAIN = 0.5
+_REFINEMENT_SLACK = 4.0
+#: the float32 inner solve aims this far below what the outer tolerance needs
+_INNER_MARGIN = 0.3
+#: the float32 inner solves aim this low (relative to their own right-hand side) at most: below it
+#: float32's rounding dominates and the outer float64 iteration is cheaper than more inner iterations
+_INNER_FLOOR = 1e-5
+#: an inner float32 solve that has not lowered its residual by 2% in this many iterations stops
+_INNER_STAGNATION = 100
 
 
 class Simulation:
-    """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats."""
+    """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats.
+
+    The state (u, v, rotations, forces, right-hand sides, residuals) is float64 whatever
+    ``settings.precision``; ``precision: float32`` runs the PCG iterations on a float32 copy of the
+    operator inside a float64 defect correction (mixed-precision iterative refinement), so its answer
+    is float64's to the solver tolerance. A float32 correction that does not pay (the float32 operator
+    is too ill-conditioned to help: contrast 1e6, nu near 0.5) hands the solve to float64 for the rest of
+    the run, which ``notes`` records."""
 
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None):
         self.settings = settings
-        self.device = wp.get_device(device or pick_device(settings.device))
-        scalar = wp.float32 if settings.precision == "float32" else wp.float64
-        self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
-        self.k = k = elastic_kernels(scalar)
+        self.device = dev = wp.get_device(device or pick_device(settings.device))
+        self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
+        self.k = elastic_kernels(wp.float64)
         mesh = model.mesh
         self.model = model
         self.boundary = boundary
         self.n_nodes, self.n_elements = mesh.n_nodes, mesh.n_elements
         self.dynamic = settings.analysis == "dynamic"
+        self.notes: list[str] = []  #: what the run noticed about itself (precision fallback)
 
         vec = self._vec3_array
-        dev = self.device
         self.X = vec(mesh.nodes)
         self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
         self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
-        self.scale = wp.array(mesh.scale.astype(self.np_dtype), dtype=scalar, device=dev)
-        self.K_table = wp.array(model.reference_stiffness().astype(self.np_dtype), dtype=k.mat33, device=dev)
         self.G_ref = vec(model.reference_center_gradients())
-        self.nodal_mass = model.lumped_mass()
+        nodal_mass = model.lumped_mass()
         c = model.constraints
         self.n_hanging = c.count
         free_mask = np.asarray(boundary.free_mask, dtype=np.float64).copy()
@@ -115,17 +129,19 @@ class Simulation:
             # hanging nodes follow their masters: never prescribed, never solved for; their mass and
             # loads go to the masters (row-sum lumped C^T M C, C^T f)
             free_mask[c.node] = 1.0
-            self.nodal_mass = c.matrix(self.n_nodes).T @ self.nodal_mass
-            self.c_node = wp.array(c.node.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_row_ptr = wp.array(c.row_ptr.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_master = wp.array(c.master.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_weight = wp.array(c.weight.astype(self.np_dtype), dtype=scalar, device=dev)
+            nodal_mass = c.matrix(self.n_nodes).T @ nodal_mass
+        self.nodal_mass = nodal_mass
         independent = free_mask.copy()
         independent[c.node] = 0.0
-        self.mass = wp.array(self.nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.c_mass, self.c_stiff = self._coefficients()
+        K_ref = model.reference_stiffness()
+        self.ops = ElementData(wp.float64, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
+                               self.c_mass, self.c_stiff)
+        self.R = self.ops.R  #: element rotations (float64), shared with the float64 operator
+        self.scale, self.K_table, self.mass = self.ops.scale, self.ops.K_table, self.ops.mass
         self.free = vec(free_mask)  #: 0 on prescribed DoFs
         self.independent = vec(independent)  #: 0 on prescribed and hanging DoFs: what PCG solves for
-        self.ones = vec(np.ones((self.n_nodes, 3)))
+        self.prescribed = vec(1.0 - free_mask)  #: 1 on prescribed DoFs (their reactions do work)
 
         n_p = max(len(boundary.force_curves), 1)
         n_q = max(len(boundary.target_curves), 1)
@@ -133,29 +149,39 @@ class Simulation:
         self._target_patterns = self._patterns(boundary.target_patterns, n_q)
 
         # state and work arrays (element-centric: everything is per node or per element)
-        self.u = vec(np.zeros((self.n_nodes, 3)))
-        self.v = vec(np.zeros((self.n_nodes, 3)))
-        self.R = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (self.n_elements, 1, 1)), dtype=k.mat33, device=dev)
-        zeros = [vec(np.zeros((self.n_nodes, 3))) for _ in range(12)]
-        (self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g, self._Ag,
-         self._y, self._du, self._scatter, self._diag) = zeros
+        zeros = [vec(np.zeros((self.n_nodes, 3))) for _ in range(20)]
+        (self.u, self.v, self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g,
+         self._Ag, self._y, self._du, self._r, self._dy, self._reaction, self._reaction_old, self._u_start,
+         self._snap_u, self._snap_v, self._snap_y) = zeros
+        self._snap = None  #: (step, time, external work, prescribed work) before the last step
         self._dx = vec(np.zeros((self.n_nodes, 3)))  # the step's increment, P y + g
-        self._expanded = vec(np.zeros((self.n_nodes, 3)))
         self._inv_diag = vec(np.ones((self.n_nodes, 3)))
-        self._elem_energy = wp.zeros(self.n_elements, dtype=scalar, device=dev)
-        self._node_kinetic = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
-        self._node_work = wp.zeros(self.n_nodes, dtype=scalar, device=dev)
+        self._elem_energy = wp.zeros(self.n_elements, dtype=wp.float64, device=dev)
+        self._node_kinetic = wp.zeros(self.n_nodes, dtype=wp.float64, device=dev)
+        self._node_work = wp.zeros(self.n_nodes, dtype=wp.float64, device=dev)
+        self._scalars = wp.zeros(4, dtype=wp.float64, device=dev)
 
-        self.c_mass, self.c_stiff = self._coefficients()
-        self._A = _WarpedStiffnessOperator(self, self.independent)
-        self._A_raw = _WarpedStiffnessOperator(self, self.ones)
-        self._pcg = JacobiPCG(self.n_nodes, scalar, dev, check_every=8 if self.device.is_cuda else 1)
+        self._A = WarpedStiffnessOperator(self.ops, self.independent)
+        self._A_raw = WarpedStiffnessOperator(self.ops, self.ops.ones)
+        check_every = 8 if dev.is_cuda else 1
+        self._pcg = JacobiPCG(self.n_nodes, wp.float64, dev, check_every=check_every)
+        self.mixed = settings.precision == "float32"
+        self._inner_single = self.mixed  #: False once float32 corrections stopped paying in this run
+        if self.mixed:
+            self.ops32 = ElementData(wp.float32, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
+                                     self.c_mass, self.c_stiff)
+            self._A32 = WarpedStiffnessOperator(self.ops32, self.ops32.vec3(independent))
+            self._pcg32 = JacobiPCG(self.n_nodes, wp.float32, dev, check_every=check_every)
+            self._inv_diag32 = self.ops32.vec3(np.ones((self.n_nodes, 3)))
+            self._r32 = self.ops32.vec3(np.zeros((self.n_nodes, 3)))
+            self._d32 = self.ops32.vec3(np.zeros((self.n_nodes, 3)))
         self.coupling = self._build_coupling()
         self.step_index = 0
         self.time = 0.0
         self.external_work = 0.0
-        self._force_weights = wp.zeros(n_p, dtype=scalar, device=dev)
-        self._target_weights = wp.zeros(n_q, dtype=scalar, device=dev)
+        self.prescribed_work = 0.0
+        self._force_weights = wp.zeros(n_p, dtype=wp.float64, device=dev)
+        self._target_weights = wp.zeros(n_q, dtype=wp.float64, device=dev)
         self._set_external(0.0, self.f_ext)
         self._refresh()
 
@@ -175,24 +201,24 @@ class Simulation:
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
 
+    def operator(self, mask: wp.array) -> WarpedStiffnessOperator:
+        """The step's float64 operator restricted to the DoFs of ``mask`` (the hybrid's domain operator)."""
+        return WarpedStiffnessOperator(self.ops, mask)
+
     def expand(self, x: wp.array) -> None:
         """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
-        if self.n_hanging:
-            wp.launch(self.k.constraint_expand, dim=self.n_hanging, device=self.device,
-                      inputs=[x, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+        self.ops.expand(x)
 
     def gather(self, f: wp.array) -> None:
         """f <- C^T f: hanging nodes' forces to their masters (no-op without hanging nodes)."""
-        if self.n_hanging:
-            wp.launch(self.k.constraint_gather, dim=self.n_hanging, device=self.device,
-                      inputs=[f, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+        self.ops.gather(f)
 
     def _vec3_array(self, a: np.ndarray) -> wp.array:
-        return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+        return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=self.k.vec3, device=self.device)
 
     def _patterns(self, patterns: np.ndarray, count: int) -> wp.array:
         p = patterns if len(patterns) else np.zeros((1, self.n_nodes, 3))
-        return wp.array(np.ascontiguousarray(p[:count], dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+        return wp.array(np.ascontiguousarray(p[:count], dtype=np.float64), dtype=self.k.vec3, device=self.device)
 
     def _coefficients(self) -> tuple[float, float]:
         s = self.settings
@@ -200,9 +226,13 @@ class Simulation:
             return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
         return 0.0, 1.0
 
+    def _norm(self, a: wp.array) -> float:
+        inner_product(a, a, self._scalars, 0)
+        return float(np.sqrt(self._scalars.numpy()[0]))
+
     def _combine(self, patterns: wp.array, w: wp.array, curves, t: float, out: wp.array) -> None:
         """out = sum_p curve_p(t) * patterns[p] (one small host-to-device copy of the weights w)."""
-        weights = np.array([c(t) for c in curves] or [0.0], dtype=self.np_dtype)
+        weights = np.array([c(t) for c in curves] or [0.0], dtype=np.float64)
         w.assign(weights)
         wp.launch(self.k.combine_patterns, dim=self.n_nodes, device=self.device,
                   inputs=[patterns, w, len(weights), out])
@@ -213,12 +243,97 @@ class Simulation:
     def _refresh(self) -> None:
         """Rotations, internal forces, K_R v and element energies for the current state."""
         if self.settings.corotational:
-            element_rotations(self.X, self.u, self.hexes, self.scale, self.G_ref, self.R,
-                              tol=1e-6 if self.np_dtype == np.float32 else 1e-12)
+            element_rotations(self.X, self.u, self.hexes, self.scale, self.G_ref, self.R, tol=1e-12)
         element_forces(self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
                        self.f_int, self.kv, self._elem_energy)
+        if self.mixed:
+            self.ops32.copy_rotations(self.R)
 
-    def _solve(self, t_new: float) -> tuple[int, float]:
+    def _reactions(self, out: wp.array, dv_over_dt: float | None) -> None:
+        """out = what the supports push with on the prescribed DoFs (zero elsewhere): f_int - f_ext, plus
+        inertia and damping in a dynamic step (the hanging rows carry none: they are never prescribed)."""
+        k, s = self.k, self.settings
+        wp.launch(k.reaction_forces, dim=self.n_nodes, device=self.device,
+                  inputs=[self.f_int, self.kv, self.f_ext, self.v, self._dx, self.mass, self.prescribed,
+                          k.scalar(s.rayleigh_alpha if self.dynamic else 0.0),
+                          k.scalar(s.rayleigh_beta if self.dynamic else 0.0),
+                          k.scalar(dv_over_dt or 0.0), out])
+
+    def _residual(self, b: wp.array, y: wp.array, out: wp.array) -> None:
+        """out = P (b - A y) in float64."""
+        self._A(y, out)
+        wp.launch(self.k.residual_of, dim=self.n_nodes, device=self.device, inputs=[b, out, self.independent])
+
+    def _solve_linear(self, b: wp.array, y: wp.array) -> SolveResult:
+        """P A P y = b (b lifted and masked), y holding the warm start.
+
+        float64: one PCG solve, its answer checked by the float64 residual. float32: defect correction:
+        r = b - A y in float64, then A32 d = r / |r| in float32, y += |r| d, until |r| <= tol |b|."""
+        s = self.settings
+        tol, cap = s.tolerance, s.max_iterations
+        b_norm = self._norm(b)
+        if not np.isfinite(b_norm):
+            return SolveResult(0, float("nan"), NON_FINITE)
+        if b_norm == 0.0:
+            y.zero_()
+            return SolveResult(0, 0.0, CONVERGED)
+        total, refinements, reason, last_reason = 0, 0, ITERATION_CAP, CONVERGED
+        self._residual(b, y, self._r)
+        r_norm = self._norm(self._r)
+        while True:
+            rel = r_norm / b_norm
+            if not np.isfinite(rel):
+                reason = NON_FINITE
+                break
+            if rel <= tol:
+                reason = CONVERGED
+                break
+            if total >= cap:
+                break
+            if refinements and not self._inner_single and last_reason not in (CONVERGED, ITERATION_CAP):
+                reason = last_reason  # float64 itself broke down or stalled
+                break
+            target = tol * b_norm / r_norm  # what the correction must achieve, relative to r
+            if self._inner_single:
+                # aim below the tolerance: float32's recursive residual runs ahead of the true one
+                asked = max(_INNER_MARGIN * target, _INNER_FLOOR)
+                scaled_to_single(self._r, 1.0 / r_norm, self._r32)
+                res = self._pcg32.solve(self._A32, self._inv_diag32, self._r32, self._d32, asked,
+                                        cap - total, x_is_zero=True, stagnation_window=_INNER_STAGNATION)
+                if res.reason == NON_FINITE:
+                    self._fall_back(f"step {self.step_index + 1}: the float32 correction overflowed")
+                    total += res.iterations
+                    continue
+                add_scaled_single(self._d32, r_norm, y)
+            else:
+                self._dy.zero_()
+                res = self._pcg.solve(self._A, self._inv_diag, self._r, self._dy, target, cap - total,
+                                      x_is_zero=True)
+                wp.launch(self.k.axpy_vec3, dim=self.n_nodes, device=self.device,
+                          inputs=[self._dy, self.k.scalar(1.0), y])
+            last_reason = res.reason
+            total += res.iterations
+            refinements += 1
+            previous = r_norm
+            self._residual(b, y, self._r)
+            r_norm = self._norm(self._r)
+            if self._inner_single and not (r_norm <= max(_REFINEMENT_GAIN, _REFINEMENT_SLACK * asked) * previous):
+                # float32 cannot resolve this operator (its rounding is above its smallest modes): go on
+                # in float64 for the rest of the run, from the better of the two iterates
+                if not (r_norm <= previous):
+                    add_scaled_single(self._d32, -previous, y)
+                    self._residual(b, y, self._r)
+                    r_norm = self._norm(self._r)
+                self._fall_back(f"step {self.step_index + 1}: a float32 correction lowered the float64 residual "
+                                f"only {previous / b_norm:.2e} -> {r_norm / b_norm:.2e}")
+        return SolveResult(total, rel, reason, refinements)
+
+    def _fall_back(self, why: str) -> None:
+        self._inner_single = False
+        self.notes.append(f"{why}; the run solves in float64 from here (the float32 operator is too "
+                          "ill-conditioned to help)")
+
+    def _solve(self, t_new: float) -> SolveResult:
         """Assemble the right-hand side for time t_new, lift the prescribed DoFs, solve; increment in self._dx."""
         k, dev, s = self.k, self.device, self.settings
         if self.dynamic:
@@ -233,60 +348,143 @@ class Simulation:
                   inputs=[self._target, self.u, self.v, self.free, k.scalar(1.0 / s.dt), int(self.dynamic), self._g])
         self._A_raw(self._g, self._Ag)
         wp.launch(k.lift_rhs, dim=self.n_nodes, device=dev, inputs=[self._b, self._Ag, self.independent])
-        self._diag.zero_()
-        wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=dev,
-                  inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, self._diag])
-        wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=dev,
-                  inputs=[self._diag, self.mass, self.independent, k.scalar(self.c_mass), k.scalar(self.c_stiff),
-                          self._inv_diag])
+        self.ops.jacobi_inverse(self.independent, self._inv_diag)
         if self.coupling is not None:
-            iterations, residual = self.coupling.solve(self._b, self._inv_diag, self._y, s.tolerance,
-                                                       s.max_iterations)
-            wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent,
-                                                                        self._dx])
-            self.expand(self._dx)
-            return iterations, residual
-        result = self._pcg.solve(self._A, self._inv_diag, self._b, self._y, s.tolerance, s.max_iterations)
+            iterations, _ = self.coupling.solve(self._b, self._inv_diag, self._y, s.tolerance, s.max_iterations)
+            stats = self.coupling.stats
+            self._residual(self._b, self._y, self._r)
+            b_norm = self._norm(self._b)
+            rel = self._norm(self._r) / b_norm if b_norm > 0 else 0.0
+            result = SolveResult(iterations, rel, stats.domain_reason)
+        else:
+            if self._inner_single:
+                self.ops32.jacobi_inverse(self._A32.mask, self._inv_diag32)
+            result = self._solve_linear(self._b, self._y)
         wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent, self._dx])
         self.expand(self._dx)
-        return result.iterations, result.relative_residual
+        return result
+
+    def _accumulate_work(self, dv_over_dt: float | None) -> None:
+        """External work (trapezoid in the forces) and the work of the supports on prescribed motion
+        (trapezoid in the reactions), for the increment in self._du."""
+        k, dev = self.k, self.device
+        wp.launch(k.node_energies, dim=self.n_nodes, device=dev,
+                  inputs=[self.mass, self.v, self._f_ext_old, self.f_ext, self._du, self._node_kinetic,
+                          self._node_work])
+        self.external_work += float(wp.utils.array_sum(self._node_work))
+        self._reactions(self._reaction, dv_over_dt)
+        wp.launch(k.support_work, dim=self.n_nodes, device=dev,
+                  inputs=[self._reaction_old, self._reaction, self._du, self.prescribed, self._node_work])
+        self.prescribed_work += float(wp.utils.array_sum(self._node_work))
+        wp.copy(self._reaction_old, self._reaction)
+
+    def _static_increment(self, t_new: float) -> tuple[str, int, int, float, int]:
+        """Equilibrium at load t_new from the current state (f_ext already at t_new): the fixed point
+        K_R(u) du = f_ext - f_int(u) on the rotations (one solve when linear). Returns (failure or "",
+        CG iterations, fixed-point iterations, last residual, refinements)."""
+        s, k = self.settings, self.k
+        cg_total, refinements, rel, failure = 0, 0, 0.0, ""
+        previous_inc = None
+        growing = 0
+        nonlinear = 0
+        for nonlinear in range(1, s.nonlinear_iterations + 1):  # noqa: B007 (the count is reported)
+            result = self._solve(t_new)
+            cg_total += result.iterations
+            refinements += result.refinements
+            rel = result.residual
+            if not result.converged:
+                failure = result.reason
+                if result.reason == NON_FINITE:
+                    break
+            wp.launch(k.advance_static, dim=self.n_nodes, device=self.device, inputs=[self._dx, self.u, self._du])
+            self._refresh()
+            if failure or not s.corotational:
+                break  # linear: one solve is exact
+            inc = self._norm(self._dx)
+            u_norm = self._norm(self.u)
+            if not np.isfinite(inc + u_norm):
+                failure = NON_FINITE
+                break
+            if inc <= s.nonlinear_tolerance * max(u_norm, 1e-300):
+                break
+            # the fixed point diverges when its increments keep growing (3 in a row)
+            growing = growing + 1 if previous_inc is not None and inc > previous_inc else 0
+            if growing >= 3:
+                failure = NONLINEAR_DIVERGED
+                break
+            previous_inc = inc
+        else:
+            failure = NONLINEAR_CAP
+        return failure, cg_total, nonlinear, rel, refinements
+
+    def _static_step(self, t_old: float, t_new: float, halvings: int) -> tuple[str, int, int, float, int]:
+        """One static load step t_old -> t_new; a failed one is redone as two halves, ``halvings`` deep."""
+        wp.copy(self._u_start, self.u)
+        work = (self.external_work, self.prescribed_work)
+        wp.copy(self._f_ext_old, self.f_ext)
+        self._set_external(t_new, self.f_ext)
+        self._du.zero_()
+        failure, cg, nonlinear, rel, refinements = self._static_increment(t_new)
+        self._accumulate_work(None)
+        if not failure:
+            failure = self._energy_check()
+        if failure in ("", NON_FINITE) or halvings == 0:
+            return failure, cg, nonlinear, rel, refinements
+        # back to the start of the load step and take it in two halves
+        wp.copy(self.u, self._u_start)
+        self.external_work, self.prescribed_work = work
+        self._set_external(t_old, self.f_ext)
+        self._refresh()
+        self._reactions(self._reaction_old, None)
+        self._y.zero_()
+        t_mid = 0.5 * (t_old + t_new)
+        self.notes.append(f"step {self.step_index + 1}: load step {t_old:g} -> {t_new:g} failed ({failure}); "
+                          f"halved")
+        total = [cg, nonlinear, refinements]
+        for a, b in ((t_old, t_mid), (t_mid, t_new)):
+            failure, cg, nonlinear, rel, refinements = self._static_step(a, b, halvings - 1)
+            total = [total[0] + cg, total[1] + nonlinear, total[2] + refinements]
+            if failure:
+                break
+        return failure, total[0], total[1], rel, total[2]
+
+    def _energy_check(self) -> str:
+        """Static: the elastic energy cannot exceed the work done on the body (it is half of it in linear
+        elasticity under proportional load); more means the fixed point ran away."""
+        elastic = float(wp.utils.array_sum(self._elem_energy))
+        work = self.external_work + self.prescribed_work
+        if elastic > 2.0 * abs(work) + 1e-12 * (elastic + abs(work)) and elastic > 0.0:
+            return ENERGY_GROWTH
+        return ""
 
     # ----------------------------------------------------------------- API
     def step(self) -> StepStats:
         start = time.perf_counter()
         k, dev, s = self.k, self.device, self.settings
+        for src, dst in ((self.u, self._snap_u), (self.v, self._snap_v), (self._y, self._snap_y)):
+            wp.copy(dst, src)
+        self._snap = (self.step_index, self.time, self.external_work, self.prescribed_work)
+        t_old = self.step_index * s.dt
         t_new = (self.step_index + 1) * s.dt
-        self._f_ext_old.assign(self.f_ext)
-        self._set_external(t_new, self.f_ext)
-        cg_total, nonlinear, rel = 0, 0, 0.0
+        refinements = 0
         if self.dynamic:
-            iters, rel = self._solve(t_new)
-            cg_total, nonlinear = iters, 1
+            wp.copy(self._f_ext_old, self.f_ext)
+            self._set_external(t_new, self.f_ext)
+            result = self._solve(t_new)
+            cg_total, nonlinear, rel, refinements = result.iterations, 1, result.residual, result.refinements
+            failure = "" if result.converged else result.reason
             wp.launch(k.advance_dynamic, dim=self.n_nodes, device=dev,
                       inputs=[self._dx, k.scalar(s.dt), self.u, self.v, self._du])
             self._refresh()
+            self._accumulate_work(1.0 / s.dt)
         else:
-            self._du.zero_()
-            u_norm_prev = None
-            for nonlinear in range(1, s.nonlinear_iterations + 1):  # noqa: B007 (the count is reported)
-                iters, rel = self._solve(t_new)
-                cg_total += iters
-                wp.launch(k.advance_static, dim=self.n_nodes, device=dev, inputs=[self._dx, self.u, self._du])
-                self._refresh()
-                if not s.corotational:
-                    break  # linear: one solve is exact
-                inc = float(np.sqrt(wp.utils.array_inner(self._dx, self._dx)))
-                u_norm = float(np.sqrt(wp.utils.array_inner(self.u, self.u)))
-                if inc <= s.nonlinear_tolerance * max(u_norm, 1e-300) or (u_norm_prev == u_norm):
-                    break
-                u_norm_prev = u_norm
+            failure, cg_total, nonlinear, rel, refinements = self._static_step(t_old, t_new, s.load_step_halving)
             self._y.zero_()
         wp.launch(k.node_energies, dim=self.n_nodes, device=dev,
                   inputs=[self.mass, self.v, self._f_ext_old, self.f_ext, self._du, self._node_kinetic,
                           self._node_work])
         kinetic = float(wp.utils.array_sum(self._node_kinetic))
         elastic = float(wp.utils.array_sum(self._elem_energy))
-        self.external_work += float(wp.utils.array_sum(self._node_work))
         self.step_index += 1
         self.time = t_new
         wp.synchronize_device(dev)
@@ -296,7 +494,21 @@ class Simulation:
             external_work=self.external_work,
             coupling_iterations=self.coupling.stats.iterations if self.coupling is not None else 0,
             coupling_residual=self.coupling.stats.residual if self.coupling is not None else 0.0,
+            converged=not failure, failure=failure, prescribed_work=self.prescribed_work, refinements=refinements,
         )
+
+    def rewind(self) -> None:
+        """Undo the last step (after a failed one: the state it started from is the last good one)."""
+        if self._snap is None:
+            raise RuntimeError("rewind: no step to undo")
+        self.step_index, self.time, self.external_work, self.prescribed_work = self._snap
+        self._snap = None
+        wp.copy(self.u, self._snap_u)
+        wp.copy(self.v, self._snap_v)
+        wp.copy(self._y, self._snap_y)
+        self._set_external(self.time, self.f_ext)
+        self._refresh()
+        self._reactions(self._reaction_old, None)
 
     def displacement(self) -> np.ndarray:
         return self.u.numpy().astype(np.float64)
@@ -308,24 +520,35 @@ class Simulation:
         """The PCG warm start of the next step (the last velocity or displacement increment)."""
         return self._y.numpy().astype(np.float64)
 
+    @property
+    def float32_corrections(self) -> bool:
+        """True while the solves run their PCG iterations in float32 (precision: float32, no fallback yet)."""
+        return self._inner_single
+
     def rotations(self) -> np.ndarray:
         return self.R.numpy().astype(np.float64)
 
     def restore(self, step: int, time: float, external_work: float, u: np.ndarray, v: np.ndarray,
-                guess: np.ndarray | None = None) -> None:
-        """Continue from a checkpoint taken after ``step`` steps (``guess``: the PCG warm start)."""
+                guess: np.ndarray | None = None, prescribed_work: float = 0.0,
+                float32_corrections: bool | None = None) -> None:
+        """Continue from a checkpoint taken after ``step`` steps (``guess``: the PCG warm start;
+        ``float32_corrections``: whether the run still solved with them, for an identical continuation)."""
         self.step_index, self.time, self.external_work = int(step), float(time), float(external_work)
+        self.prescribed_work = float(prescribed_work)
+        if float32_corrections is not None:
+            self._inner_single = self.mixed and bool(float32_corrections)
         if guess is not None:
-            self._y.assign(np.ascontiguousarray(guess, dtype=self.np_dtype))
+            self._y.assign(np.ascontiguousarray(guess, dtype=np.float64))
         self._set_external(self.time, self.f_ext)
         self.set_state(u, v)
 
     def set_state(self, u: np.ndarray | None = None, v: np.ndarray | None = None) -> None:
         """Replace displacement and/or velocity (initial conditions, restarts) and refresh forces."""
         if u is not None:
-            self.u.assign(np.ascontiguousarray(u, dtype=self.np_dtype))
+            self.u.assign(np.ascontiguousarray(u, dtype=np.float64))
         if v is not None:
-            self.v.assign(np.ascontiguousarray(v, dtype=self.np_dtype))
+            self.v.assign(np.ascontiguousarray(v, dtype=np.float64))
         self.expand(self.u)
         self.expand(self.v)
         self._refresh()
+        self._reactions(self._reaction_old, None)

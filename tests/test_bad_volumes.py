@@ -68,11 +68,14 @@ def test_float_labels_are_refused(fmt, tmp_path, capsys):
     assert "integers" in _refused(tmp_path, capsys, path.name)
 
 
-@pytest.mark.parametrize("fmt", [".npy", ".h5", ".vti", ".mha", ".nii.gz", ".nrrd"])
+@pytest.mark.parametrize("fmt", [".npy", ".npz", ".h5", ".mha", ".nii", ".nii.gz", ".nrrd"])
 def test_a_2d_image_is_refused(fmt, tmp_path, capsys):
-    labels = LABELS[:, :, :1] if fmt != ".npy" else LABELS[:, :, 0]
+    # a file that says it is 2-D: a 2-D array, NIfTI dim[0] = 2, NRRD dimension: 2, MetaImage NDims = 2 (VTK's
+    # writer declares a one-slice image so). A 3-D file with a one-voxel axis is a thin object (test_thin.py);
+    # VTI cannot declare 2 dimensions (its extent always has 3), so it is never refused as 2-D.
+    labels = LABELS[:, :, :1] if fmt == ".mha" else LABELS[:, :, 0]
     path = vf.write_labels(tmp_path / f"vol{fmt}", labels)
-    assert "2-D" in _refused(tmp_path, capsys, path.name)
+    assert "2-D image" in _refused(tmp_path, capsys, path.name)
 
 
 @pytest.mark.parametrize("fmt", [".npy", ".h5"])

@@ -209,9 +209,9 @@ def test_the_simulate_stage_warns_of_co_rotation_with_few_coupling_iterations(tm
     out = capsys.readouterr().out
     assert out.count("hybrid coupling under co-rotation with coupling_iterations 1") == 1
     assert "float32" not in out
-    # float32 domain solves are too inexact for the interface memory: also a note
+    # float32 domain solves are too inexact for the interface memory: the hybrid solves in float64, says a note
     scene.write_text(scene.read_text().replace("coupling_iterations: 1, precision: float64",
                                                "corotational: false, precision: float32"))
     assert main(["run", str(scene), "--out", str(tmp_path / "out32"), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "hybrid coupling in float32" in out and "co-rotation" not in out
+    assert "hybrid coupling solves in float64" in out and "co-rotation" not in out

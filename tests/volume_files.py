@@ -67,13 +67,25 @@ def write_labels(path: Path, labels: np.ndarray, spacing=SPACING, origin=ORIGIN,
     elif name.endswith(".nrrd"):
         import nrrd
 
-        header = {"space": "left-posterior-superior", "space directions": (direction * spacing).T,
+        header = {"space": "left-posterior-superior", "space directions": (direction * spacing).T[: labels.ndim],
                   "space origin": origin, "kinds": ["domain"] * labels.ndim,
                   "encoding": "gzip" if compress else "raw"}
         data = labels if labels.dtype.kind == "f" else labels.astype(np.int16)
         nrrd.write(str(path), data, header, index_order="F")
     else:
         raise ValueError(path)
+    return path
+
+
+def write_metaimage_3d(path: Path, labels: np.ndarray, spacing=SPACING, origin=ORIGIN) -> Path:
+    """A MetaImage that declares NDims = 3 whatever the shape (VTK's writer says NDims = 2 for one slice,
+    ITK's keeps 3): uncompressed, LOCAL data, x fastest."""
+    nx, ny, nz = labels.shape
+    header = (f"ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\n"
+              f"CompressedData = False\nTransformMatrix = 1 0 0 0 1 0 0 0 1\n"
+              f"Offset = {' '.join(map(str, origin))}\nElementSpacing = {' '.join(map(str, spacing))}\n"
+              f"DimSize = {nx} {ny} {nz}\nElementType = MET_SHORT\nElementDataFile = LOCAL\n")
+    path.write_bytes(header.encode() + labels.astype("<i2").transpose(2, 1, 0).tobytes())
     return path
 
 

@@ -308,6 +308,38 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         work[i] = scalar(0.5) * wp.dot(f_old[i] + f_new[i], du[i])
 
     @wp.kernel(module="unique", enable_backward=False)
+    def reaction_forces(
+        f_int: wp.array(dtype=vec3),
+        kv: wp.array(dtype=vec3),
+        f_ext: wp.array(dtype=vec3),
+        v: wp.array(dtype=vec3),
+        dv: wp.array(dtype=vec3),
+        mass: wp.array(dtype=scalar),
+        prescribed: wp.array(dtype=vec3),
+        rayleigh_alpha: scalar,
+        rayleigh_beta: scalar,
+        inv_dt: scalar,
+        out: wp.array(dtype=vec3),
+    ):
+        # what the supports exert on the prescribed DoFs: M dv/dt + alpha M v + beta K_R v + f_int - f_ext
+        i = wp.tid()
+        m = mass[i]
+        r = f_int[i] - f_ext[i] + rayleigh_beta * kv[i] + m * (rayleigh_alpha * v[i] + inv_dt * dv[i])
+        out[i] = wp.cw_mul(prescribed[i], r)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def support_work(
+        r_old: wp.array(dtype=vec3),
+        r_new: wp.array(dtype=vec3),
+        du: wp.array(dtype=vec3),
+        prescribed: wp.array(dtype=vec3),
+        work: wp.array(dtype=scalar),
+    ):
+        # work of the supports on the prescribed motion du (trapezoid in the reactions)
+        i = wp.tid()
+        work[i] = scalar(0.5) * wp.dot(wp.cw_mul(prescribed[i], r_old[i] + r_new[i]), du[i])
+
+    @wp.kernel(module="unique", enable_backward=False)
     def masked_copy(x: wp.array(dtype=vec3), mask: wp.array(dtype=vec3), out: wp.array(dtype=vec3)):
         i = wp.tid()
         out[i] = wp.cw_mul(mask[i], x[i])
@@ -379,6 +411,8 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         advance_dynamic=advance_dynamic,
         advance_static=advance_static,
         node_energies=node_energies,
+        reaction_forces=reaction_forces,
+        support_work=support_work,
     )
 
 

@@ -21,8 +21,14 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
-# slots of the scalar state array
-_RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB = 0, 1, 2, 3, 4, 5
+# slots of the scalar state array; _FLAG: 0 running, 1 breakdown (p.Ap <= 0 or not finite), 2 non-finite residual
+_RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB, _FLAG = 0, 1, 2, 3, 4, 5, 6
+_STATE_SIZE = 8
+
+#: why a solve stopped; only "converged" is a success
+CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION = (
+    "converged", "iteration_cap", "breakdown", "non_finite", "stagnation")
+REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 
 
 #: threads per block of the tiled (CUDA) inner product
@@ -72,7 +78,7 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         inv_diag: wp.array(dtype=vec3),
     ):
         i = wp.tid()
-        if state[_RR] > state[_ATOL_SQ] and state[_PAP] > wp.float64(0.0):
+        if state[_RR] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0):
             alpha = scalar(state[_RZ] / state[_PAP])
             x[i] = x[i] + alpha * p[i]
             ri = r[i] - alpha * Ap[i]
@@ -82,17 +88,26 @@ def pcg_kernels(scalar) -> SimpleNamespace:
     @wp.kernel(module="unique", enable_backward=False)
     def update_p(state: wp.array(dtype=wp.float64), z: wp.array(dtype=vec3), p: wp.array(dtype=vec3)):
         i = wp.tid()
-        if state[_RR] > state[_ATOL_SQ] and state[_RZ] > wp.float64(0.0):
+        if state[_RR] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0) and state[_RZ] > wp.float64(0.0):
             beta = scalar(state[_RZ_NEW] / state[_RZ])
             p[i] = z[i] + beta * p[i]
 
     @wp.kernel(module="unique", enable_backward=False)
+    def check_curvature(state: wp.array(dtype=wp.float64)):
+        # p.Ap <= 0 (or NaN): the operator is not positive definite along p; stop rather than skip
+        if state[_RR] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0) and not (state[_PAP] > wp.float64(0.0)):
+            state[_FLAG] = wp.float64(1.0)
+
+    @wp.kernel(module="unique", enable_backward=False)
     def count_and_shift(state: wp.array(dtype=wp.float64), prev_rr: wp.array(dtype=wp.float64),
                         counter: wp.array(dtype=wp.int32)):
-        if prev_rr[0] > state[_ATOL_SQ]:
+        if prev_rr[0] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0):
             counter[0] = counter[0] + 1
-        state[_RZ] = state[_RZ_NEW]
-        prev_rr[0] = state[_RR]
+            rr = state[_RR]
+            if not (rr - rr == wp.float64(0.0)):  # inf or NaN
+                state[_FLAG] = wp.float64(2.0)
+            state[_RZ] = state[_RZ_NEW]
+            prev_rr[0] = rr
 
     @wp.kernel(module="unique", enable_backward=False)
     def axpy(x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), alpha: scalar):
@@ -100,13 +115,19 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         y[i] = y[i] + alpha * x[i]
 
     return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start,
-                           update_x_r_z=update_x_r_z, update_p=update_p, count_and_shift=count_and_shift, axpy=axpy)
+                           update_x_r_z=update_x_r_z, update_p=update_p, check_curvature=check_curvature,
+                           count_and_shift=count_and_shift, axpy=axpy)
 
 
-@dataclass
+@dataclass(frozen=True)
 class PcgResult:
     iterations: int
     relative_residual: float  #: |r| / |b| of the recursively updated residual
+    reason: str = CONVERGED  #: one of REASONS
+
+    @property
+    def converged(self) -> bool:
+        return self.reason == CONVERGED
 
 
 class JacobiPCG:
@@ -122,7 +143,7 @@ class JacobiPCG:
         self.z = wp.zeros(n, dtype=vec3, device=device)
         self.p = wp.zeros(n, dtype=vec3, device=device)
         self.Ap = wp.zeros(n, dtype=vec3, device=device)
-        self.state = wp.zeros(6, dtype=wp.float64, device=device)
+        self.state = wp.zeros(_STATE_SIZE, dtype=wp.float64, device=device)
         self.prev_rr = wp.zeros(1, dtype=wp.float64, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
         self._graphs: dict = {}
@@ -132,6 +153,7 @@ class JacobiPCG:
         for _ in range(count):
             apply(self.p, self.Ap)
             self._inner(self.p, self.Ap, _PAP)
+            wp.launch(k.check_curvature, dim=1, device=dev, inputs=[self.state])
             wp.launch(k.update_x_r_z, dim=n, device=dev,
                       inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
             self._inner(self.r, self.z, _RZ_NEW)
@@ -144,29 +166,42 @@ class JacobiPCG:
 
     def solve(
         self, apply: Callable[[wp.array, wp.array], None], inv_diag: wp.array, b: wp.array, x: wp.array,
-        tol: float, maxiter: int,
+        tol: float, maxiter: int, x_is_zero: bool = False, stagnation_window: int = 0,
     ) -> PcgResult:
+        """Solve A x = b from the guess in ``x`` until |r| <= tol |b| or ``maxiter`` iterations.
+
+        Stops early, without converging, on a breakdown (p.Ap <= 0: the operator is not positive
+        definite in this precision), a non-finite residual, or, when ``stagnation_window`` > 0, when the
+        residual has not reached a new low (by 1%) in that many iterations. ``x_is_zero`` skips the
+        product and sets x to zero."""
         k, dev, n = self.k, self.device, self.n
         self._inner(b, b, _BB)
         bb = float(self.state.numpy()[_BB])
         if not np.isfinite(bb):
-            raise FloatingPointError("PCG right-hand side is not finite")
+            return PcgResult(0, float("nan"), NON_FINITE)
         if bb == 0.0:
             x.zero_()
-            return PcgResult(0, 0.0)
+            return PcgResult(0, 0.0, CONVERGED)
         atol_sq = (tol * tol) * bb
         # r = b - A x
-        apply(x, self.Ap)
         self.r.assign(b)
-        wp.launch(k.axpy, dim=n, device=dev, inputs=[self.Ap, self.r, k.scalar(-1.0)])
+        if x_is_zero:
+            x.zero_()
+        else:
+            apply(x, self.Ap)
+            wp.launch(k.axpy, dim=n, device=dev, inputs=[self.Ap, self.r, k.scalar(-1.0)])
         wp.launch(k.start, dim=n, device=dev, inputs=[self.r, inv_diag, self.z, self.p])
         self._inner(self.r, self.z, _RZ)
         self._inner(self.r, self.r, _RR)
         self.state[_ATOL_SQ : _ATOL_SQ + 1].fill_(atol_sq)
+        self.state[_FLAG : _FLAG + 1].zero_()
         self.prev_rr.assign(self.state[_RR : _RR + 1])
         self.counter.zero_()
         it = 0
-        rr = float(self.state.numpy()[_RR])
+        state = self.state.numpy()
+        rr, flag = float(state[_RR]), float(state[_FLAG])
+        best_rr, best_it = rr, 0
+        reason = CONVERGED if rr <= atol_sq else ITERATION_CAP
         while rr > atol_sq and it < maxiter:
             count = min(self.check_every, maxiter - it)
             if dev.is_cuda and count == self.check_every and it > 0:
@@ -181,11 +216,27 @@ class JacobiPCG:
             else:
                 self._iterations(apply, inv_diag, x, count)
             it += count
-            rr = float(self.state.numpy()[_RR])
-            if not np.isfinite(rr):
-                raise FloatingPointError("PCG residual is not finite (operator not positive definite?)")
-        return PcgResult(int(self.counter.numpy()[0]), float(np.sqrt(max(rr, 0.0) / bb)))
-
+            state = self.state.numpy()
+            rr, flag = float(state[_RR]), float(state[_FLAG])
+            if flag == 2.0 or not np.isfinite(rr):
+                reason = NON_FINITE
+                break
+            if flag == 1.0:
+                reason = BREAKDOWN
+                break
+            if rr <= atol_sq:
+                reason = CONVERGED
+                break
+            if rr < 0.98 * best_rr:  # |r| 1% lower
+                best_rr, best_it = rr, it
+            elif stagnation_window and it - best_it >= stagnation_window:
+                reason = STAGNATION
+                break
+        else:
+            if rr <= atol_sq:
+                reason = CONVERGED
+        residual = float(np.sqrt(max(rr, 0.0) / bb)) if np.isfinite(rr) else float("nan")
+        return PcgResult(int(self.counter.numpy()[0]), residual, reason)
 
 
 def inner_product(a: wp.array, b: wp.array, out: wp.array, slot: int = 0) -> None:

@@ -21,6 +21,8 @@ preprocess: []                       # operations in order, e.g.
 #  - close: {radius: 1}
 #  - crop: {margin: 2}
 #  - resample: {spacing: isotropic}            # or a spacing in the volume's unit
+#  - keep: {largest: 1}                        # the N largest connected pieces; connectivity 6|18|26 (default 26)
+#  - remove_unheld                             # drop the pieces no boundary entry (fixed/displacement) touches
 mesh:
   coarsen: 1                         # one hexahedron per coarsen^3 voxels (block majority label)
   max_level: 0                       # > 0: material-aware octree, leaves of up to 2^max_level voxels

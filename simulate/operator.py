@@ -1,0 +1,124 @@
+"""The step's matrix-free operator, in one precision, on one Warp device.
+
+:class:`ElementData` owns what the product needs per element and per node (node ids, material,
+size factor, reference stiffness, rotations, lumped mass, hanging-node rows) in one precision;
+:class:`WarpedStiffnessOperator` applies
+
+    out = P (c_mass M + c_stiff K_R) P x + (I - P) x,     P the free mask (ones: the raw operator),
+
+and :meth:`ElementData.jacobi_inverse` gives its diagonal's inverse. With hanging nodes the
+stiffness part is C^T K_R C (C the constraint interpolation): the masked x is expanded onto the
+hanging nodes, multiplied element by element, and the hanging rows of the product are gathered
+back onto their masters (M is the row-sum lumped C^T M C).
+
+The simulation holds one ElementData in float64 (the state's, for residuals) and, for
+``precision: float32``, a second one in float32 whose rotations are copied from the first after every
+update: the inner solves of the defect correction run on it (simulate.simulation).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from simulate.kernels.elastic import elastic_kernels
+from simulate.kernels.precision import rotations_to_single
+from simulate.model import Constraints
+
+
+class ElementData:
+    """Per-element and per-node arrays of the warped-stiffness product in one precision."""
+
+    def __init__(self, scalar, device, hexes: wp.array, material: wp.array, scale: np.ndarray,
+                 K_ref: np.ndarray, nodal_mass: np.ndarray, constraints: Constraints, c_mass: float,
+                 c_stiff: float):
+        self.scalar = scalar
+        self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
+        self.k = k = elastic_kernels(scalar)
+        self.device = wp.get_device(device)
+        if hexes.device != self.device or material.device != self.device:
+            raise ValueError("ElementData: hexes and material must live on the data's device")
+        self.n_elements = int(hexes.shape[0])
+        self.n_nodes = int(nodal_mass.shape[0])
+        if material.shape[0] != self.n_elements or scale.shape[0] != self.n_elements:
+            raise ValueError("ElementData: material and scale need one entry per element")
+        dev = self.device
+        self.hexes, self.material = hexes, material
+        self.scale = wp.array(scale.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.K_table = wp.array(K_ref.astype(self.np_dtype), dtype=k.mat33, device=dev)
+        self.mass = wp.array(nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.R = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (self.n_elements, 1, 1)), dtype=k.mat33,
+                          device=dev)
+        self.n_hanging = constraints.count
+        if self.n_hanging:
+            self.c_node = wp.array(constraints.node.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_row_ptr = wp.array(constraints.row_ptr.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_master = wp.array(constraints.master.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_weight = wp.array(constraints.weight.astype(self.np_dtype), dtype=scalar, device=dev)
+        self.c_mass, self.c_stiff = float(c_mass), float(c_stiff)
+        self.ones = self.vec3(np.ones((self.n_nodes, 3)))
+        self._diag = self.vec3(np.zeros((self.n_nodes, 3)))
+
+    def vec3(self, a: np.ndarray) -> wp.array:
+        """A (N, 3) array of this precision on this device."""
+        return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+
+    def copy_rotations(self, R: wp.array) -> None:
+        """Take the rotations of the state (any precision) into this operator."""
+        if wp.types.types_equal(R.dtype, self.R.dtype):
+            wp.copy(self.R, R)
+        else:
+            rotations_to_single(R, self.R)
+
+    def expand(self, x: wp.array) -> None:
+        """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
+        if self.n_hanging:
+            wp.launch(self.k.constraint_expand, dim=self.n_hanging, device=self.device,
+                      inputs=[x, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+
+    def gather(self, f: wp.array) -> None:
+        """f <- C^T f: hanging nodes' forces to their masters (no-op without hanging nodes)."""
+        if self.n_hanging:
+            wp.launch(self.k.constraint_gather, dim=self.n_hanging, device=self.device,
+                      inputs=[f, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+
+    def jacobi_inverse(self, mask: wp.array, out: wp.array) -> None:
+        """out = 1 / diag(c_mass M + c_stiff K_R) on the DoFs where mask > 0, 1 elsewhere."""
+        k = self.k
+        self._diag.zero_()
+        wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=self.device,
+                  inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, self._diag])
+        wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=self.device,
+                  inputs=[self._diag, self.mass, mask, k.scalar(self.c_mass), k.scalar(self.c_stiff), out])
+
+
+class WarpedStiffnessOperator:
+    """``apply(x, out)``: out = P (c_mass M + c_stiff K_R) P x + (I - P) x, P = diag(mask)."""
+
+    def __init__(self, data: ElementData, mask: wp.array):
+        same_type = wp.types.types_equal(mask.dtype, data.k.vec3)
+        if mask.shape[0] != data.n_nodes or not same_type or mask.device != data.device:
+            raise ValueError("WarpedStiffnessOperator: the mask must be (N,) vec3 of the data's precision and device")
+        self.data = data
+        self.mask = mask
+        self.n = data.n_nodes
+        self._scatter = data.vec3(np.zeros((data.n_nodes, 3)))
+        self._expanded = data.vec3(np.zeros((data.n_nodes, 3))) if data.n_hanging else None
+
+    def apply(self, x: wp.array, out: wp.array) -> None:
+        d, k = self.data, self.data.k
+        self._scatter.zero_()
+        if d.n_hanging:
+            wp.launch(k.masked_copy, dim=d.n_nodes, device=d.device, inputs=[x, self.mask, self._expanded])
+            d.expand(self._expanded)
+            wp.launch(k.stiffness_apply, dim=d.n_elements, device=d.device,
+                      inputs=[self._expanded, d.ones, d.hexes, d.material, d.scale, d.K_table, d.R, self._scatter])
+            d.gather(self._scatter)
+        else:
+            wp.launch(k.stiffness_apply, dim=d.n_elements, device=d.device,
+                      inputs=[x, self.mask, d.hexes, d.material, d.scale, d.K_table, d.R, self._scatter])
+        wp.launch(k.operator_finalize, dim=d.n_nodes, device=d.device,
+                  inputs=[x, x, self._scatter, d.mass, self.mask, k.scalar(d.c_mass), k.scalar(d.c_stiff),
+                          k.scalar(1.0), k.scalar(0.0), out])
+
+    __call__ = apply
