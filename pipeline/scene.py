@@ -36,9 +36,11 @@ ELEMENTS = ("hex8", "hex8-bbar")
 
 OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
 
-#: Default PCG tolerance by precision. float32: below 1e-4 the displacement error stops falling (its
-#: float32 floor, ~1.5e-5) while iterations keep rising (benchmarks/RESULTS.md, speed against error).
-DEFAULT_TOLERANCE = {"float32": 1e-4, "float64": 1e-8}
+#: Default PCG tolerance by precision (relative residual, judged in float64 either way). float32 runs its
+#: iterations in float32 inside a float64 defect correction, so its answer is float64's to the tolerance:
+#: on the bench_step scene at n = 12, 1e-6 gives 5.2e-8 (float64: 5.8e-8) for 1.2x the iterations of 1e-4
+#: (3.2e-5); the landed float32 solver stopped at 1.4e-5 whatever the tolerance (benchmarks/RESULTS.md).
+DEFAULT_TOLERANCE = {"float32": 1e-6, "float64": 1e-8}
 
 
 @dataclass(frozen=True)
@@ -274,6 +276,7 @@ def load_scene(path: Path | str) -> Scene:
                     refine=tuple(refine), element=msec.choice("element", ELEMENTS, "hex8"))
 
     solver = _solver(top.sub("solver"))
+    _check_ranges(top, materials, table, solver.precision)
     if solver.analysis == "static" and not boundary.constraints:
         top.fail("a static analysis needs at least one fixed or prescribed region", "boundary")
 
@@ -402,6 +405,27 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
             raise InputError(table, "<file>", "no material: every row is void")
         top.fail("no material: every entry is void", "materials")
     return tuple(sorted(out, key=lambda m: m.label)), void, table
+
+
+#: Material values the operator of each precision holds with room to spare: float32 stores the element
+#: stiffness (E times the element size, times dt^2 in a dynamic step) and its Jacobi inverse in [1.2e-38,
+#: 3.4e38]; 1e30 leaves eight decades for sizes, time steps and sums. float64's state goes to 1.8e308.
+MATERIAL_LIMITS = {"float32": (1e-30, 1e30), "float64": (1e-200, 1e200)}
+
+
+def _check_ranges(top: _Section, materials, table: Path | None, precision: str) -> None:
+    lo, hi = MATERIAL_LIMITS[precision]
+    for m in materials:
+        for key in ("E", "density"):
+            v = getattr(m, key)
+            if lo <= v <= hi:
+                continue
+            msg = (f"{v:g} is outside what the {precision} operator can hold ({lo:g} to {hi:g}; "
+                   f"{'use precision: float64, or ' if precision == 'float32' else ''}check the units: SI, Pa and "
+                   "kg/m^3)")
+            if table is not None:
+                raise InputError(table, f"label {m.label}: {key}", msg)
+            top.fail(msg, f"materials.{m.label}.{key}")
 
 
 def _preprocess(top: _Section, labels: _LabelNames, boundary: BoundaryConditions) -> tuple[ops.Operation, ...]:

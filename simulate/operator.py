@@ -12,8 +12,9 @@ hanging nodes, multiplied element by element, and the hanging rows of the produc
 back onto their masters (M is the row-sum lumped C^T M C).
 
 The simulation holds one ElementData in float64 (the state's, for residuals) and, for
-``precision: float32``, a second one in float32 whose rotations are copied from the first after every
-update: the inner solves of the defect correction run on it (simulate.simulation).
+``precision: float32``, a :class:`MixedPrecisionOperator` over it: float32 vectors and rotations (what
+a PCG iteration moves through memory), float64 stiffness table and arithmetic, one rounding per node;
+the float32 iterations of simulate.kernels.pcg.JacobiPCG.solve_reliable run on it.
 """
 
 from __future__ import annotations
@@ -21,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from simulate.kernels.elastic import elastic_kernels
-from simulate.kernels.precision import rotations_to_single
+from simulate.kernels.elastic import elastic_kernels, mixed_kernels
+from simulate.kernels.precision import rotations_to_single, scaled_to_single
 from simulate.model import Constraints
 
 
@@ -62,13 +63,6 @@ class ElementData:
     def vec3(self, a: np.ndarray) -> wp.array:
         """A (N, 3) array of this precision on this device."""
         return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
-
-    def copy_rotations(self, R: wp.array) -> None:
-        """Take the rotations of the state (any precision) into this operator."""
-        if wp.types.types_equal(R.dtype, self.R.dtype):
-            wp.copy(self.R, R)
-        else:
-            rotations_to_single(R, self.R)
 
     def expand(self, x: wp.array) -> None:
         """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
@@ -122,3 +116,56 @@ class WarpedStiffnessOperator:
                           k.scalar(1.0), k.scalar(0.0), out])
 
     __call__ = apply
+
+
+class MixedPrecisionOperator:
+    """``apply(x, out)`` on float32 vectors: the operator of a float64 :class:`ElementData` with its
+    rotations held in float32, the element products and their sums in float64, rounded to float32 once
+    (simulate.kernels.elastic.mixed_kernels says why)."""
+
+    def __init__(self, data: ElementData, mask: np.ndarray):
+        if data.scalar != wp.float64:
+            raise ValueError("MixedPrecisionOperator: the data must be float64")
+        self.data = data
+        self.n = data.n_nodes
+        dev = data.device
+        self.k32 = elastic_kernels(wp.float32)
+        self.km = mixed_kernels()
+        self.mask = wp.array(np.ascontiguousarray(mask, dtype=np.float32), dtype=wp.vec3f, device=dev)
+        self.R = wp.array(np.tile(np.eye(3, dtype=np.float32), (data.n_elements, 1, 1)), dtype=wp.mat33f, device=dev)
+        self._scatter = data.vec3(np.zeros((data.n_nodes, 3)))  # float64
+        self._diag64 = data.vec3(np.zeros((data.n_nodes, 3)))
+        self._mask64 = data.vec3(mask)
+        self._ones32 = wp.array(np.ones((data.n_nodes, 3), np.float32), dtype=wp.vec3f, device=dev)
+        if data.n_hanging:
+            self._expanded = wp.zeros(data.n_nodes, dtype=wp.vec3f, device=dev)
+            self._c_weight = wp.array(data.c_weight.numpy().astype(np.float32), dtype=wp.float32, device=dev)
+
+    def copy_rotations(self, R: wp.array) -> None:
+        """Take the state's (float64) rotations."""
+        rotations_to_single(R, self.R)
+
+    def apply(self, x: wp.array, out: wp.array) -> None:
+        d, km, dev = self.data, self.km, self.data.device
+        self._scatter.zero_()
+        if d.n_hanging:
+            # the masked x onto the hanging nodes (weights 1/2, 1/4: exact in float32)
+            wp.launch(self.k32.masked_copy, dim=d.n_nodes, device=dev, inputs=[x, self.mask, self._expanded])
+            wp.launch(self.k32.constraint_expand, dim=d.n_hanging, device=dev,
+                      inputs=[self._expanded, d.c_node, d.c_row_ptr, d.c_master, self._c_weight])
+            wp.launch(km.stiffness_apply, dim=d.n_elements, device=dev,
+                      inputs=[self._expanded, self._ones32, d.hexes, d.material, d.scale, d.K_table, self.R,
+                              self._scatter])
+            d.gather(self._scatter)
+        else:
+            wp.launch(km.stiffness_apply, dim=d.n_elements, device=dev,
+                      inputs=[x, self.mask, d.hexes, d.material, d.scale, d.K_table, self.R, self._scatter])
+        wp.launch(km.finalize, dim=d.n_nodes, device=dev,
+                  inputs=[x, self._scatter, d.mass, self.mask, wp.float64(d.c_mass), wp.float64(d.c_stiff), out])
+
+    __call__ = apply
+
+    def jacobi_inverse(self, out: wp.array) -> None:
+        """out (float32) = the float64 operator's Jacobi inverse on this mask."""
+        self.data.jacobi_inverse(self._mask64, self._diag64)
+        scaled_to_single(self._diag64, 1.0, out)

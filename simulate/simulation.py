@@ -26,10 +26,9 @@ import warp as wp
 
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
-from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, JacobiPCG, inner_product
-from simulate.kernels.precision import add_scaled_single, scaled_to_single
+from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, STAGNATION, JacobiPCG, inner_product
 from simulate.model import Model
-from simulate.operator import ElementData, WarpedStiffnessOperator
+from simulate.operator import ElementData, MixedPrecisionOperator, WarpedStiffnessOperator
 from simulate.settings import SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
@@ -81,17 +80,10 @@ def pick_device(requested: str) -> str:
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
 
-#: a float32 correction must lower the float64 residual at least this much (or to within
-#: _REFINEMENT_SLACK of what it was asked for), else the solve goes on in float64
-_REFINEMENT_GAIN = 0.5
-_REFINEMENT_SLACK = 4.0
-#: the float32 inner solve aims this far below what the outer tolerance needs
-_INNER_MARGIN = 0.3
-#: the float32 inner solves aim this low (relative to their own right-hand side) at most: below it
-#: float32's rounding dominates and the outer float64 iteration is cheaper than more inner iterations
-_INNER_FLOOR = 1e-5
-#: an inner float32 solve that has not lowered its residual by 2% in this many iterations stops
-_INNER_STAGNATION = 100
+
+
+#: float64 PCG restarts from the true residual when its recursive one converged ahead of it
+_RESTARTS = 3
 
 
 class Simulation:
@@ -168,13 +160,9 @@ class Simulation:
         self.mixed = settings.precision == "float32"
         self._inner_single = self.mixed  #: False once float32 corrections stopped paying in this run
         if self.mixed:
-            self.ops32 = ElementData(wp.float32, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
-                                     self.c_mass, self.c_stiff)
-            self._A32 = WarpedStiffnessOperator(self.ops32, self.ops32.vec3(independent))
+            self._A32 = MixedPrecisionOperator(self.ops, independent)
             self._pcg32 = JacobiPCG(self.n_nodes, wp.float32, dev, check_every=check_every)
-            self._inv_diag32 = self.ops32.vec3(np.ones((self.n_nodes, 3)))
-            self._r32 = self.ops32.vec3(np.zeros((self.n_nodes, 3)))
-            self._d32 = self.ops32.vec3(np.zeros((self.n_nodes, 3)))
+            self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
         self.coupling = self._build_coupling()
         self.step_index = 0
         self.time = 0.0
@@ -247,7 +235,7 @@ class Simulation:
         element_forces(self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
                        self.f_int, self.kv, self._elem_energy)
         if self.mixed:
-            self.ops32.copy_rotations(self.R)
+            self._A32.copy_rotations(self.R)
 
     def _reactions(self, out: wp.array, dv_over_dt: float | None) -> None:
         """out = what the supports push with on the prescribed DoFs (zero elsewhere): f_int - f_ext, plus
@@ -267,8 +255,10 @@ class Simulation:
     def _solve_linear(self, b: wp.array, y: wp.array) -> SolveResult:
         """P A P y = b (b lifted and masked), y holding the warm start.
 
-        float64: one PCG solve, its answer checked by the float64 residual. float32: defect correction:
-        r = b - A y in float64, then A32 d = r / |r| in float32, y += |r| d, until |r| <= tol |b|."""
+        float64: one PCG solve; its answer is judged by the float64 residual. float32: PCG in float32 on
+        the float32 operator, its corrections accumulated into the float64 y with reliable updates (the
+        residual recomputed in float64 whenever the float32 one fell tenfold), converged when the float64
+        residual |b - A y| <= tol |b|. Where float32 stops helping, float64 finishes the solve."""
         s = self.settings
         tol, cap = s.tolerance, s.max_iterations
         b_norm = self._norm(b)
@@ -277,55 +267,31 @@ class Simulation:
         if b_norm == 0.0:
             y.zero_()
             return SolveResult(0, 0.0, CONVERGED)
-        total, refinements, reason, last_reason = 0, 0, ITERATION_CAP, CONVERGED
-        self._residual(b, y, self._r)
-        r_norm = self._norm(self._r)
-        while True:
-            rel = r_norm / b_norm
-            if not np.isfinite(rel):
-                reason = NON_FINITE
-                break
-            if rel <= tol:
-                reason = CONVERGED
-                break
-            if total >= cap:
-                break
-            if refinements and not self._inner_single and last_reason not in (CONVERGED, ITERATION_CAP):
-                reason = last_reason  # float64 itself broke down or stalled
-                break
-            target = tol * b_norm / r_norm  # what the correction must achieve, relative to r
-            if self._inner_single:
-                # aim below the tolerance: float32's recursive residual runs ahead of the true one
-                asked = max(_INNER_MARGIN * target, _INNER_FLOOR)
-                scaled_to_single(self._r, 1.0 / r_norm, self._r32)
-                res = self._pcg32.solve(self._A32, self._inv_diag32, self._r32, self._d32, asked,
-                                        cap - total, x_is_zero=True, stagnation_window=_INNER_STAGNATION)
-                if res.reason == NON_FINITE:
-                    self._fall_back(f"step {self.step_index + 1}: the float32 correction overflowed")
-                    total += res.iterations
-                    continue
-                add_scaled_single(self._d32, r_norm, y)
-            else:
-                self._dy.zero_()
-                res = self._pcg.solve(self._A, self._inv_diag, self._r, self._dy, target, cap - total,
-                                      x_is_zero=True)
-                wp.launch(self.k.axpy_vec3, dim=self.n_nodes, device=self.device,
-                          inputs=[self._dy, self.k.scalar(1.0), y])
-            last_reason = res.reason
+        total, refinements = 0, 0
+        if self._inner_single:
+            res = self._pcg32.solve_reliable(self._A32, self._inv_diag32, lambda y_, out: self._residual(b, y_, out),
+                                             y, self._r, b_norm, tol, cap)
+            total, refinements = res.iterations, 1
+            if res.reason in (CONVERGED, ITERATION_CAP):
+                return SolveResult(total, res.relative_residual, res.reason, refinements)
+            if res.reason == NON_FINITE:
+                y.assign(self._snap_y)  # the float32 correction overflowed: start again from the warm start
+            self._fall_back(f"step {self.step_index + 1}: the float32 solve stopped ({res.reason}) at a "
+                            f"float64 residual of {res.relative_residual:.2e}")
+        rel = np.inf
+        for _restart in range(_RESTARTS):
+            res = self._pcg.solve(self._A, self._inv_diag, b, y, tol, cap - total)
             total += res.iterations
             refinements += 1
-            previous = r_norm
             self._residual(b, y, self._r)
-            r_norm = self._norm(self._r)
-            if self._inner_single and not (r_norm <= max(_REFINEMENT_GAIN, _REFINEMENT_SLACK * asked) * previous):
-                # float32 cannot resolve this operator (its rounding is above its smallest modes): go on
-                # in float64 for the rest of the run, from the better of the two iterates
-                if not (r_norm <= previous):
-                    add_scaled_single(self._d32, -previous, y)
-                    self._residual(b, y, self._r)
-                    r_norm = self._norm(self._r)
-                self._fall_back(f"step {self.step_index + 1}: a float32 correction lowered the float64 residual "
-                                f"only {previous / b_norm:.2e} -> {r_norm / b_norm:.2e}")
+            previous, rel = rel, self._norm(self._r) / b_norm
+            reason = res.reason
+            if reason != CONVERGED or rel <= tol:
+                break
+            # the recursive residual ran ahead of the true one: restart from the true residual while it helps
+            reason = STAGNATION
+            if not rel < 0.5 * previous:
+                break
         return SolveResult(total, rel, reason, refinements)
 
     def _fall_back(self, why: str) -> None:
@@ -358,7 +324,7 @@ class Simulation:
             result = SolveResult(iterations, rel, stats.domain_reason)
         else:
             if self._inner_single:
-                self.ops32.jacobi_inverse(self._A32.mask, self._inv_diag32)
+                self._A32.jacobi_inverse(self._inv_diag32)
             result = self._solve_linear(self._b, self._y)
         wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent, self._dx])
         self.expand(self._dx)

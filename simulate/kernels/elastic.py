@@ -447,3 +447,63 @@ def element_forces(X, u, v, hexes, material, scale, K_table, R, f_int, kv, energ
     wp.launch(k.forces, dim=hexes.shape[0], device=device,
               inputs=[X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy])
 
+
+
+@functools.cache
+def mixed_kernels() -> SimpleNamespace:
+    """The warped-stiffness product for float32 vectors and rotations with float64 arithmetic.
+
+    The element product and the scatter run in float64 (K in float64: one 8x8 block table per
+    material, it stays in cache), and the result is rounded to float32 once per node. In float32 the
+    scatter's partial sums carry each element's rounding, and for smooth (bending) modes the element
+    forces cancel to a sum far smaller than its terms: the product's error then grows with the
+    stiffness contrast and the mesh, and float32 CG stalls; rounded once at the end, the product is as
+    accurate as float32 can hold it."""
+    vec3d, mat33d, mat83d = wp.vec3d, wp.mat33d, wp.types.matrix((8, 3), wp.float64)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def stiffness_apply(
+        p: wp.array(dtype=wp.vec3f),
+        mask: wp.array(dtype=wp.vec3f),
+        hexes: wp.array2d(dtype=wp.int32),
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=wp.float64),
+        K_table: wp.array3d(dtype=mat33d),
+        R: wp.array(dtype=wp.mat33f),
+        out: wp.array(dtype=vec3d),
+    ):
+        # out += R K R^T (mask * p), in float64
+        e = wp.tid()
+        Re = mat33d(R[e])
+        Rt = wp.transpose(Re)
+        m = material[e]
+        s = scale[e]
+        q = mat83d()
+        for a in range(8):
+            n = hexes[e, a]
+            q[a] = Rt @ vec3d(wp.cw_mul(mask[n], p[n]))
+        for a in range(8):
+            acc = vec3d()
+            for b in range(8):
+                acc += K_table[m, a, b] @ q[b]
+            wp.atomic_add(out, hexes[e, a], s * (Re @ acc))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def finalize(
+        x: wp.array(dtype=wp.vec3f),
+        stiff: wp.array(dtype=vec3d),
+        mass: wp.array(dtype=wp.float64),
+        mask: wp.array(dtype=wp.vec3f),
+        c_mass: wp.float64,
+        c_stiff: wp.float64,
+        z: wp.array(dtype=wp.vec3f),
+    ):
+        # z = P A P x + (I - P) x with stiff = K_R (P x) scattered in float64; one rounding to float32
+        i = wp.tid()
+        free = vec3d(mask[i])
+        xi = vec3d(x[i])
+        Ax = c_mass * mass[i] * wp.cw_mul(free, xi) + c_stiff * stiff[i]
+        ones = vec3d(wp.float64(1.0), wp.float64(1.0), wp.float64(1.0))
+        z[i] = wp.vec3f(wp.cw_mul(free, Ax) + wp.cw_mul(ones - free, xi))
+
+    return SimpleNamespace(stiffness_apply=stiffness_apply, finalize=finalize)

@@ -21,6 +21,8 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
+from simulate.kernels.precision import add_scaled_single, scaled_to_single
+
 # slots of the scalar state array; _FLAG: 0 running, 1 breakdown (p.Ap <= 0 or not finite), 2 non-finite residual
 _RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB, _FLAG = 0, 1, 2, 3, 4, 5, 6
 _STATE_SIZE = 8
@@ -30,6 +32,9 @@ CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION = (
     "converged", "iteration_cap", "breakdown", "non_finite", "stagnation")
 REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 
+
+#: solve_reliable: a float32 residual this many times (squared) above the last true one is a breakdown
+_GROWTH = 1e8
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
@@ -68,6 +73,11 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         p[i] = zi
 
     @wp.kernel(module="unique", enable_backward=False)
+    def precondition(r: wp.array(dtype=vec3), inv_diag: wp.array(dtype=vec3), z: wp.array(dtype=vec3)):
+        i = wp.tid()
+        z[i] = wp.cw_mul(inv_diag[i], r[i])
+
+    @wp.kernel(module="unique", enable_backward=False)
     def update_x_r_z(
         state: wp.array(dtype=wp.float64),
         x: wp.array(dtype=vec3),
@@ -86,9 +96,12 @@ def pcg_kernels(scalar) -> SimpleNamespace:
             z[i] = wp.cw_mul(inv_diag[i], ri)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def update_p(state: wp.array(dtype=wp.float64), z: wp.array(dtype=vec3), p: wp.array(dtype=vec3)):
+    def update_p(state: wp.array(dtype=wp.float64), prev_rr: wp.array(dtype=wp.float64), z: wp.array(dtype=vec3),
+                 p: wp.array(dtype=vec3)):
+        # also in the iteration that converges (prev_rr: the residual it started from): p stays the next
+        # direction of the same CG, which solve_reliable continues after replacing r
         i = wp.tid()
-        if state[_RR] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0) and state[_RZ] > wp.float64(0.0):
+        if prev_rr[0] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0) and state[_RZ] > wp.float64(0.0):
             beta = scalar(state[_RZ_NEW] / state[_RZ])
             p[i] = z[i] + beta * p[i]
 
@@ -115,8 +128,8 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         y[i] = y[i] + alpha * x[i]
 
     return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start,
-                           update_x_r_z=update_x_r_z, update_p=update_p, check_curvature=check_curvature,
-                           count_and_shift=count_and_shift, axpy=axpy)
+                           precondition=precondition, update_x_r_z=update_x_r_z, update_p=update_p,
+                           check_curvature=check_curvature, count_and_shift=count_and_shift, axpy=axpy)
 
 
 @dataclass(frozen=True)
@@ -146,6 +159,8 @@ class JacobiPCG:
         self.state = wp.zeros(_STATE_SIZE, dtype=wp.float64, device=device)
         self.prev_rr = wp.zeros(1, dtype=wp.float64, device=device)
         self.counter = wp.zeros(1, dtype=wp.int32, device=device)
+        self._x_low = wp.zeros(n, dtype=vec3, device=device)  # solve_reliable's correction since its last update
+        self._high = None
         self._graphs: dict = {}
 
     def _iterations(self, apply, inv_diag, x, count: int) -> None:
@@ -158,7 +173,7 @@ class JacobiPCG:
                       inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
             self._inner(self.r, self.z, _RZ_NEW)
             self._inner(self.r, self.r, _RR)
-            wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.z, self.p])
+            wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.prev_rr, self.z, self.p])
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
     def _inner(self, a, b, slot: int) -> None:
@@ -237,6 +252,98 @@ class JacobiPCG:
                 reason = CONVERGED
         residual = float(np.sqrt(max(rr, 0.0) / bb)) if np.isfinite(rr) else float("nan")
         return PcgResult(int(self.counter.numpy()[0]), residual, reason)
+
+
+    def solve_reliable(
+        self, apply: Callable[[wp.array, wp.array], None], inv_diag: wp.array,
+        residual: Callable[[wp.array, wp.array], None], y: wp.array, r_high: wp.array, b_norm: float,
+        tol: float, maxiter: int, delta: float = 0.1, stall_updates: int = 4,
+    ) -> PcgResult:
+        """Mixed precision: this (float32) PCG iterates on ``apply`` for a correction to the float64
+        solution ``y`` of the float64 system whose residual ``residual(y, out)`` computes (out = b - A y).
+
+        Reliable updates (Sleijpen & van der Vorst 1996; QUDA's mixed-precision CG): whenever the float32
+        recursive residual fell by ``delta`` since the last true one, the correction moves into ``y``, the
+        residual is recomputed in float64 and replaces the float32 one, and the iteration goes on with its
+        search direction, so it keeps its Krylov progress instead of restarting. Convergence is decided on
+        the float64 residual, |b - A y| <= tol * b_norm. Stops with STAGNATION when ``stall_updates``
+        updates in a row did not halve the true residual (float32 cannot resolve the operator there),
+        and with BREAKDOWN on p.Ap <= 0; ``y`` then holds the best solution reached."""
+        k, dev, n = self.k, self.device, self.n
+        if self._high is None or self._high.device != dev:
+            self._high = wp.zeros(1, dtype=wp.float64, device=dev)
+        x = self._x_low
+
+        def true_residual() -> float:
+            residual(y, r_high)
+            inner_product(r_high, r_high, self._high, 0)
+            return float(np.sqrt(self._high.numpy()[0]))
+
+        r_norm = true_residual()
+        if not np.isfinite(r_norm):
+            return PcgResult(0, float("nan"), NON_FINITE)
+        if r_norm <= tol * b_norm:
+            return PcgResult(0, r_norm / b_norm, CONVERGED)
+        scale = r_norm  # the float32 system is b - A y scaled to unit size at the start
+        scaled_to_single(r_high, 1.0 / scale, self.r)
+        x.zero_()
+        wp.launch(k.start, dim=n, device=dev, inputs=[self.r, inv_diag, self.z, self.p])
+        self._inner(self.r, self.z, _RZ)
+        self._inner(self.r, self.r, _RR)
+        target_sq = (tol * b_norm / scale) ** 2  # the float32 residual below which an update is due anyway
+        self.state[_FLAG : _FLAG + 1].zero_()
+        self.counter.zero_()
+        it, stalls, reason = 0, 0, ITERATION_CAP
+        true_sq = float(self.state.numpy()[_RR])  # the last true residual, squared, in the scaled units
+        best = r_norm
+        while it < maxiter:
+            # iterate until the float32 residual fell by delta since the last true one (or reached the target)
+            atol_sq = max(delta * delta * true_sq, target_sq)
+            self.state[_ATOL_SQ : _ATOL_SQ + 1].fill_(atol_sq)
+            self.prev_rr.assign(self.state[_RR : _RR + 1])
+            while it < maxiter:
+                count = min(self.check_every, maxiter - it)
+                if dev.is_cuda and count == self.check_every and it > 0:
+                    key = ("reliable", id(apply), x.ptr, inv_diag.ptr)
+                    graph = self._graphs.get(key)
+                    if graph is None:
+                        with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
+                            self._iterations(apply, inv_diag, x, count)
+                        graph = self._graphs[key] = capture.graph
+                    wp.capture_launch(graph)
+                else:
+                    self._iterations(apply, inv_diag, x, count)
+                it += count
+                state = self.state.numpy()
+                if state[_FLAG] != 0.0 or not state[_RR] <= _GROWTH * true_sq or state[_RR] <= atol_sq:
+                    break
+            state = self.state.numpy()
+            flag = float(state[_FLAG])
+            if flag != 0.0 or not state[_RR] <= _GROWTH * true_sq:
+                # float32 lost the operator's definiteness along the way: drop this correction, keep y
+                reason = BREAKDOWN
+                break
+            # the reliable update: correction into y, float64 residual in place of the float32 one
+            add_scaled_single(x, scale, y)
+            x.zero_()
+            previous, r_norm = r_norm, true_residual()
+            if not np.isfinite(r_norm):
+                reason = NON_FINITE
+                break
+            if r_norm <= tol * b_norm:
+                reason = CONVERGED
+                break
+            stalls = stalls + 1 if r_norm > 0.5 * previous else 0
+            best = min(best, r_norm)
+            if stalls >= stall_updates:
+                reason = STAGNATION
+                break
+            scaled_to_single(r_high, 1.0 / scale, self.r)
+            wp.launch(k.precondition, dim=n, device=dev, inputs=[self.r, inv_diag, self.z])
+            self._inner(self.r, self.z, _RZ)
+            self._inner(self.r, self.r, _RR)
+            true_sq = float(self.state.numpy()[_RR])
+        return PcgResult(int(self.counter.numpy()[0]), r_norm / b_norm, reason)
 
 
 def inner_product(a: wp.array, b: wp.array, out: wp.array, slot: int = 0) -> None:

@@ -29,6 +29,8 @@ mesh:
   min_subdomain_voxels: 1            # smaller connected pieces of one material are ...
   small_subdomains: merge            # ... merged into their neighbour, or dropped
   refine: []                         # boxes kept at the finest level: [{box: [[x0, y0, z0], [x1, y1, z1]]}]
+  element: hex8                      # hex8 (full integration) | hex8-bbar (mean dilatation: no volumetric
+                                     # locking; use it for nu >= 0.45, benchmarks/RESULTS.md bench_locking)
 boundary:
   fixed:                             # each entry: exactly one of label / box / face; optional components
     - {face: xmin}
@@ -48,11 +50,14 @@ solver:
   dt: 0.01                           # [s]
   steps: 30                          # or t_end: 0.3
   rayleigh: {alpha: 0.5, beta: 0.001}   # C = alpha M + beta K
-  tolerance: 1.0e-4                  # PCG relative residual (default 1e-4 float32, 1e-8 float64)
+  tolerance: 1.0e-6                  # PCG relative residual, judged in float64 (default 1e-6 float32, 1e-8 float64)
   max_iterations: 1000
   nonlinear_iterations: 10           # static co-rotational only
   nonlinear_tolerance: 1.0e-6
-  precision: float32                 # float32 | float64
+  load_step_halving: 0               # static co-rotational: most times a failed load step is split in two
+  on_failure: error                  # error | warn | continue: a solve that did not converge stops the run
+                                     # (state before it kept in results.h5.partial), or is marked and the run goes on
+  precision: float32                 # float32 (float32 iterations, float64 answer) | float64
   device: auto                       # auto | cpu | cuda
   coupling: monolithic               # monolithic | hybrid (experimental: sub-domains coupled by the EFG overlap)
   overlap_layers: 2                  # hybrid: element rings each side of an interface

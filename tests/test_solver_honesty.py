@@ -1,0 +1,264 @@
+"""Hard cases: a solve that did not converge is a result (never a silent success), float32 gives float64's
+answer, the static co-rotational fixed point is checked, and the supports' work enters the energy balance."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import warp as wp
+
+from simulate.boundary import BoundaryConditions, Constraint, LoadCurve, Selection, Traction, resolve
+from simulate.kernels.pcg import BREAKDOWN, ITERATION_CAP, JacobiPCG
+from simulate.model import Material, Model
+from simulate.settings import SolverSettings
+from simulate.simulation import ENERGY_GROWTH, NONLINEAR_CAP, NONLINEAR_DIVERGED, Simulation
+from simulate.voxel_mesh import voxel_hex_mesh
+
+L, H, E = 10.0, 1.0, 1e6
+
+
+def _beam(shape=(40, 4, 4), E_of=None, nu=0.3):
+    """An L x H x H cantilever of shape elements; E_of(labels) may paint label 2 (E_of returns its modulus)."""
+    labels = np.ones(shape, np.int32)
+    moduli = [E]
+    if E_of is not None:
+        moduli.append(E_of(labels))
+    mats = tuple(Material(f"m{i}", i + 1, m, nu, 1000.0) for i, m in enumerate(moduli))
+    mesh = voxel_hex_mesh(labels, np.array([L / shape[0], H / shape[1], H / shape[2]]), np.zeros(3), np.eye(3),
+                          {i + 1: i for i in range(len(moduli))})
+    return Model(mesh=mesh, materials=mats)
+
+
+def _tip_load(model, traction=-1.0, curve: LoadCurve | None = None):
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, traction), curve or LoadCurve()),))
+    return resolve(model.mesh, bc, model.lumped_mass())
+
+
+def _static(precision, tol, max_iterations=20000, **kw):
+    return SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=tol,
+                          max_iterations=max_iterations, precision=precision, **kw)
+
+
+def _solve(model, rb, settings):
+    sim = Simulation(model, rb, settings, device="cpu")
+    stats = sim.step()
+    return sim.displacement(), stats
+
+
+# ------------------------------------------------------------------------------------------ PCG results
+def test_pcg_reports_the_iteration_cap_and_a_breakdown():
+    rng = np.random.default_rng(1)
+    n = 30
+    vec = lambda a: wp.array(np.asarray(a, np.float64).reshape(n, 3), dtype=wp.vec3d, device="cpu")  # noqa: E731
+    B = rng.normal(size=(3 * n, 3 * n))
+    spd = B @ B.T + 3 * n * np.eye(3 * n)
+    b = rng.normal(size=3 * n)
+    pcg = JacobiPCG(n, wp.float64, "cpu")
+    ones = vec(np.ones(3 * n))
+
+    def apply(A):
+        return lambda x, out: out.assign(vec(A @ x.numpy().reshape(-1)))
+
+    res = pcg.solve(apply(spd), ones, vec(b), vec(np.zeros(3 * n)), 1e-12, 3)
+    assert not res.converged and res.reason == ITERATION_CAP and res.iterations == 3
+    # indefinite: p.Ap < 0 at once for a right-hand side along a negative eigenvector; stops, does not run on
+    lam, V = np.linalg.eigh(spd)
+    indefinite = spd - (lam[0] + 1.0) * np.outer(V[:, 0], V[:, 0]) * 2.0
+    res = pcg.solve(apply(indefinite), ones, vec(V[:, 0]), vec(np.zeros(3 * n)), 1e-12, 500)
+    assert res.reason == BREAKDOWN and res.iterations < 500
+
+
+def test_a_capped_static_solve_is_not_converged():
+    # the issue's case: 40x4x4 cantilever, max_iterations 5: 0.1% of the deflection, once reported as success
+    model = _beam()
+    rb = _tip_load(model)
+    for precision in ("float64", "float32"):
+        u, stats = _solve(model, rb, _static(precision, 1e-8, max_iterations=5))
+        assert not stats.converged and stats.failure == ITERATION_CAP, precision
+        assert stats.residual > 0.1
+
+
+# ------------------------------------------------------------------------------- float32 = float64's answer
+def _layer(labels):
+    labels[labels.shape[0] // 2] = 2  # one voxel layer across the beam
+    return 1e4 * E
+
+
+def _half(contrast):
+    def paint(labels):
+        labels[: labels.shape[0] // 2] = 2  # the clamped half stiffer
+        return contrast * E
+    return paint
+
+
+@pytest.mark.parametrize("case", ["contrast 1e3", "contrast 1e6", "stiff layer 1e4"])
+def test_float32_matches_float64_to_the_tolerance_on_hard_cases(case):
+    """The landed float32 solver: tip +1000x at contrast 1e3 (residual 24 -> 1e6), +8.6% at 1e6, -15% with
+    the stiff layer. Now both precisions stop on the float64 residual, so they agree to what the tolerance
+    allows (float32 falls back to float64 where its own iterations cannot resolve the operator, and says
+    so). Measured against a float64 solve to 1e-14: 1e-12 .. 2e-9 apart, both precisions. The stiff layer at
+    tol 1e-6: there Jacobi-PCG reaches a true residual of 1.3e-8 (float32) and 5.2e-8 (float64), not 1e-8,
+    and says "stagnation"."""
+    E_of = {"contrast 1e3": _half(1e3), "contrast 1e6": _half(1e6), "stiff layer 1e4": _layer}[case]
+    model = _beam(E_of=E_of)
+    rb = _tip_load(model)
+    tol = 1e-6 if case == "stiff layer 1e4" else 1e-8
+    u64, s64 = _solve(model, rb, _static("float64", tol))
+    u32, s32 = _solve(model, rb, _static("float32", tol))
+    assert s32.converged and s32.residual <= tol
+    assert s64.converged and s64.residual <= tol
+    assert np.linalg.norm(u32 - u64) <= 1e-7 * np.linalg.norm(u64)
+
+
+def test_a_tolerance_below_what_jacobi_pcg_attains_is_a_failure_not_a_success():
+    model = _beam(E_of=_layer)
+    rb = _tip_load(model)
+    for precision in ("float64", "float32"):
+        _, stats = _solve(model, rb, _static(precision, 1e-9))
+        assert not stats.converged and stats.failure == "stagnation" and stats.residual > 1e-9
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 8])
+def test_float32_cantilever_error_does_not_grow_with_the_mesh(n):
+    """Landed: +0.054% at 20x2x2, +0.18% at 40x4x4, +0.72% at 80x8x8 (float32 default tolerance 1e-4, the
+    error from rounding K to float32, not the tolerance). Now, at the float32 default (1e-6), below 1e-5 at
+    every size and below 1e-4 at 40x4x4 as the issue asks (measured: 2e-8 .. 4e-7)."""
+    from pipeline.scene import DEFAULT_TOLERANCE
+
+    model = _beam((10 * n, n, n))
+    rb = _tip_load(model)
+    u64, s64 = _solve(model, rb, _static("float64", 1e-11))
+    u32, s32 = _solve(model, rb, _static("float32", DEFAULT_TOLERANCE["float32"]))
+    assert s32.converged
+    tip = lambda u: u[:, 2].min()  # noqa: E731
+    assert abs(tip(u32) / tip(u64) - 1.0) < 1e-5
+
+
+def test_float32_dynamic_steps_match_float64():
+    """A dynamic co-rotational run of the bench_step scene: float32 iterations with float64's answer
+    (landed float32: 1.4e-5 whatever the tolerance; measured now 5e-8 at tol 1e-6, as float64)."""
+    from benchmarks.bench_step import boundary, settings, steak_block
+
+    model = steak_block(8)
+    rb = boundary(model)
+    runs = {}
+    for precision in ("float32", "float64"):
+        sim = Simulation(model, rb, settings(precision, 1e-8, 10000), device="cpu")
+        stats = [sim.step() for _ in range(3)]
+        assert all(s.converged for s in stats)
+        runs[precision] = sim.displacement()
+    u32, u64 = runs["float32"], runs["float64"]
+    assert np.linalg.norm(u32 - u64) <= 1e-6 * np.linalg.norm(u64)
+
+
+# ------------------------------------------------------------------------ static co-rotational fixed point
+def _corotational_beam(nonlinear_iterations, halving=0):
+    """The issue's case: a 40x4x4 cantilever loaded to ~55 degrees of tip rotation in 10 static load steps
+    (P L^2 / (E I) = 2.9; landed: the tip ends 22 m down on the 10 m beam, energy 3,500x the work, exit 0)."""
+    model = _beam()
+    P = 2.9 * E * (H**4 / 12.0) / L**2
+    rb = _tip_load(model, -P / (H * H), LoadCurve.ramp(1.0))
+    settings = SolverSettings(analysis="static", corotational=True, dt=0.1, steps=10, tolerance=1e-8,
+                              max_iterations=20000, precision="float64", nonlinear_iterations=nonlinear_iterations,
+                              load_step_halving=halving)
+    return Simulation(model, rb, settings, device="cpu")
+
+
+def test_static_corotational_run_that_cannot_converge_says_so():
+    sim = _corotational_beam(nonlinear_iterations=3)
+    failures = [s.failure for s in (sim.step() for _ in range(10)) if not s.converged]
+    assert failures and set(failures) <= {NONLINEAR_CAP, NONLINEAR_DIVERGED, ENERGY_GROWTH}
+
+
+# ---------------------------------------------------------------------------- work of prescribed motion
+def test_the_work_of_prescribed_motion_enters_the_energy_balance():
+    """A bar stretched by a prescribed end displacement, linear static: the supports' work (reactions times
+    increments, trapezoid) is the elastic energy; the landed code reported zero external work."""
+    model = _beam((8, 2, 2))
+    bc = BoundaryConditions(constraints=(
+        Constraint(Selection(face="xmin")),
+        Constraint(Selection(face="xmax"), value=(0.01, 0.0, 0.0), components=(True, False, False),
+                   curve=LoadCurve.ramp(1.0))))
+    rb = resolve(model.mesh, bc, model.lumped_mass())
+    settings = SolverSettings(analysis="static", corotational=False, dt=0.25, steps=4, tolerance=1e-12,
+                              max_iterations=5000, precision="float64")
+    sim = Simulation(model, rb, settings, device="cpu")
+    for _ in range(4):
+        stats = sim.step()
+    assert stats.converged and stats.external_work == 0.0
+    assert stats.elastic_energy > 0
+    assert abs(stats.prescribed_work / stats.elastic_energy - 1.0) < 1e-9
+
+
+# -------------------------------------------------------------------------------- the on_failure policy
+SCENE = """name: capped
+volume: {{phantom: block, size: [20, 2, 2], spacing: [0.05, 0.05, 0.05]}}
+materials:
+  1: {{name: m, E: 1.0e6, nu: 0.3, density: 1000.0}}
+boundary: {{fixed: [{{face: xmin}}]}}
+loads: {{traction: [{{face: xmax, value: [0, 0, -10.0]}}]}}
+solver: {{analysis: static, corotational: false, dt: 0.5, steps: 2, max_iterations: {cap}, precision: float64{extra}}}
+output: {{png: false}}
+"""
+
+
+def _scene(tmp_path, cap=5, extra=""):
+    path = tmp_path / "capped.yaml"
+    path.write_text(SCENE.format(cap=cap, extra=extra))
+    return path
+
+
+def test_on_failure_error_stops_with_one_line_and_keeps_a_resumable_partial(tmp_path, capsys):
+    from pipeline.cli import main
+
+    scene, out = _scene(tmp_path), tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "step 1" in err[0] and "max_iterations (5)" in err[0] and "residual" in err[0]
+    assert "Traceback" not in err[0]
+    assert not (out / "results.h5").exists()
+    with h5py.File(out / "results.h5.partial") as f:
+        assert f.attrs["complete"] == False  # noqa: E712
+        assert f["checkpoint"].attrs["step"] == 0  # the last good state: before the failed step
+        assert not f["series/converged"][0]
+    # the user raises the cap and continues from the partial
+    scene.write_text(SCENE.format(cap=5000, extra=""))
+    assert main(["simulate", str(scene), "--out", str(out), "--no-progress", "--resume"]) == 0
+    assert "resuming results.h5.partial at step 0" in capsys.readouterr().out
+    with h5py.File(out / "results.h5") as f:
+        assert f.attrs["complete"] == True  # noqa: E712
+        assert list(f["series/converged"][()]) == [True, True]
+    assert not (out / "results.h5.partial").exists()
+
+
+@pytest.mark.parametrize("policy", ["warn", "continue"])
+def test_on_failure_warn_and_continue_mark_every_failed_step(tmp_path, capsys, policy):
+    from pipeline.cli import main
+
+    scene, out = _scene(tmp_path, extra=f", on_failure: {policy}"), tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert ("warning: step 1" in captured.err) == (policy == "warn")
+    assert "2 of 2 steps did not converge" in captured.out
+    with h5py.File(out / "results.h5") as f:
+        assert f.attrs["complete"] == True and f.attrs["failed_steps"] == 2  # noqa: E712
+        assert list(f["series/converged"][()]) == [False, False]
+        assert [x.decode() for x in f["series/failure"][()]] == ["iteration_cap"] * 2
+    report = json.loads((out / "report.json").read_text())
+    assert report["summary"]["failed_steps"] == 2 and report["converged"] == [False, False]
+    assert report["summary"]["failures"][0]["reason"] == "iteration_cap"
+
+
+def test_a_material_float32_cannot_hold_is_refused_at_load(tmp_path):
+    from pipeline.errors import InputError
+    from pipeline.scene import load_scene
+
+    path = tmp_path / "e39.yaml"
+    path.write_text(SCENE.format(cap=10, extra="").replace("E: 1.0e6", "E: 1.0e39").replace(
+        "precision: float64", "precision: float32"))
+    with pytest.raises(InputError, match=r"materials\.1\.E: 1e\+39 is outside what the float32 operator"):
+        load_scene(path)
+    path.write_text(path.read_text().replace("precision: float32", "precision: float64"))
+    assert load_scene(path).materials[0].E == 1e39
