@@ -5,7 +5,8 @@
 
 Scene: an n^3 heterogeneous steak-like block (bone 9e8, muscle 3e7, fat 3e7 Pa; nu 0.333), clamped at
 zmin, gravity plus a ramped press on the top, dt = 1/60 s, Rayleigh (alpha 1, beta 1e-4), float32 at
-the scene default PCG tolerance (1e-4).
+the scene default PCG tolerance (float32: 1e-6 since the float64 defect correction; it was 1e-4);
+``--precision`` and ``--tolerance`` choose others.
 Per size: median step time and CG iterations over the timed steps, peak device memory, the error of
 the float32 run against a float64 run at PCG tolerance 1e-10 after the same steps, and the
 bandwidth floor of one CG iteration (the bytes it must move / measured device copy bandwidth).
@@ -98,14 +99,16 @@ def cg_iteration_bytes(n_nodes: int, n_elements: int, itemsize: int) -> int:
     return n_elements * per_element + n_nodes * per_node
 
 
-def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
+def run_size(n: int, device: str, timed_steps: int, error_steps: int, precision: str = "float32",
+             tolerance: float | None = None) -> dict:
     model = steak_block(n)
     rb = boundary(model)
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
         base = wp.get_mempool_used_mem_current(dev)
-    sim = Simulation(model, rb, settings("float32", DEFAULT_TOLERANCE["float32"], 10000), device=device)
+    tol = DEFAULT_TOLERANCE[precision] if tolerance is None else tolerance
+    sim = Simulation(model, rb, settings(precision, tol, 10000), device=device)
     stats = [sim.step()]  # warm-up (kernel load)
     wp.synchronize_device(dev)
     for _ in range(timed_steps):
@@ -119,7 +122,7 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
     # error against a tightly converged float64 run over the first error_steps steps
     err = None
     if error_steps > 0:
-        fast = Simulation(model, rb, settings("float32", DEFAULT_TOLERANCE["float32"], 10000), device=device)
+        fast = Simulation(model, rb, settings(precision, tol, 10000), device=device)
         ref = Simulation(model, rb, settings("float64", 1e-10, 50000), device=device)
         for _ in range(error_steps):
             fast.step()
@@ -137,7 +140,9 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int) -> dict:
         "cg_iteration_s": step_s / max(iters, 1.0), "rel_error": err, "error_steps": error_steps,
         "peak_memory_bytes": int(peak), "bytes_per_element": peak / model.mesh.n_elements,
         "cg_iteration_bytes": bytes_iter, "copy_bandwidth_Bps": bw, "cg_iteration_floor_s": bytes_iter / bw,
-        "precision": "float32", "timed_steps": timed_steps,
+        "precision": precision, "tolerance": tol, "timed_steps": timed_steps,
+        "converged_steps": sum(bool(getattr(s, "converged", True)) for s in timed),
+        "solver_notes": list(getattr(sim, "notes", [])),
     }
 
 
@@ -184,6 +189,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     p.add_argument("--sweep-n", type=int, default=None, help="also sweep PCG tolerances at this size")
     p.add_argument("--sweep-steps", type=int, default=4)
+    p.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    p.add_argument("--tolerance", type=float, default=None, help="PCG tolerance (default: the scene default)")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -197,7 +204,7 @@ def main(argv=None) -> int:
           f"{'rel err':>8} {'B/elem':>7}")
     for n in sizes:
         t0 = time.perf_counter()
-        rec = run_size(n, device, args.steps, args.error_steps)
+        rec = run_size(n, device, args.steps, args.error_steps, args.precision, args.tolerance)
         rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                    git_commit=git_commit(), command=command)
         append_records(args.out, [rec])

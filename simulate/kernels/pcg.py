@@ -33,8 +33,8 @@ CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION = (
 REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 
 
-#: solve_reliable: a float32 residual this many times (squared) above the last true one is a breakdown
-_GROWTH = 1e8
+#: solve_reliable: a float32 residual 100 times above the last true one (squared: 1e4) is a breakdown
+_GROWTH = 1e4
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
@@ -267,8 +267,9 @@ class JacobiPCG:
         residual is recomputed in float64 and replaces the float32 one, and the iteration goes on with its
         search direction, so it keeps its Krylov progress instead of restarting. Convergence is decided on
         the float64 residual, |b - A y| <= tol * b_norm. Stops with STAGNATION when ``stall_updates``
-        updates in a row did not halve the true residual (float32 cannot resolve the operator there),
-        and with BREAKDOWN on p.Ap <= 0; ``y`` then holds the best solution reached."""
+        updates in a row did not halve the true residual (float32 cannot resolve the operator there) or
+        an update would raise it (then it is not taken), and with BREAKDOWN on p.Ap <= 0 or a float32
+        residual 100x above the last true one; ``y`` then holds the best solution reached."""
         k, dev, n = self.k, self.device, self.n
         if self._high is None or self._high.device != dev:
             self._high = wp.zeros(1, dtype=wp.float64, device=dev)
@@ -295,7 +296,6 @@ class JacobiPCG:
         self.counter.zero_()
         it, stalls, reason = 0, 0, ITERATION_CAP
         true_sq = float(self.state.numpy()[_RR])  # the last true residual, squared, in the scaled units
-        best = r_norm
         while it < maxiter:
             # iterate until the float32 residual fell by delta since the last true one (or reached the target)
             atol_sq = max(delta * delta * true_sq, target_sq)
@@ -325,16 +325,18 @@ class JacobiPCG:
                 break
             # the reliable update: correction into y, float64 residual in place of the float32 one
             add_scaled_single(x, scale, y)
-            x.zero_()
             previous, r_norm = r_norm, true_residual()
-            if not np.isfinite(r_norm):
-                reason = NON_FINITE
+            if not r_norm <= previous:
+                # the correction made things worse (float32 lost the way): take it back and stop here
+                add_scaled_single(x, -scale, y)
+                r_norm = true_residual()
+                reason = STAGNATION if it < maxiter else ITERATION_CAP
                 break
+            x.zero_()
             if r_norm <= tol * b_norm:
                 reason = CONVERGED
                 break
             stalls = stalls + 1 if r_norm > 0.5 * previous else 0
-            best = min(best, r_norm)
             if stalls >= stall_updates:
                 reason = STAGNATION
                 break
