@@ -17,7 +17,7 @@ python3 -m benchmarks.bench_step --device cuda --out "$OUT/results.jsonl" --size
 python3 -m benchmarks.bench_step --device cuda --out "$OUT/results.jsonl" --sizes 100 --steps 3 --error-steps 2 --precision float64 --tolerance 1e-6 2>&1 | tee -a "$OUT/bench.log"
 if [ -d .baseline/benchmarks ]; then
   echo "baseline: $(cat .baseline/BASELINE 2>/dev/null)" | tee -a "$OUT/bench.log"
-  (cd .baseline && PYTHONPATH="$(pwd)" WARP_CACHE_PATH=/tmp/warp-cache-base python3 -m benchmarks.bench_step --device cuda \
+  (cd .baseline && PYTHONPATH="$(pwd):${PYTHONPATH#*:}" WARP_CACHE_PATH=/tmp/warp-cache-base python3 -m benchmarks.bench_step --device cuda \
      --out "$OUT/baseline.jsonl" --sizes 100 --steps 3 --error-steps 2) 2>&1 | tee -a "$OUT/bench.log"
 fi
 python3 -m benchmarks.bench_hard_cases --device cuda --cases ${HARD_CASES:-capped two_material stiff_layer nu cantilever} \

@@ -157,6 +157,11 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
         raise InputError(volume_path, "volume.h5", "out of date for this scene: run `hexcut preprocess` "
                          "(or `hexcut run`)")
     want = mesh_digest(scene, volume_digest)
+    if scene.mesh.element == "hex8":
+        for m in scene.materials:
+            if m.nu >= 0.45:  # full integration locks volumetrically (benchmarks/RESULTS.md, bench_locking)
+                log(f"mesh: note: material '{m.name}' has nu {m.nu:g}: plain hex8 locks (tip deflection "
+                    "-18% at nu 0.49 in benchmarks/RESULTS.md); use mesh.element: hex8-bbar")
     if not force and stored_digest(target) == want:
         log(f"mesh: {target} is up to date")
         return target
@@ -174,7 +179,8 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
             "volume_shape": np.array(vol.labels.shape)}
     extra = {"constraints": constraints} if constraints is not None else {}
     with atomic_file(target) as tmp:
-        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta, domains=domains, **extra))
+        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta, domains=domains,
+                               element=scene.mesh.element, **extra))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
     return target
 
@@ -303,7 +309,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
                           sim.solver_guess(),
                           sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None,
-                          prescribed_work=sim.prescribed_work, float32_corrections=sim.float32_corrections)
+                          prescribed_work=sim.prescribed_work, precision_rung=sim.precision_rung)
 
     failed: list = []
     policy = settings.on_failure
@@ -313,7 +319,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             writer = ResultsWriter(tmp, model, field_dtype, want, resume=True)
             ck = writer.checkpoint()
             sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
-                        ck.float32_corrections)
+                        ck.precision_rung)
             log(f"simulate: resuming {partial.name} at step {ck.step}")
         else:
             writer = ResultsWriter(tmp, model, field_dtype, want,
@@ -409,7 +415,7 @@ def _keep_last_good(sim, writer) -> None:
     """Put the state before the failed step into the checkpoint, so the partial file resumes from it."""
     sim.rewind()
     writer.write_checkpoint(sim.step_index, sim.time, sim.external_work, sim.displacement(), sim.velocity(),
-                            sim.solver_guess(), sim.prescribed_work, sim.float32_corrections)
+                            sim.solver_guess(), sim.prescribed_work, sim.precision_rung)
 
 
 def _device_name(device) -> str:

@@ -113,12 +113,41 @@ def strain_displacement(G: np.ndarray) -> np.ndarray:
     return B
 
 
-def element_stiffness(X: np.ndarray, E: float, nu: float) -> np.ndarray:
-    """k_e = int B^T C B dV (24, 24) by 2x2x2 Gauss quadrature (paper eq. 2)."""
+#: Element formulations of :func:`element_stiffness` (the scene key ``mesh.element``, pipeline.scene.ELEMENTS).
+ELEMENTS = ("hex8", "hex8-bbar")
+
+
+def mean_dilatation_bbar(B: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """B-bar of the mean-dilatation element (Hughes 1980): B_bar = B - B_vol + mean(B_vol).
+
+    B: (Q, 6, 24) strain-displacement matrices at the quadrature points, w: (Q,) weights times det J.
+    B_vol = (1/3) m m^T B with m = [1, 1, 1, 0, 0, 0]: each normal row carries a third of the divergence
+    row b = B_xx + B_yy + B_zz; B_bar replaces it by a third of its volume mean int b dV / V, so the
+    dilatation is one constant per element while the deviatoric strain is still the full trilinear one.
+    """
+    div = B[:, 0] + B[:, 1] + B[:, 2]  # (Q, 24) divergence of each DoF's shape function
+    mean = np.einsum("q,qi->i", w, div) / np.sum(w)
+    Bb = np.array(B, dtype=np.float64, copy=True)
+    Bb[:, :3] += ((mean - div) / 3.0)[:, None, :]
+    return Bb
+
+
+def element_stiffness(X: np.ndarray, E: float, nu: float, element: str = "hex8") -> np.ndarray:
+    """k_e = int B^T C B dV (24, 24) by 2x2x2 Gauss quadrature (paper eq. 2).
+
+    ``element`` (one of :data:`ELEMENTS`): ``"hex8"`` full integration; ``"hex8-bbar"`` the mean-dilatation
+    B-bar element, k_e = sum_q B_bar^T C B_bar w_q det J_q (:func:`mean_dilatation_bbar`), free of volumetric
+    locking as nu -> 1/2 (benchmarks/RESULTS.md, locking-free element). Both pass the patch test and have
+    exactly the 6 rigid-body zero modes.
+    """
     pts, wts = gauss_2x2x2()
     G, detJ = physical_gradients(X, pts)
     B = strain_displacement(G)
     C = isotropic_elasticity(E, nu)
+    if element == "hex8-bbar":
+        B = mean_dilatation_bbar(B, wts * detJ)
+    elif element != "hex8":
+        raise ValueError(f"unknown element {element!r}: expected one of {', '.join(ELEMENTS)}")
     return np.einsum("q,qji,jk,qkl->il", wts * detJ, B, C, B)
 
 

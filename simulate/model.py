@@ -13,7 +13,8 @@
     /constraints/{node, row_ptr, master, weight}   hanging-node rows u[node] = sum w u[master] (CSR)
     /domains/subdomain     (E,)   int32     sub-domain of each element (octree meshes)
     /domains/{material, voxels, adjacency, interface_faces, boundary_elements}   sub-domain table
-    attrs: hexcut_version, inputs_digest, voxel_spacing, origin, direction, coarsen, index_to_world
+    attrs: hexcut_version, inputs_digest, voxel_spacing, origin, direction, coarsen, index_to_world,
+           element (simulate.hex8.ELEMENTS; "hex8" when absent)
 
 Elements of several sizes share one reference shape, so the per-(material, level) stiffness is
 ``2**level * K_ref[material]``: the table has one entry per material (paper Section 5.1).
@@ -105,11 +106,13 @@ class Model:
     metadata: dict = field(default_factory=dict)
     constraints: Constraints = field(default_factory=Constraints.empty)
     domains: dict = field(default_factory=dict)  #: subdomain (E,), material, voxels, adjacency, ... (octree)
+    element: str = "hex8"  #: hex8.ELEMENTS: "hex8" (full integration) or "hex8-bbar" (mean dilatation)
 
     def reference_stiffness(self) -> np.ndarray:
         """(M, 8, 8, 3, 3) nodal stiffness blocks of the level-0 element for each material."""
+        X = self.mesh.reference_hex
         return np.stack(
-            [hex8.stiffness_blocks(hex8.element_stiffness(self.mesh.reference_hex, m.E, m.nu)) for m in self.materials]
+            [hex8.stiffness_blocks(hex8.element_stiffness(X, m.E, m.nu, self.element)) for m in self.materials]
         )
 
     def reference_center_gradients(self) -> np.ndarray:
@@ -155,6 +158,7 @@ def write_model(path: Path, model: Model) -> None:
             d.create_dataset(k, data=v)
         for k, v in model.metadata.items():
             f.attrs[k] = v
+        f.attrs["element"] = model.element
 
 
 def read_model(path: Path) -> Model:
@@ -179,9 +183,12 @@ def read_model(path: Path) -> Model:
             )
             for r in f["materials"][()]
         )
-        meta = {k: f.attrs[k] for k in f.attrs}
+        meta = {k: f.attrs[k] for k in f.attrs if k != "element"}
+        element = f.attrs.get("element", "hex8")  # files written before the key: full integration
+        element = element.decode() if isinstance(element, bytes) else str(element)
         c = f.get("constraints")
         constraints = Constraints(*(c[k][()] for k in ("node", "row_ptr", "master", "weight"))) \
             if c is not None and "node" in c else Constraints.empty()
         domains = {k: v[()] for k, v in f["domains"].items()} if "domains" in f else {}
-    return Model(mesh=mesh, materials=mats, metadata=meta, constraints=constraints, domains=domains)
+    return Model(mesh=mesh, materials=mats, metadata=meta, constraints=constraints, domains=domains,
+                 element=element)

@@ -12,9 +12,11 @@ hanging nodes, multiplied element by element, and the hanging rows of the produc
 back onto their masters (M is the row-sum lumped C^T M C).
 
 The simulation holds one ElementData in float64 (the state's, for residuals) and, for
-``precision: float32``, a :class:`MixedPrecisionOperator` over it: float32 vectors and rotations (what
-a PCG iteration moves through memory), float64 stiffness table and arithmetic, one rounding per node;
-the float32 iterations of simulate.kernels.pcg.JacobiPCG.solve_reliable run on it.
+``precision: float32``, an operator on float32 vectors over it for the float32 iterations of
+simulate.kernels.pcg.JacobiPCG.solve_reliable: :class:`SinglePrecisionOperator` (everything in float32,
+the cheapest), or :class:`MixedPrecisionOperator` (float32 vectors and rotations, float64 stiffness
+table and arithmetic, one rounding per node: CG converges in fewer iterations on ill-conditioned
+static problems, at about 1.8x the cost per iteration on an H200).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class ElementData:
         self.mass = wp.array(nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
         self.R = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (self.n_elements, 1, 1)), dtype=k.mat33,
                           device=dev)
+        self.constraints = constraints
         self.n_hanging = constraints.count
         if self.n_hanging:
             self.c_node = wp.array(constraints.node.astype(np.int32), dtype=wp.int32, device=dev)
@@ -169,3 +172,28 @@ class MixedPrecisionOperator:
         """out (float32) = the float64 operator's Jacobi inverse on this mask."""
         self.data.jacobi_inverse(self._mask64, self._diag64)
         scaled_to_single(self._diag64, 1.0, out)
+
+
+class SinglePrecisionOperator:
+    """``apply(x, out)`` on float32 vectors: the whole product in float32 (the landed kernel), its
+    stiffness table rounded to float32; the float64 residual of the reliable updates corrects for both."""
+
+    def __init__(self, data: ElementData, mask: np.ndarray):
+        self.data = data
+        self.single = ElementData(wp.float32, data.device, data.hexes, data.material, data.scale.numpy(),
+                                  data.K_table.numpy(), data.mass.numpy(), data.constraints, data.c_mass,
+                                  data.c_stiff)
+        self.mask = self.single.vec3(mask)
+        self._op = WarpedStiffnessOperator(self.single, self.mask)
+        self.n = data.n_nodes
+
+    def copy_rotations(self, R: wp.array) -> None:
+        rotations_to_single(R, self.single.R)
+
+    def apply(self, x: wp.array, out: wp.array) -> None:
+        self._op.apply(x, out)
+
+    __call__ = apply
+
+    def jacobi_inverse(self, out: wp.array) -> None:
+        self.single.jacobi_inverse(self.mask, out)

@@ -45,7 +45,7 @@ class Checkpoint:
     v: np.ndarray  #: (N, 3) float64
     guess: np.ndarray  #: (N, 3) float64 the solver's warm start (last increment), for a bit-identical resume
     prescribed_work: float = 0.0
-    float32_corrections: bool | None = None  #: the solver still corrected in float32 (None: not recorded)
+    precision_rung: int | None = None  #: simulate.simulation.PRECISION_RUNGS index the run stood on (None: unknown)
 
 
 class ResultsWriter:
@@ -114,16 +114,16 @@ class ResultsWriter:
             d.resize(keep_s, axis=0)
 
     def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess,
-                   efg_correction=None, prescribed_work: float = 0.0, float32_corrections: bool = False) -> None:
+                   efg_correction=None, prescribed_work: float = 0.0, precision_rung: int = 0) -> None:
         for name, value in (("step", step), ("time", time), ("displacement", u), ("velocity", v),
                             ("stress", stress), ("von_mises", von_mises)):
             self._append(self._d[name], value)
         if "efg_correction" in self._d:
             self._append(self._d["efg_correction"], np.zeros_like(u) if efg_correction is None else efg_correction)
-        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, float32_corrections)
+        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, precision_rung)
 
     def write_checkpoint(self, step: int, time: float, external_work: float, u, v, guess,
-                         prescribed_work: float = 0.0, float32_corrections: bool = False) -> None:
+                         prescribed_work: float = 0.0, precision_rung: int = 0) -> None:
         """Replace the checkpoint: the state a resumed run starts from."""
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
@@ -133,7 +133,7 @@ class ResultsWriter:
         c.create_dataset("guess", data=np.asarray(guess, dtype=np.float64))
         c.attrs["step"], c.attrs["time"], c.attrs["external_work"] = int(step), float(time), float(external_work)
         c.attrs["prescribed_work"] = float(prescribed_work)
-        c.attrs["float32_corrections"] = bool(float32_corrections)
+        c.attrs["precision_rung"] = int(precision_rung)
         self.f.flush()
 
     def add_step(self, stats: StepStats) -> None:
@@ -146,8 +146,7 @@ class ResultsWriter:
         return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
                           external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
                           guess=c["guess"][()], prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
-                          float32_corrections=bool(c.attrs["float32_corrections"])
-                          if "float32_corrections" in c.attrs else None)
+                          precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None)
 
     def close(self, attrs: dict) -> None:
         for k, v in attrs.items():

@@ -28,7 +28,7 @@ from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
 from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, STAGNATION, JacobiPCG, inner_product
 from simulate.model import Model
-from simulate.operator import ElementData, MixedPrecisionOperator, WarpedStiffnessOperator
+from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
 from simulate.settings import SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
@@ -82,6 +82,9 @@ def pick_device(requested: str) -> str:
 
 
 
+#: the operators float32 iterations run on, cheapest first (simulate.operator), then float64 PCG
+PRECISION_RUNGS = ("float32", "mixed", "float64")
+
 #: float64 PCG restarts from the true residual when its recursive one converged ahead of it
 _RESTARTS = 3
 
@@ -90,11 +93,12 @@ class Simulation:
     """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats.
 
     The state (u, v, rotations, forces, right-hand sides, residuals) is float64 whatever
-    ``settings.precision``; ``precision: float32`` runs the PCG iterations on a float32 copy of the
-    operator inside a float64 defect correction (mixed-precision iterative refinement), so its answer
-    is float64's to the solver tolerance. A float32 correction that does not pay (the float32 operator
-    is too ill-conditioned to help: contrast 1e6, nu near 0.5) hands the solve to float64 for the rest of
-    the run, which ``notes`` records."""
+    ``settings.precision``. ``precision: float32`` runs the PCG iterations on float32 vectors and
+    accumulates their corrections into the float64 solution with reliable updates (the residual
+    recomputed in float64), so its answer is float64's to the solver tolerance. The float32 iterations
+    climb a ladder of operators, each rung only once the cheaper one stopped paying in this run
+    (``notes`` says when): PRECISION_RUNGS[0] the product in float32 (the stiffness table rounded), [1]
+    in float64 on float32 vectors and rotations (static runs start here), then float64 PCG."""
 
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None):
         self.settings = settings
@@ -158,12 +162,18 @@ class Simulation:
         check_every = 8 if dev.is_cuda else 1
         self._pcg = JacobiPCG(self.n_nodes, wp.float64, dev, check_every=check_every)
         self.mixed = settings.precision == "float32"
-        self._inner_single = self.mixed  #: False once float32 corrections stopped paying in this run
+        #: the rung of PRECISION_RUNGS the solves stand on (only climbs); float64 runs stand on the last.
+        #: Static runs start on the mixed rung: without the mass term their operator is the ill-conditioned
+        #: one, and on the 40x4x4 cantilevers the float32 rung took 1.6-2.4x the mixed rung's iterations.
+        self.precision_rung = (0 if self.dynamic else 1) if self.mixed else len(PRECISION_RUNGS) - 1
+        self._independent_np = independent
+        self._inner_ops: dict = {}
         if self.mixed:
-            self._A32 = MixedPrecisionOperator(self.ops, independent)
             self._pcg32 = JacobiPCG(self.n_nodes, wp.float32, dev, check_every=check_every)
             self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
         self.coupling = self._build_coupling()
+        if self.coupling is not None:  # the coupling's interface memory needs float64 responses
+            self.precision_rung = len(PRECISION_RUNGS) - 1
         self.step_index = 0
         self.time = 0.0
         self.external_work = 0.0
@@ -234,8 +244,8 @@ class Simulation:
             element_rotations(self.X, self.u, self.hexes, self.scale, self.G_ref, self.R, tol=1e-12)
         element_forces(self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
                        self.f_int, self.kv, self._elem_energy)
-        if self.mixed:
-            self._A32.copy_rotations(self.R)
+        if self._inner is not None:
+            self._inner.copy_rotations(self.R)
 
     def _reactions(self, out: wp.array, dv_over_dt: float | None) -> None:
         """out = what the supports push with on the prescribed DoFs (zero elsewhere): f_int - f_ext, plus
@@ -268,16 +278,17 @@ class Simulation:
             y.zero_()
             return SolveResult(0, 0.0, CONVERGED)
         total, refinements = 0, 0
-        if self._inner_single:
-            res = self._pcg32.solve_reliable(self._A32, self._inv_diag32, lambda y_, out: self._residual(b, y_, out),
-                                             y, self._r, b_norm, tol, cap)
-            total, refinements = res.iterations, 1
+        while self._inner is not None:
+            res = self._pcg32.solve_reliable(self._inner, self._inv_diag32, lambda y_, out: self._residual(b, y_, out),
+                                             y, self._r, b_norm, tol, cap - total)
+            total += res.iterations
+            refinements += 1
             if res.reason in (CONVERGED, ITERATION_CAP):
                 return SolveResult(total, res.relative_residual, res.reason, refinements)
             if res.reason == NON_FINITE:
                 y.assign(self._snap_y)  # the float32 correction overflowed: start again from the warm start
-            self._fall_back(f"step {self.step_index + 1}: the float32 solve stopped ({res.reason}) at a "
-                            f"float64 residual of {res.relative_residual:.2e}")
+            self._climb(f"step {self.step_index + 1}: {PRECISION_RUNGS[self.precision_rung]} products stopped "
+                        f"({res.reason}) at a float64 residual of {res.relative_residual:.2e}")
         rel = np.inf
         for _restart in range(_RESTARTS):
             res = self._pcg.solve(self._A, self._inv_diag, b, y, tol, cap - total)
@@ -294,10 +305,28 @@ class Simulation:
                 break
         return SolveResult(total, rel, reason, refinements)
 
-    def _fall_back(self, why: str) -> None:
-        self._inner_single = False
-        self.notes.append(f"{why}; the run solves in float64 from here (the float32 operator is too "
-                          "ill-conditioned to help)")
+    @property
+    def _inner(self):
+        """The float32-vector operator of the current rung (None on the float64 rung), made when first used."""
+        if self.precision_rung >= len(PRECISION_RUNGS) - 1:
+            return None
+        op = self._inner_ops.get(self.precision_rung)
+        if op is None:
+            make = SinglePrecisionOperator if PRECISION_RUNGS[self.precision_rung] == "float32" else \
+                MixedPrecisionOperator
+            op = self._inner_ops[self.precision_rung] = make(self.ops, self._independent_np)
+            op.copy_rotations(self.R)
+        return op
+
+    def _climb(self, why: str) -> None:
+        """The current rung stopped paying: the rest of the run stands on the next one."""
+        self.precision_rung += 1
+        self._inner_ops.clear()
+        nxt = PRECISION_RUNGS[self.precision_rung]
+        self.notes.append(f"{why}; the run goes on with {nxt} products" + (
+            " (float64 PCG)" if nxt == "float64" else " of float32 vectors"))
+        if self._inner is not None:
+            self._inner.jacobi_inverse(self._inv_diag32)
 
     def _solve(self, t_new: float) -> SolveResult:
         """Assemble the right-hand side for time t_new, lift the prescribed DoFs, solve; increment in self._dx."""
@@ -323,8 +352,8 @@ class Simulation:
             rel = self._norm(self._r) / b_norm if b_norm > 0 else 0.0
             result = SolveResult(iterations, rel, stats.domain_reason)
         else:
-            if self._inner_single:
-                self._A32.jacobi_inverse(self._inv_diag32)
+            if self._inner is not None:
+                self._inner.jacobi_inverse(self._inv_diag32)
             result = self._solve_linear(self._b, self._y)
         wp.launch(k.add_lift, dim=self.n_nodes, device=dev, inputs=[self._y, self._g, self.independent, self._dx])
         self.expand(self._dx)
@@ -486,23 +515,19 @@ class Simulation:
         """The PCG warm start of the next step (the last velocity or displacement increment)."""
         return self._y.numpy().astype(np.float64)
 
-    @property
-    def float32_corrections(self) -> bool:
-        """True while the solves run their PCG iterations in float32 (precision: float32, no fallback yet)."""
-        return self._inner_single
-
     def rotations(self) -> np.ndarray:
         return self.R.numpy().astype(np.float64)
 
     def restore(self, step: int, time: float, external_work: float, u: np.ndarray, v: np.ndarray,
                 guess: np.ndarray | None = None, prescribed_work: float = 0.0,
-                float32_corrections: bool | None = None) -> None:
+                precision_rung: int | None = None) -> None:
         """Continue from a checkpoint taken after ``step`` steps (``guess``: the PCG warm start;
-        ``float32_corrections``: whether the run still solved with them, for an identical continuation)."""
+        ``precision_rung``: the rung the run stood on, for an identical continuation)."""
         self.step_index, self.time, self.external_work = int(step), float(time), float(external_work)
         self.prescribed_work = float(prescribed_work)
-        if float32_corrections is not None:
-            self._inner_single = self.mixed and bool(float32_corrections)
+        if precision_rung is not None and self.mixed:
+            self.precision_rung = int(precision_rung)
+            self._inner_ops.clear()
         if guess is not None:
             self._y.assign(np.ascontiguousarray(guess, dtype=np.float64))
         self._set_external(self.time, self.f_ext)

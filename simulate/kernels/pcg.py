@@ -33,8 +33,9 @@ CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION = (
 REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 
 
-#: solve_reliable: a float32 residual 100 times above the last true one (squared: 1e4) is a breakdown
-_GROWTH = 1e4
+#: solve_reliable: a float32 residual 1e6 times above the last true one (squared: 1e12) is a breakdown (CG's
+#: residual norm itself rises 100x and more on a stiff cantilever before it falls)
+_GROWTH = 1e12
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
@@ -269,7 +270,7 @@ class JacobiPCG:
         the float64 residual, |b - A y| <= tol * b_norm. Stops with STAGNATION when ``stall_updates``
         updates in a row did not halve the true residual (float32 cannot resolve the operator there) or
         an update would raise it (then it is not taken), and with BREAKDOWN on p.Ap <= 0 or a float32
-        residual 100x above the last true one; ``y`` then holds the best solution reached."""
+        residual 1e6x above the last true one; ``y`` then holds the best solution reached."""
         k, dev, n = self.k, self.device, self.n
         if self._high is None or self._high.device != dev:
             self._high = wp.zeros(1, dtype=wp.float64, device=dev)
