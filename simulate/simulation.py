@@ -160,7 +160,8 @@ class Simulation:
         self._A = WarpedStiffnessOperator(self.ops, self.independent)
         self._A_raw = WarpedStiffnessOperator(self.ops, self.ops.ones)
         check_every = 8 if dev.is_cuda else 1
-        self._pcg = JacobiPCG(self.n_nodes, wp.float64, dev, check_every=check_every)
+        self._check_every = check_every
+        self._pcg64 = None  # made when a solve first stands on the float64 rung (120 B per node)
         self.mixed = settings.precision == "float32"
         #: the rung of PRECISION_RUNGS the solves stand on (only climbs); float64 runs stand on the last.
         #: Static runs start on the mixed rung: without the mass term their operator is the ill-conditioned
@@ -304,6 +305,13 @@ class Simulation:
             if not rel < 0.5 * previous:
                 break
         return SolveResult(total, rel, reason, refinements)
+
+    @property
+    def _pcg(self) -> JacobiPCG:
+        """The float64 PCG (the float64 rung, the hybrid's domain solves)."""
+        if self._pcg64 is None:
+            self._pcg64 = JacobiPCG(self.n_nodes, wp.float64, self.device, check_every=self._check_every)
+        return self._pcg64
 
     @property
     def _inner(self):
