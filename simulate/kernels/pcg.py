@@ -177,6 +177,20 @@ class JacobiPCG:
             wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.prev_rr, self.z, self.p])
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
+    def _advance(self, apply, inv_diag, x, count: int, replay: bool) -> None:
+        """``count`` iterations; on CUDA a full block after the first replays as a captured graph (the
+        arrays are the same every solve, and the iterations read their scalars from the device)."""
+        if self.device.is_cuda and count == self.check_every and replay:
+            key = (id(apply), x.ptr, inv_diag.ptr)
+            graph = self._graphs.get(key)
+            if graph is None:
+                with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
+                    self._iterations(apply, inv_diag, x, count)
+                graph = self._graphs[key] = capture.graph
+            wp.capture_launch(graph)
+        else:
+            self._iterations(apply, inv_diag, x, count)
+
     def _inner(self, a, b, slot: int) -> None:
         inner_product(a, b, self.state, slot)
 
@@ -220,17 +234,7 @@ class JacobiPCG:
         reason = CONVERGED if rr <= atol_sq else ITERATION_CAP
         while rr > atol_sq and it < maxiter:
             count = min(self.check_every, maxiter - it)
-            if dev.is_cuda and count == self.check_every and it > 0:
-                # replay a captured graph of `count` iterations: the arrays are the same every solve
-                key = (id(apply), x.ptr, inv_diag.ptr)
-                graph = self._graphs.get(key)
-                if graph is None:
-                    with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
-                        self._iterations(apply, inv_diag, x, count)
-                    graph = self._graphs[key] = capture.graph
-                wp.capture_launch(graph)
-            else:
-                self._iterations(apply, inv_diag, x, count)
+            self._advance(apply, inv_diag, x, count, replay=it > 0)
             it += count
             state = self.state.numpy()
             rr, flag = float(state[_RR]), float(state[_FLAG])
@@ -248,9 +252,6 @@ class JacobiPCG:
             elif stagnation_window and it - best_it >= stagnation_window:
                 reason = STAGNATION
                 break
-        else:
-            if rr <= atol_sq:
-                reason = CONVERGED
         residual = float(np.sqrt(max(rr, 0.0) / bb)) if np.isfinite(rr) else float("nan")
         return PcgResult(int(self.counter.numpy()[0]), residual, reason)
 
@@ -304,16 +305,7 @@ class JacobiPCG:
             self.prev_rr.assign(self.state[_RR : _RR + 1])
             while it < maxiter:
                 count = min(self.check_every, maxiter - it)
-                if dev.is_cuda and count == self.check_every and it > 0:
-                    key = ("reliable", id(apply), x.ptr, inv_diag.ptr)
-                    graph = self._graphs.get(key)
-                    if graph is None:
-                        with wp.ScopedCapture(device=dev, force_module_load=False) as capture:
-                            self._iterations(apply, inv_diag, x, count)
-                        graph = self._graphs[key] = capture.graph
-                    wp.capture_launch(graph)
-                else:
-                    self._iterations(apply, inv_diag, x, count)
+                self._advance(apply, inv_diag, x, count, replay=it > 0)
                 it += count
                 state = self.state.numpy()
                 if state[_FLAG] != 0.0 or not state[_RR] <= _GROWTH * true_sq or state[_RR] <= atol_sq:
