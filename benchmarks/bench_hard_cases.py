@@ -422,6 +422,9 @@ def case_corotational(args) -> list[Run]:
     variants = [{"nonlinear_iterations": SolverSettings().nonlinear_iterations}, {"nonlinear_iterations": 50}]
     if has_field(SolverSettings, "load_step_halving"):
         variants.append({"nonlinear_iterations": SolverSettings().nonlinear_iterations, "load_step_halving": 4})
+    if has_field(SolverSettings, "anderson_depth"):  # the plain fixed point, for comparison
+        variants = [dict(v, anderson_depth=0) for v in variants] + [
+            {"nonlinear_iterations": SolverSettings().nonlinear_iterations}]
     return [Run("corotational", m, rb, steps, True,
                 params={"alpha": COROT_ALPHA, "elastica_deg": round(angle, 2),
                         "nonlinear_iterations_max": v["nonlinear_iterations"],

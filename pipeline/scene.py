@@ -508,7 +508,7 @@ def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
                "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
-               "load_step_halving"})
+               "load_step_halving", "anderson_depth"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -533,6 +533,7 @@ def _solver(sec: _Section) -> SolverSettings:
         nonlinear_iterations=sec.integer("nonlinear_iterations", d.nonlinear_iterations, ge=1),
         nonlinear_tolerance=sec.number("nonlinear_tolerance", d.nonlinear_tolerance, gt=0.0),
         load_step_halving=sec.integer("load_step_halving", d.load_step_halving, ge=0),
+        anderson_depth=sec.integer("anderson_depth", d.anderson_depth, ge=0),
         on_failure=sec.choice("on_failure", FAILURE_POLICIES, d.on_failure),
         precision=precision,
         device=sec.choice("device", DEVICES, d.device),

@@ -26,6 +26,7 @@ class SolverSettings:
     nonlinear_iterations: int = 10  #: static co-rotational fixed-point iterations per load step
     nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
     load_step_halving: int = 0  #: static co-rotational: most times a failed load step is split in two (0: never)
+    anderson_depth: int = 5  #: static co-rotational: fixed-point iterates Anderson mixing combines (0: plain)
     on_failure: str = "error"  #: FAILURE_POLICIES: a solve that did not converge stops the run, or is marked
     precision: str = "float32"
     device: str = "auto"

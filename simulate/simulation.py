@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
 from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, STAGNATION, JacobiPCG, inner_product
@@ -390,6 +391,9 @@ class Simulation:
         previous_inc = None
         growing = 0
         nonlinear = 0
+        # the fixed point's increments mixed with the last few (host side: a few vectors per iteration,
+        # each of which costs a whole PCG solve)
+        mixing = AndersonMixing(s.anderson_depth) if s.corotational and s.anderson_depth > 0 else None
         for nonlinear in range(1, s.nonlinear_iterations + 1):  # noqa: B007 (the count is reported)
             result = self._solve(t_new)
             cg_total += result.iterations
@@ -399,7 +403,14 @@ class Simulation:
                 failure = result.reason
                 if result.reason == NON_FINITE:
                     break
-            wp.launch(k.advance_static, dim=self.n_nodes, device=self.device, inputs=[self._dx, self.u, self._du])
+            if mixing is None or failure:
+                wp.launch(k.advance_static, dim=self.n_nodes, device=self.device,
+                          inputs=[self._dx, self.u, self._du])
+            else:
+                u = self.u.numpy().reshape(-1)
+                step = mixing.step(u, self._dx.numpy()) - u
+                self.u.assign((u + step).reshape(-1, 3))
+                self._du.assign(self._du.numpy() + step.reshape(-1, 3))
             self._refresh()
             if failure or not s.corotational:
                 break  # linear: one solve is exact

@@ -154,19 +154,66 @@ def test_float32_dynamic_steps_match_float64():
 
 
 # ------------------------------------------------------------------------ static co-rotational fixed point
-def _corotational_beam(nonlinear_iterations, halving=0):
+def _corotational_beam(nonlinear_iterations, halving=0, precision="float64"):
     """The issue's case: a 40x4x4 cantilever loaded to ~55 degrees of tip rotation in 10 static load steps
     (P L^2 / (E I) = 2.9; landed: the tip ends 22 m down on the 10 m beam, energy 3,500x the work, exit 0)."""
     model = _beam()
     P = 2.9 * E * (H**4 / 12.0) / L**2
     rb = _tip_load(model, -P / (H * H), LoadCurve.ramp(1.0))
-    settings = SolverSettings(analysis="static", corotational=True, dt=0.1, steps=10, tolerance=1e-8,
-                              max_iterations=20000, precision="float64", nonlinear_iterations=nonlinear_iterations,
+    settings = SolverSettings(analysis="static", corotational=True, dt=0.1, steps=10,
+                              tolerance=1e-8 if precision == "float64" else 1e-6, max_iterations=20000,
+                              precision=precision, nonlinear_iterations=nonlinear_iterations,
                               load_step_halving=halving)
     return Simulation(model, rb, settings, device="cpu")
 
 
+def test_anderson_mixing_accelerates_a_linear_fixed_point_and_tames_a_divergent_one(rng):
+    from simulate.anderson import AndersonMixing
+
+    n = 12
+    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
+    c = rng.normal(size=n)
+
+    def iterate(rho, mixing, steps):
+        M = Q @ np.diag(np.linspace(0.1, rho, n)) @ Q.T  # u <- M u + c, spectral radius rho
+        fixed = np.linalg.solve(np.eye(n) - M, c)
+        u = np.zeros(n)
+        for k in range(steps):
+            f = M @ u + c - u
+            if np.linalg.norm(f) < 1e-10 * np.linalg.norm(fixed):
+                return k
+            u = mixing.step(u, f)
+        return steps
+
+    assert iterate(0.95, AndersonMixing(0), 2000) > 300  # plain iteration: linear at rate 0.95
+    assert iterate(0.95, AndersonMixing(n), 2000) <= n + 2  # with the whole history it is GMRES
+    assert iterate(1.5, AndersonMixing(0), 200) == 200  # diverges
+    assert iterate(1.5, AndersonMixing(n), 200) <= n + 2
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_static_corotational_cantilever_at_55_degrees_converges_and_matches_the_elastica(precision):
+    """The issue's case with the default settings: every load step settles within the default 10 (6-7
+    mixed fixed-point iterations in float64, up to 9 in float32 at tol 1e-6; 30 plain ones did not from
+    the eighth load step on), the tip face comes down 5.884 m against the
+    inextensible elastica's 5.947 m (-1.1%: shear and stretch of the 40x4x4 hex8 beam; the elastica
+    for P L^2 / (E I) = 2.9 from benchmarks.bench_hard_cases.elastica), and the elastic energy stays
+    under the work done (ramped dead load)."""
+    from benchmarks.bench_hard_cases import elastica
+
+    sim = _corotational_beam(SolverSettings().nonlinear_iterations, precision=precision)
+    steps = [sim.step() for _ in range(10)]
+    assert all(s.converged for s in steps), [s.failure for s in steps]
+    nodes = sim.model.mesh.nodes
+    tip = sim.displacement()[nodes[:, 0] >= nodes[:, 0].max() - 1e-9, 2].mean()
+    _, _, drop = elastica(2.9)
+    assert abs(-tip / (drop * L) - 1.0) < 0.02
+    last = steps[-1]
+    assert 0.99 < last.elastic_energy / last.external_work <= 1.0
+
+
 def test_static_corotational_run_that_cannot_converge_says_so():
+    # 3 fixed-point iterations a load step are too few even mixed; without mixing, 10 are (landed: exit 0)
     sim = _corotational_beam(nonlinear_iterations=3)
     failures = [s.failure for s in (sim.step() for _ in range(10)) if not s.converged]
     assert failures and set(failures) <= {NONLINEAR_CAP, NONLINEAR_DIVERGED, ENERGY_GROWTH}

@@ -12,6 +12,8 @@ preprocess:
   - fill_holes: {}                      # enclosed void inside the brain
   - crop: {margin: 1}
   - resample: {spacing: 0.004}          # 4 mm isotropic (nearest neighbour); the templates are 1 mm
+mesh:
+  element: hex8-bbar    # nu 0.45: plain hex8 would lock (-7.9% at nu 0.45 on the bench cantilever)
 boundary:
   fixed:
     - {box: [[-1, -1, -1], [1, 1, -0.050]]}                          # base of the brain (z < -50 mm)
@@ -24,6 +26,7 @@ solver:
   dt: 0.5           # two load increments: the indentation reaches 5 mm at t = 1
   steps: 2
   precision: float32
+  max_iterations: 20000   # Jacobi-PCG needs ~4,000-9,000 per solve here (1,000 stops at 9e-6; multigrid is the cure)
   device: auto
 output:
   every: 1

@@ -55,6 +55,7 @@ solver:
   nonlinear_iterations: 10           # static co-rotational only
   nonlinear_tolerance: 1.0e-6
   load_step_halving: 0               # static co-rotational: most times a failed load step is split in two
+  anderson_depth: 5                  # static co-rotational: Anderson mixing of the last N fixed-point iterates (0: off)
   on_failure: error                  # error | warn | continue: a solve that did not converge stops the run
                                      # (state before it kept in results.h5.partial), or is marked and the run goes on
   precision: float32                 # float32 (float32 iterations, float64 answer) | float64
