@@ -22,7 +22,9 @@ class SolverSettings:
     rayleigh_alpha: float = 0.0  #: C = alpha M + beta K
     rayleigh_beta: float = 0.0
     tolerance: float = 1e-6  #: PCG relative residual
-    max_iterations: int = 1000  #: PCG iterations per solve
+    #: PCG iterations per solve: a guard against a runaway solve, not a speed knob (Jacobi-PCG needs ~2,700
+    #: at 1M elements on the bench_step scene, 1,500 on the 160x16x16 cantilever; a capped solve fails)
+    max_iterations: int = 10000
     nonlinear_iterations: int = 10  #: static co-rotational fixed-point iterations per load step
     nonlinear_tolerance: float = 1e-6  #: stop when |du| <= tol * |u| in a static load step
     load_step_halving: int = 0  #: static co-rotational: most times a failed load step is split in two (0: never)

@@ -26,7 +26,6 @@ solver:
   dt: 0.5           # two load increments: the indentation reaches 5 mm at t = 1
   steps: 2
   precision: float32
-  max_iterations: 20000   # Jacobi-PCG needs ~4,000-9,000 per solve here (1,000 stops at 9e-6; multigrid is the cure)
   device: auto
 output:
   every: 1

@@ -51,7 +51,7 @@ solver:
   steps: 30                          # or t_end: 0.3
   rayleigh: {alpha: 0.5, beta: 0.001}   # C = alpha M + beta K
   tolerance: 1.0e-6                  # PCG relative residual, judged in float64 (default 1e-6 float32, 1e-8 float64)
-  max_iterations: 1000
+  max_iterations: 10000              # PCG iterations per solve; a solve that reaches them has failed
   nonlinear_iterations: 10           # static co-rotational only
   nonlinear_tolerance: 1.0e-6
   load_step_halving: 0               # static co-rotational: most times a failed load step is split in two
