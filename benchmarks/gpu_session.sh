@@ -20,5 +20,5 @@ if [ -d .baseline/benchmarks ]; then
   (cd .baseline && PYTHONPATH="$(pwd):${PYTHONPATH#*:}" WARP_CACHE_PATH=/tmp/warp-cache-base python3 -m benchmarks.bench_step --device cuda \
      --out "$OUT/baseline.jsonl" --sizes 100 --steps 3 --error-steps 2) 2>&1 | tee -a "$OUT/bench.log"
 fi
-python3 -m benchmarks.bench_hard_cases --device cuda --cases ${HARD_CASES:-capped two_material stiff_layer nu cantilever} \
+python3 -m benchmarks.bench_hard_cases --device cuda --cases ${HARD_CASES:-capped two_material stiff_layer nu cantilever corotational} \
   --out "$OUT/results.jsonl" --md "$OUT/hard_cases.md" 2>&1 | grep -v "^Module" | tail -40 | tee "$OUT/hard_cases.log"
