@@ -490,7 +490,7 @@ def fmt(x, kind="g") -> str:
 
 def describe(rec: dict) -> str:
     keys = [k for k in ("shape", "contrast", "layout", "nu", "cap", "alpha", "nonlinear_iterations_max",
-                        "load_step_halving", "spacing_m")
+                        "load_step_halving", "anderson_depth", "spacing_m")
             if k in rec and (k != "nonlinear_iterations_max" or rec["case"] == "corotational")]
     return rec["case"] + (" " + ", ".join(f"{k}={rec[k]}" for k in keys) if keys else "")
 
