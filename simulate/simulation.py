@@ -163,14 +163,14 @@ class Simulation:
         check_every = 8 if dev.is_cuda else 1
         self._check_every = check_every
         self._pcg64 = None  # made when a solve first stands on the float64 rung (120 B per node)
-        self.mixed = settings.precision == "float32"
+        self.float32_iterations = settings.precision == "float32"  #: PCG iterations on float32 vectors
         #: the rung of PRECISION_RUNGS the solves stand on (only climbs); float64 runs stand on the last.
         #: Static runs start on the mixed rung: without the mass term their operator is the ill-conditioned
         #: one, and on the 40x4x4 cantilevers the float32 rung took 1.6-2.4x the mixed rung's iterations.
-        self.precision_rung = (0 if self.dynamic else 1) if self.mixed else len(PRECISION_RUNGS) - 1
+        self.precision_rung = (0 if self.dynamic else 1) if self.float32_iterations else len(PRECISION_RUNGS) - 1
         self._independent_np = independent
         self._inner_ops: dict = {}
-        if self.mixed:
+        if self.float32_iterations:
             self._pcg32 = JacobiPCG(self.n_nodes, wp.float32, dev, check_every=check_every)
             self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
         self.coupling = self._build_coupling()
@@ -544,7 +544,7 @@ class Simulation:
         ``precision_rung``: the rung the run stood on, for an identical continuation)."""
         self.step_index, self.time, self.external_work = int(step), float(time), float(external_work)
         self.prescribed_work = float(prescribed_work)
-        if precision_rung is not None and self.mixed:
+        if precision_rung is not None and self.float32_iterations:
             self.precision_rung = int(precision_rung)
             self._inner_ops.clear()
         if guess is not None:
