@@ -169,8 +169,12 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
     label_to_material = {m.label: i for i, m in enumerate(scene.materials)}
     constraints, domains = None, {}
     if scene.mesh.max_level == 0:
-        mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
-                              scene.void_labels, scene.mesh.coarsen)
+        try:
+            mesh = voxel_hex_mesh(vol.labels, vol.spacing, vol.origin, vol.direction, label_to_material,
+                                  scene.void_labels, scene.mesh.coarsen)
+        except ValueError as exc:  # no solid block left: a thin object coarsened away
+            raise InputError(scene.path, "mesh.coarsen", f"{exc} after coarsening {tuple(vol.labels.shape)} "
+                             f"voxels by {scene.mesh.coarsen} (blocks take their majority label)") from None
     else:
         mesh, constraints, domains = _octree_mesh(scene, vol, label_to_material, log)
     meta = {"hexcut_version": __version__, "inputs_digest": want, "voxel_spacing": vol.spacing,

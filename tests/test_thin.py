@@ -215,3 +215,17 @@ def test_faces_and_octree_on_one_element_thick_meshes():
     labels = np.ones((16, 8, 1), np.int32)
     om = octree_hex_mesh(np.zeros_like(labels), labels, np.full(3, 0.01), np.zeros(3), np.eye(3), 3)
     assert om.mesh.n_elements == 128 and om.constraints.count == 0
+
+
+def test_a_thin_object_coarsened_away_is_a_one_line_error(tmp_path, capsys):
+    """coarsen 2 on a 10x1x1 bar: every 2^3 block is mostly void, so nothing is left to mesh."""
+    from pipeline.cli import main
+
+    scene = tmp_path / "thin.yaml"
+    scene.write_text("volume: {phantom: block, size: [10, 1, 1], spacing: [0.01, 0.01, 0.01]}\n"
+                     "materials: {1: {name: x, E: 1.0e6, nu: 0.3, density: 1000.0}}\n"
+                     "mesh: {coarsen: 2}\nboundary: {fixed: [{face: xmin}]}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("(blocks take their majority label)") and "mesh.coarsen" in err[-1]
+    assert not any("Traceback" in line for line in err)
