@@ -309,3 +309,33 @@ def test_a_material_float32_cannot_hold_is_refused_at_load(tmp_path):
         load_scene(path)
     path.write_text(path.read_text().replace("precision: float32", "precision: float64"))
     assert load_scene(path).materials[0].E == 1e39
+
+
+def test_load_step_halving_redoes_a_failed_load_step_in_halves():
+    """With 5 fixed-point iterations the first load step of the 55-degree cantilever does not settle;
+    halved twice (four quarter steps at most) it does, and the run's notes say it was halved. (Measured:
+    the later, larger-rotation steps still fail at 5 even halved: they then say so.)"""
+    plain = _corotational_beam(5, halving=0).step()
+    assert not plain.converged and plain.failure == NONLINEAR_CAP
+    sim = _corotational_beam(5, halving=2)
+    halved = sim.step()
+    assert halved.converged and halved.time == pytest.approx(0.1)
+    assert any("halved" in note for note in sim.notes)
+    assert halved.nonlinear_iterations > plain.nonlinear_iterations  # the sub-steps' iterations add up
+
+
+def test_a_static_corotational_failure_is_the_one_line_error_exit_1(tmp_path, capsys):
+    from pipeline.cli import main
+
+    scene = tmp_path / "bend.yaml"
+    scene.write_text(  # P L^2 / (E I) = 2.9 on a 1 m, 0.1 m square beam: 55 degrees of tip rotation
+        "volume: {phantom: block, size: [20, 2, 2], spacing: [0.05, 0.05, 0.05]}\n"
+        "materials: {1: {name: m, E: 1.0e6, nu: 0.3, density: 1000.0}}\n"
+        "boundary: {fixed: [{face: xmin}]}\n"
+        "loads: {traction: [{face: xmax, value: [0, 0, -2417.0], curve: {ramp: 1.0}}]}\n"
+        "solver: {analysis: static, corotational: true, dt: 0.5, steps: 2, nonlinear_iterations: 2,\n"
+        "         precision: float64}\noutput: {png: false}\n")
+    assert main(["run", str(scene), "--out", str(tmp_path / "o"), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "did not settle in solver.nonlinear_iterations (2)" in err[0], err
+    assert (tmp_path / "o" / "results.h5.partial").is_file() and not (tmp_path / "o" / "results.h5").exists()
