@@ -14,7 +14,7 @@ Each stage skips its work when its artifact's stored digest matches its inputs (
 from __future__ import annotations
 
 import datetime
-import shutil
+import os
 import subprocess
 import sys
 import time
@@ -200,11 +200,20 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
     labels = block_majority_labels(vol.labels, k, void_fill)
     spacing = vol.spacing * k
     origin = vol.origin + vol.direction @ (0.5 * (k - 1) * vol.spacing)  # centre of block (0, 0, 0)
-    lut = np.full(int(labels.max()) - int(labels.min()) + 1, -1, dtype=np.int32)
-    for label, m in label_to_material.items():
-        if labels.min() <= label <= labels.max():
-            lut[label - int(labels.min())] = m
-    material_of_voxel = lut[labels - int(labels.min())]
+    if not np.any(~np.isin(labels, list(scene.void_labels))):  # a thin object coarsened away
+        raise InputError(scene.path, "mesh.coarsen", f"no solid voxels: every voxel is void after coarsening "
+                         f"{tuple(vol.labels.shape)} voxels by {k} (blocks take their majority label)")
+    # material index per voxel by a sorted search of the scene's labels, in chunks: nothing sized by the
+    # label values (a label of 2^31 - 1 once made a dense lookup table of 8 GiB) or by more than the volume
+    keys = np.array(sorted(label_to_material), dtype=np.int64)
+    values = np.array([label_to_material[int(key)] for key in keys], dtype=np.int32)
+    material_of_voxel = np.full(labels.shape, -1, dtype=np.int32)
+    flat_labels, flat_material = labels.reshape(-1), material_of_voxel.reshape(-1)
+    chunk = 1 << 22
+    for lo in range(0, flat_labels.size if keys.size else 0, chunk):
+        part = flat_labels[lo:lo + chunk]
+        pos = np.minimum(np.searchsorted(keys, part), keys.size - 1)
+        flat_material[lo:lo + part.size] = np.where(keys[pos] == part, values[pos], -1)
     boxes = list(scene.mesh.refine)
     bc = scene.boundary
     for sel in [c.selection for c in bc.constraints] + [t.selection for t in bc.tractions]:
@@ -303,9 +312,23 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     every = scene.output.every
     field_dtype = np.float32 if settings.precision == "float32" else np.float64
     resumable = resume_digest(scene, model_digest)
-    resuming = resume and partial.is_file() and partial_digest(partial) == resumable
-    if resume and not resuming:
-        log(f"simulate: no matching {partial.name} to resume; starting from step 0")
+    checkpoint_file = out_dir / "results.checkpoint.h5"
+    found = partial_digest(partial) if partial.is_file() else None
+    resuming = resume and found == resumable
+    if partial.is_file() and not resuming:
+        if force:
+            log(f"simulate: --force: discarding the unfinished run in {partial}")
+            partial.unlink()
+            checkpoint_file.unlink(missing_ok=True)
+        elif resume:
+            why = "cannot be read" if found is None else "was run with another model, loads, boundary, dt or analysis"
+            raise InputError(partial, "results.h5.partial", f"{why}: it cannot be resumed under this scene; "
+                             "start over with --force")
+        else:
+            raise InputError(partial, "results.h5.partial", "an unfinished run is here: continue it with "
+                             "--resume, or start over with --force")
+    elif resume and not partial.is_file():
+        log(f"simulate: no {partial.name} to resume; starting from step 0")
 
     def output(writer, step, t):
         u = sim.displacement()
@@ -317,77 +340,79 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
 
     failed: list = []
     policy = settings.on_failure
-    with atomic_file(target) as tmp:
-        if resuming:
-            shutil.copyfile(partial, tmp)  # the partial stays until the resumed run is complete
-            writer = ResultsWriter(tmp, model, field_dtype, want, resume=True)
-            ck = writer.checkpoint()
-            sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
-                        ck.precision_rung)
-            log(f"simulate: resuming {partial.name} at step {ck.step}")
-        else:
-            writer = ResultsWriter(tmp, model, field_dtype, want,
-                                   overlap=sim.overlap if sim.coupling is not None else None,
-                                   resume_digest=resumable)
-        try:
-            if not resuming:
-                output(writer, 0, 0.0)
-            bar = tqdm(range(sim.step_index + 1, settings.steps + 1), desc=f"simulate {scene.name}", unit="step",
-                       disable=not progress, file=sys.stderr, dynamic_ncols=True, initial=sim.step_index,
-                       total=settings.steps)
-            for step in bar:
-                try:
-                    stats = sim.step()
-                except FloatingPointError as exc:  # the solver met a non-finite state
-                    raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
-                                           f"or more damping") from None
-                writer.add_step(stats)
-                if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)) \
-                        or stats.failure == NON_FINITE:
+    # the run writes results.h5.partial in place, flushed and checkpointed (sidecar, atomic) at every output
+    # step, so whatever ends the process (Ctrl-C, SIGTERM, kill -9, a failed step) leaves it resumable;
+    # only the finished file is renamed to results.h5
+    if resuming:
+        writer = ResultsWriter(partial, model, field_dtype, want, resume=True, checkpoint_path=checkpoint_file)
+        ck = writer.checkpoint()
+        sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
+                    ck.precision_rung)
+        log(f"simulate: resuming {partial.name} at step {ck.step}")
+    else:
+        checkpoint_file.unlink(missing_ok=True)
+        writer = ResultsWriter(partial, model, field_dtype, want,
+                               overlap=sim.overlap if sim.coupling is not None else None,
+                               resume_digest=resumable, checkpoint_path=checkpoint_file)
+    try:
+        if not resuming:
+            output(writer, 0, 0.0)
+        bar = tqdm(range(sim.step_index + 1, settings.steps + 1), desc=f"simulate {scene.name}", unit="step",
+                   disable=not progress, file=sys.stderr, dynamic_ncols=True, initial=sim.step_index,
+                   total=settings.steps)
+        for step in bar:
+            try:
+                stats = sim.step()
+            except FloatingPointError as exc:  # the solver met a non-finite state
+                raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
+                                       f"or more damping") from None
+            writer.add_step(stats)
+            if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)) \
+                    or stats.failure == NON_FINITE:
+                _keep_last_good(sim, writer)
+                raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
+                                       f"non-finite state; try a smaller solver.dt or more damping")
+            if not stats.converged:
+                failed.append(stats)
+                what = _failure_line(stats, settings)
+                if policy == "error":
                     _keep_last_good(sim, writer)
-                    raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
-                                           f"non-finite state; try a smaller solver.dt or more damping")
-                if not stats.converged:
-                    failed.append(stats)
-                    what = _failure_line(stats, settings)
-                    if policy == "error":
-                        _keep_last_good(sim, writer)
-                        raise SimulationFailed(f"{what}; the state before it is kept in results.h5.partial "
-                                               "(change the solver settings and continue with --resume; "
-                                               "solver.on_failure: warn runs on)")
-                    if policy == "warn" and len(failed) <= 10:
-                        bar.write(f"simulate: warning: {what}", file=sys.stderr)
-                bar.set_postfix(cg=stats.cg_iterations, res=f"{stats.residual:.1e}")
-                if step % every == 0 or step == settings.steps:
-                    output(writer, step, stats.time)
-            notes = list(sim.notes)
-            for note in notes[:5]:
-                log(f"simulate: note: {note}")
-            if failed:
-                log(f"simulate: {'warning: ' if policy == 'warn' else ''}{len(failed)} of {settings.steps} steps did "
-                    f"not converge (first: {_failure_line(failed[0], settings)}); marked in results.h5 "
-                    "series/converged and report.json")
-            writer.close({
-                "scene": scene.text, "scene_path": str(scene.path), "hexcut_version": __version__,
-                "git_commit": git_commit(), "device": str(sim.device), "device_name": _device_name(sim.device),
-                "precision": settings.precision, "analysis": settings.analysis,
-                "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
-                "coupling": "hybrid" if sim.coupling is not None else "monolithic",
-                "element": getattr(model, "element", "hex8"), "on_failure": policy,
-                "failed_steps": len(failed), "notes": "\n".join(notes),
-                "started": started, "inputs_digest": want,
-                **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
-                "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            })
-            partial.unlink(missing_ok=True)
-        except SimulationFailed:
-            writer.abort(keep_as=partial)
-            raise
-        except BaseException:
-            writer.abort(keep_as=partial)
-            if partial.exists():
-                log(f"simulate: stopped; {partial} keeps the last checkpoint (continue with --resume)")
-            raise
+                    raise SimulationFailed(f"{what}; the state before it is kept in results.h5.partial "
+                                           "(change the solver settings and continue with --resume; "
+                                           "solver.on_failure: warn runs on)")
+                if policy == "warn" and len(failed) <= 10:
+                    bar.write(f"simulate: warning: {what}", file=sys.stderr)
+            bar.set_postfix(cg=stats.cg_iterations, res=f"{stats.residual:.1e}")
+            if step % every == 0 or step == settings.steps:
+                output(writer, step, stats.time)
+        notes = list(sim.notes)
+        for note in notes[:5]:
+            log(f"simulate: note: {note}")
+        if failed:
+            log(f"simulate: {'warning: ' if policy == 'warn' else ''}{len(failed)} of {settings.steps} steps did "
+                f"not converge (first: {_failure_line(failed[0], settings)}); marked in results.h5 "
+                "series/converged and report.json")
+        writer.close({
+            "scene": scene.text, "scene_path": str(scene.path), "hexcut_version": __version__,
+            "git_commit": git_commit(), "device": str(sim.device), "device_name": _device_name(sim.device),
+            "precision": settings.precision, "analysis": settings.analysis,
+            "corotational": settings.corotational, "dt": settings.dt, "steps": settings.steps,
+            "coupling": "hybrid" if sim.coupling is not None else "monolithic",
+            "element": getattr(model, "element", "hex8"), "on_failure": policy,
+            "failed_steps": len(failed), "notes": "\n".join(notes),
+            "started": started, "inputs_digest": want,
+            **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
+            "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        })
+        os.replace(partial, target)
+        checkpoint_file.unlink(missing_ok=True)
+    except SimulationFailed:
+        writer.close_partial()
+        raise
+    except BaseException:
+        writer.close_partial()
+        log(f"simulate: stopped; {partial} keeps the last checkpoint (continue with --resume)")
+        raise
     with h5py.File(target, "r") as f:
         n_out = f["fields/step"].shape[0]
     log(f"simulate: {settings.steps} steps on {sim.device}, {n_out} output steps -> {target}")

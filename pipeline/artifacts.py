@@ -95,3 +95,69 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    return True
+
+
+class FolderInUse(Exception):
+    """Another live hexcut process writes this run folder."""
+
+
+@contextlib.contextmanager
+def run_lock(folder: Path, log=print) -> Iterator[None]:
+    """Hold ``folder/.hexcut.lock`` (the owner's PID) while a stage writes the folder: a second run into
+    it is refused; a lock left by a dead process is taken over, with a note."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = folder / ".hexcut.lock"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or "0")
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _pid_alive(pid):
+                raise FolderInUse(f"{folder} is being written by hexcut process {pid} ({lock}); wait for it, "
+                                  "or give another --out") from None
+            log(f"note: taking over {lock} left by process {pid or '?'}, which is gone")
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()}\n")
+        break
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def remove_stale_temporaries(folder: Path, log=print) -> list[Path]:
+    """Delete ``.NAME.tmp-PID`` files and folders that processes which are gone left behind (a kill -9
+    mid-write); returns what was removed."""
+    removed = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for p in folder.glob(".*.tmp-*"):
+        pid = p.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    if removed:
+        log(f"note: removed {len(removed)} temporary file(s) a stopped run left in {folder}: "
+            + ", ".join(p.name for p in removed[:5]))
+    return removed

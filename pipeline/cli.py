@@ -1,17 +1,21 @@
 """``hexcut preprocess|mesh|simulate|post|run SCENE.yaml``: one command per stage, plus ``run`` for all.
 
-Exit codes: 0 ok, 2 bad input (one line naming the file and field), 1 internal error or failed run.
+Exit codes: 0 ok, 2 bad input (one line naming the file and field), 1 internal error or failed run,
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM); a stopped simulation keeps its checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 import traceback
 from pathlib import Path
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  #: 128 + SIGINT, 128 + SIGTERM, as shells report them
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,10 +46,22 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is, so the stage closes its files as for Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     os.environ.setdefault("WARP_CACHE_PATH", str(Path(".warp-cache").resolve()))
+    from pipeline.artifacts import FolderInUse, remove_stale_temporaries, run_lock
     from pipeline.errors import InputError
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
 
     try:
         from pipeline import api
@@ -54,25 +70,34 @@ def main(argv: list[str] | None = None) -> int:
         scene = load_scene(args.scene)
         out = api.run_dir(scene, args.out)
         _quiet_warp()
-        if args.stage == "preprocess":
-            api.preprocess_stage(scene, out, args.force)
-        elif args.stage == "mesh":
-            api.mesh_stage(scene, out, args.force)
-        elif args.stage == "simulate":
-            api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
-        elif args.stage == "post":
-            api.post_stage(scene, out, args.force)
-        else:
-            report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
-            print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
-                  f"report {report.resolve()})")
+        with run_lock(out):  # one process writes a run folder at a time
+            remove_stale_temporaries(out)
+            if args.stage == "preprocess":
+                api.preprocess_stage(scene, out, args.force)
+            elif args.stage == "mesh":
+                api.mesh_stage(scene, out, args.force)
+            elif args.stage == "simulate":
+                api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
+            elif args.stage == "post":
+                api.post_stage(scene, out, args.force)
+            else:
+                report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
+                print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
+                      f"report {report.resolve()})")
         return EXIT_OK
     except InputError as exc:
         print(f"hexcut: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
+    except FolderInUse as exc:
+        print(f"hexcut: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except Terminated:
+        print("hexcut: terminated (SIGTERM); a simulation keeps its checkpoint: continue with --resume",
+              file=sys.stderr)
+        return EXIT_TERMINATED
     except KeyboardInterrupt:
-        print("hexcut: interrupted", file=sys.stderr)
-        return EXIT_INTERNAL
+        print("hexcut: interrupted; a simulation keeps its checkpoint: continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except Exception as exc:
         from pipeline.api import SimulationFailed
 

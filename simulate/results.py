@@ -23,6 +23,7 @@ the final name; ``hexcut simulate --resume`` continues it from its checkpoint.
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -52,8 +53,11 @@ class ResultsWriter:
     """Streams one run into an HDF5 file. ``resume=True`` reopens a partial file at its checkpoint."""
 
     def __init__(self, path: Path, model: Model, field_dtype=np.float32, inputs_digest: str = "",
-                 resume: bool = False, overlap=None, resume_digest: str = ""):
+                 resume: bool = False, overlap=None, resume_digest: str = "", checkpoint_path: Path | None = None):
         self.path = Path(path)
+        #: a sidecar file that holds the last checkpoint, replaced atomically (written whole, synced,
+        #: renamed): a kill at any moment leaves a complete one, whatever state the results file is in
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
         if resume:
             self.f = h5py.File(self.path, "a")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
@@ -134,7 +138,9 @@ class ResultsWriter:
         c.attrs["step"], c.attrs["time"], c.attrs["external_work"] = int(step), float(time), float(external_work)
         c.attrs["prescribed_work"] = float(prescribed_work)
         c.attrs["precision_rung"] = int(precision_rung)
-        self.f.flush()
+        self.f.flush()  # the results up to this step are on disk before the checkpoint that points at them
+        if self.checkpoint_path is not None:
+            _write_checkpoint_file(self.checkpoint_path, c)
 
     def add_step(self, stats: StepStats) -> None:
         row = asdict(stats)
@@ -142,11 +148,15 @@ class ResultsWriter:
             self._append(self._s[name], row[name])
 
     def checkpoint(self) -> Checkpoint:
-        c = self.f["checkpoint"]
-        return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
-                          external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
-                          guess=c["guess"][()], prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
-                          precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None)
+        """The checkpoint to resume from: the sidecar's when there is one (it is always complete)."""
+        if self.checkpoint_path is not None and self.checkpoint_path.is_file():
+            with h5py.File(self.checkpoint_path, "r") as f:
+                return _checkpoint_of(f["checkpoint"])
+        return _checkpoint_of(self.f["checkpoint"])
+
+    def close_partial(self) -> None:
+        """Close after a stop: the file stays where it is, with its checkpoint, for --resume."""
+        self.f.close()
 
     def close(self, attrs: dict) -> None:
         for k, v in attrs.items():
@@ -162,6 +172,31 @@ class ResultsWriter:
             self.path.replace(keep_as)
         else:
             self.path.unlink(missing_ok=True)
+
+
+def _checkpoint_of(c) -> Checkpoint:
+    return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
+                      external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
+                      guess=c["guess"][()], prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
+                      precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None)
+
+
+def _write_checkpoint_file(path: Path, group) -> None:
+    """Copy the checkpoint group into ``path`` as a whole new file, then rename it over the old one."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with h5py.File(tmp, "w") as f:
+        group.file.copy(group, f, name="checkpoint")
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # its data on disk before the rename makes it the checkpoint
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
 
 
 def partial_digest(path: Path) -> str | None:

@@ -116,7 +116,7 @@ def test_interrupted_run_resumes_from_its_checkpoint_to_the_same_result(tmp_path
         return real_step(self)
 
     monkeypatch.setattr(Simulation, "step", failing_step)
-    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 1
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130  # interrupted
     assert not (cut / "results.h5").exists() and (cut / "results.h5.partial").exists()
     monkeypatch.setattr(Simulation, "step", real_step)
     assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0

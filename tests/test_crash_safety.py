@@ -1,0 +1,126 @@
+"""Runs that stop however they stop (kill -9, SIGTERM, Ctrl-C) keep their last checkpoint, and --resume
+continues them to the very result an uninterrupted run gives; a run folder has one writer at a time."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = """name: crash
+volume: {phantom: block, size: [6, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials: {1: {name: rubber, E: 1.0e6, nu: 0.3, density: 1000.0}}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+solver: {dt: 0.005, steps: 240, rayleigh: {alpha: 1.0, beta: 0.001}, device: cpu}
+output: {every: 3, png: false, vtu: false}
+"""
+
+
+def _cli(*args, **kw):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), WARP_CACHE_PATH=str(ROOT / ".warp-cache"))
+    return subprocess.Popen([sys.executable, "-m", "pipeline", *args, "--no-progress"], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _run(*args, timeout=240):
+    p = _cli(*args)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run."""
+    d = tmp_path_factory.mktemp("crash")
+    scene = d / "crash.yaml"
+    scene.write_text(SCENE)
+    code, out, err = _run("run", str(scene), "--out", str(d / "ref"))
+    assert code == 0, err
+    return scene, d / "ref" / "results.h5"
+
+
+def _same(a: Path, b: Path) -> None:
+    with h5py.File(a) as f, h5py.File(b) as g:
+        assert list(f["fields/step"][()]) == list(g["fields/step"][()])
+        assert np.array_equal(f["fields/displacement"][()], g["fields/displacement"][()])
+        for k in ("step", "time", "cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
+            assert np.array_equal(f["series"][k][()], g["series"][k][()]), k
+
+
+def _start_and_kill(scene, out: Path, sig, delay: float):
+    """Start `hexcut run`, wait until it is stepping (the partial file exists), then send ``sig``."""
+    p = _cli("run", str(scene), "--out", str(out))
+    partial = out / "results.h5.partial"
+    t0 = time.monotonic()
+    while not partial.exists() and p.poll() is None and time.monotonic() - t0 < 120:
+        time.sleep(0.01)
+    time.sleep(delay)
+    if p.poll() is None:
+        p.send_signal(sig)
+    p.communicate(timeout=120)
+    return p.returncode
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_kill_9_at_a_random_moment_then_resume_gives_the_uninterrupted_result(reference, tmp_path, trial):
+    scene, ref = reference
+    delay = np.random.default_rng(trial).uniform(0.0, 1.5)  # seeded: the same moments every run
+    out = tmp_path / "run"
+    code = _start_and_kill(scene, out, signal.SIGKILL, delay)
+    if code == 0:  # it finished before the kill: nothing to resume
+        _same(ref, out / "results.h5")
+        return
+    assert code == -signal.SIGKILL
+    assert (out / "results.h5.partial").is_file() and not (out / "results.h5").exists()
+    code, outs, err = _run("run", str(scene), "--out", str(out), "--resume")
+    assert code == 0, err
+    assert "taking over" in outs + err  # the dead run's lock
+    _same(ref, out / "results.h5")
+    assert not (out / "results.h5.partial").exists() and not (out / "results.checkpoint.h5").exists()
+    assert not list(out.glob(".*.tmp-*")) and not (out / ".hexcut.lock").exists()
+
+
+def test_sigterm_exits_143_and_keeps_a_resumable_partial(reference, tmp_path):
+    scene, ref = reference
+    out = tmp_path / "run"
+    code = _start_and_kill(scene, out, signal.SIGTERM, 0.3)
+    assert code == 143
+    assert (out / "results.h5.partial").is_file()
+    code, _, err = _run("run", str(scene), "--out", str(out), "--resume")
+    assert code == 0, err
+    _same(ref, out / "results.h5")
+
+
+def test_a_plain_rerun_over_a_partial_asks_for_resume_or_force(reference, tmp_path):
+    scene, ref = reference
+    out = tmp_path / "run"
+    assert _start_and_kill(scene, out, signal.SIGKILL, 0.2) == -signal.SIGKILL
+    code, _, err = _run("run", str(scene), "--out", str(out))
+    assert code == 2 and "an unfinished run is here: continue it with --resume, or start over with --force" in err
+    assert (out / "results.h5.partial").is_file()  # not deleted
+    code, outs, err = _run("run", str(scene), "--out", str(out), "--force")
+    assert code == 0 and "discarding the unfinished run" in outs, err
+    _same(ref, out / "results.h5")
+
+
+def test_a_run_folder_has_one_writer_and_a_dead_writers_lock_is_taken_over(reference, tmp_path):
+    scene, _ = reference
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".hexcut.lock").write_text(f"{os.getpid()}\n")  # a live process holds it
+    code, _, err = _run("run", str(scene), "--out", str(out))
+    assert code == 2 and f"is being written by hexcut process {os.getpid()}" in err
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    (out / ".hexcut.lock").write_text(dead.stdout)
+    (out / f".results.h5.tmp-{dead.stdout.strip()}").write_text("left by a killed run")
+    code, outs, err = _run("run", str(scene), "--out", str(out))
+    assert code == 0, err
+    assert "taking over" in outs + err and "removed 1 temporary file" in outs + err
+    assert not (out / ".hexcut.lock").exists()
