@@ -1,20 +1,25 @@
 """``hexcut preprocess|mesh|simulate|post|run SCENE.yaml``: one command per stage, plus ``run`` for all.
 
-Exit codes: 0 ok, 2 bad input (one line naming the file and field), 1 internal error or failed run,
-130 interrupted (Ctrl-C), 143 terminated (SIGTERM); a stopped simulation keeps its checkpoint.
+Exit codes: 0 ok, 1 a failed run (a solver failure, or an I/O failure of the environment: disk full,
+read-only, no permission), 2 bad input (one line naming the file and field), 3 an internal error (a bug:
+one line, the traceback in a log file it names), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM);
+a stopped simulation keeps its checkpoint.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import os
+import re
 import signal
 import sys
+import tempfile
 import threading
 import traceback
 from pathlib import Path
 
-EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  #: 128 + SIGINT, 128 + SIGTERM, as shells report them
 
 
@@ -103,10 +108,56 @@ def main(argv: list[str] | None = None) -> int:
 
         if isinstance(exc, SimulationFailed):
             print(f"hexcut: {exc}", file=sys.stderr)
-        else:
-            traceback.print_exc()
-            print(f"hexcut: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            return EXIT_FAILED
+        io = io_failure(exc)
+        if io is not None:
+            print(f"hexcut: I/O error: {io}; finished stages and a simulation's last checkpoint are kept",
+                  file=sys.stderr)
+            return EXIT_FAILED
+        log = _keep_traceback()
+        first = " ".join(str(exc).split())[:200]
+        print(f"hexcut: internal error (a bug, please report it): {type(exc).__name__}: {first}"
+              f"{f'; traceback in {log}' if log else ''}", file=sys.stderr)
         return EXIT_INTERNAL
+
+
+#: errno values that are the environment's doing (disk full, read-only, no permission, device error)
+_IO_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO, errno.EDQUOT}
+_HDF5_ERRNO = re.compile(r"filename = '([^']*)'.*?errno = (\d+)", re.S)
+
+
+def _final_name(path: str) -> str:
+    """The file a temporary ``.NAME.tmp-PID`` was to become (what the user knows)."""
+    m = re.fullmatch(r"\.(.+)\.tmp-\d+", os.path.basename(path))
+    return os.path.join(os.path.dirname(path), m.group(1)) if m else path
+
+
+def io_failure(exc: BaseException) -> str | None:
+    """``path: what the system said (errno N)`` when ``exc`` (or what caused it) is an I/O failure of the
+    environment, including HDF5's, which arrives as a RuntimeError naming the errno in its text."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in _IO_ERRNOS:
+            where = _final_name(str(exc.filename)) if exc.filename else "?"
+            return f"{where}: {os.strerror(exc.errno)} (errno {exc.errno})"
+        m = _HDF5_ERRNO.search(str(exc))
+        if m and int(m.group(2)) in _IO_ERRNOS:
+            return f"{_final_name(m.group(1))}: {os.strerror(int(m.group(2)))} (errno {m.group(2)})"
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def _keep_traceback() -> str | None:
+    """Write the current traceback to a log file (a bug report needs it; the console gets one line)."""
+    try:
+        fd, path = tempfile.mkstemp(prefix="hexcut-traceback-", suffix=".log")
+        with os.fdopen(fd, "w") as f:
+            traceback.print_exc(file=f)
+        return path
+    except OSError:
+        traceback.print_exc()
+        return None
 
 
 def _quiet_warp() -> None:

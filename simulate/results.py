@@ -184,8 +184,12 @@ def _checkpoint_of(c) -> Checkpoint:
 def _write_checkpoint_file(path: Path, group) -> None:
     """Copy the checkpoint group into ``path`` as a whole new file, then rename it over the old one."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with h5py.File(tmp, "w") as f:
-        group.file.copy(group, f, name="checkpoint")
+    try:
+        with h5py.File(tmp, "w") as f:
+            group.file.copy(group, f, name="checkpoint")
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # the previous checkpoint stays the valid one
+        raise
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)  # its data on disk before the rename makes it the checkpoint
