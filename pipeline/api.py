@@ -336,7 +336,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
                           sim.solver_guess(),
                           sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None,
-                          prescribed_work=sim.prescribed_work, precision_rung=sim.precision_rung)
+                          prescribed_work=sim.prescribed_work, precision_rung=sim.precision_rung,
+                          coupling=sim.coupling.memory_state() if sim.coupling is not None else None)
 
     failed: list = []
     policy = settings.on_failure
@@ -348,6 +349,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         ck = writer.checkpoint()
         sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
                     ck.precision_rung)
+        if sim.coupling is not None and ck.coupling is not None:
+            sim.coupling.restore_memory(ck.coupling)
         log(f"simulate: resuming {partial.name} at step {ck.step}")
     else:
         checkpoint_file.unlink(missing_ok=True)
@@ -444,7 +447,8 @@ def _keep_last_good(sim, writer) -> None:
     """Put the state before the failed step into the checkpoint, so the partial file resumes from it."""
     sim.rewind()
     writer.write_checkpoint(sim.step_index, sim.time, sim.external_work, sim.displacement(), sim.velocity(),
-                            sim.solver_guess(), sim.prescribed_work, sim.precision_rung)
+                            sim.solver_guess(), sim.prescribed_work, sim.precision_rung,
+                            sim.coupling.memory_state() if sim.coupling is not None else None)
 
 
 def _device_name(device) -> str:

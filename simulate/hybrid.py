@@ -222,6 +222,20 @@ class HybridCoupling:
         self.SW = np.column_stack([self.SW[:, -keep:] if keep else self.SW[:, :0], Sd * scale])
         self._ginv = None
 
+    def memory_state(self) -> dict[str, np.ndarray]:
+        """What the coupling carries from step to step (for a checkpoint): the remembered pairs, and the
+        last response solve (the warm start of the next one)."""
+        return {"W": self.W.copy(), "SW": self.SW.copy(), "z": self._z.numpy().astype(np.float64)}
+
+    def restore_memory(self, state: dict[str, np.ndarray]) -> None:
+        """Take back a checkpoint's memory_state, so a resumed run continues as the uninterrupted one."""
+        W, SW = np.asarray(state["W"], np.float64), np.asarray(state["SW"], np.float64)
+        if W.shape != SW.shape or W.shape[0] != len(self.gamma_dofs):
+            raise ValueError(f"coupling memory of shape {W.shape} does not fit {len(self.gamma_dofs)} interface DoFs")
+        self.W, self.SW, self._ginv = W, SW, None
+        if "z" in state:
+            self._z.assign(np.ascontiguousarray(state["z"], dtype=self.sim.np_dtype))
+
     def forget(self) -> None:
         """Drop the memory (after a change of the operator that is not slow, e.g. new DoFs)."""
         self.W = self.W[:, :0]

@@ -9,8 +9,9 @@
     /fields/stress (K, E, 3, 3) [Pa], /fields/von_mises (K, E) [Pa]     cell data (Cauchy, centre)
     /overlap/elements (B,) int32, /overlap/nodes (n,) int32, /overlap/interface (n,) bool   hybrid runs
     /fields/efg_correction (K, N, 3)   hybrid runs: what the coupling changed in the step's increment [m]
-    /checkpoint          the last good state: u, v, guess (float64), attrs step, time, external_work,
-                         prescribed_work (the last output step; a run stopped by a failed solve: the step before it)
+    /checkpoint          the last good state: u, v, guess (float64), coupling/{W, SW} (hybrid memory), attrs
+                         step, time, external_work, prescribed_work, precision_rung (the last output step; a run
+                         stopped by a failed solve: the step before it); also in results.checkpoint.h5
     /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished),
@@ -47,6 +48,7 @@ class Checkpoint:
     guess: np.ndarray  #: (N, 3) float64 the solver's warm start (last increment), for a bit-identical resume
     prescribed_work: float = 0.0
     precision_rung: int | None = None  #: simulate.simulation.PRECISION_RUNGS index the run stood on (None: unknown)
+    coupling: dict | None = None  #: the hybrid coupling's memory (simulate.hybrid.HybridCoupling.memory_state)
 
 
 class ResultsWriter:
@@ -118,16 +120,17 @@ class ResultsWriter:
             d.resize(keep_s, axis=0)
 
     def add_output(self, step: int, time: float, u, v, stress, von_mises, external_work: float, guess,
-                   efg_correction=None, prescribed_work: float = 0.0, precision_rung: int = 0) -> None:
+                   efg_correction=None, prescribed_work: float = 0.0, precision_rung: int = 0,
+                   coupling: dict | None = None) -> None:
         for name, value in (("step", step), ("time", time), ("displacement", u), ("velocity", v),
                             ("stress", stress), ("von_mises", von_mises)):
             self._append(self._d[name], value)
         if "efg_correction" in self._d:
             self._append(self._d["efg_correction"], np.zeros_like(u) if efg_correction is None else efg_correction)
-        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, precision_rung)
+        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, precision_rung, coupling)
 
     def write_checkpoint(self, step: int, time: float, external_work: float, u, v, guess,
-                         prescribed_work: float = 0.0, precision_rung: int = 0) -> None:
+                         prescribed_work: float = 0.0, precision_rung: int = 0, coupling: dict | None = None) -> None:
         """Replace the checkpoint: the state a resumed run starts from."""
         if "checkpoint" in self.f:
             del self.f["checkpoint"]
@@ -138,6 +141,8 @@ class ResultsWriter:
         c.attrs["step"], c.attrs["time"], c.attrs["external_work"] = int(step), float(time), float(external_work)
         c.attrs["prescribed_work"] = float(prescribed_work)
         c.attrs["precision_rung"] = int(precision_rung)
+        for name, value in (coupling or {}).items():
+            c.create_dataset(f"coupling/{name}", data=np.asarray(value, dtype=np.float64))
         self.f.flush()  # the results up to this step are on disk before the checkpoint that points at them
         if self.checkpoint_path is not None:
             _write_checkpoint_file(self.checkpoint_path, c)
@@ -178,7 +183,8 @@ def _checkpoint_of(c) -> Checkpoint:
     return Checkpoint(step=int(c.attrs["step"]), time=float(c.attrs["time"]),
                       external_work=float(c.attrs["external_work"]), u=c["u"][()], v=c["v"][()],
                       guess=c["guess"][()], prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
-                      precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None)
+                      precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None,
+                      coupling={k: v[()] for k, v in c["coupling"].items()} if "coupling" in c else None)
 
 
 def _write_checkpoint_file(path: Path, group) -> None:

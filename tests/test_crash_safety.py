@@ -124,3 +124,34 @@ def test_a_run_folder_has_one_writer_and_a_dead_writers_lock_is_taken_over(refer
     assert code == 0, err
     assert "taking over" in outs + err and "removed 1 temporary file" in outs + err
     assert not (out / ".hexcut.lock").exists()
+
+
+def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
+    """The coupling's interface memory travels in the checkpoint (landed: CG iterations differed from the
+    resumed step on, the memory being learnt again)."""
+    from pipeline.cli import main
+    from simulate.simulation import Simulation
+    from test_hybrid import _two_beams_scene
+
+    scene = _two_beams_scene(tmp_path / "hyb.yaml", "steps: 8, coupling: hybrid, corotational: false, "
+                             "precision: float64, coupling_iterations: 1",
+                             loads="{traction: [{face: xmax, value: [0, 0, -1.0e3]}]}")
+    scene.write_text(scene.read_text().replace("output: {every: 1", "output: {every: 2"))
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    real_step = Simulation.step
+
+    def failing_step(self):
+        if self.step_index == 4:  # after the checkpoint of step 4
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(Simulation, "step", failing_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    monkeypatch.setattr(Simulation, "step", real_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    _same(full / "results.h5", cut / "results.h5")
+    with h5py.File(full / "results.h5") as f, h5py.File(cut / "results.h5") as g:
+        for k in ("coupling_iterations", "coupling_residual"):
+            assert np.array_equal(f["series"][k][()], g["series"][k][()]), k
+        assert np.array_equal(f["fields/efg_correction"][()], g["fields/efg_correction"][()])
