@@ -29,6 +29,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Labelled voxel volume -> co-rotational hex FEM on Warp -> VTU/HDF5 stress and topology.",
         epilog="Outputs go to runs/<scene name>/ unless --out is given. Exit codes: 0 ok, 2 bad input, 1 failure.",
     )
+    from pipeline import __version__
+
+    p.add_argument("--version", action="version", version=f"hexcut {__version__} ({_commit()})")
     sub = p.add_subparsers(dest="stage", required=True, metavar="STAGE")
     helps = {
         "preprocess": "label file -> volume.h5 + preprocess.json (clean-up, label checks, provenance)",
@@ -57,6 +60,12 @@ class Terminated(KeyboardInterrupt):
 
 def _on_sigterm(signum, frame):
     raise Terminated()
+
+
+def _commit() -> str:
+    from pipeline.api import git_commit
+
+    return f"git {git_commit()}"
 
 
 def main(argv: list[str] | None = None) -> int:
