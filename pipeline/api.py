@@ -13,7 +13,9 @@ Each stage skips its work when its artifact's stored digest matches its inputs (
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
+import json
 import os
 import subprocess
 import sys
@@ -128,8 +130,6 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
                    "direction": vol.direction.tolist(), "index_to_world": vol.affine().tolist(),
                    "label_counts": label_counts(vol.labels)},
     }
-    import json
-
     write_json(out_dir / "preprocess.json", provenance)
     with atomic_file(target) as tmp:  # volume.h5 last: its digest says the stage is complete
         write_volume(tmp, vol, {"inputs_digest": want, "provenance": json.dumps(provenance, default=str)})
@@ -292,6 +292,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     except SelectionError as exc:
         raise InputError(scene.path, exc.source, str(exc)) from None
     check_pieces(scene, model, boundary, log)  # a static piece nothing holds is an InputError (pipeline.pieces)
+    for sel in boundary.selected:
+        log(f"simulate: {sel.source} ({sel.what}): {sel.nodes} nodes" + (f", {sel.faces} faces" if sel.faces else ""))
     settings = scene.solver
     try:
         dev = pick_device(device or settings.device)
@@ -387,7 +389,9 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     bar.write(f"simulate: warning: {what}", file=sys.stderr)
             bar.set_postfix(cg=stats.cg_iterations, res=f"{stats.residual:.1e}")
             if step % every == 0 or step == settings.steps:
-                output(writer, step, stats.time)
+                output(writer, step, stats.time)  # fields and a checkpoint
+            elif scene.output.checkpoint_every and step % scene.output.checkpoint_every == 0:
+                _checkpoint(sim, writer)
         notes = list(sim.notes)
         for note in notes[:5]:
             log(f"simulate: note: {note}")
@@ -403,6 +407,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             "coupling": "hybrid" if sim.coupling is not None else "monolithic",
             "element": getattr(model, "element", "hex8"), "on_failure": policy,
             "failed_steps": len(failed), "notes": "\n".join(notes),
+            "boundary_selection": json.dumps([dataclasses.asdict(x) for x in boundary.selected]),
             "started": started, "inputs_digest": want,
             **{k: model.metadata[k] for k in ("index_to_world", "space") if k in model.metadata},
             "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -446,6 +451,11 @@ def _failure_line(stats, settings) -> str:
 def _keep_last_good(sim, writer) -> None:
     """Put the state before the failed step into the checkpoint, so the partial file resumes from it."""
     sim.rewind()
+    _checkpoint(sim, writer)
+
+
+def _checkpoint(sim, writer) -> None:
+    """The simulation's state into the writer's checkpoint (and its sidecar)."""
     writer.write_checkpoint(sim.step_index, sim.time, sim.external_work, sim.displacement(), sim.velocity(),
                             sim.solver_guess(), sim.prescribed_work, sim.precision_rung,
                             sim.coupling.memory_state() if sim.coupling is not None else None)

@@ -7,8 +7,11 @@ e.g. ``steak.yaml: solver.dt: must be > 0, got -0.01``. A complete example with 
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,6 +71,7 @@ class MeshSpec:
 @dataclass(frozen=True)
 class OutputSpec:
     every: int = 1  #: write fields every N steps (and the last step)
+    checkpoint_every: int | None = None  #: also checkpoint every N steps between outputs (None: at outputs)
     fields: tuple[str, ...] = OUTPUT_FIELDS
     png: bool = True
     vtu: bool = True
@@ -102,6 +106,151 @@ class Scene:
         return json.dumps({k: self.raw.get(k) for k in keys}, sort_keys=True, default=str)
 
 
+#: error messages quote a user value in at most this many characters
+QUOTE_LIMIT = 80
+#: YAML nesting deeper than this is refused (a scene nests 4 levels; deeper only exhausts the parser's stack)
+MAX_YAML_DEPTH = 64
+
+
+def _short(v, limit: int = QUOTE_LIMIT) -> str:
+    """``repr(v)`` cut to ``limit`` characters, for quoting a user value in a one-line message."""
+    try:
+        r = repr(v)
+    except (RecursionError, ValueError):  # ValueError: an int beyond the digit limit of int -> str
+        r = f"<{type(v).__name__}>"
+    return r if len(r) <= limit else f"{r[:limit - 3]}..."
+
+
+def _short_text(text, limit: int = QUOTE_LIMIT) -> str:
+    """Text (a key, a path) cut to ``limit`` characters."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit - 3]}..."
+
+
+_NOT_REGULAR = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                (stat.S_ISBLK, "a block device"))
+
+
+def check_regular_file(path: Path, field: str, what: str = "file") -> None:
+    """Raise InputError unless ``path`` is a regular file (through symlinks), *before* anything opens it:
+    a FIFO blocks the reader for ever, a device (``/dev/zero``) reads until memory runs out."""
+    path = Path(path)
+    shown = _short_text(path, 200)
+    try:
+        st = os.stat(path)  # follows symlinks: a link to a device is judged as the device
+    except ValueError:  # os.stat's own check
+        raise InputError(shown.replace("\0", "\\0"), field, "path contains a NUL character") from None
+    except OSError as exc:
+        if exc.errno == errno.ENOENT:
+            if os.path.islink(path):
+                raise InputError(shown, field, f"{what} not found (a symlink to {_short_text(os.readlink(path))}, "
+                                 "which does not exist)") from None
+            raise InputError(shown, field, f"{what} not found") from None
+        if exc.errno == errno.ELOOP:
+            raise InputError(shown, field, "is a symlink loop (it never reaches a file)") from None
+        if exc.errno == errno.ENOTDIR:
+            raise InputError(shown, field, f"{what} not found (a folder on its path is a file)") from None
+        if exc.errno == errno.ENAMETOOLONG:
+            raise InputError(shown, field, f"path too long ({len(str(path))} characters)") from None
+        raise InputError(shown, field, f"cannot be read: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(shown, field, "is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        kind = next((name for test, name in _NOT_REGULAR if test(st.st_mode)), "not a file")
+        via = f", through a symlink to {_short_text(os.path.realpath(path))}" if os.path.islink(path) else ""
+        raise InputError(shown, field, f"is not a regular file ({kind}{via}); give the path of a file")
+
+
+class _YamlRefused(yaml.MarkedYAMLError):
+    """What the strict loader refuses; ``context`` holds the key path (or None), ``problem`` the message."""
+
+
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing what has no use in a scene and only hides mistakes or exhausts memory:
+    anchors and aliases (a billion-laughs alias bomb), duplicate mapping keys at any level (YAML keeps the
+    last one silently), nesting beyond MAX_YAML_DEPTH, and integers beyond Python's int digit limit."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+        self._paths: dict[int, str] = {}  # id(node) -> key path, for messages
+
+    def compose_node(self, parent, index):
+        event = self.peek_event()
+        anchor = getattr(event, "anchor", None)
+        if anchor is not None:
+            sign = "*" if isinstance(event, yaml.AliasEvent) else "&"
+            raise _YamlRefused(None, None, f"YAML anchors and aliases are not allowed (found {sign}"
+                               f"{_short_text(anchor, 40)}): write the value out", event.start_mark)
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise _YamlRefused(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep", event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        where = self._paths.get(id(node), "")
+        seen = {}
+        for key_node, value_node in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: the base class says so
+                continue
+            path = f"{where}.{_short_text(key)}" if where else _short_text(key)
+            if first is not None:
+                second = key_node.start_mark
+                at = (f"lines {first.line + 1} and {second.line + 1}" if first.line != second.line else
+                      f"line {first.line + 1} (columns {first.column + 1} and {second.column + 1})")
+                raise _YamlRefused(path, None, f"duplicate key {_short(key)} at {at} (YAML would keep only the "
+                                   "last: remove one)", second)
+            seen[key] = key_node.start_mark
+            self._paths[id(value_node)] = path
+        return super().construct_mapping(node, deep)
+
+    def construct_sequence(self, node, deep=False):
+        where = self._paths.get(id(node), "")
+        for i, item in enumerate(node.value):
+            self._paths[id(item)] = f"{where}[{i}]"
+        return super().construct_sequence(node, deep)
+
+    def construct_yaml_int(self, node):
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError:
+            raise _YamlRefused(self._paths.get(id(node)), None, f"an integer of {len(node.value)} characters is "
+                               "too long", node.start_mark) from None
+
+
+StrictLoader.add_constructor("tag:yaml.org,2002:int", StrictLoader.construct_yaml_int)
+
+
+def load_yaml(path: Path, text: str):
+    """Parse ``text`` (the contents of ``path``) with :class:`StrictLoader`; every problem is an InputError."""
+    try:
+        loader = StrictLoader(text)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except _YamlRefused as exc:
+        where = exc.context or f"line {exc.problem_mark.line + 1}"
+        raise InputError(path, where, exc.problem) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark is not None else "<file>"
+        problem = _short_text(getattr(exc, "problem", None) or exc, 160)
+        raise InputError(path, where, f"not valid YAML: {problem}") from None
+    except RecursionError:
+        raise InputError(path, "<file>", f"nested more than {MAX_YAML_DEPTH} levels deep") from None
+    except (ValueError, OverflowError) as exc:  # a constructor's own check (a date such as 2024-02-30)
+        raise InputError(path, "<file>", f"not valid YAML: {_short_text(exc, 160)}") from None
+
+
 TOP_KEYS = {"name", "volume", "materials", "void_labels", "unknown_labels", "preprocess", "mesh", "boundary", "loads",
             "solver", "output", "initial"}
 UNKNOWN_LABEL_POLICIES = ("error", "void")
@@ -119,7 +268,8 @@ class _Section:
         self.data = data
 
     def key(self, k) -> str:
-        return f"{self.where}.{k}" if self.where else str(k)
+        k = _short_text(k)  # a key is user text too
+        return f"{self.where}.{k}" if self.where else k
 
     def fail(self, message: str, key=None):
         raise InputError(self.path, self.key(key) if key is not None else (self.where or "<top>"), message)
@@ -142,7 +292,7 @@ class _Section:
             return default
         v = _as_number(self.data[k])
         if v is None:
-            self.fail(f"must be a number, got {self.data[k]!r}", k)
+            self.fail(f"must be a number, got {_short(self.data[k])}", k)
         if not math.isfinite(v):
             self.fail(f"must be finite, got {v}", k)
         if gt is not None and not v > gt:
@@ -160,9 +310,9 @@ class _Section:
             return default
         v = self.data[k]
         if isinstance(v, bool) or not isinstance(v, int):
-            self.fail(f"must be an integer, got {v!r}", k)
+            self.fail(f"must be an integer, got {_short(v)}", k)
         if ge is not None and v < ge:
-            self.fail(f"must be >= {ge}, got {v}", k)
+            self.fail(f"must be >= {ge}, got {_short(v)}", k)
         return int(v)
 
     def boolean(self, k, default: bool) -> bool:
@@ -170,7 +320,7 @@ class _Section:
             return default
         v = self.data[k]
         if not isinstance(v, bool):
-            self.fail(f"must be true or false, got {v!r}", k)
+            self.fail(f"must be true or false, got {_short(v)}", k)
         return v
 
     def choice(self, k, choices, default=None) -> str:
@@ -180,7 +330,7 @@ class _Section:
             return default
         v = self.data[k]
         if v not in choices:
-            self.fail(f"must be one of {', '.join(choices)}, got {v!r}", k)
+            self.fail(f"must be one of {', '.join(choices)}, got {_short(v)}", k)
         return v
 
     def string(self, k, default=None) -> str:
@@ -190,7 +340,7 @@ class _Section:
             return default
         v = self.data[k]
         if not isinstance(v, str) or not v.strip():
-            self.fail(f"must be non-empty text, got {v!r}", k)
+            self.fail(f"must be non-empty text, got {_short(v)}", k)
         return v
 
     def vec3(self, k, default=None, *, positive=False) -> tuple[float, float, float]:
@@ -205,8 +355,13 @@ def _as_number(v) -> float | None:
     """A YAML number; also '1.0e6'-style text, which YAML 1.1 (PyYAML) reads as a string."""
     if isinstance(v, bool):
         return None
-    if isinstance(v, (int, float)):
-        return float(v)
+    if isinstance(v, float):
+        return v
+    if isinstance(v, int):
+        try:
+            return float(v)
+        except OverflowError:  # an integer of hundreds of digits
+            return math.inf if v > 0 else -math.inf
     if isinstance(v, str):
         try:
             return float(v)
@@ -217,49 +372,48 @@ def _as_number(v) -> float | None:
 
 def _vec3(sec: _Section, k, v, positive=False) -> tuple[float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 3:
-        sec.fail(f"must be a list of 3 numbers, got {v!r}", k)
+        sec.fail(f"must be a list of 3 numbers, got {_short(v)}", k)
     out = []
     for x in v:
         x = _as_number(x)
         if x is None or not math.isfinite(x):
-            sec.fail(f"must be 3 finite numbers, got {v!r}", k)
+            sec.fail(f"must be 3 finite numbers, got {_short(v)}", k)
         if positive and not x > 0:
-            sec.fail(f"must be 3 positive numbers, got {v!r}", k)
+            sec.fail(f"must be 3 positive numbers, got {_short(v)}", k)
         out.append(x)
     return tuple(out)
 
 
 def load_scene(path: Path | str) -> Scene:
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "<file>", "scene file not found")
+    check_regular_file(path, "<file>", "scene file")
     try:
         text = path.read_text(encoding="utf-8")
-        data = yaml.safe_load(text)
     except UnicodeDecodeError:
         raise InputError(path, "<file>", "scene file is not UTF-8 text") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "<file>"
-        raise InputError(path, where, f"not valid YAML: {getattr(exc, 'problem', None) or exc}") from None
+    except OSError as exc:  # EACCES, EIO: checked as a regular file, still not readable
+        raise InputError(path, "<file>", f"scene file cannot be read: {exc.strerror or exc}") from None
+    data = load_yaml(path, text)
     top = _Section(path, data, "")
     top.allow(TOP_KEYS)
     name = top.string("name", default=path.stem)
     if any(c in name for c in "/\\") or name in (".", ".."):
-        top.fail(f"must be a plain name (used as a folder), got {name!r}", "name")
+        top.fail(f"must be a plain name (used as a folder), got {_short(name)}", "name")
 
     volume = _volume(top.sub("volume"), path)
+    if volume.path is not None:  # before segments_in opens it: a FIFO hangs the reader, /dev/zero fills memory
+        check_regular_file(volume.path, "volume.path")
     segments = segments_in(volume.path) if volume.path is not None else ()
     labels = _LabelNames(segments, volume.path)
     void = top.data.get("void_labels", [0])
     if not isinstance(void, list):
-        top.fail(f"must be a list of labels, got {void!r}", "void_labels")
+        top.fail(f"must be a list of labels, got {_short(void)}", "void_labels")
     void_labels = {labels.value(top, "void_labels", v) for v in void}
     materials, table_void, table = _materials(top, path, labels)
     void_labels = frozenset(void_labels | table_void)
     for m in materials:
         if m.label in void_labels:
-            top.fail(f"label {m.label} is both a material and void", "void_labels")
+            top.fail(f"label {_short(m.label)} is both a material and void", "void_labels")
     unknown_labels = top.choice("unknown_labels", UNKNOWN_LABEL_POLICIES, "error")
     boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})
     preprocess = _preprocess(top, labels, boundary)  # remove_unheld judges pieces by the boundary
@@ -281,12 +435,14 @@ def load_scene(path: Path | str) -> Scene:
         top.fail("a static analysis needs at least one fixed or prescribed region", "boundary")
 
     osec = top.sub("output")
-    osec.allow({"every", "fields", "png", "vtu"})
+    osec.allow({"every", "fields", "png", "vtu", "checkpoint_every"})
     fields = osec.data.get("fields", list(OUTPUT_FIELDS))
     if not isinstance(fields, list) or any(f not in OUTPUT_FIELDS for f in fields):
-        osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {fields!r}", "fields")
+        osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {_short(fields)}", "fields")
     output = OutputSpec(every=osec.integer("every", 1, ge=1), fields=tuple(fields),
-                        png=osec.boolean("png", True), vtu=osec.boolean("vtu", True))
+                        png=osec.boolean("png", True), vtu=osec.boolean("vtu", True),
+                        checkpoint_every=osec.integer("checkpoint_every", ge=1) if osec.has("checkpoint_every")
+                        else None)
     isec = top.sub("initial")
     isec.allow({"velocity"})
     initial = InitialSpec(velocity=isec.vec3("velocity", (0.0, 0.0, 0.0)))
@@ -320,7 +476,7 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
             s = sec.data["size"]
             whole = isinstance(s, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in s)
             if not whole or len(s) != 3:
-                sec.fail(f"must be 3 positive integers, got {s!r}", "size")
+                sec.fail(f"must be 3 positive integers, got {_short(s)}", "size")
             size = tuple(s)
         return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction, unit=unit)
     if sec.has("size"):
@@ -341,17 +497,19 @@ class _LabelNames:
 
     def value(self, sec: _Section, key, v) -> int:
         if isinstance(v, bool):
-            sec.fail(f"a label is an integer or a segment name, got {v!r}", key)
+            sec.fail(f"a label is an integer or a segment name, got {_short(v)}", key)
         if isinstance(v, int):
             return v
         if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+            if len(v.strip()) > 30:  # int() refuses 4300 digits; a label is a voxel value of at most 64 bits
+                sec.fail(f"label {_short(v.strip())} is out of range for a voxel value", key)
             return int(v)
         if isinstance(v, str) and v in self.by_name:
             return self.by_name[v].label
         if isinstance(v, str):
             names = ", ".join(sorted(self.by_name)) or "none: the volume file names no segments"
-            sec.fail(f"no segment named {v!r} (segments: {names})", key)
-        sec.fail(f"a label is an integer or a segment name, got {v!r}", key)
+            sec.fail(f"no segment named {_short(v)} (segments: {_short_text(names, 2 * QUOTE_LIMIT)})", key)
+        sec.fail(f"a label is an integer or a segment name, got {_short(v)}", key)
 
     def default_name(self, label: int) -> str:
         s = self.by_label.get(label)
@@ -360,7 +518,7 @@ class _LabelNames:
     def values(self, sec: _Section, key) -> tuple[int, ...]:
         v = sec.data.get(key)
         if not isinstance(v, list) or not v:
-            sec.fail(f"must be a non-empty list of labels, got {v!r}", key)
+            sec.fail(f"must be a non-empty list of labels, got {_short(v)}", key)
         return tuple(self.value(sec, key, x) for x in v)
 
 
@@ -374,6 +532,7 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
         table = Path(raw)
         if not table.is_absolute():
             table = path.parent / table
+        check_regular_file(table, "materials", "label table file")
         rows = [(_Section(table, None, where), key, fields) for where, key, fields in read_label_table(table)]
     else:
         sec = top.sub("materials")
@@ -386,7 +545,7 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
         label = labels.value(owner, label_key, key)
         where = owner.where if table is not None else owner.key(key)
         if label in seen:
-            owner.fail(f"label {label} is given twice (also at {seen[label]})", label_key)
+            owner.fail(f"label {_short(label)} is given twice (also at {seen[label]})", label_key)
         seen[label] = where
         if fields == "void":
             void.add(label)
@@ -424,7 +583,7 @@ def _check_ranges(top: _Section, materials, table: Path | None, precision: str) 
                    f"{'use precision: float64, or ' if precision == 'float32' else ''}check the units: SI, Pa and "
                    "kg/m^3)")
             if table is not None:
-                raise InputError(table, f"label {m.label}: {key}", msg)
+                raise InputError(table, f"label {_short(m.label)}: {key}", msg)
             top.fail(msg, f"materials.{m.label}.{key}")
 
 
@@ -455,7 +614,7 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
     def connectivity(default=6):
         c = p.integer("connectivity", default)
         if c not in (6, 18, 26):
-            p.fail(f"must be 6, 18 or 26, got {c}", "connectivity")
+            p.fail(f"must be 6, 18 or 26, got {_short(c)}", "connectivity")
         return c
 
     if name == "merge":
@@ -493,7 +652,7 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
         return ops.Keep(largest=p.integer("largest", ge=1), connectivity=connectivity(26))
     if name == "remove_unheld":
         if p.data:
-            p.fail(f"takes no parameters, got {sorted(map(str, p.data))}; write '- remove_unheld'")
+            p.fail(f"takes no parameters, got {_short(sorted(map(str, p.data)))}; write '- remove_unheld'")
         if not boundary.constraints:
             p.fail("needs boundary.fixed or boundary.displacement entries: it drops the pieces none of them "
                    "touches (here: every piece)")
@@ -555,19 +714,19 @@ def _curve(sec: _Section, k) -> LoadCurve:
     if isinstance(v, dict) and set(v) == {"ramp"}:
         t = _as_number(v["ramp"])
         if t is None or not math.isfinite(t) or not t > 0:
-            sec.fail(f"ramp duration must be a positive number, got {v['ramp']!r}", k)
+            sec.fail(f"ramp duration must be a positive number, got {_short(v['ramp'])}", k)
         return LoadCurve.ramp(t)
     if isinstance(v, list) and v and all(isinstance(p, list) and len(p) == 2 for p in v):
         times = tuple(_as_number(p[0]) for p in v)
         scales = tuple(_as_number(p[1]) for p in v)
         if None in times or None in scales:
-            sec.fail(f"table entries must be [time, scale] numbers, got {v!r}", k)
+            sec.fail(f"table entries must be [time, scale] numbers, got {_short(v)}", k)
         if not all(math.isfinite(x) for x in times + scales):
             sec.fail("table entries must be finite", k)
         if any(b <= a for a, b in zip(times, times[1:], strict=False)):
-            sec.fail(f"times must increase strictly, got {list(times)}", k)
+            sec.fail(f"times must increase strictly, got {_short(list(times))}", k)
         return LoadCurve(times, scales)
-    sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {v!r}", k)
+    sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {_short(v)}", k)
 
 
 def _selection(sec: _Section, labels: set[int]) -> Selection:
@@ -577,7 +736,7 @@ def _selection(sec: _Section, labels: set[int]) -> Selection:
     if given[0] == "label":
         lab = sec.integer("label")
         if lab not in labels:
-            sec.fail(f"label {lab} has no material", "label")
+            sec.fail(f"label {_short(lab)} has no material", "label")
         return Selection(label=lab)
     if given[0] == "face":
         return Selection(face=sec.choice("face", FACES))
@@ -595,7 +754,7 @@ def _components(sec: _Section) -> tuple[bool, bool, bool]:
         return (True, True, True)
     c = sec.data["components"]
     if not isinstance(c, list) or not c or any(x not in ("x", "y", "z") for x in c):
-        sec.fail(f"must be a list drawn from x, y, z, got {c!r}", "components")
+        sec.fail(f"must be a list drawn from x, y, z, got {_short(c)}", "components")
     return tuple(a in c for a in "xyz")
 
 

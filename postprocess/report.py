@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
@@ -36,6 +37,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         meta = {k: _attr(f, k) for k in ("device", "device_name", "precision", "analysis", "corotational",
                                          "coupling", "hexcut_version", "git_commit", "started", "finished", "dt",
                                          "steps", "element", "on_failure", "notes")}
+        selection = json.loads(_attr(f, "boundary_selection") or "[]")
         vtus, pvd_entries = [], []
         overlap = None
         if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
@@ -117,6 +119,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "failures": failed[:100],
         },
         "converged": converged.tolist(),
+        "boundary": selection,  #: per boundary/load entry: the nodes (and faces) it selected
         "steps": [
             {k: (series[k][i].item() if hasattr(series[k][i], "item") else series[k][i]) for k in series}
             for i in range(len(wall))

@@ -17,16 +17,15 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-import yaml
-
 from pipeline.errors import InputError
 
 COLUMNS = ("label", "name", "E", "nu", "density", "role")
 
 
 def read_label_table(path: Path) -> list[tuple[str, object, object]]:
-    if not path.is_file():
-        raise InputError(path, "materials", "label table not found")
+    from pipeline.scene import check_regular_file, load_yaml
+
+    check_regular_file(path, "materials", "label table file")  # before opening: a FIFO would block for ever
     suffix = path.suffix.lower()
     try:
         text = path.read_text(encoding="utf-8-sig")
@@ -35,11 +34,7 @@ def read_label_table(path: Path) -> list[tuple[str, object, object]]:
     if suffix == ".csv":
         return _csv_rows(path, text)
     if suffix in (".yaml", ".yml"):
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)
-            raise InputError(path, f"line {mark.line + 1}" if mark else "<file>", "not valid YAML") from None
+        data = load_yaml(path, text)  # duplicate labels, anchors and aliases refused, with line numbers
         if not isinstance(data, dict) or not data:
             raise InputError(path, "<top>", "a YAML label table maps LABEL: {name, E, nu, density} or LABEL: void")
         return [(str(k), k, v) for k, v in data.items()]
@@ -47,13 +42,24 @@ def read_label_table(path: Path) -> list[tuple[str, object, object]]:
 
 
 def _csv_rows(path: Path, text: str) -> list[tuple[str, object, object]]:
+    from pipeline.scene import _short
+
     reader = csv.DictReader(text.splitlines())
     header = [h.strip() for h in (reader.fieldnames or [])]
     if "label" not in header:
         raise InputError(path, "header", f"needs a 'label' column; columns are {', '.join(COLUMNS)}")
     unknown = [h for h in header if h not in COLUMNS]
     if unknown:
-        raise InputError(path, "header", f"unknown column {unknown[0]!r}; columns are {', '.join(COLUMNS)}")
+        raise InputError(path, "header", f"unknown column {_short(unknown[0])}; columns are {', '.join(COLUMNS)}")
+    try:
+        return _rows(path, reader)
+    except csv.Error as exc:  # a field beyond csv's size limit, a NUL byte
+        raise InputError(path, f"line {reader.line_num}", f"not a valid CSV table: {_short(str(exc))}") from None
+
+
+def _rows(path: Path, reader: csv.DictReader) -> list[tuple[str, object, object]]:
+    from pipeline.scene import _short
+
     rows = []
     for n, raw in enumerate(reader, start=2):  # row 1 is the header
         row = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
@@ -62,10 +68,10 @@ def _csv_rows(path: Path, text: str) -> list[tuple[str, object, object]]:
         if not any(row.values()):
             continue
         key = row.pop("label")
-        key = int(key) if key.lstrip("-").isdigit() else key
+        key = int(key) if key.lstrip("-").isdigit() and len(key) <= 30 else key  # longer: the loader refuses it
         role = row.pop("role", "")
         if role not in ("", "material", "void"):
-            raise InputError(path, f"row {n}.role", f"must be material or void, got {role!r}")
+            raise InputError(path, f"row {n}.role", f"must be material or void, got {_short(role)}")
         if role == "void":
             rows.append((f"row {n}", key, "void"))
             continue

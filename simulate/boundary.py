@@ -127,6 +127,16 @@ class BoundaryConditions:
     gravity: Gravity | None = None
 
 
+@dataclass(frozen=True)
+class Selected:
+    """What one boundary or load entry picked on the mesh (for the log and report.json)."""
+
+    source: str  #: the scene key, e.g. "boundary.fixed[0]"
+    what: str  #: its selection, e.g. "face xmin"
+    nodes: int
+    faces: int = 0  #: boundary faces (tractions)
+
+
 @dataclass(frozen=True, eq=False)
 class ResolvedBoundary:
     free_mask: np.ndarray  #: (N, 3) float64, 1 free / 0 prescribed
@@ -134,6 +144,7 @@ class ResolvedBoundary:
     target_curves: tuple[LoadCurve, ...]
     force_patterns: np.ndarray  #: (P, N, 3) float64 force patterns [N]
     force_curves: tuple[LoadCurve, ...]
+    selected: tuple[Selected, ...] = ()  #: per entry, what it selected
 
     def forces_at(self, t: float) -> np.ndarray:
         w = np.array([c(t) for c in self.force_curves])
@@ -164,10 +175,14 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
     n = mesh.n_nodes
     free = np.ones((n, 3))
     targets, target_curves = [], []
+    selected = []
+    lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+    bounds = f"the mesh spans {np.round(lo, 6).tolist()}..{np.round(hi, 6).tolist()} m"
     for c in bc.constraints:
         sel = c.selection.node_mask(mesh)
         if not sel.any():
-            raise SelectionError(c.source, f"{c.selection.describe()} selects no node of the mesh")
+            raise SelectionError(c.source, f"{c.selection.describe()} selects no node of the mesh ({bounds})")
+        selected.append(Selected(c.source, c.selection.describe(), int(sel.sum())))
         comp = np.array(c.components, dtype=bool)
         free[np.ix_(sel, comp)] = 0.0
         if any(c.value):
@@ -180,13 +195,16 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
     if bc.gravity is not None:
         forces.append(nodal_mass[:, None] * np.asarray(bc.gravity.acceleration)[None, :])
         force_curves.append(bc.gravity.curve)
+        selected.append(Selected(bc.gravity.source, "every node", n))
     if bc.tractions:
         faces = boundary_faces(mesh.hexes)
         for tr in bc.tractions:
             sel = tr.selection.node_mask(mesh)
             on = faces[np.all(sel[faces], axis=1)]
             if len(on) == 0:
-                raise SelectionError(tr.source, f"{tr.selection.describe()} covers no boundary face of the mesh")
+                raise SelectionError(tr.source, f"{tr.selection.describe()} covers no boundary face of the mesh "
+                                     f"({bounds})")
+            selected.append(Selected(tr.source, tr.selection.describe(), int(np.unique(on).size), int(len(on))))
             p = mesh.nodes[on]
             area = 0.5 * np.linalg.norm(np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 1]), axis=1)
             pattern = np.zeros((n, 3))
@@ -195,6 +213,7 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
             force_curves.append(tr.curve)
     for pl in bc.point_loads:
         node = int(np.argmin(np.linalg.norm(mesh.nodes - np.asarray(pl.point), axis=1)))
+        selected.append(Selected(pl.source, f"the node nearest {list(pl.point)}", 1))
         pattern = np.zeros((n, 3))
         pattern[node] = pl.force
         forces.append(pattern)
@@ -206,4 +225,5 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
         target_curves=tuple(target_curves),
         force_patterns=np.array(forces).reshape(len(forces), n, 3),
         force_curves=tuple(force_curves),
+        selected=tuple(selected),
     )

@@ -155,3 +155,28 @@ def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
         for k in ("coupling_iterations", "coupling_residual"):
             assert np.array_equal(f["series"][k][()], g["series"][k][()]), k
         assert np.array_equal(f["fields/efg_correction"][()], g["fields/efg_correction"][()])
+
+
+def test_checkpoint_every_checkpoints_between_outputs(tmp_path, monkeypatch):
+    """output.every 4 with checkpoint_every 1: a run stopped at step 6 resumes from step 6, not 4."""
+    from pipeline.cli import main
+    from simulate.simulation import Simulation
+
+    scene = tmp_path / "ck.yaml"
+    scene.write_text(SCENE.replace("steps: 240", "steps: 10").replace("every: 3,", "every: 4, checkpoint_every: 1,"))
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    real_step = Simulation.step
+
+    def failing_step(self):
+        if self.step_index == 6:
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(Simulation, "step", failing_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    with h5py.File(cut / "results.checkpoint.h5") as f:
+        assert int(f["checkpoint"].attrs["step"]) == 6
+    monkeypatch.setattr(Simulation, "step", real_step)
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    _same(full / "results.h5", cut / "results.h5")

@@ -67,7 +67,8 @@ solver:
   coupling_memory: 100               # hybrid: interface directions remembered across steps
   coupling_warmup: 60                # hybrid: most iterations of a solve that starts with no memory
 output:
-  every: 5                           # fields every N steps (and the last)
+  every: 5                           # fields every N steps (and the last), each with a checkpoint
+  checkpoint_every: 1                # optional: also checkpoint every N steps in between (default: only with outputs)
   fields: [displacement, velocity, stress, von_mises, material_id]
   png: true
   vtu: true
