@@ -292,6 +292,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     except SelectionError as exc:
         raise InputError(scene.path, exc.source, str(exc)) from None
     check_pieces(scene, model, boundary, log)  # a static piece nothing holds is an InputError (pipeline.pieces)
+    for note in scene.notes:
+        log(f"simulate: note: {note}")
     for sel in boundary.selected:
         log(f"simulate: {sel.source} ({sel.what}): {sel.nodes} nodes" + (f", {sel.faces} faces" if sel.faces else ""))
     settings = scene.solver

@@ -100,6 +100,7 @@ class Scene:
     solver: SolverSettings
     output: OutputSpec
     initial: InitialSpec
+    notes: tuple[str, ...] = ()  #: what the loader decided for the user (a rounded t_end), printed by the stages
 
     def section_digest(self, *keys: str) -> str:
         """Canonical JSON of the named top-level sections (what a stage depends on)."""
@@ -449,7 +450,17 @@ def load_scene(path: Path | str) -> Scene:
     return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
                  void_labels=void_labels, unknown_labels=unknown_labels, preprocess=preprocess, segments=segments,
                  label_table=table, mesh=mesh, boundary=boundary, solver=solver, output=output,
-                 initial=initial)
+                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)))
+
+
+def _solver_notes(sec: _Section, solver: SolverSettings) -> list[str]:
+    notes = []
+    if sec.has("t_end"):
+        t_end = _as_number(sec.data["t_end"])
+        if t_end is not None and abs(solver.steps * solver.dt - t_end) > 1e-9 * t_end:
+            notes.append(f"solver.t_end {t_end:g} s is not a multiple of dt {solver.dt:g} s: the run takes "
+                         f"{solver.steps} steps, to t = {solver.steps * solver.dt:g} s")
+    return notes
 
 
 def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:

@@ -43,3 +43,17 @@ def test_the_report_lists_the_selections(tmp_path):
     assert [(b["source"], b["nodes"], b["faces"]) for b in report["boundary"]] == [
         ("boundary.fixed[0]", 9, 0), ("loads.traction[0]", 9, 4)]
     assert np.isfinite(report["summary"]["max_displacement_m"])
+
+
+def test_a_t_end_that_is_not_a_multiple_of_dt_is_rounded_with_a_note(tmp_path):
+    from pipeline.scene import load_scene
+
+    scene = tmp_path / "t.yaml"
+    scene.write_text("volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}\n"
+                     "materials: {1: {name: m, E: 1.0e6, nu: 0.3, density: 1000.0}}\n"
+                     "boundary: {fixed: [{face: xmin}]}\nsolver: {dt: 0.03, t_end: 0.1}\n")
+    s = load_scene(scene)
+    assert s.solver.steps == 3
+    assert s.notes == ("solver.t_end 0.1 s is not a multiple of dt 0.03 s: the run takes 3 steps, to t = 0.09 s",)
+    scene.write_text(scene.read_text().replace("t_end: 0.1", "t_end: 0.09"))
+    assert load_scene(scene).notes == ()
