@@ -108,9 +108,12 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
     present = set(np.unique(vol.labels).tolist()) - scene.void_labels
     unknown = sorted(present - known)
     if unknown and scene.unknown_labels == "error":
+        listed = ", ".join(map(str, unknown[:20])) + (f" and {len(unknown) - 20} more" if len(unknown) > 20 else "")
+        one = len(unknown) == 1
         raise InputError(scene.path, "materials",
-                         f"label {unknown[0]} occurs in {source} but has no material (add it, list it in "
-                         "void_labels, or set unknown_labels: void)")
+                         f"{'label' if one else f'{len(unknown)} labels'} {listed} occur{'s' if one else ''} in "
+                         f"{source} but {'has' if one else 'have'} no material (add {'it' if one else 'them'}, "
+                         f"list {'it' if one else 'them'} in void_labels, or set unknown_labels: void)")
     if unknown:
         vol, more = apply_operations(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log)
         more[0]["operation"] = "unknown_labels: void"

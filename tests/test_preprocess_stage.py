@@ -101,6 +101,12 @@ def test_unknown_labels_stop_the_run_or_become_void_when_asked(tmp_path):
     with pytest.raises(InputError, match="label 7 occurs .* unknown_labels: void"):
         api.preprocess_stage(_scene(tmp_path, body), tmp_path / "a", **QUIET)
     assert not (tmp_path / "a" / "volume.h5").exists()
+    labels[0, 0, 1], labels[0, 1, 0] = 9, 11  # every unmapped label is named at once
+    np.save(tmp_path / "v.npy", labels)
+    with pytest.raises(InputError, match="3 labels 7, 9, 11 occur .* have no material"):
+        api.preprocess_stage(_scene(tmp_path, body), tmp_path / "a", **QUIET)
+    labels[0, 0, 1] = labels[0, 1, 0] = 1
+    np.save(tmp_path / "v.npy", labels)
     api.preprocess_stage(_scene(tmp_path, body + "unknown_labels: void\n"), tmp_path / "b", **QUIET)
     prov = json.loads((tmp_path / "b" / "preprocess.json").read_text())
     assert prov["operations"][-1]["operation"] == "unknown_labels: void"
