@@ -750,7 +750,10 @@ def _selection(sec: _Section, labels: set[int]) -> Selection:
             sec.fail(f"label {_short(lab)} has no material", "label")
         return Selection(label=lab)
     if given[0] == "face":
-        return Selection(face=sec.choice("face", FACES))
+        within = sec.number("within", 0.25, ge=0.0) if sec.has("within") else None
+        return Selection(face=sec.choice("face", FACES), within=within)
+    if sec.has("within"):
+        sec.fail("within is for face selections", "within")
     b = sec.data["box"]
     if not isinstance(b, list) or len(b) != 2:
         sec.fail("must be [[xmin, ymin, zmin], [xmax, ymax, zmax]]", "box")
@@ -782,10 +785,10 @@ def _boundary(bsec: _Section, lsec: _Section, labels: set[int]) -> BoundaryCondi
     bsec.allow({"fixed", "displacement"})
     constraints = []
     for e in _entries(bsec, "fixed"):
-        e.allow({"label", "box", "face", "components"})
+        e.allow({"label", "box", "face", "within", "components"})
         constraints.append(Constraint(selection=_selection(e, labels), components=_components(e), source=e.where))
     for e in _entries(bsec, "displacement"):
-        e.allow({"label", "box", "face", "components", "value", "curve"})
+        e.allow({"label", "box", "face", "within", "components", "value", "curve"})
         constraints.append(Constraint(selection=_selection(e, labels), value=e.vec3("value"),
                                       components=_components(e), curve=_curve(e, "curve"), source=e.where))
     lsec.allow({"gravity", "traction", "point"})
@@ -796,7 +799,7 @@ def _boundary(bsec: _Section, lsec: _Section, labels: set[int]) -> BoundaryCondi
         gravity = Gravity(acceleration=g.vec3("acceleration"), curve=_curve(g, "curve"), source=g.where)
     tractions = []
     for e in _entries(lsec, "traction"):
-        e.allow({"label", "box", "face", "value", "curve"})
+        e.allow({"label", "box", "face", "within", "value", "curve"})
         tractions.append(Traction(selection=_selection(e, labels), value=e.vec3("value"), curve=_curve(e, "curve"),
                                   source=e.where))
     points = []

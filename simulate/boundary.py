@@ -52,6 +52,9 @@ class Selection:
     label: int | None = None
     box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     face: str | None = None
+    #: face: nodes within this many (smallest) element edges of the extreme plane; None: a quarter edge,
+    #: the plane itself. A band (2, 3) gives an organ's curved side a usable patch
+    within: float | None = None
 
     def node_mask(self, mesh: HexMesh) -> np.ndarray:
         """(N,) bool: the nodes this selection picks."""
@@ -68,7 +71,7 @@ class Selection:
         axis = "xyz".index(self.face[0])
         # within a quarter of the smallest element edge of the extreme plane
         edges = mesh.reference_hex[[1, 3, 4]] - mesh.reference_hex[0]
-        h = 0.25 * float(np.min(np.linalg.norm(edges, axis=1)))
+        h = (0.25 if self.within is None else max(self.within, 0.25)) * float(np.min(np.linalg.norm(edges, axis=1)))
         if self.face.endswith("min"):
             return x[:, axis] <= lo[axis] + h
         return x[:, axis] >= hi[axis] - h
@@ -78,7 +81,7 @@ class Selection:
             return f"label {self.label}"
         if self.box is not None:
             return f"box {list(self.box[0])}..{list(self.box[1])}"
-        return f"face {self.face}"
+        return f"face {self.face}" + (f" within {self.within:g} voxels" if self.within is not None else "")
 
 
 @dataclass(frozen=True)

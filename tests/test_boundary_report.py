@@ -57,3 +57,10 @@ def test_a_t_end_that_is_not_a_multiple_of_dt_is_rounded_with_a_note(tmp_path):
     assert s.notes == ("solver.t_end 0.1 s is not a multiple of dt 0.03 s: the run takes 3 steps, to t = 0.09 s",)
     scene.write_text(scene.read_text().replace("t_end: 0.1", "t_end: 0.09"))
     assert load_scene(scene).notes == ()
+
+
+def test_a_face_band_within_n_voxels_selects_the_nodes_near_the_extreme_plane():
+    model = block_model(shape=(6, 2, 2))  # node planes x = -0.005 + 0.01 k
+    for within, planes in ((None, 1), (1.0, 2), (2.5, 3)):
+        sel = Selection(face="xmin", within=within).node_mask(model.mesh)
+        assert sel.sum() == 9 * planes, within

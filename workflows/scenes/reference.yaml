@@ -33,7 +33,7 @@ mesh:
                                      # locking; use it for nu >= 0.45, benchmarks/RESULTS.md bench_locking)
 boundary:
   fixed:                             # each entry: exactly one of label / box / face; optional components
-    - {face: xmin}
+    - {face: xmin}                   # optional within: N (element edges): the nodes within N of that plane
   displacement:                      # prescribed motion: value [m] times its curve
     - {face: xmax, value: [0.0, 0.0, -0.01], components: [z], curve: {ramp: 0.2}}
 loads:
