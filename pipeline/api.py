@@ -99,6 +99,10 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
     vol = load_volume(scene)
     source = scene.volume.path or scene.path
     seconds_read = time.perf_counter() - t0
+    if scene.volume.path is not None and scene.volume.unit is None and not vol.provenance.get("unit_declared_by_file"):
+        extent = np.abs(vol.direction * (vol.spacing * np.array(vol.labels.shape))).sum(axis=1)
+        log(f"preprocess: note: {source} declares no length unit: read as metres, so the volume spans "
+            f"{' x '.join(f'{x:.3g}' for x in extent)} m; give volume.unit (mm, um) if that is wrong")
     record_in = {**vol.provenance, "shape": list(vol.labels.shape), "spacing": vol.spacing.tolist(),
                  "origin": vol.origin.tolist(), "direction": vol.direction.tolist(), "space": vol.space,
                  "segments": [s.__dict__ for s in vol.segments], "label_counts": label_counts(vol.labels),
