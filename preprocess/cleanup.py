@@ -138,6 +138,24 @@ def fill_holes(labels: np.ndarray, void_labels, max_voxels: int | None = None, c
     return _reassign(labels, pieces, hole, (0, 0, 0), void_labels)
 
 
+def morphology_bytes(shape, radius: int) -> int:
+    """The memory (an upper bound, bytes) that ``radius`` adds to an opening or closing of a mask of ``shape``,
+    beyond the one-byte masks of the volume's own size (the voxel limit bounds those), as if the mask's box
+    were the whole volume. scipy.ndimage's binary erosion and dilation keep an offset table of 8 bytes x the
+    ball's voxels x one entry per border position (min(size, 2r + 1) along each axis): 310 MiB at radius 10,
+    3.2 GiB at radius 15 (measured), whatever the volume. Plus the ball and its int64 temporaries, and the
+    padding of the box by r on each side, three bool copies of it."""
+    r = int(radius)
+    w = 2 * r + 1
+    ball_voxels = min(w**3, int(4.19 * (r + 0.5) ** 3) + 1)  # lattice points in the ball, from above
+    sub = [int(n) + 2 * r for n in shape]
+    positions = 1
+    for n in sub:
+        positions *= min(n, w)
+    volume = int(shape[0]) * int(shape[1]) * int(shape[2])
+    return 8 * ball_voxels * positions + 9 * w**3 + 3 * (sub[0] * sub[1] * sub[2] - volume)
+
+
 def _padded_morphology(mask: np.ndarray, op, radius: int) -> np.ndarray:
     # the volume's border is no edge of the object: pad by replication so it neither erodes nor grows
     r = int(radius)

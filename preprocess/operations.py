@@ -26,6 +26,7 @@ only partly held (pipeline.pieces).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, replace
 
@@ -33,7 +34,7 @@ import numpy as np
 
 from pipeline.errors import InputError
 from preprocess import cleanup
-from preprocess.volume import Volume, max_voxels
+from preprocess.volume import Volume, format_bytes, max_voxels, memory_limit_bytes
 
 
 @dataclass(frozen=True)
@@ -125,6 +126,12 @@ def apply_operation(volume: Volume, op: Operation, void_labels: frozenset[int], 
     if isinstance(op, FillHoles):
         return replace(volume, labels=cleanup.fill_holes(labels, void_labels or {0}, op.max_voxels, op.connectivity))
     if isinstance(op, Open | Close):
+        need, limit = cleanup.morphology_bytes(labels.shape, op.radius), memory_limit_bytes()
+        if need > limit:  # before the ball is built: radius 300 once ended in a MemoryError
+            raise InputError(scene_path, f"{where}.radius", f"radius {op.radius} (a ball of {2 * op.radius + 1}^3 "
+                             f"voxels) on {'x'.join(map(str, labels.shape))} voxels would need about "
+                             f"{format_bytes(need)}, over the memory limit of {format_bytes(limit)} (4 bytes x "
+                             "HEXCUT_MAX_VOXELS); use a smaller radius, resample first or raise HEXCUT_MAX_VOXELS")
         out = labels
         for lab in op.labels if op.labels is not None else _material_labels(labels, void_labels):
             if isinstance(op, Open):
@@ -141,11 +148,16 @@ def apply_operation(volume: Volume, op: Operation, void_labels: frozenset[int], 
                        origin=volume.index_to_world(lo))
     if isinstance(op, Resample):
         target = float(op.spacing) if op.spacing is not None else float(volume.spacing.min())
+        # the new shape first, in Python numbers: a tiny spacing must not allocate its index arrays
+        counts = [n * h / target for n, h in zip(labels.shape, volume.spacing, strict=True)]
+        shape = tuple(max(1, int(round(c))) if math.isfinite(c) and c < 1e30 else 10**30 for c in counts)
+        voxels = shape[0] * shape[1] * shape[2]
+        if voxels > max_voxels():
+            shown = "x".join(f"{n:.4g}" if n >= 10**12 else str(n) for n in shape)
+            raise InputError(scene_path, where, f"resampling to {target:g} gives {shown} = {voxels:.4g} voxels, "
+                             f"over the limit of {max_voxels()} (HEXCUT_MAX_VOXELS): it would need "
+                             f"{format_bytes(4 * voxels)} as int32 labels")
         idx = [cleanup.resample_indices(n, h, target) for n, h in zip(labels.shape, volume.spacing, strict=True)]
-        shape = tuple(len(i) for i in idx)
-        if int(np.prod(shape, dtype=np.int64)) > max_voxels():
-            raise InputError(scene_path, where, f"resampling to {target:g} gives {shape} = "
-                             f"{int(np.prod(shape, dtype=np.int64))} voxels, over the limit of {max_voxels()}")
         new_spacing = np.full(3, target)
         # the first new voxel's centre, measured from the old first voxel's centre along each axis
         first = -0.5 * volume.spacing + 0.5 * new_spacing

@@ -19,8 +19,11 @@ extent always has 3 axes), so a one-slice VTI is a thin volume.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
+import re
+import stat
 import tempfile
 import zlib
 from dataclasses import dataclass, field, replace
@@ -43,6 +46,54 @@ HDF5_SUFFIXES = (".h5", ".hdf5")
 def max_voxels() -> int:
     value = os.environ.get("HEXCUT_MAX_VOXELS")
     return int(value) if value else DEFAULT_MAX_VOXELS
+
+
+def memory_limit_bytes() -> int:
+    """The memory guard in bytes: the voxel limit as int32 labels (1 GiB by default)."""
+    return 4 * max_voxels()
+
+
+def format_bytes(n: float) -> str:
+    """``3.7 GiB``: a byte count for messages."""
+    n = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024.0:
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024.0
+    n /= 1024.0
+    return f"{n:.1f} PiB" if n < 1e6 else f"{n:.3g} PiB"
+
+
+_FILE_KINDS = ((stat.S_ISFIFO, "a FIFO"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def check_regular_file(path, field_name: str = "volume.path") -> None:
+    """Refuse, before anything opens it, a path that is missing or is not a regular file (through symlinks):
+    a FIFO would hang a reader, /dev/zero would be read until memory runs out."""
+    try:
+        st = os.stat(path)  # follows symlinks
+    except FileNotFoundError:
+        what = "file not found (a broken symlink)" if os.path.islink(path) else "file not found"
+        raise InputError(path, field_name, what) from None
+    except OSError as exc:  # ELOOP, EACCES, ENAMETOOLONG
+        if exc.errno == errno.ELOOP:
+            raise InputError(path, field_name, "is a symlink loop (it never reaches a file)") from None
+        raise InputError(path, field_name, f"cannot be read: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):  # worded as the scene loader words it (pipeline.scene.check_regular_file)
+        raise InputError(path, field_name, "is a directory, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        kind = next((name for test, name in _FILE_KINDS if test(st.st_mode)), "not a plain file")
+        via = f", through a symlink to {os.path.realpath(path)}" if os.path.islink(path) else ""
+        raise InputError(path, field_name, f"is not a regular file ({kind}{via}); give the path of a file")
+
+
+def _short_data(path, shape, dtype, want: int, have: int, where: str = "") -> InputError:
+    """The one-line error for a header that promises more data than the file holds."""
+    where = f" {where}" if where else ""
+    return InputError(path, "volume.path", f"the header says {'x'.join(map(str, shape))} voxels of {np.dtype(dtype)} "
+                      f"= {want} bytes of data, but the file holds {have} bytes{where} (truncated, or a header "
+                      "that lies about its size)")
 
 
 @dataclass(frozen=True)
@@ -118,8 +169,7 @@ def file_sha256(path: Path) -> str:
 def read_image(path: Path, field_name: str = "volume.path") -> Image:
     """Read any supported image (labels or not) with its geometry. Raises InputError."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, field_name, "file not found")
+    check_regular_file(path, field_name)
     suffix = suffix_of(path)
     readers = {**dict.fromkeys(NIFTI_SUFFIXES, _read_nifti), **dict.fromkeys(NRRD_SUFFIXES, _read_nrrd),
                **dict.fromkeys(VTK_SUFFIXES, _read_vtk), **dict.fromkeys(NUMPY_SUFFIXES, _read_numpy),
@@ -139,8 +189,12 @@ def read_image(path: Path, field_name: str = "volume.path") -> Image:
 
 def segments_in(path: Path) -> tuple[Segment, ...]:
     """The named segments a file declares (Slicer .seg.nrrd, or a hexcut volume.h5), read from its header;
-    empty for other files and for files that cannot be read (the reader reports those)."""
+    empty for other files and for files that cannot be read (the reader reports those). A path that exists but
+    is no regular file (a FIFO, a device, a directory, a symlink loop) is an InputError before it is opened."""
     path = Path(path)
+    if not os.path.lexists(path):
+        return ()  # the reader reports a missing file
+    check_regular_file(path)  # the scene loader asks this first: a FIFO must not hang it
     try:
         if suffix_of(path) in NRRD_SUFFIXES:
             import nrrd
@@ -260,11 +314,16 @@ def _not_3d(shape, declared: str = "", ndim: int | None = None) -> str:
     return f"a label volume must be 3-D, {what} {ndim}-D shape {shape}"
 
 
-def _check_size(path, shape) -> None:
-    n = int(np.prod(np.asarray(shape, dtype=np.int64)))
+def _check_size(path, shape, itemsize: int = 4) -> None:
+    """Refuse, from the header and for any number of dimensions, more voxels than the memory guard allows."""
+    n = 1
+    for s in shape:
+        n *= max(0, int(s))  # Python ints: a lying header cannot overflow the product
     if n > max_voxels():
+        need = f"{format_bytes(n * itemsize)} to read" + (f" and {format_bytes(4 * n)} as int32 labels"
+                                                          if itemsize != 4 else "")
         raise InputError(path, "labels", f"{'x'.join(map(str, shape))} = {n} voxels exceed the limit of "
-                         f"{max_voxels()} (HEXCUT_MAX_VOXELS); crop or downsample it first")
+                         f"{max_voxels()} (HEXCUT_MAX_VOXELS): it would need {need}; crop or downsample it first")
 
 
 def _vector(value, path, name: str) -> np.ndarray:
@@ -310,12 +369,25 @@ def _read_nifti(path: Path) -> Image:
     except Exception as exc:
         raise InputError(path, "header", f"damaged NIfTI header: {_one_line(exc)}") from None
     shape = tuple(int(s) for s in img.shape)
+    dtype = img.get_data_dtype()
+    _check_size(path, shape, dtype.itemsize)  # any number of dimensions, before anything is read
     while len(shape) > 3 and shape[-1] == 1:  # (x, y, z, 1): a 3-D volume stored with a time axis
         shape = shape[:-1]
     if len(shape) != 3:  # dim[0] = 2: the file says it is a 2-D image
         raise InputError(path, "labels", _not_3d(img.shape, f"the header (dim[0] = {len(img.shape)})"))
-    _check_size(path, shape)
-    data = np.asanyarray(img.dataobj).reshape(shape)
+    want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    offset = int(getattr(img.dataobj, "offset", img.header["vox_offset"]))
+    if suffix_of(path) == ".nii":
+        have = path.stat().st_size - offset
+        if have < want:
+            raise _short_data(path, shape, dtype, want, max(0, have), f"after its {offset}-byte header")
+    try:
+        data = np.asanyarray(img.dataobj).reshape(shape)
+    except (OSError, ValueError, EOFError) as exc:  # a gzipped payload shorter than the header says
+        m = re.search(r"Expected (\d+) bytes, got (\d+) bytes", str(exc))
+        if m is None:
+            raise
+        raise _short_data(path, shape, dtype, int(m[1]), int(m[2]), "once decompressed") from None
     a = img.affine
     spacing, origin, direction = _geometry_from_matrix(path, a[:3, :3], a[:3, 3])
     unit = _UNIT_NAMES.get(str(img.header.get_xyzt_units()[0]), "")
@@ -329,13 +401,41 @@ NRRD_SPACES = {"left-posterior-superior": "LPS", "right-anterior-superior": "RAS
 def _read_nrrd(path: Path) -> Image:
     import nrrd
 
-    header = nrrd.read_header(str(path))
+    from nrrd.reader import _determine_datatype
+
+    with open(path, "rb") as fh:
+        header = nrrd.read_header(fh)
+        data_start = fh.tell()
     sizes = tuple(int(s) for s in header.get("sizes", ()))
+    try:
+        dtype = _determine_datatype(header)
+    except Exception:  # a bad type or a missing endian: pynrrd names it below
+        dtype = None
+    _check_size(path, sizes, dtype.itemsize if dtype is not None else 1)  # any dimensions, before any read
     if int(header.get("dimension", len(sizes))) not in (3, 4) or len(sizes) not in (3, 4):
         declared = f"the header (dimension: {header.get('dimension', len(sizes))})"
         raise InputError(path, "labels", _not_3d(sizes, declared))
-    _check_size(path, sizes)
-    data, header = nrrd.read(str(path), index_order="F")
+    data_file = header.get("datafile", header.get("data file"))
+    if data_file is not None:  # a detached header (.nhdr): its data file is checked like the volume itself
+        data_path = Path(data_file) if os.path.isabs(data_file) else path.parent / data_file
+        check_regular_file(data_path, "data file")
+    want = int(np.prod(sizes, dtype=np.int64)) * (dtype.itemsize if dtype is not None else 1)
+    skips = int(header.get("byteskip", header.get("byte skip", 0))), int(header.get("lineskip",
+                                                                              header.get("line skip", 0)))
+    if dtype is not None and header.get("encoding") == "raw" and skips == (0, 0):
+        start = 0 if data_file is not None else data_start
+        have = (data_path if data_file is not None else path).stat().st_size - start
+        if have != want:  # pynrrd would read all of a longer file before saying so
+            where = "in its data file" if data_file is not None else f"after its {start}-byte header"
+            raise _short_data(path, sizes, dtype, want, have, where)
+    try:
+        data, header = nrrd.read(str(path), index_order="F")
+    except nrrd.NRRDError as exc:  # a compressed payload shorter than the header says
+        m = re.search(r"dimensions: (\d+)-(\d+)=", str(exc))
+        if m is None or dtype is None:
+            raise
+        raise _short_data(path, sizes, dtype, int(m[1]) * dtype.itemsize, int(m[2]) * dtype.itemsize,
+                          "once decompressed") from None
     if data.shape != sizes:
         raise InputError(path, "labels", f"header says sizes {list(sizes)} but the data has shape {data.shape}")
     segments = _slicer_segments(path, header)
@@ -438,6 +538,9 @@ def _read_vtk(path: Path) -> Image:
         missing = [k for k in ("NDims", "DimSize", "ElementType", "ElementDataFile") if k not in fields]
         if missing:
             raise InputError(path, missing[0], "MetaImage header lacks it (truncated or not a MetaImage file?)")
+        declared = fields["DimSize"].split()
+        if declared and all(v.isdigit() for v in declared):  # any number of dimensions, before anything is read
+            _check_size(path, declared, _MET_SIZES.get(fields["ElementType"].strip().upper(), 1))
         if fields["NDims"].strip() != "3":  # VTK would read NDims = 2 as one slice of a 3-D volume
             sizes, ndim = fields["DimSize"].split(), fields["NDims"].strip()
             raise InputError(path, "NDims", _not_3d(sizes if all(v.isdigit() for v in sizes) else (),
@@ -498,6 +601,12 @@ def _check_vti_complete(path: Path) -> None:
         raise InputError(path, "volume.path", "file ends before </VTKFile> (truncated?)")
 
 
+#: bytes per MetaImage element type, for the size check before VTK reads anything
+_MET_SIZES = {"MET_CHAR": 1, "MET_UCHAR": 1, "MET_SHORT": 2, "MET_USHORT": 2, "MET_INT": 4, "MET_UINT": 4,
+              "MET_LONG": 4, "MET_ULONG": 4, "MET_LONG_LONG": 8, "MET_ULONG_LONG": 8, "MET_FLOAT": 4,
+              "MET_DOUBLE": 8}
+
+
 def _metaimage_header(path: Path) -> tuple[dict[str, str], int]:
     """MetaImage's ``Key = Value`` header lines up to ElementDataFile, and where the data starts."""
     with open(path, "rb") as f:
@@ -528,8 +637,7 @@ def _check_metaimage_payload(path: Path, dims, reader) -> None:
         data_path, start = path.parent / source, 0
     else:
         return  # file lists and patterns: MetaIO checks those itself
-    if not data_path.is_file():
-        raise InputError(path, "ElementDataFile", f"data file {data_path.name} not found")
+    check_regular_file(data_path, "ElementDataFile")
     compressed = fields.get("CompressedData", "False").lower() == "true"
     if not compressed:
         have = data_path.stat().st_size - start
@@ -554,11 +662,32 @@ def _check_metaimage_payload(path: Path, dims, reader) -> None:
 
 
 # ----------------------------------------------------------------------------------- NumPy, HDF5
+def _npy_header(path: Path, fp, what: str = "") -> tuple[tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, header length) from an .npy stream, reading nothing of its data."""
+    fmt = np.lib.format
+    try:
+        version = fmt.read_magic(fp)
+        if version == (1, 0):
+            shape, _, dtype = fmt.read_array_header_1_0(fp)
+        elif version == (2, 0):
+            shape, _, dtype = fmt.read_array_header_2_0(fp)
+        else:
+            shape, _, dtype = fmt._read_array_header(fp, version)
+    except ValueError as exc:
+        raise InputError(path, "labels", f"not a NumPy array{what}: {_one_line(exc)}") from None
+    return tuple(int(s) for s in shape), dtype, fp.tell()
+
+
 def _read_numpy(path: Path) -> Image:
     if path.suffix.lower() == ".npy":
-        arr = np.load(path, mmap_mode="r", allow_pickle=False)  # reads the header only
-        if arr.ndim == 3:
-            _check_size(path, arr.shape)
+        with open(path, "rb") as f:
+            shape, dtype, offset = _npy_header(path, f)
+        _check_size(path, shape, dtype.itemsize)  # any number of dimensions, before anything is read
+        want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        have = path.stat().st_size - offset
+        if not dtype.hasobject and have < want:
+            raise _short_data(path, shape, dtype, want, have, f"after its {offset}-byte header")
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
         return Image(np.array(arr), None, None, None)
     with np.load(path, allow_pickle=False) as data:
         keys = list(data.keys())
@@ -566,9 +695,13 @@ def _read_numpy(path: Path) -> Image:
         if key is None:
             raise InputError(path, "labels", f"npz holds {keys}; name the label array 'labels'")
         info = data.zip.getinfo(key + ".npy")
-        if info.file_size > 8 * max_voxels() + 4096:
-            raise InputError(path, "labels", f"array of {info.file_size} bytes exceeds the voxel limit "
-                             f"{max_voxels()} (HEXCUT_MAX_VOXELS)")
+        with data.zip.open(info) as member:
+            shape, dtype, offset = _npy_header(path, member, f" (member {key}.npy)")
+        _check_size(path, shape, dtype.itemsize)
+        want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        have = info.file_size - offset
+        if not dtype.hasobject and have < want:
+            raise _short_data(path, shape, dtype, want, have, f"in member {key}.npy")
         return Image(data[key], None, None, None)
 
 
@@ -577,12 +710,19 @@ def _read_hdf5(path: Path) -> Image:
 
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:  # HDF5's superblock records the file's length: a short file says so
+        m = re.search(r"eof = (\d+).*stored_eof = (\d+)", str(exc))
+        if m is None:
+            raise
+        raise InputError(path, "volume.path", f"the file is truncated: its header says {int(m[2])} bytes, the "
+                         f"file holds {int(m[1])} bytes") from None
+    with f:
         if "labels" not in f or not isinstance(f["labels"], h5py.Dataset):
             raise InputError(path, "labels", "HDF5 file has no 'labels' dataset")
         d = f["labels"]
-        if d.ndim == 3:
-            _check_size(path, d.shape)
+        _check_size(path, d.shape or (), d.dtype.itemsize)  # any number of dimensions, before anything is read
         labels = d[()]
         attrs = {k: d.attrs.get(k, f.attrs.get(k)) for k in ("spacing", "origin", "direction")}
         space = str(d.attrs.get("space", ""))

@@ -18,18 +18,33 @@ _CORNER_OFFSETS = ((hex8.HEX_CORNERS + 1.0) / 2.0).astype(np.int64)
 
 
 def block_majority_labels(labels: np.ndarray, k: int, void_label: int) -> np.ndarray:
-    """Most frequent label of each k^3 block (ties: the lower label value). Pads with ``void_label``."""
+    """Most frequent label of each k^3 block (ties: the lower label value). A block that the volume's end
+    cuts short counts its missing voxels as ``void_label``, as if the volume were padded with it; no padded
+    copy is made, so memory stays within the volume's size and the blocks' whatever ``k`` is."""
     if k == 1:
         return labels
-    shape = np.array(labels.shape)
-    padded_shape = -(-shape // k) * k
-    padded = np.full(tuple(padded_shape), void_label, dtype=labels.dtype)
-    padded[: shape[0], : shape[1], : shape[2]] = labels
-    nb = padded_shape // k
-    blocks = padded.reshape(nb[0], k, nb[1], k, nb[2], k).transpose(0, 2, 4, 1, 3, 5).reshape(*nb, k**3)
-    values = np.unique(blocks)
-    counts = np.stack([(blocks == v).sum(axis=-1) for v in values], axis=-1)
-    return values[np.argmax(counts, axis=-1)].astype(labels.dtype)
+    shape = labels.shape
+    starts = [np.arange(0, n, k) for n in shape]
+    if k**3 > 2 * labels.size:  # every block is mostly beyond the volume's end: void (and no int64 overflow)
+        return np.full(tuple(len(s) for s in starts), void_label, dtype=labels.dtype)
+    sizes = [np.minimum(k, n - s) for n, s in zip(shape, starts, strict=True)]
+    missing = k**3 - sizes[0][:, None, None] * sizes[1][None, :, None] * sizes[2][None, None, :]
+    values = np.unique(labels).astype(np.int64)
+    if missing.any():
+        values = np.union1d(values, [int(void_label)])
+    acc = np.int32 if k**3 < 2**31 else np.int64  # a block's voxel count
+    best = np.zeros(missing.shape, dtype=np.int64)  # index into values
+    best_count = np.full(missing.shape, -1, dtype=np.int64)
+    for i, v in enumerate(values):  # ascending: a tie keeps the lower value
+        count = labels == v
+        for axis in (2, 1, 0):  # the contiguous axis first
+            count = np.add.reduceat(count, starts[axis], axis=axis, dtype=acc)
+        if v == void_label:
+            count = count + missing
+        better = count > best_count
+        best[better] = i
+        best_count[better] = count[better]
+    return values[best].astype(labels.dtype)
 
 
 def voxel_hex_mesh(
