@@ -20,7 +20,7 @@ preprocess: []                       # operations in order, e.g.
 #  - open: {radius: 1, labels: [1]}
 #  - close: {radius: 1}
 #  - crop: {margin: 2}
-#  - resample: {spacing: isotropic}            # or a spacing in the volume's unit
+#  - resample: {spacing: isotropic}            # or a spacing in metres, whatever the volume's unit
 #  - keep: {largest: 1}                        # the N largest connected pieces; connectivity 6|18|26 (default 26)
 #  - remove_unheld                             # drop the pieces no boundary entry (fixed/displacement) touches
 mesh:
