@@ -54,3 +54,19 @@ def constant_strain_stress(A: np.ndarray, E: float = 1e6, nu: float = 0.3) -> np
     s = hex8.isotropic_elasticity(E, nu) @ np.array([eps[0, 0], eps[1, 1], eps[2, 2], 2 * eps[0, 1],
                                                      2 * eps[1, 2], 2 * eps[2, 0]])
     return np.array([[s[0], s[3], s[5]], [s[3], s[1], s[4]], [s[5], s[4], s[2]]])
+
+
+def interrupt_simulation_at(monkeypatch, step_index: int):
+    """Make Simulation.step raise KeyboardInterrupt once the run has done ``step_index`` steps (as Ctrl-C
+    there would); returns the function that puts the real step back."""
+    from simulate.simulation import Simulation
+
+    real_step = Simulation.step
+
+    def failing_step(self):
+        if self.step_index == step_index:
+            raise KeyboardInterrupt
+        return real_step(self)
+
+    monkeypatch.setattr(Simulation, "step", failing_step)
+    return lambda: monkeypatch.setattr(Simulation, "step", real_step)

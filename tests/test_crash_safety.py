@@ -130,7 +130,7 @@ def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
     """The coupling's interface memory travels in the checkpoint (landed: CG iterations differed from the
     resumed step on, the memory being learnt again)."""
     from pipeline.cli import main
-    from simulate.simulation import Simulation
+    from conftest import interrupt_simulation_at
     from test_hybrid import _two_beams_scene
 
     scene = _two_beams_scene(tmp_path / "hyb.yaml", "steps: 8, coupling: hybrid, corotational: false, "
@@ -139,16 +139,9 @@ def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
     scene.write_text(scene.read_text().replace("output: {every: 1", "output: {every: 2"))
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
-    real_step = Simulation.step
-
-    def failing_step(self):
-        if self.step_index == 4:  # after the checkpoint of step 4
-            raise KeyboardInterrupt
-        return real_step(self)
-
-    monkeypatch.setattr(Simulation, "step", failing_step)
+    restore = interrupt_simulation_at(monkeypatch, 4)  # Ctrl-C after step 4
     assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
-    monkeypatch.setattr(Simulation, "step", real_step)
+    restore()
     assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
     _same(full / "results.h5", cut / "results.h5")
     with h5py.File(full / "results.h5") as f, h5py.File(cut / "results.h5") as g:
@@ -160,23 +153,16 @@ def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
 def test_checkpoint_every_checkpoints_between_outputs(tmp_path, monkeypatch):
     """output.every 4 with checkpoint_every 1: a run stopped at step 6 resumes from step 6, not 4."""
     from pipeline.cli import main
-    from simulate.simulation import Simulation
+    from conftest import interrupt_simulation_at
 
     scene = tmp_path / "ck.yaml"
     scene.write_text(SCENE.replace("steps: 240", "steps: 10").replace("every: 3,", "every: 4, checkpoint_every: 1,"))
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
-    real_step = Simulation.step
-
-    def failing_step(self):
-        if self.step_index == 6:
-            raise KeyboardInterrupt
-        return real_step(self)
-
-    monkeypatch.setattr(Simulation, "step", failing_step)
+    restore = interrupt_simulation_at(monkeypatch, 6)  # Ctrl-C after step 6
     assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
     with h5py.File(cut / "results.checkpoint.h5") as f:
         assert int(f["checkpoint"].attrs["step"]) == 6
-    monkeypatch.setattr(Simulation, "step", real_step)
+    restore()
     assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
     _same(full / "results.h5", cut / "results.h5")

@@ -101,24 +101,17 @@ def test_preview_deformation_scale_is_one_two_five_and_never_shrinks():
 
 def test_interrupted_run_resumes_from_its_checkpoint_to_the_same_result(tmp_path, monkeypatch):
     from pipeline.cli import main
-    from simulate.simulation import Simulation
+    from conftest import interrupt_simulation_at
 
     scene = tmp_path / "tiny6.yaml"
     scene.write_text(TINY.read_text().replace("steps: 4", "steps: 6").replace("name: tiny", "name: tiny6"))
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
 
-    real_step = Simulation.step
-
-    def failing_step(self):
-        if self.step_index == 4:  # after the checkpoint of step 4
-            raise KeyboardInterrupt
-        return real_step(self)
-
-    monkeypatch.setattr(Simulation, "step", failing_step)
+    restore = interrupt_simulation_at(monkeypatch, 4)  # Ctrl-C after step 4
     assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130  # interrupted
     assert not (cut / "results.h5").exists() and (cut / "results.h5.partial").exists()
-    monkeypatch.setattr(Simulation, "step", real_step)
+    restore()
     assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
     assert not (cut / "results.h5.partial").exists()
     with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
