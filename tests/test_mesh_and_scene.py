@@ -61,7 +61,16 @@ def test_phantoms_follow_the_paper():
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "workflows" / "scenes").glob("*.yaml")), ids=lambda p: p.name)
-def test_builtin_scenes_load(path: Path):
+def test_builtin_scenes_load(path: Path, tmp_path):
+    if path.name == "mni152.yaml" and not (ROOT / "workflows" / "data" / "mni152_tissues.nii.gz").is_file():
+        # its volume is made by `make mni152` (workflows/mni152.py); a scene whose volume is missing is a
+        # one-line error at load, so load a copy that points at a stand-in file
+        stand_in = tmp_path / "mni152_tissues.nii.gz"
+        stand_in.write_bytes(b"")
+        copy = tmp_path / "mni152.yaml"
+        copy.write_text(path.read_text().replace("../data/mni152_tissues.nii.gz", str(stand_in))
+                        .replace("../tables/", str(path.parent.parent / "tables") + "/"))
+        path = copy
     scene = load_scene(path)
     assert scene.materials and scene.solver.steps >= 1
     with pytest.raises(FrozenInstanceError):
