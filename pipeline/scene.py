@@ -7,11 +7,8 @@ e.g. ``steak.yaml: solver.dt: must be > 0, got -0.01``. A complete example with 
 
 from __future__ import annotations
 
-import errno
 import json
 import math
-import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +27,7 @@ from simulate.boundary import (
     Traction,
 )
 from preprocess import operations as ops
-from preprocess.volume import Segment, segments_in
+from preprocess.volume import Segment, check_regular_file, segments_in
 from simulate.model import Material
 from simulate.settings import ANALYSES, COUPLINGS, DEVICES, FAILURE_POLICIES, PRECISIONS, SolverSettings
 
@@ -126,40 +123,6 @@ def _short_text(text, limit: int = QUOTE_LIMIT) -> str:
     """Text (a key, a path) cut to ``limit`` characters."""
     text = str(text)
     return text if len(text) <= limit else f"{text[:limit - 3]}..."
-
-
-_NOT_REGULAR = ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
-                (stat.S_ISBLK, "a block device"))
-
-
-def check_regular_file(path: Path, field: str, what: str = "file") -> None:
-    """Raise InputError unless ``path`` is a regular file (through symlinks), *before* anything opens it:
-    a FIFO blocks the reader for ever, a device (``/dev/zero``) reads until memory runs out."""
-    path = Path(path)
-    shown = _short_text(path, 200)
-    try:
-        st = os.stat(path)  # follows symlinks: a link to a device is judged as the device
-    except ValueError:  # os.stat's own check
-        raise InputError(shown.replace("\0", "\\0"), field, "path contains a NUL character") from None
-    except OSError as exc:
-        if exc.errno == errno.ENOENT:
-            if os.path.islink(path):
-                raise InputError(shown, field, f"{what} not found (a symlink to {_short_text(os.readlink(path))}, "
-                                 "which does not exist)") from None
-            raise InputError(shown, field, f"{what} not found") from None
-        if exc.errno == errno.ELOOP:
-            raise InputError(shown, field, "is a symlink loop (it never reaches a file)") from None
-        if exc.errno == errno.ENOTDIR:
-            raise InputError(shown, field, f"{what} not found (a folder on its path is a file)") from None
-        if exc.errno == errno.ENAMETOOLONG:
-            raise InputError(shown, field, f"path too long ({len(str(path))} characters)") from None
-        raise InputError(shown, field, f"cannot be read: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):
-        raise InputError(shown, field, "is a directory, not a file")
-    if not stat.S_ISREG(st.st_mode):
-        kind = next((name for test, name in _NOT_REGULAR if test(st.st_mode)), "not a file")
-        via = f", through a symlink to {_short_text(os.path.realpath(path))}" if os.path.islink(path) else ""
-        raise InputError(shown, field, f"is not a regular file ({kind}{via}); give the path of a file")
 
 
 class _YamlRefused(yaml.MarkedYAMLError):

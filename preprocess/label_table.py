@@ -23,7 +23,8 @@ COLUMNS = ("label", "name", "E", "nu", "density", "role")
 
 
 def read_label_table(path: Path) -> list[tuple[str, object, object]]:
-    from pipeline.scene import check_regular_file, load_yaml
+    from pipeline.scene import load_yaml
+    from preprocess.volume import check_regular_file
 
     check_regular_file(path, "materials", "label table file")  # before opening: a FIFO would block for ever
     suffix = path.suffix.lower()

@@ -68,24 +68,35 @@ _FILE_KINDS = ((stat.S_ISFIFO, "a FIFO"),
                (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
 
 
-def check_regular_file(path, field_name: str = "volume.path") -> None:
+def check_regular_file(path, field_name: str = "volume.path", what: str = "file") -> None:
     """Refuse, before anything opens it, a path that is missing or is not a regular file (through symlinks):
-    a FIFO would hang a reader, /dev/zero would be read until memory runs out."""
+    a FIFO would hang a reader, /dev/zero would be read until memory runs out. One check for every path a
+    scene names (the scene file, the volume, a label table, a volume's detached data file)."""
+    path = Path(path)
+    shown = str(path) if len(str(path)) <= 200 else f"{str(path)[:197]}..."
     try:
-        st = os.stat(path)  # follows symlinks
-    except FileNotFoundError:
-        what = "file not found (a broken symlink)" if os.path.islink(path) else "file not found"
-        raise InputError(path, field_name, what) from None
-    except OSError as exc:  # ELOOP, EACCES, ENAMETOOLONG
+        st = os.stat(path)  # follows symlinks: a link to a device is judged as the device
+    except ValueError:  # os.stat's own check
+        raise InputError(shown.replace("\0", "\\0"), field_name, "path contains a NUL character") from None
+    except OSError as exc:
+        if exc.errno == errno.ENOENT:
+            if os.path.islink(path):
+                raise InputError(shown, field_name, f"{what} not found (a symlink to {os.readlink(path)[:80]}, "
+                                 "which does not exist)") from None
+            raise InputError(shown, field_name, f"{what} not found") from None
         if exc.errno == errno.ELOOP:
-            raise InputError(path, field_name, "is a symlink loop (it never reaches a file)") from None
-        raise InputError(path, field_name, f"cannot be read: {exc.strerror or exc}") from None
-    if stat.S_ISDIR(st.st_mode):  # worded as the scene loader words it (pipeline.scene.check_regular_file)
-        raise InputError(path, field_name, "is a directory, not a file")
+            raise InputError(shown, field_name, "is a symlink loop (it never reaches a file)") from None
+        if exc.errno == errno.ENOTDIR:
+            raise InputError(shown, field_name, f"{what} not found (a folder on its path is a file)") from None
+        if exc.errno == errno.ENAMETOOLONG:
+            raise InputError(shown, field_name, f"path too long ({len(str(path))} characters)") from None
+        raise InputError(shown, field_name, f"cannot be read: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(shown, field_name, "is a directory, not a file")
     if not stat.S_ISREG(st.st_mode):
         kind = next((name for test, name in _FILE_KINDS if test(st.st_mode)), "not a plain file")
-        via = f", through a symlink to {os.path.realpath(path)}" if os.path.islink(path) else ""
-        raise InputError(path, field_name, f"is not a regular file ({kind}{via}); give the path of a file")
+        via = f", through a symlink to {os.path.realpath(path)[:80]}" if os.path.islink(path) else ""
+        raise InputError(shown, field_name, f"is not a regular file ({kind}{via}); give the path of a file")
 
 
 def _short_data(path, shape, dtype, want: int, have: int, where: str = "") -> InputError:

@@ -18,8 +18,8 @@
            resume_digest (what a partial file may be resumed under: the model, loads, boundary, analysis, dt),
            failed_steps, notes
 
-A run that stops early (an error, Ctrl-C) leaves ``results.h5.partial`` (complete = False) beside
-the final name; ``hexcut simulate --resume`` continues it from its checkpoint.
+A run is written as ``results.h5.partial`` (complete = False) and renamed to ``results.h5`` once finished;
+however it stops, ``hexcut simulate --resume`` continues it from its checkpoint.
 """
 
 from __future__ import annotations
@@ -168,15 +168,6 @@ class ResultsWriter:
             self.f.attrs[k] = v
         self.f.attrs["complete"] = True
         self.f.close()
-
-    def abort(self, keep_as: Path | None = None) -> None:
-        """Close after a failure; keep the file as ``keep_as`` if it holds a checkpoint, else delete it."""
-        has_checkpoint = "checkpoint" in self.f
-        self.f.close()
-        if keep_as is not None and has_checkpoint:
-            self.path.replace(keep_as)
-        else:
-            self.path.unlink(missing_ok=True)
 
 
 def _checkpoint_of(c) -> Checkpoint:

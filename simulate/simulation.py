@@ -494,10 +494,7 @@ class Simulation:
         else:
             failure, cg_total, nonlinear, rel, refinements = self._static_step(t_old, t_new, s.load_step_halving)
             self._y.zero_()
-        wp.launch(k.node_energies, dim=self.n_nodes, device=dev,
-                  inputs=[self.mass, self.v, self._f_ext_old, self.f_ext, self._du, self._node_kinetic,
-                          self._node_work])
-        kinetic = float(wp.utils.array_sum(self._node_kinetic))
+        kinetic = float(wp.utils.array_sum(self._node_kinetic))  # node_energies ran in _accumulate_work
         elastic = float(wp.utils.array_sum(self._elem_energy))
         self.step_index += 1
         self.time = t_new
