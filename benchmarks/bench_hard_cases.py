@@ -32,18 +32,16 @@ PCG residual, the true residual ||P (f_ext - f_int(u))|| / ||P f_ext|| evaluated
 harness, tip deflection error and ||u - u_ref|| / ||u_ref|| against the float64 reference, error against
 the beam / fine reference, max |u| / body size, elastic energy / (external + prescribed work), median time
 per step. A run that raises records the exception as its failure; the other runs go on. Records go to
-``--out`` (default benchmarks/results.jsonl) with "bench": "hard_cases"; a Markdown table is printed (and
-written to ``--md``).
+``--out`` (default benchmarks/results.jsonl) in the schema of benchmarks/records.py, name "hard_cases"
+(``iterations``: the run's CG iterations in all, ``cg_iterations_per_step`` per step, ``error``:
+||u - u_ref|| / ||u_ref|| against the float64 reference); a Markdown table is printed (and written to ``--md``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import os
-import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, git_commit, record, utc_now
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -114,16 +112,22 @@ def beam_model(shape, E_of_cell=None, nu=NU, length=L, height=H) -> Model:
     else:
         index, moduli = E_of_cell
         labels = (np.asarray(index) + 1).astype(np.int32)
-    mesh = voxel_hex_mesh(labels, np.array([length / nx, height / ny, height / nz]), np.zeros(3), np.eye(3),
-                          {i + 1: i for i in range(len(moduli))})
+    mesh = voxel_hex_mesh(
+        labels,
+        np.array([length / nx, height / ny, height / nz]),
+        np.zeros(3),
+        np.eye(3),
+        {i + 1: i for i in range(len(moduli))},
+    )
     materials = tuple(Material(f"m{i}", i + 1, float(m), nu, RHO) for i, m in enumerate(moduli))
     return Model(mesh=mesh, materials=materials)
 
 
 def cantilever_boundary(model: Model, traction: float, duration: float):
-    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
-                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, traction),
-                                                LoadCurve.ramp(duration)),))
+    bc = BoundaryConditions(
+        constraints=(Constraint(Selection(face="xmin")),),
+        tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, traction), LoadCurve.ramp(duration)),),
+    )
     return resolve(model.mesh, bc, model.lumped_mass())
 
 
@@ -149,8 +153,13 @@ def elastica(alpha: float) -> tuple[float, float, float]:
     from scipy.optimize import brentq
 
     def shoot(k):
-        sol = solve_ivp(lambda s, y: [y[1], -alpha * np.cos(y[0]), np.cos(y[0]), np.sin(y[0])], (0.0, 1.0),
-                        [0.0, k, 0.0, 0.0], rtol=1e-10, atol=1e-12)
+        sol = solve_ivp(
+            lambda s, y: [y[1], -alpha * np.cos(y[0]), np.cos(y[0]), np.sin(y[0])],
+            (0.0, 1.0),
+            [0.0, k, 0.0, 0.0],
+            rtol=1e-10,
+            atol=1e-12,
+        )
         return sol.y[:, -1]
 
     y = shoot(brentq(lambda k: shoot(k)[1], 0.0, alpha + 1e-9))
@@ -214,14 +223,26 @@ def simulate(model, boundary, settings, steps: int, device: str) -> dict:
         if not (np.isfinite(st.elastic_energy) and np.isfinite(st.residual)):
             break
     wall = time.perf_counter() - t0
-    return {"stats": stats, "u": sim.displacement(), "wall_s": wall, "reaction_work": reaction_work,
-            "t_end": stats[-1].time if stats else 0.0}
+    return {
+        "stats": stats,
+        "u": sim.displacement(),
+        "wall_s": wall,
+        "reaction_work": reaction_work,
+        "t_end": stats[-1].time if stats else 0.0,
+    }
 
 
 def true_residual(model, boundary, u: np.ndarray, t: float, corotational: bool, device: str) -> float | None:
     """||P (f_ext(t) - f_int(u))|| / ||P f_ext(t)|| in float64 (by the reaction norm when nothing is loaded)."""
-    settings, _ = make_settings(analysis="static", corotational=corotational, dt=1.0, steps=1,
-                                precision="float64", tolerance=REF_TOLERANCE, max_iterations=1)
+    settings, _ = make_settings(
+        analysis="static",
+        corotational=corotational,
+        dt=1.0,
+        steps=1,
+        precision="float64",
+        tolerance=REF_TOLERANCE,
+        max_iterations=1,
+    )
     if not np.all(np.isfinite(u)):
         return None
     sim = Simulation(model, boundary, settings, device=device)
@@ -250,10 +271,18 @@ def summarise(run: Run, precision: str, out: dict, settings: SolverSettings, dev
     prescribed_code = getattr(last, "prescribed_work", None)
     work_total = last.external_work + (prescribed_code if prescribed_code is not None else out["reaction_work"])
     rec = {
-        "case": run.case, **run.params, "precision": precision, "element": run.element,
-        "elements": model.mesh.n_elements, "dofs": 3 * model.mesh.n_nodes,
-        "free_dofs": int(np.asarray(run.boundary.free_mask).sum()), "steps": run.steps, "steps_done": len(stats),
-        "corotational": run.corotational, "tolerance": settings.tolerance, "max_iterations": settings.max_iterations,
+        "case": run.case,
+        **run.params,
+        "precision": precision,
+        "element": run.element,
+        "elements": model.mesh.n_elements,
+        "dofs": 3 * model.mesh.n_nodes,
+        "free_dofs": int(np.asarray(run.boundary.free_mask).sum()),
+        "steps": run.steps,
+        "steps_done": len(stats),
+        "corotational": run.corotational,
+        "tolerance": settings.tolerance,
+        "max_iterations": settings.max_iterations,
         "nonlinear_iterations_max": settings.nonlinear_iterations,
         "cg_iterations": [int(s.cg_iterations) for s in stats],
         "cg_iterations_total": int(sum(s.cg_iterations for s in stats)),
@@ -261,15 +290,18 @@ def summarise(run: Run, precision: str, out: dict, settings: SolverSettings, dev
         "converged": None if any(c is None for c in conv) else bool(all(conv)),
         "converged_steps": None if any(c is None for c in conv) else [bool(c) for c in conv],
         "failure": next((f for f in fails if f), "") if all(f is not None for f in fails) else None,
-        "residual": float(last.residual), "residual_max": float(max(s.residual for s in stats)),
+        "residual": float(last.residual),
+        "residual_max": float(max(s.residual for s in stats)),
         "residual_above_tolerance": bool(max(s.residual for s in stats) > settings.tolerance),
         "true_residual": true_residual(model, run.boundary, u, out["t_end"], run.corotational, device),
         "max_u_over_size": float(np.max(np.linalg.norm(u, axis=1)) / size) if np.all(np.isfinite(u)) else None,
-        "elastic_energy": float(last.elastic_energy), "external_work": float(last.external_work),
+        "elastic_energy": float(last.elastic_energy),
+        "external_work": float(last.external_work),
         "prescribed_work": None if prescribed_code is None else float(prescribed_code),
         "prescribed_work_harness": out["reaction_work"],
         "energy_over_work": float(last.elastic_energy / work_total) if work_total else None,
-        "time_per_step_s": float(np.median([s.wall_s for s in stats])), "wall_s": out["wall_s"],
+        "time_per_step_s": float(np.median([s.wall_s for s in stats])),
+        "wall_s": out["wall_s"],
     }
     if run.probe == "tip":
         tip = tip_nodes(model)
@@ -288,35 +320,63 @@ def solve_run(run: Run, device: str, f32_tol: float, f32_maxit: int, ref_maxit: 
     records, ref_u = [], None
     model = with_element(run.model, run.element)
     if model is None:
-        return [dict(case=run.case, **run.params, precision=p, element=run.element, converged=None,
-                     failure=f"skipped: no element '{run.element}' in this code (Model has no element field)",
-                     elements=run.model.mesh.n_elements, dofs=3 * run.model.mesh.n_nodes)
-                for p in ("float64", "float32")]
+        return [
+            dict(
+                case=run.case,
+                **run.params,
+                precision=p,
+                element=run.element,
+                converged=None,
+                failure=f"skipped: no element '{run.element}' in this code (Model has no element field)",
+                elements=run.model.mesh.n_elements,
+                dofs=3 * run.model.mesh.n_nodes,
+            )
+            for p in ("float64", "float32")
+        ]
     run = dataclasses.replace(run, model=model)
     fine_tip = _FINE.get(id(run.fine))
     if run.fine is not None and id(run.fine) not in _FINE:
         _FINE[id(run.fine)] = None
         try:
             fm = with_element(run.fine.model, run.fine.element) or run.fine.model
-            fs, _ = make_settings(analysis="static", corotational=run.corotational, dt=1.0 / run.steps,
-                                  steps=run.steps, precision="float64", tolerance=REF_TOLERANCE,
-                                  max_iterations=ref_maxit, device=device)
+            fs, _ = make_settings(
+                analysis="static",
+                corotational=run.corotational,
+                dt=1.0 / run.steps,
+                steps=run.steps,
+                precision="float64",
+                tolerance=REF_TOLERANCE,
+                max_iterations=ref_maxit,
+                device=device,
+            )
             fo = simulate(fm, run.fine.boundary, fs, run.steps, device)
             fine_tip = _FINE[id(run.fine)] = float(fo["u"][tip_nodes(fm), 2].mean())
-            log(f"    fine reference {run.fine.element} {fm.mesh.n_elements} elements: "
+            log(
+                f"    fine reference {run.fine.element} {fm.mesh.n_elements} elements: "
                 f"{[s.cg_iterations for s in fo['stats']]} CG, {fo['wall_s']:.1f} s, residual "
-                f"{fo['stats'][-1].residual:.1e}")
+                f"{fo['stats'][-1].residual:.1e}"
+            )
         except Exception as exc:
             log(f"    fine reference failed: {type(exc).__name__}: {exc}")
     for precision in ("float64", "float32"):
         t0 = time.perf_counter()
         ref = precision == "float64"
-        maxit = (run.max_iterations if run.max_iterations is not None and (not ref or run.cap_reference)
-                 else (ref_maxit if ref else f32_maxit))
-        settings, dropped = make_settings(analysis="static", corotational=run.corotational, dt=1.0 / run.steps,
-                                          steps=run.steps, precision=precision,
-                                          tolerance=REF_TOLERANCE if ref else f32_tol, max_iterations=maxit,
-                                          device=device, **run.extra)
+        maxit = (
+            run.max_iterations
+            if run.max_iterations is not None and (not ref or run.cap_reference)
+            else (ref_maxit if ref else f32_maxit)
+        )
+        settings, dropped = make_settings(
+            analysis="static",
+            corotational=run.corotational,
+            dt=1.0 / run.steps,
+            steps=run.steps,
+            precision=precision,
+            tolerance=REF_TOLERANCE if ref else f32_tol,
+            max_iterations=maxit,
+            device=device,
+            **run.extra,
+        )
         try:
             out = simulate(model, run.boundary, settings, run.steps, device)
             rec = summarise(run, precision, out, settings, device)
@@ -333,18 +393,30 @@ def solve_run(run: Run, device: str, f32_tol: float, f32_maxit: int, ref_maxit: 
             if run.probe == "tip":
                 rec["fine_tip_deflection"] = fine_tip
                 rec["fine_tip_rel_error"] = rel(rec["tip_deflection"], fine_tip)
-                rec["fine_reference"] = (f"float64 {run.fine.element} {run.fine.model.mesh.n_elements} elements"
-                                         if run.fine is not None else None)
+                rec["fine_reference"] = (
+                    f"float64 {run.fine.element} {run.fine.model.mesh.n_elements} elements"
+                    if run.fine is not None
+                    else None
+                )
         except Exception as exc:
-            rec = dict(case=run.case, **run.params, precision=precision, element=run.element,
-                       elements=model.mesh.n_elements, dofs=3 * model.mesh.n_nodes, converged=None,
-                       failure=f"exception: {type(exc).__name__}: {exc}")
+            rec = dict(
+                case=run.case,
+                **run.params,
+                precision=precision,
+                element=run.element,
+                elements=model.mesh.n_elements,
+                dofs=3 * model.mesh.n_nodes,
+                converged=None,
+                failure=f"exception: {type(exc).__name__}: {exc}",
+            )
             log(traceback.format_exc(limit=3))
         rec["run_wall_s"] = time.perf_counter() - t0
         records.append(rec)
-        log(f"  {run.case} {run.params} {precision} {run.element}: {rec.get('cg_iterations')} CG, "
+        log(
+            f"  {run.case} {run.params} {precision} {run.element}: {rec.get('cg_iterations')} CG, "
             f"converged {rec.get('converged')}, tip err {fmt(rec.get('tip_rel_error'), '%')}, "
-            f"{rec['run_wall_s']:.1f} s")
+            f"{rec['run_wall_s']:.1f} s"
+        )
     return records
 
 
@@ -356,8 +428,17 @@ def case_cantilever(args) -> list[Run]:
             continue
         m = beam_model((n, max(n // 10, 1), max(n // 10, 1)))
         t = traction_for(TIP_DEFLECTION)
-        runs.append(Run("cantilever", m, cantilever_boundary(m, t, 1.0), 1, False,
-                        params={"shape": f"{n}x{max(n // 10, 1)}x{max(n // 10, 1)}"}, beam_tip=timoshenko_tip(t)))
+        runs.append(
+            Run(
+                "cantilever",
+                m,
+                cantilever_boundary(m, t, 1.0),
+                1,
+                False,
+                params={"shape": f"{n}x{max(n // 10, 1)}x{max(n // 10, 1)}"},
+                beam_tip=timoshenko_tip(t),
+            )
+        )
     return runs
 
 
@@ -368,8 +449,16 @@ def case_two_material(args) -> list[Run]:
         index[20:] = 1  # the loaded half is soft
         m = beam_model((40, 4, 4), (index, [E, E / contrast]))
         t = traction_for(TIP_DEFLECTION) / contrast
-        runs.append(Run("two_material", m, cantilever_boundary(m, t, 1.0), 1, False,
-                        params={"contrast": contrast, "layout": "tip half soft"}))
+        runs.append(
+            Run(
+                "two_material",
+                m,
+                cantilever_boundary(m, t, 1.0),
+                1,
+                False,
+                params={"contrast": contrast, "layout": "tip half soft"},
+            )
+        )
     return runs
 
 
@@ -383,8 +472,9 @@ def case_stiff_layer(args) -> list[Run]:
             index[:, :, -1] = 1
         m = beam_model((40, 4, 4), (index, [E, 1e4 * E]))
         t = traction_for(TIP_DEFLECTION) * (1e2 if layout == "top skin" else 1.0)
-        runs.append(Run("stiff_layer", m, cantilever_boundary(m, t, 1.0), 1, False,
-                        params={"contrast": 1e4, "layout": layout}))
+        runs.append(
+            Run("stiff_layer", m, cantilever_boundary(m, t, 1.0), 1, False, params={"contrast": 1e4, "layout": layout})
+        )
     return runs
 
 
@@ -396,20 +486,43 @@ def case_nu(args) -> list[Run]:
         fine = None
         if not args.no_fine:
             fm = beam_model((80, 8, 8), nu=nu)
-            fine = Run("nu-fine", fm, cantilever_boundary(fm, t, 1.0), 1, False,
-                       element="hex8-bbar" if bbar else "hex8")
+            fine = Run(
+                "nu-fine", fm, cantilever_boundary(fm, t, 1.0), 1, False, element="hex8-bbar" if bbar else "hex8"
+            )
         for element in ("hex8", "hex8-bbar"):
             m = beam_model((40, 4, 4), nu=nu)
-            runs.append(Run("nu", m, cantilever_boundary(m, t, 1.0), 1, False, params={"nu": nu}, element=element,
-                            beam_tip=timoshenko_tip(t, nu=nu), fine=fine))
+            runs.append(
+                Run(
+                    "nu",
+                    m,
+                    cantilever_boundary(m, t, 1.0),
+                    1,
+                    False,
+                    params={"nu": nu},
+                    element=element,
+                    beam_tip=timoshenko_tip(t, nu=nu),
+                    fine=fine,
+                )
+            )
     return runs
 
 
 def case_capped(args) -> list[Run]:
     m = beam_model((40, 4, 4))
     t = traction_for(TIP_DEFLECTION)
-    return [Run("capped", m, cantilever_boundary(m, t, 1.0), 1, False, params={"cap": 5}, max_iterations=5,
-                cap_reference=True, beam_tip=timoshenko_tip(t))]
+    return [
+        Run(
+            "capped",
+            m,
+            cantilever_boundary(m, t, 1.0),
+            1,
+            False,
+            params={"cap": 5},
+            max_iterations=5,
+            cap_reference=True,
+            beam_tip=timoshenko_tip(t),
+        )
+    ]
 
 
 def case_corotational(args) -> list[Run]:
@@ -424,17 +537,32 @@ def case_corotational(args) -> list[Run]:
         variants.append({"nonlinear_iterations": SolverSettings().nonlinear_iterations, "load_step_halving": 4})
     if has_field(SolverSettings, "anderson_depth"):  # the plain fixed point, for comparison
         variants = [dict(v, anderson_depth=0) for v in variants] + [
-            {"nonlinear_iterations": SolverSettings().nonlinear_iterations}]
-    return [Run("corotational", m, rb, steps, True,
-                params={"alpha": COROT_ALPHA, "elastica_deg": round(angle, 2),
-                        "nonlinear_iterations_max": v["nonlinear_iterations"],
-                        **{k: x for k, x in v.items() if k != "nonlinear_iterations"}},
-                beam_tip=-drop * L, extra=v)
-            for v in variants]
+            {"nonlinear_iterations": SolverSettings().nonlinear_iterations}
+        ]
+    return [
+        Run(
+            "corotational",
+            m,
+            rb,
+            steps,
+            True,
+            params={
+                "alpha": COROT_ALPHA,
+                "elastica_deg": round(angle, 2),
+                "nonlinear_iterations_max": v["nonlinear_iterations"],
+                **{k: x for k, x in v.items() if k != "nonlinear_iterations"},
+            },
+            beam_tip=-drop * L,
+            extra=v,
+        )
+        for v in variants
+    ]
 
 
-MNI_TABLE = ("label,name,E,nu,density,role\n1,grey matter,5.0e4,0.45,1040,\n2,white matter,1.0e9,0.45,1040,\n"
-             "3,CSF,1.0e3,0.45,1007,\n")
+MNI_TABLE = (
+    "label,name,E,nu,density,role\n1,grey matter,5.0e4,0.45,1040,\n2,white matter,1.0e9,0.45,1040,\n"
+    "3,CSF,1.0e3,0.45,1007,\n"
+)
 
 
 def case_mni152(args) -> list[Run]:
@@ -454,9 +582,12 @@ def _mni152_runs(args, work: Path, api, load_scene, read_model, mni152) -> list[
     (work / "tissues.csv").write_text(MNI_TABLE)
     text = (ROOT / "workflows" / "scenes" / "mni152.yaml").read_text()
     spacing = args.mni_spacing
-    text = (text.replace("../data/mni152_tissues.nii.gz", str(tissues))
-            .replace("../tables/mni152_tissues.csv", str(work / "tissues.csv"))
-            .replace("spacing: 0.004", f"spacing: {spacing}").replace("device: auto", f"device: {args.device}"))
+    text = (
+        text.replace("../data/mni152_tissues.nii.gz", str(tissues))
+        .replace("../tables/mni152_tissues.csv", str(work / "tissues.csv"))
+        .replace("spacing: 4}", f"spacing: {spacing}, unit: m}}")
+        .replace("device: auto", f"device: {args.device}")
+    )
     (work / "scene.yaml").write_text(text)
     scene = load_scene(work / "scene.yaml")
     quiet = lambda s: None  # noqa: E731
@@ -465,12 +596,28 @@ def _mni152_runs(args, work: Path, api, load_scene, read_model, mni152) -> list[
     model = read_model(work / "model.h5")
     rb = resolve(model.mesh, scene.boundary, model.lumped_mass())
     s = scene.solver
-    return [Run("mni152", model, rb, s.steps, s.corotational,
-                params={"spacing_m": spacing, "materials": "GM 5e4, WM 1e9, CSF 1e3 Pa"}, probe=None)]
+    return [
+        Run(
+            "mni152",
+            model,
+            rb,
+            s.steps,
+            s.corotational,
+            params={"spacing_m": spacing, "materials": "GM 5e4, WM 1e9, CSF 1e3 Pa"},
+            probe=None,
+        )
+    ]
 
 
-CASES = {"cantilever": case_cantilever, "two_material": case_two_material, "stiff_layer": case_stiff_layer,
-         "nu": case_nu, "capped": case_capped, "corotational": case_corotational, "mni152": case_mni152}
+CASES = {
+    "cantilever": case_cantilever,
+    "two_material": case_two_material,
+    "stiff_layer": case_stiff_layer,
+    "nu": case_nu,
+    "capped": case_capped,
+    "corotational": case_corotational,
+    "mni152": case_mni152,
+}
 
 
 # ------------------------------------------------------------------------------------------ output
@@ -489,9 +636,22 @@ def fmt(x, kind="g") -> str:
 
 
 def describe(rec: dict) -> str:
-    keys = [k for k in ("shape", "contrast", "layout", "nu", "cap", "alpha", "nonlinear_iterations_max",
-                        "load_step_halving", "anderson_depth", "spacing_m")
-            if k in rec and (k != "nonlinear_iterations_max" or rec["case"] == "corotational")]
+    keys = [
+        k
+        for k in (
+            "shape",
+            "contrast",
+            "layout",
+            "nu",
+            "cap",
+            "alpha",
+            "nonlinear_iterations_max",
+            "load_step_halving",
+            "anderson_depth",
+            "spacing_m",
+        )
+        if k in rec and (k != "nonlinear_iterations_max" or rec["case"] == "corotational")
+    ]
     return rec["case"] + (" " + ", ".join(f"{k}={rec[k]}" for k in keys) if keys else "")
 
 
@@ -499,7 +659,7 @@ def harness_flags(r: dict) -> str:
     """What the harness sees wrong whatever the code reports: a PCG residual above its tolerance, a static
     fixed point stopped by its iteration cap, a true residual 10x the tolerance, energy and work apart by
     more than 1%, a displacement larger than the body."""
-    if "cg_iterations" not in r:
+    if "cg_iterations_per_step" not in r:
         return "-"
     flags = []
     if r.get("residual_above_tolerance"):
@@ -523,33 +683,57 @@ def iterations_text(its) -> str:
 
 
 def markdown(records: list[dict]) -> str:
-    head = ("| case | precision | element | elements | CG iterations | converged | failure | harness flags "
-            "| residual (PCG / true) "
-            "| tip err vs f64 | ‖u−u64‖/‖u64‖ | tip err vs beam / fine | max‖u‖/size | energy/work | ms/step |")
+    head = (
+        "| case | precision | element | elements | CG iterations | converged | failure | harness flags "
+        "| residual (PCG / true) "
+        "| tip err vs f64 | ‖u−u64‖/‖u64‖ | tip err vs beam / fine | max‖u‖/size | energy/work | ms/step |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in records:
-        ref_err = r.get("fine_tip_rel_error") if r.get("fine_tip_rel_error") is not None else r.get(
-            "beam_tip_rel_error")
+        ref_err = (
+            r.get("fine_tip_rel_error") if r.get("fine_tip_rel_error") is not None else r.get("beam_tip_rel_error")
+        )
         ref_kind = "fine" if r.get("fine_tip_rel_error") is not None else ("beam" if ref_err is not None else "")
-        fail = (r.get("failure") or "")
+        fail = r.get("failure") or ""
         fail = fail if len(fail) <= 60 else fail[:57] + "..."
         lines.append(
             f"| {describe(r)} | {r['precision']} | {r.get('element', '')} | {r.get('elements', '-')} "
-            f"| {iterations_text(r.get('cg_iterations'))} | {fmt(r.get('converged'))} | {fail.replace('|', '/')} "
+            f"| {iterations_text(r.get('cg_iterations_per_step'))} | {fmt(r.get('converged'))} "
+            f"| {fail.replace('|', '/')} "
             f"| {harness_flags(r)} "
             f"| {fmt(r.get('residual'), 'e')} / {fmt(r.get('true_residual'), 'e')} "
-            f"| {fmt(r.get('tip_rel_error'), '%')} | {fmt(r.get('rel_l2_error'), 'e')} "
+            f"| {fmt(r.get('tip_rel_error'), '%')} | {fmt(r.get('error'), 'e')} "
             f"| {fmt(ref_err, '%')}{' ' + ref_kind if ref_kind else ''} | {fmt(r.get('max_u_over_size'))} "
-            f"| {fmt(r.get('energy_over_work'))} | {fmt(r.get('time_per_step_s'), 'ms')} |")
+            f"| {fmt(r.get('energy_over_work'))} | {fmt(r.get('time_per_step_s'), 'ms')} |"
+        )
     return "\n".join(lines)
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
-                              timeout=5).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
+def to_record(r: dict, device: str, command: str, date: str, commit: str | None) -> dict:
+    """A run's harness record in the schema of benchmarks/records.py: its CG iterations per step as
+    ``cg_iterations_per_step``, their total as ``iterations``, ||u - u64|| / ||u64|| as ``error``, 1 / the
+    median time per step as ``steps_per_s``; then the harness flags."""
+    r = dict(r)
+    per_step = r.pop("cg_iterations", None)
+    t = r.get("time_per_step_s")
+    rec = record(
+        "hard_cases",
+        device=device,
+        elements=r.pop("elements", None),
+        dofs=r.pop("dofs", None),
+        steps_per_s=1.0 / t if t else None,
+        iterations=r.pop("cg_iterations_total", None),
+        error=r.pop("rel_l2_error", None),
+        error_measure="rel_l2_u_vs_float64_ref",
+        peak_memory_bytes=None,
+        command=command,
+        date=date,
+        commit=commit,
+        **({} if per_step is None else {"cg_iterations_per_step": per_step}),
+        **r,
+    )
+    rec["harness_flags"] = harness_flags(rec)
+    return rec
 
 
 def warm_up(device: str) -> None:
@@ -558,8 +742,9 @@ def warm_up(device: str) -> None:
     rb = cantilever_boundary(m, -1.0, 1.0)
     for precision in ("float32", "float64"):
         for corot in (False, True):
-            s, _ = make_settings(analysis="static", corotational=corot, dt=1.0, steps=1, precision=precision,
-                                 device=device)
+            s, _ = make_settings(
+                analysis="static", corotational=corot, dt=1.0, steps=1, precision=precision, device=device
+            )
             Simulation(m, rb, s, device=device).step()
     true_residual(m, rb, np.zeros((m.mesh.n_nodes, 3)), 1.0, True, device)
 
@@ -570,35 +755,41 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--max-n", type=int, default=160, help="cantilever: largest n (n x n/10 x n/10)")
     p.add_argument("--tolerance", type=float, default=F32_TOLERANCE, help="float32 PCG tolerance")
-    p.add_argument("--max-iterations", type=int, default=SolverSettings().max_iterations,
-                   help="float32 PCG iterations per solve")
+    p.add_argument(
+        "--max-iterations", type=int, default=SolverSettings().max_iterations, help="float32 PCG iterations per solve"
+    )
     p.add_argument("--ref-max-iterations", type=int, default=50000, help="float64 reference PCG iterations")
     p.add_argument("--no-fine", action="store_true", help="nu: skip the 80 x 8 x 8 float64 fine reference")
     p.add_argument("--mni-spacing", type=float, default=0.010, help="mni152: resample spacing [m]")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     p.add_argument("--md", type=Path, default=None, help="also write the Markdown table here")
-    p.add_argument("--table-from", type=Path, default=None,
-                   help="only print the Markdown table of the hard_cases records in this JSONL file")
+    p.add_argument(
+        "--table-from",
+        type=Path,
+        default=None,
+        help="only print the Markdown table of the hard_cases records in this JSONL file",
+    )
     args = p.parse_args(argv)
     if args.table_from:
         import json
 
-        rows = [json.loads(line) for line in args.table_from.read_text().splitlines() if line.strip()]
-        print(markdown([r for r in rows if r.get("bench") == "hard_cases"]))
+        from benchmarks.convert_records import convert
+
+        rows = [convert(json.loads(line)) for line in args.table_from.read_text().splitlines() if line.strip()]
+        print(markdown([r for r in rows if r["name"] == "hard_cases"]))
         return 0
     if args.device == "cuda" and not wp.is_cuda_available():
         print("bench_hard_cases: no CUDA device here", file=sys.stderr)
         return 2
     device = "cuda:0" if args.device == "cuda" else "cpu"
-    command = " ".join([Path(sys.executable).name, "-m", "benchmarks.bench_hard_cases"] + (argv or sys.argv[1:]))
+    command = command_line("benchmarks.bench_hard_cases", argv)
 
     def log(msg):
         print(msg, file=sys.stderr, flush=True)
 
     warm_up(device)
-    common = {"bench": "hard_cases", "device": device, "device_name": str(wp.get_device(device).name),
-              "cpu": platform.machine(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
-                  timespec="seconds"), "commit": git_commit(), "command": command}
+    date, commit = utc_now(), git_commit()
+    stamp = dict(device=device, command=command, date=date, commit=commit)
     records, case_times = [], {}
     for name in args.cases:
         t0 = time.perf_counter()
@@ -608,22 +799,30 @@ def main(argv=None) -> int:
         except Exception as exc:
             log(traceback.format_exc(limit=4))
             runs = []
-            rec = {"case": name, "precision": "-", "element": "-", "converged": None,
-                   "failure": f"case set-up raised {type(exc).__name__}: {exc}"}
+            rec = {
+                "case": name,
+                "precision": "-",
+                "element": "-",
+                "converged": None,
+                "failure": f"case set-up raised {type(exc).__name__}: {exc}",
+            }
+            rec = to_record(rec, **stamp)
             records.append(rec)
-            append_records(args.out, [{**common, **rec}])
+            append_records(args.out, [rec])
         for run in runs:
             recs = solve_run(run, device, args.tolerance, args.max_iterations, args.ref_max_iterations, log)
-            recs = [{**common, **r, "harness_flags": harness_flags(r)} for r in recs]
+            recs = [to_record(r, **stamp) for r in recs]
             append_records(args.out, recs)
             records.extend(recs)
         case_times[name] = time.perf_counter() - t0
         log(f"case {name}: {case_times[name]:.1f} s")
     table = markdown(records)
     timing = "\n".join(f"- {k}: {v:.1f} s" for k, v in case_times.items())
-    text = (f"hard cases, commit {common['commit']}, {device} ({common['device_name']}), {common['date']}; "
-            f"float32 tolerance {args.tolerance:g}, max_iterations {args.max_iterations}; float64 reference "
-            f"tolerance {REF_TOLERANCE:g}\n\n{table}\n\nwall time per case:\n{timing}\n")
+    text = (
+        f"hard cases, commit {commit}, {device} ({records[0]['device_name'] if records else '-'}), {date}; "
+        f"float32 tolerance {args.tolerance:g}, max_iterations {args.max_iterations}; float64 reference "
+        f"tolerance {REF_TOLERANCE:g}\n\n{table}\n\nwall time per case:\n{timing}\n"
+    )
     print(text)
     if args.md:
         args.md.write_text(text)

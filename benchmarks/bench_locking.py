@@ -28,9 +28,6 @@ The study-only formulations (``--compare``; not selectable in scenes):
 from __future__ import annotations
 
 import argparse
-import datetime
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -39,7 +36,7 @@ import numpy as np
 from scipy import optimize, sparse
 from scipy.sparse.linalg import splu
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, record
 from simulate import hex8
 from simulate.boundary import BoundaryConditions, Constraint, Selection, Traction, resolve
 from simulate.model import Material, Model
@@ -63,8 +60,10 @@ def cantilever(n: int, nu: float, element: str = "hex8"):
     spacing = np.array([L / (10 * n), H / n, H / n])
     mesh = voxel_hex_mesh(np.ones((10 * n, n, n), np.int32), spacing, np.zeros(3), np.eye(3), {1: 0})
     model = Model(mesh=mesh, materials=(Material("m", 1, E, nu, 1000.0),), element=element)
-    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
-                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, TRACTION)),))
+    bc = BoundaryConditions(
+        constraints=(Constraint(Selection(face="xmin")),),
+        tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, TRACTION)),),
+    )
     return model, resolve(mesh, bc, model.lumped_mass())
 
 
@@ -74,6 +73,7 @@ def tip_deflection(rb, u: np.ndarray) -> float:
 
 
 # --- study-only element matrices (NumPy) -------------------------------------------------------------
+
 
 def _sri_stiffness(X: np.ndarray, E_: float, nu: float) -> np.ndarray:
     pts, wts = hex8.gauss_2x2x2()
@@ -129,8 +129,9 @@ def direct_tip(n: int, nu: float, element: str) -> float:
     f = rb.forces_at(1.0).ravel()
     free = rb.free_mask.ravel() > 0
     u = np.zeros(3 * m.n_nodes)
-    lu = splu(K[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-              options={"SymmetricMode": True})
+    lu = splu(
+        K[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+    )
     u[free] = lu.solve(f[free])
     return tip_deflection(rb, u.reshape(-1, 3))
 
@@ -148,18 +149,8 @@ def richardson(ns, ds) -> tuple[float, float]:
     return float(d[2] - C * h[2] ** p), float(p)
 
 
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
-
-
-def _stamp() -> dict:
-    return {"device": "cpu", "cpu": platform.machine(),
-            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "commit": git_commit()}
+def _command() -> str:
+    return command_line("benchmarks.bench_locking")
 
 
 def derive_reference(levels=(4, 8, 12, 16)) -> dict:
@@ -180,12 +171,34 @@ def derive_reference(levels=(4, 8, 12, 16)) -> dict:
         for name, ds in (("im", im), ("hex8-bbar", bb)):
             cells = [f"{10 * n}x{n}x{n} {d:.7e}" for n, d in zip(levels, ds, strict=True)]
             print(f"nu {nu}: {name:>9}: " + "  ".join(cells), flush=True)
-        print(f"nu {nu}: reference {ref:.6e} (IM Richardson, p = {p:.2f}); IM through the coarsest three "
-              f"{coarse:.6e} (p = {p_coarse:.2f}); B-bar d + a h^2 + b h^p {bbar_limit:.6e}; "
-              f"uncertainty {spread:.1e}", flush=True)
-        records.append({"bench": "locking_reference", "nu": nu, "levels": list(levels), "im": im, "hex8-bbar": bb,
-                        "reference": ref, "p": p, "im_coarse_limit": coarse, "bbar_limit": bbar_limit,
-                        "uncertainty": spread, **_stamp()})
+        print(
+            f"nu {nu}: reference {ref:.6e} (IM Richardson, p = {p:.2f}); IM through the coarsest three "
+            f"{coarse:.6e} (p = {p_coarse:.2f}); B-bar d + a h^2 + b h^p {bbar_limit:.6e}; "
+            f"uncertainty {spread:.1e}",
+            flush=True,
+        )
+        records.append(
+            record(
+                "locking_reference",
+                device="cpu",
+                elements=None,
+                dofs=None,
+                steps_per_s=None,
+                iterations=None,
+                error=None,
+                peak_memory_bytes=None,
+                command=_command(),
+                nu=nu,
+                levels=list(levels),
+                im=im,
+                **{"hex8-bbar": bb},
+                reference=ref,
+                p=p,
+                im_coarse_limit=coarse,
+                bbar_limit=bbar_limit,
+                uncertainty=spread,
+            )
+        )
         out[nu] = ref
     append_records(Path("benchmarks/results.jsonl"), records)
     print("REFERENCE = {" + ", ".join(f"{nu}: {v:.5e}" for nu, v in out.items()) + "}")
@@ -211,8 +224,15 @@ def simulate_table(repeats: int = 3) -> list[dict]:
 
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
-    settings = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=TOLERANCE,
-                              max_iterations=20000, precision="float64")
+    settings = SolverSettings(
+        analysis="static",
+        corotational=False,
+        dt=1.0,
+        steps=1,
+        tolerance=TOLERANCE,
+        max_iterations=20000,
+        precision="float64",
+    )
     records = []
     print("| nu | element | tip deflection [m] | error vs reference | CG iterations | time per step |")
     print("| ---: | --- | ---: | ---: | ---: | ---: |")
@@ -227,14 +247,35 @@ def simulate_table(repeats: int = 3) -> list[dict]:
                 walls.append(time.perf_counter() - t0)
             tip = tip_deflection(rb, sim.displacement())
             ref = REFERENCE[nu]
-            rec = {"bench": "locking", "element": element, "nu": nu, "elements": model.mesh.n_elements,
-                   "tip_deflection": tip, "reference": ref, "rel_error": tip / ref - 1.0,
-                   "cg_iterations": stats.cg_iterations, "converged": bool(stats.converged),
-                   "residual": stats.residual, "tolerance": TOLERANCE, "precision": "float64",
-                   "step_s": float(np.median(walls[1:])), "repeats": repeats, **_stamp()}
+            step_s = float(np.median(walls[1:]))
+            rec = record(
+                "locking",
+                device="cpu",
+                elements=model.mesh.n_elements,
+                dofs=3 * model.mesh.n_nodes,
+                steps_per_s=1.0 / step_s,
+                iterations=stats.cg_iterations,
+                error=tip / ref - 1.0,
+                error_measure="tip_deflection_rel_vs_reference",
+                peak_memory_bytes=None,
+                command=_command(),
+                element=element,
+                nu=nu,
+                tip_deflection=tip,
+                reference=ref,
+                converged=bool(stats.converged),
+                residual=stats.residual,
+                tolerance=TOLERANCE,
+                precision="float64",
+                step_s=step_s,
+                repeats=repeats,
+            )
             records.append(rec)
-            print(f"| {nu} | {element} | {tip:.4e} | {100 * rec['rel_error']:+.1f}% | {stats.cg_iterations}"
-                  f"{'' if stats.converged else ' (not converged)'} | {1e3 * rec['step_s']:.0f} ms |", flush=True)
+            print(
+                f"| {nu} | {element} | {tip:.4e} | {100 * rec['error']:+.1f}% | {stats.cg_iterations}"
+                f"{'' if stats.converged else ' (not converged)'} | {1e3 * rec['step_s']:.0f} ms |",
+                flush=True,
+            )
     append_records(Path("benchmarks/results.jsonl"), records)
     return records
 

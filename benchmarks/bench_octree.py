@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, load_records, record
 
 
 def _cases():
@@ -35,10 +34,19 @@ def _solve(model, device):
     from simulate.settings import SolverSettings
     from simulate.simulation import Simulation
 
-    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
-                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -1e4)),))
-    settings = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-10,
-                              max_iterations=50000, precision="float64")
+    bc = BoundaryConditions(
+        constraints=(Constraint(Selection(face="xmin")),),
+        tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -1e4)),),
+    )
+    settings = SolverSettings(
+        analysis="static",
+        corotational=False,
+        dt=1.0,
+        steps=1,
+        tolerance=1e-10,
+        max_iterations=50000,
+        precision="float64",
+    )
     sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()), settings, device=device)
     stats = sim.step()
     return sim.displacement(), stats
@@ -52,26 +60,44 @@ def compare(device: str) -> list[dict]:
     rows = []
     for name, (mat, h) in _cases().items():
         n_mat = int(mat.max()) + 1
-        mats = tuple(Material(f"m{i}", i + 1, E, 0.3, 1000.0) for i, E in zip(range(n_mat), (1e7, 3e8, 5e7),
-                                                                              strict=False))
+        mats = tuple(
+            Material(f"m{i}", i + 1, E, 0.3, 1000.0) for i, E in zip(range(n_mat), (1e7, 3e8, 5e7), strict=False)
+        )
         spacing = np.full(3, h)
         labels = np.where(mat >= 0, mat + 1, 0)
-        uniform = Model(voxel_hex_mesh(labels, spacing, np.zeros(3), np.eye(3), {i + 1: i for i in range(n_mat)}),
-                        mats)
+        uniform = Model(voxel_hex_mesh(labels, spacing, np.zeros(3), np.eye(3), {i + 1: i for i in range(n_mat)}), mats)
         u_uni, st_uni = _solve(uniform, device)
         key = {tuple(g): i for i, g in enumerate(uniform.mesh.node_grid_index)}
-        rows.append({"case": name, "mesh": "uniform", "elements": uniform.mesh.n_elements,
-                     "dofs": 3 * uniform.mesh.n_nodes, "hanging": 0, "rel_l2_error": 0.0,
-                     "step_s": st_uni.wall_s, "cg_iterations": st_uni.cg_iterations})
+        rows.append(
+            {
+                "case": name,
+                "mesh": "uniform",
+                "elements": uniform.mesh.n_elements,
+                "dofs": 3 * uniform.mesh.n_nodes,
+                "hanging": 0,
+                "rel_l2_error": 0.0,
+                "step_s": st_uni.wall_s,
+                "cg_iterations": st_uni.cg_iterations,
+            }
+        )
         for L in (1, 2, 3):
             om = octree_hex_mesh(mat, labels, spacing, np.zeros(3), np.eye(3), L)
             model = Model(om.mesh, mats, constraints=om.constraints)
             u, st = _solve(model, device)
             idx = np.array([key[tuple(g)] for g in model.mesh.node_grid_index])
             err = float(np.linalg.norm(u - u_uni[idx]) / np.linalg.norm(u_uni[idx]))
-            rows.append({"case": name, "mesh": f"octree L={L}", "elements": model.mesh.n_elements,
-                         "dofs": 3 * (model.mesh.n_nodes - om.constraints.count), "hanging": om.constraints.count,
-                         "rel_l2_error": err, "step_s": st.wall_s, "cg_iterations": st.cg_iterations})
+            rows.append(
+                {
+                    "case": name,
+                    "mesh": f"octree L={L}",
+                    "elements": model.mesh.n_elements,
+                    "dofs": 3 * (model.mesh.n_nodes - om.constraints.count),
+                    "hanging": om.constraints.count,
+                    "rel_l2_error": err,
+                    "step_s": st.wall_s,
+                    "cg_iterations": st.cg_iterations,
+                }
+            )
             print(rows[-1], flush=True)
     return rows
 
@@ -94,10 +120,18 @@ def build(n: int) -> dict:
     om = octree_hex_mesh(mat, mat + 1, np.full(3, 1e-3), np.zeros(3), np.eye(3), 4)
     wall = time.perf_counter() - t
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"bench": "octree_build", "n": n, "voxels": int((mat >= 0).sum()), "elements": om.mesh.n_elements,
-            "nodes": om.mesh.n_nodes, "hanging": om.constraints.count,
-            "elements_per_level": np.bincount(om.mesh.level).tolist(), "build_s": round(wall, 2),
-            "peak_rss_gib": round(rss / 2**20, 2), "rss_growth_gib": round((rss - rss0) / 2**20, 2)}
+    return {
+        "n": n,
+        "voxels": int((mat >= 0).sum()),
+        "elements": om.mesh.n_elements,
+        "nodes": om.mesh.n_nodes,
+        "hanging": om.constraints.count,
+        "elements_per_level": np.bincount(om.mesh.level).tolist(),
+        "build_s": round(wall, 2),
+        "peak_rss_bytes": rss * 1024,
+        "peak_rss_gib": round(rss / 2**20, 2),
+        "rss_growth_gib": round((rss - rss0) / 2**20, 2),
+    }
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -112,11 +146,12 @@ def plot(rows: list[dict], path: Path) -> None:
         base = next(r for r in rs if r["mesh"] == "uniform")
         octs = [r for r in rs if r["mesh"] != "uniform"]
         x = [r["step_s"] / base["step_s"] for r in octs]
-        y = [r["rel_l2_error"] for r in octs]
+        y = [r["error"] for r in octs]
         ax.plot(x, y, "o", label=f"{case}: {octs[-1]['elements'] / base['elements']:.0%} of the elements")
         for r, xi, yi in zip(octs, x, y, strict=True):
-            ax.annotate(r["mesh"].replace("octree ", ""), (xi, yi), fontsize=7, xytext=(3, 3),
-                        textcoords="offset points")
+            ax.annotate(
+                r["mesh"].replace("octree ", ""), (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points"
+            )
     ax.axvline(1.0, color="grey", ls="--", lw=1)
     ax.text(1.0, ax.get_ylim()[0], " uniform grid\n (reference)", fontsize=7, va="bottom")
     ax.set_xlabel("static solve time / uniform grid's")
@@ -136,8 +171,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plot-only", action="store_true", help="redraw the PNG from the records in --out")
     args = ap.parse_args(argv)
     if args.plot_only:
-        rows = [r for r in map(json.loads, args.out.read_text().splitlines()) if r.get("bench") == "octree_vs_uniform"]
-        latest = rows[-len({(r["case"], r["mesh"]) for r in rows}):]
+        rows = [r for r in load_records(args.out) if r["name"] == "octree_vs_uniform"]
+        latest = rows[-len({(r["case"], r["mesh"]) for r in rows}) :]
         plot(latest, Path("benchmarks/octree_speed_vs_error.png"))
         return 0
     import warp as wp
@@ -146,9 +181,37 @@ def main(argv=None) -> int:
     b = build(args.build_n)
     print(json.dumps(b))
     rows = compare(args.device)
-    meta = {"device": args.device, "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d")}
-    append_records(args.out, [{**b, **meta}] + [{"bench": "octree_vs_uniform", **r, **meta} for r in rows])
-    plot(rows, Path("benchmarks/octree_speed_vs_error.png"))
+    command = command_line("benchmarks.bench_octree", argv)
+    build_rec = record(
+        "octree_build",
+        device="cpu",
+        elements=b.pop("elements"),
+        dofs=None,
+        steps_per_s=None,
+        iterations=None,
+        error=None,
+        peak_memory_bytes=int(b.pop("peak_rss_bytes")),
+        command=command,
+        **b,
+    )
+    recs = [
+        record(
+            "octree_vs_uniform",
+            device=args.device,
+            elements=r.pop("elements"),
+            dofs=r.pop("dofs"),
+            steps_per_s=1.0 / r["step_s"],
+            iterations=r.pop("cg_iterations"),
+            error=r.pop("rel_l2_error"),
+            error_measure="rel_l2_u_vs_uniform",
+            peak_memory_bytes=None,
+            command=command,
+            **r,
+        )
+        for r in (dict(r) for r in rows)
+    ]
+    append_records(args.out, [build_rec] + recs)
+    plot(recs, Path("benchmarks/octree_speed_vs_error.png"))
     return 0
 
 

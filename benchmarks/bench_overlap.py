@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, record
 
 
 def main(argv=None) -> int:
@@ -42,12 +41,24 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         ov = build_overlap(model, 2, assemble=False)
         wall = time.perf_counter() - t
-        rec = {"bench": "overlap_init", "n": n, "sampling_points": ov.n, "elements": int(len(ov.elements)),
-               "supports_per_gauss_point": round(ov.supports_per_point, 1), "wall_s": round(wall, 3),
-               "distances_s": round(ov.seconds["distances"], 3),
-               "shape_functions_s": round(ov.seconds["shape_functions"], 3),
-               "threads": meshless._threads(), "cpu": platform.processor() or platform.machine(),
-               "date": time.strftime("%Y-%m-%d")}
+        rec = record(
+            "overlap_init",
+            device="cpu",
+            elements=int(len(ov.elements)),
+            dofs=None,
+            steps_per_s=None,
+            iterations=None,
+            error=None,
+            peak_memory_bytes=None,
+            command=command_line("benchmarks.bench_overlap", argv),
+            n=n,
+            sampling_points=ov.n,
+            supports_per_gauss_point=round(ov.supports_per_point, 1),
+            wall_s=round(wall, 3),
+            distances_s=round(ov.seconds["distances"], 3),
+            shape_functions_s=round(ov.seconds["shape_functions"], 3),
+            threads=meshless._threads(),
+        )
         print(json.dumps(rec), flush=True)
         records.append(rec)
     append_records(args.out, records)

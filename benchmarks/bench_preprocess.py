@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, record
 
 SCENE = """\
 name: bench_preprocess
@@ -60,16 +60,18 @@ def synthetic_volume(n: int, seed: int = 0) -> np.ndarray:
 
 def run_stage(scene: Path, out: Path) -> dict:
     """`hexcut preprocess` in a child process; its wall time and peak RSS."""
-    code = ("import resource, sys, time; from pipeline.cli import main; t = time.perf_counter(); "
-            "rc = main(['preprocess', sys.argv[1], '--out', sys.argv[2], '--force']); "
-            "print('WALL', time.perf_counter() - t); "
-            "print('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+    code = (
+        "import resource, sys, time; from pipeline.cli import main; t = time.perf_counter(); "
+        "rc = main(['preprocess', sys.argv[1], '--out', sys.argv[2], '--force']); "
+        "print('WALL', time.perf_counter() - t); "
+        "print('RSS', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
+    )
     p = subprocess.run([sys.executable, "-c", code, str(scene), str(out)], capture_output=True, text=True)
     if p.returncode != 0:
         raise SystemExit(f"preprocess failed:\n{p.stdout}\n{p.stderr}")
     wall = float(next(line.split()[1] for line in p.stdout.splitlines() if line.startswith("WALL")))
     rss_kib = int(next(line.split()[1] for line in p.stdout.splitlines() if line.startswith("RSS")))
-    return {"wall_s": wall, "peak_rss_gib": rss_kib / 2**20, "log": p.stdout}
+    return {"wall_s": wall, "peak_rss_gib": rss_kib / 2**20, "peak_rss_bytes": rss_kib * 1024, "log": p.stdout}
 
 
 def main(argv=None) -> int:
@@ -90,18 +92,32 @@ def main(argv=None) -> int:
         made = time.perf_counter() - t0
         del labels, img
         scene = tmp / "scene.yaml"
-        scene.write_text(SCENE.format(path=tmp / "big.nii.gz", coarse=0.002))
+        scene.write_text(SCENE.format(path=tmp / "big.nii.gz", coarse=2.0))  # 2 mm, in the volume's unit
         res = run_stage(scene, tmp / "run")
         prov = json.loads((tmp / "run" / "preprocess.json").read_text())
     ops = {o["operation"]: o["seconds"] for o in prov["operations"]}
-    record = {"bench": "preprocess", "n": args.n, "voxels": args.n**3, "wall_s": round(res["wall_s"], 2),
-              "read_s": prov["input"]["seconds"], "operations_s": ops,
-              "peak_rss_gib": round(res["peak_rss_gib"], 2), "output_shape": prov["output"]["shape"],
-              "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-              "volume_write_s": round(made, 1),
-              "date": time.strftime("%Y-%m-%d")}
-    print(json.dumps(record, indent=1))
-    append_records(args.out, [record])
+    rec = record(
+        "preprocess",
+        device="cpu",
+        elements=None,
+        dofs=None,
+        steps_per_s=None,
+        iterations=None,
+        error=None,
+        peak_memory_bytes=int(res["peak_rss_bytes"]),
+        command=command_line("benchmarks.bench_preprocess", argv),
+        n=args.n,
+        voxels=args.n**3,
+        wall_s=round(res["wall_s"], 2),
+        read_s=prov["input"]["seconds"],
+        operations_s=ops,
+        peak_rss_gib=round(res["peak_rss_gib"], 2),
+        output_shape=prov["output"]["shape"],
+        python=platform.python_version(),
+        volume_write_s=round(made, 1),
+    )
+    print(json.dumps(rec, indent=1))
+    append_records(args.out, [rec])
     return 0
 
 

@@ -15,14 +15,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, record
 
 
 def simulate(model, boundary, settings, steps):
@@ -74,23 +73,40 @@ def main(argv=None) -> int:
         settings = dataclasses.replace(scene.solver, coupling=mode, steps=args.steps)
         t = time.perf_counter()
         sim, energy, walls, coupling, cg = simulate(model, boundary, settings, args.steps)
-        runs[mode] = dict(u=sim.displacement(), energy=energy, walls=walls, coupling=coupling, cg=cg,
-                          total=time.perf_counter() - t)
+        runs[mode] = dict(
+            u=sim.displacement(), energy=energy, walls=walls, coupling=coupling, cg=cg, total=time.perf_counter() - t
+        )
     h, m = runs["hybrid"], runs["monolithic"]
-    record = {
-        "bench": "stability", "scene": scene.name, "steps_asked": args.steps, "steps_done": int(len(h["walls"])),
-        "dt": scene.solver.dt, "elements": model.mesh.n_elements, "corotational": scene.solver.corotational,
-        "precision": scene.solver.precision, "finite": bool(np.isfinite(h["energy"]).all()),
-        "energy_growth": growth(h["energy"]), "energy_growth_monolithic": growth(m["energy"]),
-        "final_rel_l2_vs_monolithic": float(np.linalg.norm(h["u"] - m["u"]) / np.linalg.norm(m["u"])),
-        "hybrid_total_s": h["total"], "monolithic_total_s": m["total"],
-        "hybrid_median_step_s": float(np.median(h["walls"])), "monolithic_median_step_s": float(np.median(m["walls"])),
-        "coupling_iterations_total": int(h["coupling"].sum()),
-        "steps_with_coupling_iterations": int(np.count_nonzero(h["coupling"])),
-        "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
-    }
-    print(json.dumps(record), flush=True)
-    append_records(args.out, [record])
+    hybrid_step_s = float(np.median(h["walls"]))
+    rec = record(
+        "stability",
+        device="cpu",
+        elements=model.mesh.n_elements,
+        dofs=3 * model.mesh.n_nodes,
+        steps_per_s=1.0 / hybrid_step_s,
+        iterations=None,
+        error=float(np.linalg.norm(h["u"] - m["u"]) / np.linalg.norm(m["u"])),
+        error_measure="rel_l2_u_vs_monolithic_final_step",
+        peak_memory_bytes=None,
+        command=command_line("benchmarks.bench_stability", argv),
+        scene=scene.name,
+        steps_asked=args.steps,
+        steps_done=int(len(h["walls"])),
+        dt=scene.solver.dt,
+        corotational=scene.solver.corotational,
+        precision=scene.solver.precision,
+        finite=bool(np.isfinite(h["energy"]).all()),
+        energy_growth=growth(h["energy"]),
+        energy_growth_monolithic=growth(m["energy"]),
+        hybrid_total_s=h["total"],
+        monolithic_total_s=m["total"],
+        hybrid_median_step_s=hybrid_step_s,
+        monolithic_median_step_s=float(np.median(m["walls"])),
+        coupling_iterations_total=int(h["coupling"].sum()),
+        steps_with_coupling_iterations=int(np.count_nonzero(h["coupling"])),
+    )
+    print(json.dumps(rec), flush=True)
+    append_records(args.out, [rec])
     try:
         import matplotlib
 
@@ -114,8 +130,11 @@ def main(argv=None) -> int:
     axes[2].set_xlabel("t [s]")
     for ax in axes:
         ax.legend(fontsize=8)
-    axes[0].set_title(f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s\n"
-                      "H = kinetic + elastic - work; a rise of 1e-18 is none", fontsize=10)
+    axes[0].set_title(
+        f"{scene.name}: {len(h['walls'])} steps at dt = {scene.solver.dt:.4g} s\n"
+        "H = kinetic + elastic - work; a rise of 1e-18 is none",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(args.png, dpi=110)
     return 0

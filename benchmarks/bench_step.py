@@ -10,24 +10,22 @@ the scene default PCG tolerance (float32: 1e-6 since the float64 defect correcti
 Per size: median step time and CG iterations over the timed steps, peak device memory, the error of
 the float32 run against a float64 run at PCG tolerance 1e-10 after the same steps, and the
 bandwidth floor of one CG iteration (the bytes it must move / measured device copy bandwidth).
-Records are appended to benchmarks/results.jsonl, one JSON object per size.
+Records are appended to benchmarks/results.jsonl, one JSON object per size, in the schema of
+benchmarks/records.py (name ``bench_step``; the sweep's ``bench_tolerance``).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from benchmarks.records import append_records
+from benchmarks.records import append_records, command_line, record
 
 HERE = Path(__file__).resolve().parent
 os.environ.setdefault("WARP_CACHE_PATH", str(HERE.parent / ".warp-cache"))
@@ -66,9 +64,10 @@ def boundary(model: Model):
     return resolve(model.mesh, bc, model.lumped_mass())
 
 
-def settings(precision: str, tol: float, max_iterations: int) -> SolverSettings:
+def settings(precision: str, tol: float, max_iterations: int, preconditioner: str = "multigrid") -> SolverSettings:
     return SolverSettings(analysis="dynamic", corotational=True, dt=1.0 / 60.0, steps=1000, rayleigh_alpha=1.0,
-                          rayleigh_beta=1e-4, tolerance=tol, max_iterations=max_iterations, precision=precision)
+                          rayleigh_beta=1e-4, tolerance=tol, max_iterations=max_iterations, precision=precision,
+                          preconditioner=preconditioner)
 
 
 def copy_bandwidth(device) -> float:
@@ -100,7 +99,7 @@ def cg_iteration_bytes(n_nodes: int, n_elements: int, itemsize: int) -> int:
 
 
 def run_size(n: int, device: str, timed_steps: int, error_steps: int, precision: str = "float32",
-             tolerance: float | None = None) -> dict:
+             tolerance: float | None = None, command: str | None = None, preconditioner: str = "multigrid") -> dict:
     model = steak_block(n)
     rb = boundary(model)
     dev = wp.get_device(device)
@@ -108,7 +107,9 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int, precision:
         wp.synchronize_device(dev)
         base = wp.get_mempool_used_mem_current(dev)
     tol = DEFAULT_TOLERANCE[precision] if tolerance is None else tolerance
-    sim = Simulation(model, rb, settings(precision, tol, 10000), device=device)
+    t_setup = time.perf_counter()
+    sim = Simulation(model, rb, settings(precision, tol, 10000, preconditioner), device=device)
+    setup_s = time.perf_counter() - t_setup
     stats = [sim.step()]  # warm-up (kernel load)
     wp.synchronize_device(dev)
     for _ in range(timed_steps):
@@ -122,7 +123,7 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int, precision:
     # error against a tightly converged float64 run over the first error_steps steps
     err = None
     if error_steps > 0:
-        fast = Simulation(model, rb, settings(precision, tol, 10000), device=device)
+        fast = Simulation(model, rb, settings(precision, tol, 10000, preconditioner), device=device)
         ref = Simulation(model, rb, settings("float64", 1e-10, 50000), device=device)
         for _ in range(error_steps):
             fast.step()
@@ -133,20 +134,21 @@ def run_size(n: int, device: str, timed_steps: int, error_steps: int, precision:
 
     bytes_iter = cg_iteration_bytes(model.mesh.n_nodes, model.mesh.n_elements, 4)
     bw = copy_bandwidth(dev)
-    return {
-        "benchmark": "bench_step", "device": device, "device_name": str(dev.name),
-        "n": n, "elements": model.mesh.n_elements, "dofs": 3 * model.mesh.n_nodes,
-        "steps_per_s": 1.0 / step_s, "step_s_median": step_s, "cg_iterations": iters,
-        "cg_iteration_s": step_s / max(iters, 1.0), "rel_error": err, "error_steps": error_steps,
-        "peak_memory_bytes": int(peak), "bytes_per_element": peak / model.mesh.n_elements,
-        "cg_iteration_bytes": bytes_iter, "copy_bandwidth_Bps": bw, "cg_iteration_floor_s": bytes_iter / bw,
-        "precision": precision, "tolerance": tol, "timed_steps": timed_steps,
-        "converged_steps": sum(bool(getattr(s, "converged", True)) for s in timed),
-        "solver_notes": list(getattr(sim, "notes", [])),
-    }
+    return record(
+        "bench_step", device=device, elements=model.mesh.n_elements,
+        dofs=3 * model.mesh.n_nodes, steps_per_s=1.0 / step_s, iterations=iters, error=err,
+        error_measure="rel_l2_u_vs_float64_ref", peak_memory_bytes=int(peak), command=command,
+        n=n, step_s_median=step_s, cg_iteration_s=step_s / max(iters, 1.0), error_steps=error_steps,
+        bytes_per_element=peak / model.mesh.n_elements, cg_iteration_bytes=bytes_iter, copy_bandwidth_Bps=bw,
+        cg_iteration_floor_s=bytes_iter / bw, precision=precision, tolerance=tol, timed_steps=timed_steps,
+        preconditioner=preconditioner, setup_s=setup_s,
+        levels=sim.hierarchy.level_nodes() if sim.hierarchy is not None else None,
+        converged_steps=sum(bool(getattr(s, "converged", True)) for s in timed),
+        solver_notes=list(getattr(sim, "notes", [])),
+    )
 
 
-def tolerance_sweep(n: int, device: str, tolerances, steps: int) -> list[dict]:
+def tolerance_sweep(n: int, device: str, tolerances, steps: int, command: str | None = None) -> list[dict]:
     """Speed against error at one size: the same `steps` steps at each PCG tolerance (float32),
     against a float64 run at 1e-10. Returns one record per tolerance."""
     model = steak_block(n)
@@ -163,20 +165,13 @@ def tolerance_sweep(n: int, device: str, tolerances, steps: int) -> list[dict]:
         err = float(np.linalg.norm(sim.displacement() - u_ref) / np.linalg.norm(u_ref))
         # the first step includes kernel loading: time the rest
         walls = [s.wall_s for s in st[1:]] or [st[0].wall_s]
-        out.append({"benchmark": "bench_tolerance", "device": device, "device_name": str(wp.get_device(device).name),
-                    "n": n, "elements": model.mesh.n_elements, "dofs": 3 * model.mesh.n_nodes, "tolerance": tol,
-                    "steps_per_s": 1.0 / float(np.median(walls)),
-                    "cg_iterations": float(np.median([s.cg_iterations for s in st])), "rel_error": err,
-                    "error_steps": steps, "precision": "float32", "peak_memory_bytes": None})
+        out.append(record(
+            "bench_tolerance", device=device, elements=model.mesh.n_elements, dofs=3 * model.mesh.n_nodes,
+            steps_per_s=1.0 / float(np.median(walls)),
+            iterations=float(np.median([s.cg_iterations for s in st])), error=err,
+            error_measure="rel_l2_u_vs_float64_ref", peak_memory_bytes=None, command=command, n=n, tolerance=tol,
+            error_steps=steps, precision="float32"))
     return out
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=HERE).stdout.strip() or "unknown"
-    except Exception:
-        return "unknown"
 
 
 def main(argv=None) -> int:
@@ -191,6 +186,8 @@ def main(argv=None) -> int:
     p.add_argument("--sweep-steps", type=int, default=4)
     p.add_argument("--precision", default="float32", choices=("float32", "float64"))
     p.add_argument("--tolerance", type=float, default=None, help="PCG tolerance (default: the scene default)")
+    p.add_argument("--preconditioner", nargs="+", default=["multigrid"], choices=("jacobi", "multigrid", "amg"),
+                   help="each given one is measured at every size")
     args = p.parse_args(argv)
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -199,31 +196,27 @@ def main(argv=None) -> int:
         return 2
     device = "cuda:0" if args.device == "cuda" else "cpu"
     sizes = args.sizes or ([8, 16, 32, 50, 64, 80, 100] if args.device == "cuda" else [8, 12, 16, 20, 24, 32])
-    command = " ".join([Path(sys.executable).name, "-m", "benchmarks.bench_step"] + (argv or sys.argv[1:]))
-    print(f"{'n':>4} {'elements':>9} {'steps/s':>8} {'CG it':>6} {'it [ms]':>8} {'floor [ms]':>10} "
-          f"{'rel err':>8} {'B/elem':>7}")
+    command = command_line("benchmarks.bench_step", argv)
+    print(f"{'n':>4} {'precond':>9} {'elements':>9} {'steps/s':>8} {'CG it':>6} {'it [ms]':>8} {'floor [ms]':>10} "
+          f"{'rel err':>8} {'B/elem':>7} {'setup s':>7}")
     for n in sizes:
         t0 = time.perf_counter()
-        rec = run_size(n, device, args.steps, args.error_steps, args.precision, args.tolerance)
-        rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                   git_commit=git_commit(), command=command)
-        append_records(args.out, [rec])
-        err = f"{rec['rel_error']:.1e}" if rec["rel_error"] is not None else "-"
-        print(f"{n:>4} {rec['elements']:>9} {rec['steps_per_s']:>8.2f} {rec['cg_iterations']:>6.0f} "
-              f"{1e3 * rec['cg_iteration_s']:>8.3f} {1e3 * rec['cg_iteration_floor_s']:>10.4f} {err:>8} "
-              f"{rec['bytes_per_element']:>7.0f}", flush=True)
+        for pre in args.preconditioner:
+            rec = run_size(n, device, args.steps, args.error_steps, args.precision, args.tolerance, command, pre)
+            append_records(args.out, [rec])
+            err = f"{rec['error']:.1e}" if rec["error"] is not None else "-"
+            print(f"{n:>4} {pre:>9} {rec['elements']:>9} {rec['steps_per_s']:>8.2f} {rec['iterations']:>6.0f} "
+                  f"{1e3 * rec['cg_iteration_s']:>8.3f} {1e3 * rec['cg_iteration_floor_s']:>10.4f} {err:>8} "
+                  f"{rec['bytes_per_element']:>7.0f} {rec['setup_s']:>7.2f}", flush=True)
         if device == "cpu" and time.perf_counter() - t0 > args.budget_s:
             break
     if args.sweep_n:
         print(f"\nspeed vs error at n = {args.sweep_n} ({args.sweep_steps} steps):")
         print(f"{'tol':>8} {'steps/s':>8} {'CG it':>6} {'rel err':>8}")
-        for rec in tolerance_sweep(args.sweep_n, device, (1e-2, 1e-3, 1e-4, 1e-5, 1e-6), args.sweep_steps):
-            rec.update(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                       git_commit=git_commit(), command=command)
-            with open(args.out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            print(f"{rec['tolerance']:>8.0e} {rec['steps_per_s']:>8.2f} {rec['cg_iterations']:>6.0f} "
-                  f"{rec['rel_error']:>8.1e}", flush=True)
+        for rec in tolerance_sweep(args.sweep_n, device, (1e-2, 1e-3, 1e-4, 1e-5, 1e-6), args.sweep_steps, command):
+            append_records(args.out, [rec])
+            print(f"{rec['tolerance']:>8.0e} {rec['steps_per_s']:>8.2f} {rec['iterations']:>6.0f} "
+                  f"{rec['error']:>8.1e}", flush=True)
     return 0
 
 

@@ -76,7 +76,7 @@ def check_dot(device, rng) -> float:
     return abs(float(out.numpy()[1]) - ref) / abs(ref)
 
 
-def check_static_solve(device) -> float:
+def check_static_solve(device, preconditioner: str = "multigrid") -> float:
     from scipy.sparse import coo_matrix
     from scipy.sparse.linalg import spsolve
 
@@ -85,7 +85,7 @@ def check_static_solve(device) -> float:
                             tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -1e4)),))
     rb = resolve(model.mesh, bc, model.lumped_mass())
     s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-12,
-                       max_iterations=5000, precision="float64")
+                       max_iterations=5000, precision="float64", preconditioner=preconditioner)
     sim = Simulation(model, rb, s, device=device)
     sim.step()
     u = sim.displacement()
@@ -122,6 +122,26 @@ def check_octree_patch(device, rng) -> float:
     return float(np.max(np.abs(sim.displacement() - exact)) / np.max(np.abs(exact)))
 
 
+def check_repeatable(device) -> float:
+    """Two identical multigrid runs of the dynamic steak block (float32, 3 steps): how far apart they end
+    (0.0 means bit-identical: the element products gather per node and the inner products reduce in a fixed
+    order, so no float atomics decide the order of a sum)."""
+    from benchmarks.bench_step import boundary, settings, steak_block
+
+    model = steak_block(24)
+    rb = boundary(model)
+    runs = []
+    for _ in range(2):
+        sim = Simulation(model, rb, settings("float32", 1e-6, 10000, "multigrid"), device=device)
+        for _ in range(3):
+            sim.step()
+        runs.append(sim.displacement())
+    diff = float(np.max(np.abs(runs[0] - runs[1])) / np.max(np.abs(runs[0])))
+    print(f"gpu_check: repeat runs bit-identical: {bool(np.array_equal(runs[0], runs[1]))} "
+          f"(differing entries {int(np.sum(runs[0] != runs[1]))} of {runs[0].size})")
+    return diff
+
+
 def main() -> int:
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -134,7 +154,9 @@ def main() -> int:
         "forces float64 vs numpy": (lambda: check_forces(device, wp.float64, rng), 1e-10),
         "forces float32 vs numpy": (lambda: check_forces(device, wp.float32, rng), 2e-4),
         "tiled dot vs numpy": (lambda: check_dot(device, rng), 1e-6),
-        "static cantilever cuda vs scipy (fp64)": (lambda: check_static_solve(device), 1e-8),
+        "static cantilever cuda vs scipy (fp64, MG)": (lambda: check_static_solve(device), 1e-8),
+        "static cantilever cuda vs scipy (fp64, Jac)": (lambda: check_static_solve(device, "jacobi"), 1e-8),
+        "two multigrid runs agree (fp32, 1e-6)": (lambda: check_repeatable(device), 1e-5),
         "octree patch test, hanging nodes (fp64)": (lambda: check_octree_patch(device, rng), 1e-10),
     }
     ok = True

@@ -22,3 +22,9 @@ if [ -d .baseline/benchmarks ]; then
 fi
 python3 -m benchmarks.bench_hard_cases --device cuda --cases ${HARD_CASES:-capped two_material stiff_layer nu cantilever corotational} \
   --out "$OUT/results.jsonl" --md "$OUT/hard_cases.md" 2>&1 | grep -v "^Module" | tail -40 | tee "$OUT/hard_cases.log"
+# side by side on the same card: hexcut (Jacobi, multigrid), warp.fem's assembled path (float32, float64);
+# scikit-fem + pyamg only where installed (skipped with a message otherwise)
+python3 -m benchmarks.bench_side_by_side --device cuda --n ${SBS_SIZES:-32 64 100} \
+  --preconditioner ${SBS_PRECONDITIONERS:-jacobi multigrid} --warp-fem-precision float32 float64 \
+  --out "$OUT/results.jsonl" 2>&1 | grep -v "^Module" | tee "$OUT/side_by_side.log"
+python3 -m benchmarks.bench_side_by_side --plot --out "$OUT/results.jsonl" --png "$OUT/side_by_side.png" || true

@@ -2,20 +2,18 @@
 
     python -m benchmarks.plot                # writes benchmarks/speed_vs_size.png, benchmarks/speed_vs_error.png
 
-Uses the newest record of each (device, size) and of each (device, size, tolerance).
+Uses the newest record of each (device, size) and of each (device, size, tolerance); records in the schema
+of benchmarks/records.py (``name`` bench_step / bench_tolerance, ``iterations``, ``error``).
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
+from benchmarks.records import load_records as load
+
 HERE = Path(__file__).resolve().parent
-
-
-def load(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def newest(records, key):
@@ -36,9 +34,10 @@ def main(argv=None) -> int:
         print(f"plot: no {path}; run make bench first", file=sys.stderr)
         return 2
     recs = load(path)
-    steps = newest([r for r in recs if r["benchmark"] == "bench_step"], lambda r: (r["device_name"], r["n"]))
-    sweep = newest([r for r in recs if r["benchmark"] == "bench_tolerance"],
-                   lambda r: (r["device_name"], r["n"], r["tolerance"]))
+    steps = newest([r for r in recs if r["name"] == "bench_step"], lambda r: (r["device_name"], r["n"]))
+    sweep = newest(
+        [r for r in recs if r["name"] == "bench_tolerance"], lambda r: (r["device_name"], r["n"], r["tolerance"])
+    )
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     for dev in sorted({r["device_name"] for r in steps}):
@@ -47,7 +46,7 @@ def main(argv=None) -> int:
         a.loglog(e, [1e3 / r["steps_per_s"] for r in rs], "o-", label=f"{dev}: step")
         a.loglog(e, [1e3 * r["cg_iteration_s"] for r in rs], "s--", label=f"{dev}: one CG iteration")
         a.loglog(e, [1e3 * r["cg_iteration_floor_s"] for r in rs], ":", label=f"{dev}: CG bandwidth floor")
-        b.semilogx(e, [r["cg_iterations"] for r in rs], "o-", label=dev)
+        b.semilogx(e, [r["iterations"] for r in rs], "o-", label=dev)
     a.set_xlabel("elements")
     a.set_ylabel("time [ms]")
     a.legend(fontsize=7)
@@ -62,11 +61,20 @@ def main(argv=None) -> int:
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for key in sorted({(r["device_name"], r["n"]) for r in sweep}):
         rs = sorted((r for r in sweep if (r["device_name"], r["n"]) == key), key=lambda r: r["tolerance"])
-        ax.loglog([r["rel_error"] for r in rs], [r["cg_iterations"] for r in rs], "o-",
-                  label=f"{key[0]}, {rs[0]['elements']} elements")
+        ax.loglog(
+            [r["error"] for r in rs],
+            [r["iterations"] for r in rs],
+            "o-",
+            label=f"{key[0]}, {rs[0]['elements']} elements",
+        )
         for r in rs:
-            ax.annotate(f"tol {r['tolerance']:.0e}", (r["rel_error"], r["cg_iterations"]), fontsize=7,
-                        textcoords="offset points", xytext=(4, 2))
+            ax.annotate(
+                f"tol {r['tolerance']:.0e}",
+                (r["error"], r["iterations"]),
+                fontsize=7,
+                textcoords="offset points",
+                xytext=(4, 2),
+            )
     ax.set_xlabel("relative displacement error vs float64 @ 1e-10")
     ax.set_ylabel("PCG iterations per step (cost)")
     ax.set_title("speed against error (float32)")

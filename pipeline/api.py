@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
-from pipeline.artifacts import atomic_file, digest, stored_digest, write_json
+from pipeline.artifacts import digest, hdf5_image, stored_digest, unlink_quietly, write_file, write_hdf5, write_json
 from pipeline.errors import InputError
 from pipeline.pieces import check_pieces
 from pipeline.scene import Scene
@@ -65,7 +65,9 @@ def load_volume(scene: Scene) -> Volume:
         return make_volume(labels, np.asarray(spec.spacing) * scale,
                            None if spec.origin is None else np.asarray(spec.origin) * scale, spec.direction,
                            path=scene.path,
-                           provenance={"source": f"phantom:{spec.phantom}", "size": list(labels.shape)})
+                           provenance={"source": f"phantom:{spec.phantom}", "size": list(labels.shape),
+                                       "unit": spec.unit or "m", "unit_source": "volume.unit" if spec.unit
+                                       else "none: metres"})
     return read_volume(spec.path, spec.spacing, spec.origin, spec.direction, unit=spec.unit)
 
 
@@ -78,8 +80,9 @@ def preprocess_digest(scene: Scene) -> str:
     from preprocess.operations import RemoveUnheld
 
     held = ("boundary",) if any(isinstance(op, RemoveUnheld) for op in scene.preprocess) else ()
+    # "resample spacing: volume unit": resample's spacing was read in metres before; old outputs are stale
     return digest("preprocess", scene.section_digest("volume", "preprocess", "unknown_labels", *held), source,
-                  str(material_labels), str(sorted(scene.void_labels)))
+                  str(material_labels), str(sorted(scene.void_labels)), "resample spacing: volume unit")
 
 
 def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
@@ -101,13 +104,19 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
     seconds_read = time.perf_counter() - t0
     if scene.volume.path is not None and scene.volume.unit is None and not vol.provenance.get("unit_declared_by_file"):
         extent = np.abs(vol.direction * (vol.spacing * np.array(vol.labels.shape))).sum(axis=1)
+        from preprocess.operations import Resample
+
+        spaced = [f"preprocess[{i}].resample spacing {op.spacing:g}" for i, op in enumerate(scene.preprocess)
+                  if isinstance(op, Resample) and op.spacing is not None and op.unit is None]
+        also = f"; {', '.join(spaced)} is read in metres too" if spaced else ""
         log(f"preprocess: note: {source} declares no length unit: read as metres, so the volume spans "
-            f"{' x '.join(f'{x:.3g}' for x in extent)} m; give volume.unit (mm, um) if that is wrong")
+            f"{' x '.join(f'{x:.3g}' for x in extent)} m{also}; give volume.unit (mm, um) if that is wrong")
     record_in = {**vol.provenance, "shape": list(vol.labels.shape), "spacing": vol.spacing.tolist(),
                  "origin": vol.origin.tolist(), "direction": vol.direction.tolist(), "space": vol.space,
                  "segments": [s.__dict__ for s in vol.segments], "label_counts": label_counts(vol.labels),
                  "seconds": round(seconds_read, 4)}
-    vol, records = apply_operations(vol, scene.preprocess, scene.void_labels, scene.path, log)
+    vol, records = apply_operations(vol, scene.preprocess, scene.void_labels, scene.path, log,
+                                    materials={m.label: m.name for m in scene.materials})
     known = {m.label for m in scene.materials}
     present = set(np.unique(vol.labels).tolist()) - scene.void_labels
     unknown = sorted(present - known)
@@ -119,7 +128,8 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
                          f"{source} but {'has' if one else 'have'} no material (add {'it' if one else 'them'}, "
                          f"list {'it' if one else 'them'} in void_labels, or set unknown_labels: void)")
     if unknown:
-        vol, more = apply_operations(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log)
+        vol, more = apply_operations(vol, (Drop(labels=tuple(unknown)),), scene.void_labels, scene.path, log,
+                                     where="unknown_labels: void")
         more[0]["operation"] = "unknown_labels: void"
         records += more
     if not (set(np.unique(vol.labels).tolist()) - scene.void_labels):
@@ -137,9 +147,14 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
                    "direction": vol.direction.tolist(), "index_to_world": vol.affine().tolist(),
                    "label_counts": label_counts(vol.labels)},
     }
+    image = hdf5_image(lambda f: write_volume(f, vol, {"inputs_digest": want,
+                                                       "provenance": json.dumps(provenance, default=str)}))
     write_json(out_dir / "preprocess.json", provenance)
-    with atomic_file(target) as tmp:  # volume.h5 last: its digest says the stage is complete
-        write_volume(tmp, vol, {"inputs_digest": want, "provenance": json.dumps(provenance, default=str)})
+    try:
+        write_file(target, image)  # volume.h5 last: its digest says the stage is complete
+    except BaseException:
+        unlink_quietly(out_dir / "preprocess.json")  # it would describe a volume.h5 that is not there
+        raise
     log(f"preprocess: {'x'.join(map(str, vol.labels.shape))} voxels, {len(records)} operations -> {target}")
     return target
 
@@ -189,9 +204,8 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
             "coarsen": scene.mesh.coarsen, "volume_source": str(scene.volume.path or scene.volume.phantom),
             "volume_shape": np.array(vol.labels.shape)}
     extra = {"constraints": constraints} if constraints is not None else {}
-    with atomic_file(target) as tmp:
-        write_model(tmp, Model(mesh=mesh, materials=scene.materials, metadata=meta, domains=domains,
-                               element=scene.mesh.element, **extra))
+    write_hdf5(target, lambda f: write_model(f, Model(mesh=mesh, materials=scene.materials, metadata=meta,
+                                                      domains=domains, element=scene.mesh.element, **extra)))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
     return target
 
@@ -324,7 +338,11 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     field_dtype = np.float32 if settings.precision == "float32" else np.float64
     resumable = resume_digest(scene, model_digest)
     checkpoint_file = out_dir / "results.checkpoint.h5"
-    found = partial_digest(partial) if partial.is_file() else None
+    empty = partial.is_file() and not checkpoint_file.is_file()
+    if empty:  # stopped before its first checkpoint: nothing was kept
+        log(f"simulate: note: {partial.name} holds no checkpoint (its run stopped before the first); starting over")
+        partial.unlink()
+    found = partial_digest(partial, checkpoint_file) if partial.is_file() else None
     resuming = resume and found == resumable
     if partial.is_file() and not resuming:
         if force:
@@ -338,7 +356,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         else:
             raise InputError(partial, "results.h5.partial", "an unfinished run is here: continue it with "
                              "--resume, or start over with --force")
-    elif resume and not partial.is_file():
+    elif resume and not partial.is_file() and not empty:
         log(f"simulate: no {partial.name} to resume; starting from step 0")
 
     def output(writer, step, t):

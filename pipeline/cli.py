@@ -136,9 +136,9 @@ _HDF5_ERRNO = re.compile(r"filename = '([^']*)'.*?errno = (\d+)", re.S)
 
 
 def _final_name(path: str) -> str:
-    """The file a temporary ``.NAME.tmp-PID`` was to become (what the user knows)."""
-    m = re.fullmatch(r"\.(.+)\.tmp-\d+", os.path.basename(path))
-    return os.path.join(os.path.dirname(path), m.group(1)) if m else path
+    """The file a temporary ``.NAME.tmp-PID`` (or a file in such a folder) was to become (what the user knows)."""
+    parts = [re.sub(r"^\.(.+?)(\.old)?\.tmp-\d+$", r"\1", p) for p in path.split(os.sep)]
+    return os.sep.join(parts)
 
 
 def io_failure(exc: BaseException) -> str | None:
@@ -147,10 +147,12 @@ def io_failure(exc: BaseException) -> str | None:
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in _IO_ERRNOS:
-            where = _final_name(str(exc.filename)) if exc.filename else "?"
-            return f"{where}: {os.strerror(exc.errno)} (errno {exc.errno})"
         m = _HDF5_ERRNO.search(str(exc))
+        if isinstance(exc, OSError) and exc.errno in _IO_ERRNOS and (exc.filename or not m):
+            where = _final_name(str(exc.filename)) if exc.filename else "?"
+            if exc.filename2 and _final_name(str(exc.filename2)) != where:  # a rename: both names
+                where = f"{where} -> {_final_name(str(exc.filename2))}"
+            return f"{where}: {os.strerror(exc.errno)} (errno {exc.errno})"
         if m and int(m.group(2)) in _IO_ERRNOS:
             return f"{_final_name(m.group(1))}: {os.strerror(int(m.group(2)))} (errno {m.group(2)})"
         exc = exc.__cause__ or exc.__context__

@@ -7,6 +7,9 @@ e.g. ``steak.yaml: solver.dt: must be > 0, got -0.01``. A complete example with 
 
 from __future__ import annotations
 
+import importlib.util
+
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -29,7 +32,8 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, check_regular_file, segments_in
 from simulate.model import Material
-from simulate.settings import ANALYSES, COUPLINGS, DEVICES, FAILURE_POLICIES, PRECISIONS, SolverSettings
+from simulate.settings import (ANALYSES, COUPLINGS, DEVICES, FAILURE_POLICIES, MULTIGRID_SMOOTHING, PRECISIONS,
+                               PRECONDITIONERS, SolverSettings)
 
 #: element formulations (simulate.hex8.element_stiffness)
 ELEMENTS = ("hex8", "hex8-bbar")
@@ -207,7 +211,9 @@ def load_yaml(path: Path, text: str):
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else "<file>"
-        problem = _short_text(getattr(exc, "problem", None) or exc, 160)
+        problem = getattr(exc, "problem", None) or exc
+        context = getattr(exc, "context", None)  # "expected a single document in the stream", ...
+        problem = _short_text(f"{context}, {problem}" if context and getattr(exc, "problem", None) else problem, 160)
         raise InputError(path, where, f"not valid YAML: {problem}") from None
     except RecursionError:
         raise InputError(path, "<file>", f"nested more than {MAX_YAML_DEPTH} levels deep") from None
@@ -241,7 +247,10 @@ class _Section:
     def allow(self, keys) -> None:
         for k in self.data:
             if k not in keys:
-                self.fail(f"unknown key (allowed: {', '.join(sorted(map(str, keys)))})", k)
+                hint = _did_you_mean(k, keys)  # with a close match, the list of every key would only bury it
+                known = ("every key: workflows/scenes/reference.yaml" if hint
+                         else f"allowed: {', '.join(sorted(map(str, keys)))}")
+                self.fail(f"unknown key{hint} ({known})", k)
 
     def has(self, k) -> bool:
         return k in self.data and self.data[k] is not None
@@ -315,6 +324,17 @@ class _Section:
         return _vec3(self, k, self.data[k], positive)
 
 
+def _did_you_mean(key, keys) -> str:
+    """``; did you mean 'materials'?`` for a key close to an allowed one (a typo, or the wrong case), else ''."""
+    import difflib
+
+    names = sorted(map(str, keys))
+    text = str(key)
+    same_case = [n for n in names if n.lower() == text.lower()]
+    close = same_case or difflib.get_close_matches(text, names, n=1, cutoff=0.75)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
 def _as_number(v) -> float | None:
     """A YAML number; also '1.0e6'-style text, which YAML 1.1 (PyYAML) reads as a string."""
     if isinstance(v, bool):
@@ -353,15 +373,22 @@ def load_scene(path: Path | str) -> Scene:
     check_regular_file(path, "<file>", "scene file")
     try:
         text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise InputError(path, "<file>", "scene file is not UTF-8 text") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(path, "<file>", f"scene file is not UTF-8 text (byte {exc.start}: "
+                         f"{exc.object[exc.start:exc.start + 1]!r}; save it as UTF-8)") from None
     except OSError as exc:  # EACCES, EIO: checked as a regular file, still not readable
         raise InputError(path, "<file>", f"scene file cannot be read: {exc.strerror or exc}") from None
     data = load_yaml(path, text)
+    if data is None:  # an empty file, or only comments
+        raise InputError(path, "<file>", "the scene file is empty: a scene needs at least volume: and materials: "
+                         "(every key: workflows/scenes/reference.yaml)")
+    if not isinstance(data, dict):
+        raise InputError(path, "<top>", f"a scene is a mapping of sections (volume:, materials:, solver:, ...), "
+                         f"got a {type(data).__name__}: {_short(data)}")
     top = _Section(path, data, "")
     top.allow(TOP_KEYS)
     name = top.string("name", default=path.stem)
-    if any(c in name for c in "/\\") or name in (".", ".."):
+    if any(c in name for c in "/\\") or name in (".", "..") or not name.isprintable():
         top.fail(f"must be a plain name (used as a folder), got {_short(name)}", "name")
 
     volume = _volume(top.sub("volume"), path)
@@ -452,6 +479,7 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
             if not whole or len(s) != 3:
                 sec.fail(f"must be 3 positive integers, got {_short(s)}", "size")
             size = tuple(s)
+        _check_phantom_size(sec, name, size)
         return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction, unit=unit)
     if sec.has("size"):
         sec.fail("size is for phantoms only", "size")
@@ -459,6 +487,33 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
     if not p.is_absolute():
         p = scene_path.parent / p
     return VolumeSpec(path=p, spacing=spacing, origin=origin, direction=direction, unit=unit)
+
+
+def _check_phantom_size(sec: _Section, name: str, size) -> None:
+    """Refuse a phantom over the memory guard at load time, before any voxel is allocated."""
+    from preprocess.volume import format_bytes, max_voxels, memory_limit_bytes
+    from workflows.phantoms import default_size, phantom_bytes
+
+    size = size if size is not None else default_size(name)
+    voxels, need, limit = size[0] * size[1] * size[2], phantom_bytes(name, size), memory_limit_bytes()
+    if need > limit:  # need >= 4 bytes a voxel: also every size over HEXCUT_MAX_VOXELS
+        huge = need >= 10**300  # beyond a float: no number to print
+        sec.fail(f"a {name} phantom of {_short_text('x'.join(map(str, size)))} = "
+                 f"{'over 1e+299' if huge else f'{voxels:.4g}'} voxels would need "
+                 f"{'over 1e+300 bytes' if huge else format_bytes(need)} to build, over the memory limit of "
+                 f"{format_bytes(limit)} (4 bytes x HEXCUT_MAX_VOXELS = {max_voxels()}): use a smaller size or raise "
+                 "HEXCUT_MAX_VOXELS", "size")
+
+
+#: label values as volumes hold them (int32 voxels, preprocess.volume.make_volume)
+LABEL_RANGE = (-(2**31), 2**31 - 1)
+
+
+def _voxel_label(sec: _Section, key, v: int) -> int:
+    lo, hi = LABEL_RANGE
+    if not lo <= v <= hi:
+        sec.fail(f"label {_short(v)} is out of range for a voxel value (labels are int32: {lo} to {hi})", key)
+    return v
 
 
 class _LabelNames:
@@ -473,13 +528,15 @@ class _LabelNames:
         if isinstance(v, bool):
             sec.fail(f"a label is an integer or a segment name, got {_short(v)}", key)
         if isinstance(v, int):
-            return v
+            return _voxel_label(sec, key, v)
         if isinstance(v, str) and v.strip().lstrip("-").isdigit():
             if len(v.strip()) > 30:  # int() refuses 4300 digits; a label is a voxel value of at most 64 bits
                 sec.fail(f"label {_short(v.strip())} is out of range for a voxel value", key)
-            return int(v)
+            return _voxel_label(sec, key, int(v))
         if isinstance(v, str) and v in self.by_name:
             return self.by_name[v].label
+        if isinstance(v, str) and _as_number(v) is not None:  # '1.5' from a CSV cell: no segment name
+            sec.fail(f"a label is an integer (a voxel value) or a segment name, got {_short(v)}", key)
         if isinstance(v, str):
             names = ", ".join(sorted(self.by_name)) or "none: the volume file names no segments"
             sec.fail(f"no segment named {_short(v)} (segments: {_short_text(names, 2 * QUOTE_LIMIT)})", key)
@@ -507,6 +564,9 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
         if not table.is_absolute():
             table = path.parent / table
         check_regular_file(table, "materials", "label table file")
+        if table.resolve() == path.resolve():
+            top.fail("the label table is this scene file itself: give a .csv or .yaml table of materials",
+                     "materials")
         rows = [(_Section(table, None, where), key, fields) for where, key, fields in read_label_table(table)]
     else:
         sec = top.sub("materials")
@@ -574,7 +634,11 @@ def _preprocess(top: _Section, labels: _LabelNames, boundary: BoundaryConditions
         if name not in ops.OPERATION_NAMES:
             e.fail(f"unknown operation (one of {', '.join(ops.OPERATION_NAMES)})", name)
         p = e.sub(name)
-        out.append(_operation(name, p, labels, boundary))
+        # allow_vanish, for every operation: a label it removes entirely is a note, not an error
+        allow_vanish = p.boolean("allow_vanish", False)
+        p.data = {k: v for k, v in p.data.items() if k != "allow_vanish"}
+        op = _operation(name, p, labels, boundary)
+        out.append(dataclasses.replace(op, allow_vanish=True) if allow_vanish else op)
     return tuple(out)
 
 
@@ -631,29 +695,41 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
             p.fail("needs boundary.fixed or boundary.displacement entries: it drops the pieces none of them "
                    "touches (here: every piece)")
         return ops.RemoveUnheld(boundary=boundary)
-    p.allow({"spacing"})
+    p.allow({"spacing", "unit"})
     if p.data.get("spacing", "isotropic") == "isotropic":
+        if p.has("unit"):
+            p.fail("a unit goes with a spacing number; isotropic takes the finest axis' spacing", "unit")
         return ops.Resample(spacing=None)
-    return ops.Resample(spacing=p.number("spacing", gt=0.0))
+    unit = p.choice("unit", ("m", "mm", "um")) if p.has("unit") else None  # None: the volume's unit
+    return ops.Resample(spacing=p.number("spacing", gt=0.0), unit=unit)
 
 
 def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
                "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
-               "load_step_halving", "anderson_depth"})
+               "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "reproducible"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
         sec.fail("give steps or t_end, not both", "t_end")
     if sec.has("t_end"):
         t_end = sec.number("t_end", gt=0.0)
-        steps = max(1, int(round(t_end / dt)))
+        if t_end < dt * (1 - 1e-9):
+            sec.fail(f"{t_end:g} s is shorter than one step (dt {dt:g} s): raise t_end or lower dt", "t_end")
+        ratio = t_end / dt
+        if not math.isfinite(ratio):  # t_end 1e300, dt 1e-300: int(round(inf)) would raise OverflowError
+            sec.fail(f"{t_end:g} s over dt {dt:g} s is more steps than a number holds", "t_end")
+        steps = _check_steps(sec, "t_end", int(round(ratio)) if ratio < 2**62 else ratio)
     else:
-        steps = sec.integer("steps", d.steps, ge=1)
+        steps = _check_steps(sec, "steps", sec.integer("steps", d.steps, ge=1))
     ray = sec.sub("rayleigh")
     ray.allow({"alpha", "beta"})
     precision = sec.choice("precision", PRECISIONS, d.precision)
+    preconditioner = sec.choice("preconditioner", PRECONDITIONERS, d.preconditioner)
+    if preconditioner == "amg" and importlib.util.find_spec("pyamg") is None:
+        sec.fail("amg needs pyamg, which is not installed here (it is in requirements.txt); use multigrid",
+                 "preconditioner")
     return SolverSettings(
         analysis=sec.choice("analysis", ANALYSES, d.analysis),
         corotational=sec.boolean("corotational", d.corotational),
@@ -669,7 +745,10 @@ def _solver(sec: _Section) -> SolverSettings:
         anderson_depth=sec.integer("anderson_depth", d.anderson_depth, ge=0),
         on_failure=sec.choice("on_failure", FAILURE_POLICIES, d.on_failure),
         precision=precision,
+        preconditioner=preconditioner,
+        multigrid_smoothing=sec.choice("multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing),
         device=sec.choice("device", DEVICES, d.device),
+        reproducible=sec.boolean("reproducible", d.reproducible),
         coupling=sec.choice("coupling", COUPLINGS, d.coupling),
         overlap_layers=sec.integer("overlap_layers", d.overlap_layers, ge=1),
         coupling_iterations=sec.integer("coupling_iterations", d.coupling_iterations, ge=0),
@@ -677,6 +756,26 @@ def _solver(sec: _Section) -> SolverSettings:
         coupling_memory=sec.integer("coupling_memory", d.coupling_memory, ge=0),
         coupling_warmup=sec.integer("coupling_warmup", d.coupling_warmup, ge=0),
     )
+
+
+#: memory a step's records take at least: its series row in results.h5, read back whole by the post stage, and
+#: its entry in report.json (about 550 bytes of JSON and a dict of 15 floats while it is built)
+STEP_RECORD_BYTES = 1024
+
+
+def _check_steps(sec: _Section, key: str, steps) -> int:
+    """Refuse a step count whose per-step records would not fit the memory guard (steps: 1e12 would run for
+    ever, its series growing until memory or disk runs out). The guard is never below its default: a small
+    HEXCUT_MAX_VOXELS, set to keep volumes small, does not shorten runs."""
+    from preprocess.volume import DEFAULT_MAX_VOXELS, format_bytes, memory_limit_bytes
+
+    need, limit = steps * STEP_RECORD_BYTES, max(memory_limit_bytes(), 4 * DEFAULT_MAX_VOXELS)
+    if need > limit:
+        sec.fail(f"{steps:.4g} steps would need about {format_bytes(need)} for their per-step records (results.h5 "
+                 f"series, report.json; {STEP_RECORD_BYTES} bytes a step), over the memory limit of "
+                 f"{format_bytes(limit)} (4 bytes x HEXCUT_MAX_VOXELS): use fewer steps (a larger dt) or raise "
+                 "HEXCUT_MAX_VOXELS", key)
+    return int(steps)
 
 
 def _curve(sec: _Section, k) -> LoadCurve:

@@ -30,8 +30,9 @@ def read_label_table(path: Path) -> list[tuple[str, object, object]]:
     suffix = path.suffix.lower()
     try:
         text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError:
-        raise InputError(path, "<file>", "label table is not UTF-8 text") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(path, "<file>", f"label table is not UTF-8 text (byte {exc.start}: "
+                         f"{exc.object[exc.start:exc.start + 1]!r}; save it as UTF-8)") from None
     if suffix == ".csv":
         return _csv_rows(path, text)
     if suffix in (".yaml", ".yml"):
@@ -45,8 +46,13 @@ def read_label_table(path: Path) -> list[tuple[str, object, object]]:
 def _csv_rows(path: Path, text: str) -> list[tuple[str, object, object]]:
     from pipeline.scene import _short
 
+    if not text.strip():
+        raise InputError(path, "<file>", f"label table is empty; its first line names the columns: {','.join(COLUMNS)}")
     reader = csv.DictReader(text.splitlines())
     header = [h.strip() for h in (reader.fieldnames or [])]
+    if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
+        raise InputError(path, "header", f"one column {_short(header[0])}: separate the columns with commas "
+                         f"({','.join(COLUMNS)})")
     if "label" not in header:
         raise InputError(path, "header", f"needs a 'label' column; columns are {', '.join(COLUMNS)}")
     unknown = [h for h in header if h not in COLUMNS]

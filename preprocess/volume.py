@@ -60,7 +60,6 @@ def format_bytes(n: float) -> str:
         if n < 1024.0:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1024.0
-    n /= 1024.0
     return f"{n:.1f} PiB" if n < 1e6 else f"{n:.3g} PiB"
 
 
@@ -97,6 +96,11 @@ def check_regular_file(path, field_name: str = "volume.path", what: str = "file"
         kind = next((name for test, name in _FILE_KINDS if test(st.st_mode)), "not a plain file")
         via = f", through a symlink to {os.path.realpath(path)[:80]}" if os.path.islink(path) else ""
         raise InputError(shown, field_name, f"is not a regular file ({kind}{via}); give the path of a file")
+    try:  # a regular file: opening it cannot block
+        os.close(os.open(path, os.O_RDONLY))
+    except OSError as exc:  # EACCES (chmod 000): the input's problem, exit 2, not a failing environment
+        raise InputError(shown, field_name, f"{what} cannot be read: {exc.strerror or exc} "
+                         f"(errno {exc.errno})") from None
 
 
 def _short_data(path, shape, dtype, want: int, have: int, where: str = "") -> InputError:
@@ -105,6 +109,70 @@ def _short_data(path, shape, dtype, want: int, have: int, where: str = "") -> In
     return InputError(path, "volume.path", f"the header says {'x'.join(map(str, shape))} voxels of {np.dtype(dtype)} "
                       f"= {want} bytes of data, but the file holds {have} bytes{where} (truncated, or a header "
                       "that lies about its size)")
+
+
+#: bytes a compressed payload may decompress to beyond its header's count where the format tolerates more (a
+#: NIfTI's trailing bytes, NRRD's ``byte skip: -1``) before it is refused as a bomb or a lying header
+DECOMPRESS_SLACK = 1 << 16
+
+
+def _decompressed_size(path, source: Path, start: int, codec: str, bound: int, line_skip: int = 0) -> int:
+    """How many bytes the ``codec`` (gzip, bzip2) stream in ``source`` from byte ``start`` (after ``line_skip``
+    lines) decompresses to, counted no further than ``bound + 1``: each call's output is capped, so a compression
+    bomb costs neither memory nor time beyond ``bound``. gzip members that follow one another all count, as gzip
+    reads them. Damaged data is an InputError naming ``path``."""
+    import bz2
+
+    have, chunk_size = 0, 1 << 20
+    try:
+        with open(source, "rb") as f:
+            f.seek(start)
+            for _ in range(line_skip):
+                f.readline()
+            if codec == "bzip2":
+                d = bz2.BZ2Decompressor()
+                while have <= bound and not d.eof:
+                    data = f.read(chunk_size) if d.needs_input else b""
+                    if d.needs_input and not data:
+                        break
+                    have += len(d.decompress(data, bound + 1 - have))
+                return have
+            d, pending = zlib.decompressobj(zlib.MAX_WBITS | 16), b""
+            while have <= bound:
+                if not pending:
+                    pending = f.read(chunk_size)
+                    if not pending:
+                        break
+                have += len(d.decompress(pending, bound + 1 - have))
+                pending = d.unconsumed_tail
+                if d.eof:  # another gzip member may follow
+                    pending = d.unused_data + pending
+                    while len(pending) < 2 and (more := f.read(chunk_size)):
+                        pending += more
+                    if pending[:2] != b"\x1f\x8b":
+                        break
+                    d = zlib.decompressobj(zlib.MAX_WBITS | 16)
+    except (zlib.error, OSError, EOFError) as exc:
+        raise InputError(path, "volume.path", f"the compressed data is corrupted: {_one_line(exc)}") from None
+    return have
+
+
+def _check_decompressed(path, shape, dtype, codec: str, source: Path, start: int, want: int, skip: int = 0,
+                        slack: int = 0, line_skip: int = 0) -> None:
+    """The compressed payload must decompress to ``skip + want`` bytes (up to ``slack`` more where the format
+    allows it), checked before any reader decompresses it: more is a compression bomb or a lying header, and is
+    refused after ``skip + want + slack + 1`` bytes; less is a truncated file or a lying header."""
+    bound = skip + want + slack
+    have = _decompressed_size(path, source, start, codec, bound, line_skip)
+    if have > bound:
+        parts = [f"{skip} before the data"] * bool(skip) + [f"{want} of data"] + [f"{slack} to spare"] * bool(slack)
+        sum_of = f" ({' + '.join(parts)})" if len(parts) > 1 else ""
+        raise InputError(path, "volume.path", f"the header says {'x'.join(map(str, shape))} voxels of "
+                         f"{np.dtype(dtype)} = {want} bytes of data, but its {codec} data decompresses to more than "
+                         f"{bound} bytes{sum_of}; decompression stopped there (a compression bomb, or a header that "
+                         "lies about its size)")
+    if have < skip + want:
+        raise _short_data(path, shape, dtype, want, max(0, have - skip), "once decompressed")
 
 
 @dataclass(frozen=True)
@@ -188,6 +256,8 @@ def read_image(path: Path, field_name: str = "volume.path") -> Image:
     if suffix not in readers:
         known = ", ".join(supported_suffixes())
         raise InputError(path, field_name, f"unsupported format {suffix!r}; use one of {known}")
+    if path.stat().st_size == 0:  # before a reader says "StopIteration" or "file signature not found"
+        raise InputError(path, field_name, "the file is empty (0 bytes)")
     try:
         return readers[suffix](path)
     except InputError:
@@ -242,6 +312,7 @@ def read_volume(path: Path, spacing=None, origin=None, direction=None, field_nam
     """
     path = Path(path)
     image = read_image(path, field_name)
+    source = "volume.unit" if unit else "the file" if image.unit else "none: metres"
     unit = unit or image.unit or "m"
     scale = UNITS[unit]
     suffix = suffix_of(path)
@@ -257,7 +328,8 @@ def read_volume(path: Path, spacing=None, origin=None, direction=None, field_nam
     org = None if org is None else _vector(org, path, "origin") * scale
     return make_volume(image.array, sp, org, dirn, path=path, segments=image.segments, space=image.space,
                        provenance={"source": str(path), "format": suffix, "sha256": file_sha256(path),
-                                   "unit": unit, "unit_declared_by_file": image.unit, "metres_per_unit": scale})
+                                   "unit": unit, "unit_declared_by_file": image.unit, "unit_source": source,
+                                   "metres_per_unit": scale})
 
 
 def make_volume(labels, spacing, origin=None, direction=None, path: Path | str = "<volume>",
@@ -392,6 +464,8 @@ def _read_nifti(path: Path) -> Image:
         have = path.stat().st_size - offset
         if have < want:
             raise _short_data(path, shape, dtype, want, max(0, have), f"after its {offset}-byte header")
+    else:  # .nii.gz: the whole file is one gzip stream, header included; nibabel would read only `want` bytes
+        _check_decompressed(path, shape, dtype, "gzip", path, 0, want, skip=offset, slack=DECOMPRESS_SLACK)
     try:
         data = np.asanyarray(img.dataobj).reshape(shape)
     except (OSError, ValueError, EOFError) as exc:  # a gzipped payload shorter than the header says
@@ -433,6 +507,12 @@ def _read_nrrd(path: Path) -> Image:
     want = int(np.prod(sizes, dtype=np.int64)) * (dtype.itemsize if dtype is not None else 1)
     skips = int(header.get("byteskip", header.get("byte skip", 0))), int(header.get("lineskip",
                                                                               header.get("line skip", 0)))
+    codec = {"gzip": "gzip", "gz": "gzip", "bzip2": "bzip2", "bz2": "bzip2"}.get(str(header.get("encoding")))
+    if dtype is not None and codec is not None and skips[0] >= -1 and skips[1] >= 0:
+        # pynrrd decompresses all of it before comparing sizes: a bomb of 8^3 voxels filled memory
+        source, start = (data_path, 0) if data_file is not None else (path, data_start)
+        _check_decompressed(path, sizes, dtype, codec, source, start, want, skip=max(skips[0], 0),
+                            slack=DECOMPRESS_SLACK if skips[0] == -1 else 0, line_skip=skips[1])
     if dtype is not None and header.get("encoding") == "raw" and skips == (0, 0):
         start = 0 if data_file is not None else data_start
         have = (data_path if data_file is not None else path).stat().st_size - start
@@ -689,10 +769,23 @@ def _npy_header(path: Path, fp, what: str = "") -> tuple[tuple[int, ...], np.dty
     return tuple(int(s) for s in shape), dtype, fp.tell()
 
 
+def _refuse_objects(path: Path, dtype: np.dtype) -> None:
+    """An array of Python objects is a pickle: never loaded (and never a label map)."""
+    if dtype.hasobject:
+        raise InputError(path, "labels", f"labels must be integers, got {_short_dtype(dtype)} (Python objects: "
+                         "a pickled array, not read)")
+
+
+def _short_dtype(dtype: np.dtype) -> str:
+    text = str(dtype)
+    return text if len(text) <= 80 else f"{text[:77]}..."
+
+
 def _read_numpy(path: Path) -> Image:
     if path.suffix.lower() == ".npy":
         with open(path, "rb") as f:
             shape, dtype, offset = _npy_header(path, f)
+        _refuse_objects(path, dtype)
         _check_size(path, shape, dtype.itemsize)  # any number of dimensions, before anything is read
         want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
         have = path.stat().st_size - offset
@@ -708,6 +801,7 @@ def _read_numpy(path: Path) -> Image:
         info = data.zip.getinfo(key + ".npy")
         with data.zip.open(info) as member:
             shape, dtype, offset = _npy_header(path, member, f" (member {key}.npy)")
+        _refuse_objects(path, dtype)
         _check_size(path, shape, dtype.itemsize)
         want = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
         have = info.file_size - offset
@@ -730,8 +824,11 @@ def _read_hdf5(path: Path) -> Image:
         raise InputError(path, "volume.path", f"the file is truncated: its header says {int(m[2])} bytes, the "
                          f"file holds {int(m[1])} bytes") from None
     with f:
-        if "labels" not in f or not isinstance(f["labels"], h5py.Dataset):
-            raise InputError(path, "labels", "HDF5 file has no 'labels' dataset")
+        if "labels" not in f:
+            held = ", ".join(sorted(f)[:10]) or "nothing"
+            raise InputError(path, "labels", f"HDF5 file has no 'labels' dataset (it holds: {held[:160]})")
+        if not isinstance(f["labels"], h5py.Dataset):
+            raise InputError(path, "labels", "'labels' is an HDF5 group, not a dataset: the label array goes there")
         d = f["labels"]
         _check_size(path, d.shape or (), d.dtype.itemsize)  # any number of dimensions, before anything is read
         labels = d[()]

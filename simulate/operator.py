@@ -11,6 +11,12 @@ stiffness part is C^T K_R C (C the constraint interpolation): the masked x is ex
 hanging nodes, multiplied element by element, and the hanging rows of the product are gathered
 back onto their masters (M is the row-sum lumped C^T M C).
 
+Every sum over elements or hanging rows is bit-reproducible (issue 13): the element products write
+their corners into the mesh's one corner buffer and each node sums its own in a fixed order
+(simulate.kernels.elastic.NodeIncidence; ElementData owns it and shares it with the float32 data of
+SinglePrecisionOperator), and hanging-node forces go to their masters one thread per master.
+``ElementData(deterministic=False)`` scatters with float atomics instead, to measure what this costs.
+
 The simulation holds one ElementData in float64 (the state's, for residuals) and, for
 ``precision: float32``, an operator on float32 vectors over it for the float32 iterations of
 simulate.kernels.pcg.JacobiPCG.solve_reliable: :class:`SinglePrecisionOperator` (everything in float32,
@@ -24,17 +30,21 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from simulate.kernels.elastic import elastic_kernels, mixed_kernels
+from simulate.kernels.elastic import NodeIncidence, elastic_kernels, mixed_kernels
 from simulate.kernels.precision import rotations_to_single, scaled_to_single
 from simulate.model import Constraints
 
 
 class ElementData:
-    """Per-element and per-node arrays of the warped-stiffness product in one precision."""
+    """Per-element and per-node arrays of the warped-stiffness product in one precision.
+
+    ``incidence``: the mesh's node -> (element, corner) CSR and corner buffer, made here when None (data of
+    another precision over the same mesh passes its own to share it). ``deterministic`` (default): node sums
+    in a fixed order, bit-reproducible; False: float atomics (their order varies on CUDA)."""
 
     def __init__(self, scalar, device, hexes: wp.array, material: wp.array, scale: np.ndarray,
                  K_ref: np.ndarray, nodal_mass: np.ndarray, constraints: Constraints, c_mass: float,
-                 c_stiff: float):
+                 c_stiff: float, incidence: NodeIncidence | None = None, deterministic: bool = True):
         self.scalar = scalar
         self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
         self.k = k = elastic_kernels(scalar)
@@ -54,12 +64,32 @@ class ElementData:
                           device=dev)
         self.constraints = constraints
         self.n_hanging = constraints.count
+        self.n_masters = 0
         if self.n_hanging:
             self.c_node = wp.array(constraints.node.astype(np.int32), dtype=wp.int32, device=dev)
             self.c_row_ptr = wp.array(constraints.row_ptr.astype(np.int32), dtype=wp.int32, device=dev)
             self.c_master = wp.array(constraints.master.astype(np.int32), dtype=wp.int32, device=dev)
             self.c_weight = wp.array(constraints.weight.astype(self.np_dtype), dtype=scalar, device=dev)
+            # C^T by master: master_ptr rows over (hanging node, weight) in hanging-row order
+            rows = np.repeat(np.arange(self.n_hanging), np.diff(constraints.row_ptr))
+            order = np.argsort(constraints.master, kind="stable")
+            masters, counts = np.unique(constraints.master[order], return_counts=True)
+            self.n_masters = len(masters)
+            self.c_masters = wp.array(masters.astype(np.int32), dtype=wp.int32, device=dev)
+            self.c_master_ptr = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), dtype=wp.int32,
+                                         device=dev)
+            self.c_master_hanging = wp.array(constraints.node[rows[order]].astype(np.int32), dtype=wp.int32,
+                                             device=dev)
+            self.c_master_weight = wp.array(constraints.weight[order].astype(self.np_dtype), dtype=scalar, device=dev)
         self.c_mass, self.c_stiff = float(c_mass), float(c_stiff)
+        self.deterministic = bool(deterministic)
+        if incidence is None:
+            incidence = NodeIncidence(hexes.numpy(), self.n_nodes, dev)
+        if incidence.device != dev or incidence.n_elements != self.n_elements or incidence.n_nodes != self.n_nodes:
+            raise ValueError("ElementData: the incidence is of another mesh or device")
+        self.incidence = incidence
+        if self.deterministic:
+            incidence.parts(scalar)  # the corner buffer now, not first inside a captured CUDA graph
         self.ones = self.vec3(np.ones((self.n_nodes, 3)))
         self._diag = self.vec3(np.zeros((self.n_nodes, 3)))
 
@@ -75,16 +105,46 @@ class ElementData:
 
     def gather(self, f: wp.array) -> None:
         """f <- C^T f: hanging nodes' forces to their masters (no-op without hanging nodes)."""
-        if self.n_hanging:
+        if not self.n_hanging:
+            return
+        if self.deterministic:
+            wp.launch(self.k.constraint_gather_masters, dim=self.n_masters, device=self.device,
+                      inputs=[f, self.c_masters, self.c_master_ptr, self.c_master_hanging, self.c_master_weight])
+            wp.launch(self.k.constraint_clear, dim=self.n_hanging, device=self.device, inputs=[f, self.c_node])
+        else:
             wp.launch(self.k.constraint_gather, dim=self.n_hanging, device=self.device,
                       inputs=[f, self.c_node, self.c_row_ptr, self.c_master, self.c_weight])
+
+    def stiffness_product(self, p: wp.array, mask: wp.array, R: wp.array, out: wp.array, mixed: bool = False) -> None:
+        """out = sum_e s_e R_e K_e R_e^T (mask * p)_e (out overwritten). ``mixed``: p, mask and R in float32, the
+        arithmetic and out in float64 (this data must be float64; simulate.kernels.elastic.mixed_kernels)."""
+        k = mixed_kernels() if mixed else self.k
+        inputs = [p, mask, self.hexes, self.material, self.scale, self.K_table, R]
+        if self.deterministic:
+            parts = self.incidence.parts(self.scalar)
+            wp.launch(k.stiffness_corners, dim=self.n_elements, device=self.device, inputs=[*inputs, parts])
+            self.incidence.gather(parts, out)
+        else:
+            out.zero_()
+            wp.launch(k.stiffness_apply, dim=self.n_elements, device=self.device, inputs=[*inputs, out])
+
+    def stiffness_diagonal(self, out: wp.array) -> None:
+        """out = diag(K_R) = sum_e s_e diag(R_e K_e R_e^T) per node (out overwritten)."""
+        k = self.k
+        if self.deterministic:
+            parts = self.incidence.parts(self.scalar)
+            wp.launch(k.diagonal_corners, dim=self.n_elements, device=self.device,
+                      inputs=[self.material, self.scale, self.K_table, self.R, parts])
+            self.incidence.gather(parts, out)
+        else:
+            out.zero_()
+            wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=self.device,
+                      inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, out])
 
     def jacobi_inverse(self, mask: wp.array, out: wp.array) -> None:
         """out = 1 / diag(c_mass M + c_stiff K_R) on the DoFs where mask > 0, 1 elsewhere."""
         k = self.k
-        self._diag.zero_()
-        wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=self.device,
-                  inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, self._diag])
+        self.stiffness_diagonal(self._diag)
         wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=self.device,
                   inputs=[self._diag, self.mass, mask, k.scalar(self.c_mass), k.scalar(self.c_stiff), out])
 
@@ -104,16 +164,13 @@ class WarpedStiffnessOperator:
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         d, k = self.data, self.data.k
-        self._scatter.zero_()
         if d.n_hanging:
             wp.launch(k.masked_copy, dim=d.n_nodes, device=d.device, inputs=[x, self.mask, self._expanded])
             d.expand(self._expanded)
-            wp.launch(k.stiffness_apply, dim=d.n_elements, device=d.device,
-                      inputs=[self._expanded, d.ones, d.hexes, d.material, d.scale, d.K_table, d.R, self._scatter])
+            d.stiffness_product(self._expanded, d.ones, d.R, self._scatter)
             d.gather(self._scatter)
         else:
-            wp.launch(k.stiffness_apply, dim=d.n_elements, device=d.device,
-                      inputs=[x, self.mask, d.hexes, d.material, d.scale, d.K_table, d.R, self._scatter])
+            d.stiffness_product(x, self.mask, d.R, self._scatter)
         wp.launch(k.operator_finalize, dim=d.n_nodes, device=d.device,
                   inputs=[x, x, self._scatter, d.mass, self.mask, k.scalar(d.c_mass), k.scalar(d.c_stiff),
                           k.scalar(1.0), k.scalar(0.0), out])
@@ -150,19 +207,15 @@ class MixedPrecisionOperator:
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         d, km, dev = self.data, self.km, self.data.device
-        self._scatter.zero_()
         if d.n_hanging:
             # the masked x onto the hanging nodes (weights 1/2, 1/4: exact in float32)
             wp.launch(self.k32.masked_copy, dim=d.n_nodes, device=dev, inputs=[x, self.mask, self._expanded])
             wp.launch(self.k32.constraint_expand, dim=d.n_hanging, device=dev,
                       inputs=[self._expanded, d.c_node, d.c_row_ptr, d.c_master, self._c_weight])
-            wp.launch(km.stiffness_apply, dim=d.n_elements, device=dev,
-                      inputs=[self._expanded, self._ones32, d.hexes, d.material, d.scale, d.K_table, self.R,
-                              self._scatter])
+            d.stiffness_product(self._expanded, self._ones32, self.R, self._scatter, mixed=True)
             d.gather(self._scatter)
         else:
-            wp.launch(km.stiffness_apply, dim=d.n_elements, device=dev,
-                      inputs=[x, self.mask, d.hexes, d.material, d.scale, d.K_table, self.R, self._scatter])
+            d.stiffness_product(x, self.mask, self.R, self._scatter, mixed=True)
         wp.launch(km.finalize, dim=d.n_nodes, device=dev,
                   inputs=[x, self._scatter, d.mass, self.mask, wp.float64(d.c_mass), wp.float64(d.c_stiff), out])
 
@@ -182,7 +235,7 @@ class SinglePrecisionOperator:
         self.data = data
         self.single = ElementData(wp.float32, data.device, data.hexes, data.material, data.scale.numpy(),
                                   data.K_table.numpy(), data.mass.numpy(), data.constraints, data.c_mass,
-                                  data.c_stiff)
+                                  data.c_stiff, incidence=data.incidence, deterministic=data.deterministic)
         self.mask = self.single.vec3(mask)
         self._op = WarpedStiffnessOperator(self.single, self.mask)
         self.n = data.n_nodes

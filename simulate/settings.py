@@ -8,6 +8,15 @@ ANALYSES = ("dynamic", "static")
 PRECISIONS = ("float32", "float64")
 DEVICES = ("auto", "cpu", "cuda")
 COUPLINGS = ("monolithic", "hybrid")
+#: the PCG's preconditioner: the inverse diagonal, a geometric multigrid V-cycle (simulate.preconditioner), or
+#: pyamg smoothed aggregation with the rigid-body modes as a V-cycle (simulate.amg; pyamg on the host)
+PRECONDITIONERS = ("jacobi", "multigrid", "amg")
+MULTIGRID_SMOOTHING = ("auto", "on", "off")
+#: multigrid_smoothing auto: on for a stiffness contrast (largest E / smallest E) of at least this, on meshes
+#: up to this many elements (the host assembly needs about 14 KB each). Measured (bench_multigrid, 27k
+#: elements, one-voxel layer): trilinear 10 / 54 / 55 iterations at contrast 1 / 1e4 / 1e6, smoothed 9 / 18 / 19
+SMOOTHING_AUTO_CONTRAST = 100.0
+SMOOTHING_AUTO_ELEMENTS = 60_000
 #: what a step whose solve did not converge does: stop the run (keeping the last good state as a
 #: resumable partial), record it and go on with a warning, or record it and go on quietly
 FAILURE_POLICIES = ("error", "warn", "continue")
@@ -31,7 +40,15 @@ class SolverSettings:
     anderson_depth: int = 5  #: static co-rotational: fixed-point iterates Anderson mixing combines (0: plain)
     on_failure: str = "error"  #: FAILURE_POLICIES: a solve that did not converge stops the run, or is marked
     precision: str = "float32"
+    preconditioner: str = "multigrid"  #: PRECONDITIONERS (the hybrid's domain solves use Jacobi either way)
+    #: MULTIGRID_SMOOTHING: smooth the multigrid's prolongations (operator-dependent interpolation across
+    #: stiffness jumps; assembles the fine operator on the host); auto: SMOOTHING_AUTO_CONTRAST and _ELEMENTS
+    multigrid_smoothing: str = "auto"
     device: str = "auto"
+    #: sum every node's element contributions in a fixed order (bit-identical runs on CUDA); False scatters
+    #: them with float atomics: measured on an H100 at 1M elements, the float32 product 0.174 ms instead of
+    #: 0.408 ms, and two runs differ in the last bits (the CPU is bit-identical either way)
+    reproducible: bool = True
     coupling: str = "monolithic"  #: "hybrid": sub-domains solved apart, coupled through the EFG overlap
     overlap_layers: int = 2  #: element rings on each side of an interface that form the overlap
     coupling_iterations: int = 20  #: most coupling iterations per solve (each one more domain-parallel solve)

@@ -24,13 +24,17 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
 from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
-from simulate.kernels.pcg import CONVERGED, ITERATION_CAP, NON_FINITE, STAGNATION, JacobiPCG, inner_product
+from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
+                                  inner_product)
 from simulate.model import Model
+from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.settings import SolverSettings
+from simulate.preconditioner import MultigridPreconditioner, estimate_lambda_max
+from simulate.settings import SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
 NONLINEAR_CAP = "nonlinear_cap"  #: the co-rotational fixed point did not settle in nonlinear_iterations
@@ -71,12 +75,56 @@ class SolveResult:
         return self.reason == CONVERGED
 
 
+#: what Warp's native library prints on stderr at initialisation when it finds no CUDA driver
+CUDA_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp() -> str:
+    """Initialise Warp (once; again is a no-op) and return the CUDA-driver warning it gave, if any.
+
+    Warp's native library probes for a CUDA driver at ``wp.init()`` whatever device a run uses, and without
+    one prints ``Warp CUDA warning: Could not find or load the NVIDIA CUDA driver ...`` straight to file
+    descriptor 2, which no ``wp.config`` setting silences (warp-lang 1.19). So the initialisation runs with fd 2
+    caught: everything else Warp printed is passed on, and the warning goes to the caller, which says it only
+    where it matters (a run that asked for cuda), not on every CPU run."""
+    import os
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2: nothing to keep clean
+        wp.init()
+        return ""
+    with tempfile.TemporaryFile() as caught:
+        try:
+            os.dup2(caught.fileno(), 2)
+            wp.init()
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        text = caught.read().decode("utf-8", errors="replace")
+    lines = text.splitlines(keepends=True)
+    warning = " ".join(line.strip() for line in lines if CUDA_DRIVER_WARNING in line)
+    rest = "".join(line for line in lines if CUDA_DRIVER_WARNING not in line)
+    if rest:
+        sys.stderr.write(rest)
+        sys.stderr.flush()
+    return warning
+
+
 def pick_device(requested: str) -> str:
+    """The Warp device for ``solver.device`` (auto, cpu, cuda), Warp initialised for it."""
+    driver_warning = init_warp()
     if requested == "cpu":
         return "cpu"
     if requested == "cuda":
         if not wp.is_cuda_available():
-            raise RuntimeError("solver.device is 'cuda' but no CUDA device is available")
+            why = " (Warp could not find or load the NVIDIA CUDA driver)" if driver_warning else ""
+            raise RuntimeError(f"solver.device is 'cuda' but no CUDA device is available{why}")
         return "cuda:0"
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
@@ -133,7 +181,7 @@ class Simulation:
         self.c_mass, self.c_stiff = self._coefficients()
         K_ref = model.reference_stiffness()
         self.ops = ElementData(wp.float64, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
-                               self.c_mass, self.c_stiff)
+                               self.c_mass, self.c_stiff, deterministic=settings.reproducible)
         self.R = self.ops.R  #: element rotations (float64), shared with the float64 operator
         self.scale, self.K_table, self.mass = self.ops.scale, self.ops.K_table, self.ops.mass
         self.free = vec(free_mask)  #: 0 on prescribed DoFs
@@ -160,7 +208,31 @@ class Simulation:
 
         self._A = WarpedStiffnessOperator(self.ops, self.independent)
         self._A_raw = WarpedStiffnessOperator(self.ops, self.ops.ones)
-        check_every = 8 if dev.is_cuda else 1
+        self._jacobi64 = JacobiPreconditioner(self._inv_diag)
+        #: the multigrid hierarchy (rest state, host); its device cycles are made per precision when first used
+        self.hierarchy: Hierarchy | AmgHierarchy | None = None  #: "amg": pyamg's (simulate.amg)
+        if settings.preconditioner == "multigrid":
+            present = np.unique(mesh.material)
+            moduli = np.array([model.materials[i].E for i in present])
+            contrast = float(moduli.max() / moduli.min()) if moduli.size else 1.0
+            smooth = settings.multigrid_smoothing == "on" or (
+                settings.multigrid_smoothing == "auto" and contrast >= SMOOTHING_AUTO_CONTRAST
+                and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
+            self.hierarchy = build_hierarchy(
+                mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
+                c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff, smooth=smooth)
+        elif settings.preconditioner == "amg":
+            self.hierarchy = build_amg_hierarchy(
+                mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
+                c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
+        self._cycles: dict = {}
+        if self.hierarchy is not None:
+            # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
+            # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
+            self.ops.jacobi_inverse(self.independent, self._inv_diag)
+            self._fine_lambda = estimate_lambda_max(self._A, self._jacobi64, self.n_nodes, self.k.vec3, dev)
+        # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
+        check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
         self._check_every = check_every
         self._pcg64 = None  # made when a solve first stands on the float64 rung (120 B per node)
         self.float32_iterations = settings.precision == "float32"  #: PCG iterations on float32 vectors
@@ -171,8 +243,9 @@ class Simulation:
         self._independent_np = independent
         self._inner_ops: dict = {}
         if self.float32_iterations:
-            self._pcg32 = JacobiPCG(self.n_nodes, wp.float32, dev, check_every=check_every)
+            self._pcg32 = PCG(self.n_nodes, wp.float32, dev, check_every=check_every)
             self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
+            self._jacobi32 = JacobiPreconditioner(self._inv_diag32)
         self.coupling = self._build_coupling()
         if self.coupling is not None:  # the coupling's interface memory needs float64 responses
             self.precision_rung = len(PRECISION_RUNGS) - 1
@@ -245,9 +318,31 @@ class Simulation:
         if self.settings.corotational:
             element_rotations(self.X, self.u, self.hexes, self.scale, self.G_ref, self.R, tol=1e-12)
         element_forces(self.X, self.u, self.v, self.hexes, self.material, self.scale, self.K_table, self.R,
-                       self.f_int, self.kv, self._elem_energy)
+                       self.f_int, self.kv, self._elem_energy, incidence=self.ops.incidence,
+                       deterministic=self.ops.deterministic)
         if self._inner is not None:
             self._inner.copy_rotations(self.R)
+        if self.settings.corotational:
+            for cycle in self._cycles.values():
+                cycle.update_rotations(self.R)
+
+    def _preconditioner(self, rung: int):
+        """The preconditioner of the PCG on ``rung`` (PRECISION_RUNGS index): Jacobi, or the multigrid cycle
+        over that rung's operator (made when first used, after the step has set the Jacobi diagonal)."""
+        float64 = rung >= len(PRECISION_RUNGS) - 1
+        jacobi = self._jacobi64 if float64 else self._jacobi32
+        if self.hierarchy is None:
+            return jacobi
+        cycle = self._cycles.get(rung)
+        if cycle is None:
+            operator = self._A if float64 else self._inner
+            make = AmgPreconditioner if isinstance(self.hierarchy, AmgHierarchy) else MultigridPreconditioner
+            cycle = self._cycles[rung] = make(
+                self.hierarchy, operator, jacobi, wp.float64 if float64 else wp.float32, self.device,
+                fine_lam_max=self._fine_lambda)
+            if self.settings.corotational:
+                cycle.update_rotations(self.R)
+        return cycle
 
     def _reactions(self, out: wp.array, dv_over_dt: float | None) -> None:
         """out = what the supports push with on the prescribed DoFs (zero elsewhere): f_int - f_ext, plus
@@ -281,7 +376,8 @@ class Simulation:
             return SolveResult(0, 0.0, CONVERGED)
         total, refinements = 0, 0
         while self._inner is not None:
-            res = self._pcg32.solve_reliable(self._inner, self._inv_diag32, lambda y_, out: self._residual(b, y_, out),
+            res = self._pcg32.solve_reliable(self._inner, self._preconditioner(self.precision_rung),
+                                             lambda y_, out: self._residual(b, y_, out),
                                              y, self._r, b_norm, tol, cap - total)
             total += res.iterations
             refinements += 1
@@ -293,7 +389,7 @@ class Simulation:
                         f"({res.reason}) at a float64 residual of {res.relative_residual:.2e}")
         rel = np.inf
         for _restart in range(_RESTARTS):
-            res = self._pcg.solve(self._A, self._inv_diag, b, y, tol, cap - total)
+            res = self._pcg.solve(self._A, self._preconditioner(len(PRECISION_RUNGS) - 1), b, y, tol, cap - total)
             total += res.iterations
             refinements += 1
             self._residual(b, y, self._r)
@@ -308,10 +404,10 @@ class Simulation:
         return SolveResult(total, rel, reason, refinements)
 
     @property
-    def _pcg(self) -> JacobiPCG:
+    def _pcg(self) -> PCG:
         """The float64 PCG (the float64 rung, the hybrid's domain solves)."""
         if self._pcg64 is None:
-            self._pcg64 = JacobiPCG(self.n_nodes, wp.float64, self.device, check_every=self._check_every)
+            self._pcg64 = PCG(self.n_nodes, wp.float64, self.device, check_every=self._check_every)
         return self._pcg64
 
     @property
@@ -331,6 +427,7 @@ class Simulation:
         """The current rung stopped paying: the rest of the run stands on the next one."""
         self.precision_rung += 1
         self._inner_ops.clear()
+        self._cycles = {r: c for r, c in self._cycles.items() if r >= self.precision_rung}
         nxt = PRECISION_RUNGS[self.precision_rung]
         self.notes.append(f"{why}; the run goes on with {nxt} products" + (
             " (float64 PCG)" if nxt == "float64" else " of float32 vectors"))
@@ -508,6 +605,16 @@ class Simulation:
             converged=not failure, failure=failure, prescribed_work=self.prescribed_work, refinements=refinements,
         )
 
+    def preconditioner(self):
+        """The preconditioner the next linear solve uses (Jacobi, or the multigrid cycle of its precision)."""
+        return self._preconditioner(self.precision_rung)
+
+    @property
+    def capture_failures(self) -> list[str]:
+        """Why blocks of PCG iterations could not be captured as CUDA graphs (empty when they all were)."""
+        solvers = [self._pcg64] + ([self._pcg32] if self.float32_iterations else [])
+        return [msg for pcg in solvers if pcg is not None for msg in pcg.capture_failures]
+
     def rewind(self) -> None:
         """Undo the last step (after a failed one: the state it started from is the last good one)."""
         if self._snap is None:
@@ -544,6 +651,7 @@ class Simulation:
         if precision_rung is not None and self.float32_iterations:
             self.precision_rung = int(precision_rung)
             self._inner_ops.clear()
+            self._cycles.clear()
         if guess is not None:
             self._y.assign(np.ascontiguousarray(guess, dtype=np.float64))
         self._set_external(self.time, self.f_ext)

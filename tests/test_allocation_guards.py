@@ -4,7 +4,8 @@ with exit 2 and one line `hexcut: error: FILE: FIELD: ...` that says how much me
 traceback, within seconds, without reading the data: a 2-D or 4-D file of 2e9 voxels (a sparse file, or a
 header over a small body), FIFOs and devices as volumes, headers that lie about their size,
 `mesh.coarsen: 1000`, a label value of 2^31 - 1 under the octree, `close`/`open` radii of 13 and 300,
-`resample` to a tiny spacing. Peak memory (ru_maxrss of the child) is asserted too."""
+`resample` to a tiny spacing, compression bombs (gzip/bzip2 NRRD, .nii.gz), phantom sizes. Peak memory
+(ru_maxrss of the child) is asserted too."""
 
 import os
 import resource
@@ -38,18 +39,37 @@ def _limit_memory():  # preexec_fn: the child gets 2 GiB of address space, as a 
     resource.setrlimit(resource.RLIMIT_AS, (LIMIT, LIMIT))
 
 
-def hexcut(*args, cwd: Path, timeout: float = 60.0):
+#: `python -m pipeline ARGS` that writes its own peak RSS (VmHWM, which exec resets) to $HEXCUT_TEST_PEAK at exit:
+#: ru_maxrss of a child forked from pytest starts at pytest's own size (hundreds of MiB after test_mni152)
+OWN_PEAK = """\
+import atexit, os, runpy, sys
+def _peak():
+    with open("/proc/self/status") as f:
+        kib = next(line.split()[1] for line in f if line.startswith("VmHWM:"))
+    with open(os.environ["HEXCUT_TEST_PEAK"], "w") as f:
+        f.write(kib)
+atexit.register(_peak)
+sys.argv[0] = "hexcut"
+runpy.run_module("pipeline", run_name="__main__", alter_sys=True)
+"""
+
+
+def hexcut(*args, cwd: Path, timeout: float = 60.0, own_peak: bool = False):
     """Run `python -m pipeline ARGS` under the memory limit: (exit code, stderr lines, seconds, peak RSS bytes).
-    A child still running after ``timeout`` (a hang) is killed and reported as exit code None."""
+    A child still running after ``timeout`` (a hang) is killed and reported as exit code None. ``own_peak``:
+    the child's own peak RSS, without what it inherited from this process at fork (OWN_PEAK)."""
     env = {k: v for k, v in os.environ.items() if k != "HEXCUT_MAX_VOXELS"}
     env.update(PYTHONPATH=str(ROOT), WARP_CACHE_PATH=str(ROOT / ".warp-cache"), OPENBLAS_NUM_THREADS="1",
                OMP_NUM_THREADS="1")
     import subprocess
 
     err_path = cwd / f"stderr-{time.monotonic_ns()}.txt"
+    peak_path = cwd / f"peak-{time.monotonic_ns()}.txt"
+    env["HEXCUT_TEST_PEAK"] = str(peak_path)
+    launch = ["-c", OWN_PEAK] if own_peak else ["-m", "pipeline"]
     t0 = time.perf_counter()
     with open(err_path, "wb") as err:
-        p = subprocess.Popen([sys.executable, "-m", "pipeline", *map(str, args)], cwd=cwd, env=env,
+        p = subprocess.Popen([sys.executable, *launch, *map(str, args)], cwd=cwd, env=env,
                              stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err,
                              preexec_fn=_limit_memory)
         while True:
@@ -65,6 +85,8 @@ def hexcut(*args, cwd: Path, timeout: float = 60.0):
     p.returncode = os.waitstatus_to_exitcode(status)
     seconds = time.perf_counter() - t0
     lines = [line for line in err_path.read_text(errors="replace").splitlines() if not line.startswith("Warp")]
+    if own_peak:
+        return p.returncode, lines, seconds, int(peak_path.read_text()) * 1024
     return p.returncode, lines, seconds, usage.ru_maxrss * 1024
 
 
@@ -358,3 +380,146 @@ def test_the_memory_limit_itself_lets_a_normal_run_through(tmp_path):
         rc, err, seconds, rss = hexcut(stage, scene, "--out", tmp_path / "out", cwd=tmp_path)
         assert rc == 0, err
     assert (tmp_path / "out" / "model.h5").is_file()
+
+
+# ------------------------------------------------------------------------------------- compression bombs
+BOMB_BYTES = 200_000_000  #: what the bomb decompresses to: 200 MB of zeros from a ~200 KB file
+BOMB_RSS = 200 << 20  #: the refusal stays near the CLI's own 70-100 MiB; decompressing it took 413 MiB
+
+
+def _deflate(*parts: bytes, zeros: int = 0) -> bytes:
+    """One gzip member of ``parts`` followed by ``zeros`` zero bytes, compressed a MiB at a time."""
+    import zlib
+
+    c = zlib.compressobj(9, zlib.DEFLATED, zlib.MAX_WBITS | 16)
+    out = [c.compress(b"".join(parts))]
+    block = bytes(1 << 20)
+    for start in range(0, zeros, len(block)):
+        out.append(c.compress(block[: min(len(block), zeros - start)]))
+    return b"".join(out) + c.flush()
+
+
+def _nrrd_head(sizes, encoding: str) -> bytes:
+    return (f"NRRD0004\ntype: short\ndimension: 3\nsizes: {' '.join(map(str, sizes))}\nencoding: {encoding}\n"
+            "endian: little\nspace units: \"mm\" \"mm\" \"mm\"\n\n").encode()
+
+
+def _nifti_head(shape) -> bytes:
+    import nibabel as nib
+
+    h = nib.Nifti1Header()
+    h.set_data_shape(shape)
+    h.set_data_dtype(np.int16)
+    h.set_xyzt_units("mm")
+    h["vox_offset"] = 352
+    return h.binaryblock + bytes(4)
+
+
+def nrrd_gzip_bomb(path: Path) -> None:
+    path.write_bytes(_nrrd_head((8, 8, 8), "gzip") + _deflate(zeros=BOMB_BYTES))
+
+
+def nrrd_bzip2_bomb(path: Path) -> None:
+    import bz2
+
+    c = bz2.BZ2Compressor(9)
+    block = bytes(1 << 20)
+    body = b"".join(c.compress(block) for _ in range(BOMB_BYTES // len(block))) + c.flush()
+    path.write_bytes(_nrrd_head((8, 8, 8), "bzip2") + body)
+
+
+def nifti_gzip_bomb(path: Path) -> None:
+    # the 8^3 voxels nibabel would read are an honest block of label 1: before, the 200 MB after them were
+    # never looked at and the file read as a valid volume
+    path.write_bytes(_deflate(_nifti_head((8, 8, 8)), np.ones(512, "<i2").tobytes(), zeros=BOMB_BYTES))
+
+
+def nrrd_gzip_huge_header(path: Path) -> None:
+    path.write_bytes(_nrrd_head((10000, 10000, 10000), "gzip") + _deflate(zeros=1 << 20))
+
+
+def nifti_gzip_huge_header(path: Path) -> None:
+    path.write_bytes(_deflate(_nifti_head((10000, 10000, 10000)), zeros=1 << 20))
+
+
+BOMBS = {  # (file name, writer, what the line must say)
+    "gzip .nrrd, 8^3 claimed, 200 MB": ("vol.nrrd", nrrd_gzip_bomb, (
+        "8x8x8 voxels of int16 = 1024 bytes of data, but its gzip data decompresses to more than 1024 bytes",
+        "decompression stopped there (a compression bomb")),
+    "bzip2 .nrrd, 8^3 claimed, 200 MB": ("vol.nrrd", nrrd_bzip2_bomb, (
+        "8x8x8 voxels of int16 = 1024 bytes of data, but its bzip2 data decompresses to more than 1024 bytes",
+        "a compression bomb")),
+    ".nii.gz, 8^3 claimed, 200 MB": ("vol.nii.gz", nifti_gzip_bomb, (
+        "8x8x8 voxels of int16 = 1024 bytes of data, but its gzip data decompresses to more than 66912 bytes "
+        "(352 before the data + 1024 of data + 65536 to spare)", "a compression bomb")),
+    "gzip .nrrd claiming 10^12 voxels": ("vol.nrrd", nrrd_gzip_huge_header, (
+        ": labels: 10000x10000x10000 = 1000000000000 voxels exceed the limit", "would need 1.8 TiB to read")),
+    ".nii.gz claiming 10^12 voxels": ("vol.nii.gz", nifti_gzip_huge_header, (
+        ": labels: 10000x10000x10000 = 1000000000000 voxels exceed the limit", "would need 1.8 TiB to read")),
+}
+
+
+@pytest.mark.parametrize("case", list(BOMBS))
+def test_a_compression_bomb_is_refused_before_it_is_decompressed(case, tmp_path):
+    # pynrrd decompresses the whole payload before it compares sizes (a bomb of any size fills memory first);
+    # nibabel reads only what the header says (the rest passed unseen). Now the header's byte count bounds the
+    # decompression, checked against the memory limit first
+    name, write, needles = BOMBS[case]
+    write(tmp_path / name)
+    assert (tmp_path / name).stat().st_size < 2 << 20  # a small file
+    rc, err, seconds, rss = hexcut("preprocess", scene_file(tmp_path, name), "--out", tmp_path / "out", cwd=tmp_path,
+                                   own_peak=True)
+    assert rc == 2 and len(err) == 1 and err[0].startswith(f"hexcut: error: {tmp_path / name}: "), (rc, err)
+    for needle in needles:
+        assert needle in err[0], (needle, err[0])
+    assert seconds < SECONDS and rss < BOMB_RSS, (seconds, rss / 2**20)
+    print(f"{seconds:.2f} s, peak RSS {rss / 2**20:.0f} MiB: {err[0]}")
+
+
+def test_an_honest_compressed_volume_still_reads_and_decompresses_once_bounded(tmp_path):
+    # the control: gzip and bzip2 NRRD and .nii.gz of the right size read as before, through the CLI
+    import nrrd
+
+    labels = np.zeros((30, 20, 10), np.int16)
+    labels[2:28, 2:18, 2:8] = 1
+    for name, write in (("g.nrrd", lambda p: nrrd.write(str(p), labels, {"encoding": "gzip"}, index_order="F")),
+                        ("b.nrrd", lambda p: nrrd.write(str(p), labels, {"encoding": "bzip2"}, index_order="F")),
+                        ("n.nii.gz", lambda p: vf.write_labels(p, labels))):
+        write(tmp_path / name)
+        rc, err, _, _ = hexcut("preprocess", scene_file(tmp_path, name), "--out", tmp_path / name.split(".")[0],
+                               cwd=tmp_path)
+        assert rc == 0, (name, err)
+        from preprocess.volume import read_volume
+
+        assert np.array_equal(read_volume(tmp_path / name.split(".")[0] / "volume.h5").labels, labels), name
+
+
+# ------------------------------------------------------------------------------- phantoms sized by the scene
+PHANTOM_SCENE = """\
+volume: {{phantom: {name}, size: {size}, spacing: [0.001, 0.001, 0.001]}}
+materials:
+  1: {{E: 1.0e5, nu: 0.3, density: 1000}}
+  2: {{E: 1.0e5, nu: 0.3, density: 1000}}
+  3: {{E: 1.0e5, nu: 0.3, density: 1000}}
+solver: {{dt: 0.01, steps: 1, device: cpu}}
+"""
+
+
+@pytest.mark.parametrize("name, size, needles", [
+    ("block", [100000, 100000, 100000], ("a block phantom of 100000x100000x100000 = 1e+15 voxels would need "
+                                         "3.6 PiB to build, over the memory limit of 1.0 GiB (4 bytes x "
+                                         "HEXCUT_MAX_VOXELS = 268435456)",)),
+    ("steak", [20000, 20000, 1], ("a steak phantom of 20000x20000x1 = 4e+08 voxels would need 16.4 GiB",)),
+    # under the voxel limit, but the steak's float64 outline grids of 6000 x 6000 would take 1.3 GiB
+    ("steak", [6000, 6000, 1], ("a steak phantom of 6000x6000x1 = 3.6e+07 voxels would need 1.5 GiB",)),
+    # beyond a float (before: exit 3, "ValueError: Maximum allowed dimension exceeded")
+    ("block", [10**400, 1, 1], ("= over 1e+299 voxels would need over 1e+300 bytes to build",)),
+], ids=["block-100000^3", "steak-20000x20000x1", "steak-6000x6000x1", "block-10^400"])
+def test_a_phantom_size_over_the_memory_limit_is_refused_before_any_voxel_is_allocated(name, size, needles,
+                                                                                       tmp_path):
+    # before: exit 3, "internal error: MemoryError: Unable to allocate 3.55 PiB for an array with shape
+    # (100000, 100000, 100000)"; a size that fits the address space would have been allocated and filled
+    scene = tmp_path / "scene.yaml"
+    scene.write_text(PHANTOM_SCENE.format(name=name, size=size))
+    refused(tmp_path, scene, "preprocess", f"{scene}: volume.size: ", *needles, "use a smaller size or raise "
+            "HEXCUT_MAX_VOXELS")

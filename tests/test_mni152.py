@@ -55,7 +55,7 @@ def test_mni152_indentation_end_to_end(tissues, tmp_path):
     text = (text.replace("../data/mni152_tissues.nii.gz", str(tissues))
             .replace("../tables/mni152_tissues.csv",
                      str(Path(mni152.__file__).parent / "tables" / "mni152_tissues.csv"))
-            .replace("spacing: 0.004", "spacing: 0.008").replace("dt: 0.5 ", "dt: 1.0 ").replace("steps: 2", "steps: 1")
+            .replace("spacing: 4}", "spacing: 8}").replace("dt: 0.5 ", "dt: 1.0 ").replace("steps: 2", "steps: 1")
             .replace("device: auto", "device: cpu"))
     (tmp_path / "mni.yaml").write_text(text)
     scene = load_scene(tmp_path / "mni.yaml")

@@ -183,20 +183,36 @@ def test_dynamic_scene_notes_the_free_piece_and_runs(tmp_path):
     assert (tmp_path / "out" / "results.h5").exists()
 
 
-@pytest.mark.parametrize("op", ["keep: {largest: 1}", "keep: {largest: 1, connectivity: 6}", "remove_unheld",
-                                "remove_unheld: {}"])
+@pytest.mark.parametrize("op", ["keep: {largest: 1, allow_vanish: true}",
+                                "keep: {largest: 1, connectivity: 6, allow_vanish: true}",
+                                "remove_unheld: {allow_vanish: true}"])
 def test_keep_and_remove_unheld_make_the_static_scene_run(op, tmp_path):
+    # the small block is all of label 2 (bone), which has a material: removing it takes allow_vanish
     r, err = _cli(tmp_path, preprocess=f"preprocess:\n  - {op}\n")
     assert r.returncode == 0, r.stderr[-2000:]
     assert "simulate: the mesh is 1 connected piece: 1 held" in r.stdout, r.stdout
+    name = op.split(":")[0]
+    assert (f"preprocess: note: preprocess[0].{name} removed label 2 entirely (12 voxels before it; "
+            "allow_vanish: true)") in r.stdout, r.stdout
     prov = json.loads((tmp_path / "out" / "preprocess.json").read_text())
     record = prov["operations"][0]
-    assert record["operation"] == op.split(":")[0]
+    assert record["operation"] == name and record["labels_vanished"] == [2]
     assert record["changes"] == {"2->0": 12} and record["label_counts_after"] == {"0": 96, "1": 160}
     if op.startswith("remove_unheld"):
-        assert record["parameters"] == {"held_by": ["boundary.fixed[0]: face xmin"]}
+        assert record["parameters"] == {"held_by": ["boundary.fixed[0]: face xmin"], "allow_vanish": True}
     else:
         assert record["parameters"]["largest"] == 1
+
+
+@pytest.mark.parametrize("op", ["keep: {largest: 1}", "remove_unheld", "remove_unheld: {}"])
+def test_keep_and_remove_unheld_that_remove_a_material_label_entirely_are_refused(op, tmp_path):
+    r, err = _cli(tmp_path, preprocess=f"preprocess:\n  - {op}\n")
+    assert r.returncode == 2 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert err[0].startswith(f"hexcut: error: {tmp_path / 'scene.yaml'}: preprocess[0].{op.split(':')[0]}: "
+                             "removes label 2 (bone) entirely (12 voxels before it), but the scene gives it a "
+                             "material: "), err
+    assert err[0].endswith("or set allow_vanish: true on this operation to accept that"), err
+    assert not (tmp_path / "out" / "volume.h5").exists()
 
 
 def test_remove_unheld_judges_selections_in_world_coordinates():

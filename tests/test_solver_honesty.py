@@ -71,13 +71,15 @@ def test_pcg_reports_the_iteration_cap_and_a_breakdown():
 
 
 def test_a_capped_static_solve_is_not_converged():
-    # the issue's case: 40x4x4 cantilever, max_iterations 5: 0.1% of the deflection, once reported as success
+    # the issue's case: 40x4x4 cantilever, max_iterations 5 of Jacobi-PCG: 0.1% of the deflection, once reported
+    # as success; multigrid gets closer in 5 iterations (3e-4) but still short of the tolerance
     model = _beam()
     rb = _tip_load(model)
     for precision in ("float64", "float32"):
-        u, stats = _solve(model, rb, _static(precision, 1e-8, max_iterations=5))
-        assert not stats.converged and stats.failure == ITERATION_CAP, precision
-        assert stats.residual > 0.1
+        for preconditioner, residual_above in (("jacobi", 0.1), ("multigrid", 1e-5)):
+            u, stats = _solve(model, rb, _static(precision, 1e-8, max_iterations=5, preconditioner=preconditioner))
+            assert not stats.converged and stats.failure == ITERATION_CAP, (precision, preconditioner)
+            assert stats.residual > residual_above
 
 
 # ------------------------------------------------------------------------------- float32 = float64's answer
@@ -266,9 +268,9 @@ def test_on_failure_error_stops_with_one_line_and_keeps_a_resumable_partial(tmp_
     assert len(err) == 1 and "step 1" in err[0] and "max_iterations (5)" in err[0] and "residual" in err[0]
     assert "Traceback" not in err[0]
     assert not (out / "results.h5").exists()
-    with h5py.File(out / "results.h5.partial") as f:
+    with h5py.File(out / "results.h5.partial") as f, h5py.File(out / "results.checkpoint.h5") as c:
         assert f.attrs["complete"] == False  # noqa: E712
-        assert f["checkpoint"].attrs["step"] == 0  # the last good state: before the failed step
+        assert c["checkpoint"].attrs["step"] == 0  # the last good state: before the failed step
         assert not f["series/converged"][0]
     # the user raises the cap and continues from the partial
     scene.write_text(SCENE.format(cap=5000, extra=""))

@@ -53,3 +53,18 @@ def steak(size=(40, 28, 8)) -> np.ndarray:
 
 
 PHANTOMS = {"bar": bar, "beams": beams, "block": block, "steak": steak}
+
+
+def default_size(name: str) -> tuple[int, int, int]:
+    return tuple(PHANTOMS[name].__defaults__[0])
+
+
+def phantom_bytes(name: str, size) -> int:
+    """Peak bytes building phantom ``name`` of ``size`` voxels takes (Python ints: no overflow), so a scene's
+    ``size`` is checked against the memory limit before anything is allocated: the int32 labels, and for the
+    steak its (nx, ny) float64 outline grids (x, y, radius and their masks: about 40 bytes a column)."""
+    nx, ny, nz = (int(n) for n in size)
+    need = 4 * nx * ny * nz
+    if name == "steak":
+        need += 40 * nx * ny
+    return need

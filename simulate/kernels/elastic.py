@@ -2,8 +2,23 @@
 
 Element-centric storage (paper Section 5.1): an element holds its 8 node ids, a material id that
 selects a reference stiffness in ``K_table`` (M, 8, 8) of 3x3 blocks, and a size factor ``scale``
-(stiffness scales with edge length, centre gradients with its inverse). No global matrix exists:
-products scatter element contributions to nodes with atomic adds.
+(stiffness scales with edge length, centre gradients with its inverse). No global matrix exists.
+
+Products are bit-reproducible (issue 13): pass 1 (one thread per element) writes each element's 8
+corner contributions into a corner buffer, pass 2 (one thread per node, ``corner_gather``) sums a
+node's entries in the fixed order of the mesh's node -> (element, corner) CSR, :class:`NodeIncidence`.
+Float atomics summed in whatever order the threads came (on CUDA 44,955 of 46,875 displacement entries
+differed between two identical 3-step runs on an H100); the atomic kernels stay, behind
+``deterministic=False``, to measure what the gather costs. Hanging-node forces go to their masters the
+same way (one thread per master, ``constraint_gather_masters``).
+
+Memory added per mesh, computed from the array sizes (not measured: wp.get_mempool_used_mem_current needs
+a CUDA device): the corner buffer, 8
+vec3d = 192 B per element, shared by every product of the mesh (the float32 ones use the same memory as
+8 vec3f = 96 B), and the CSR, 8 int32 = 32 B per element plus 4 B per node (about 4 B per element on a
+voxel grid): about 228 B per element in all. Hanging nodes add ElementData's constraint rows by master:
+12 B per (hanging node, master) pair in float64 (8 in float32) and 8 B per master. The atomic path
+(``deterministic=False``) makes no corner buffer; the CSR is built either way.
 
 Kernels are built once per scalar type (float32 / float64) by :func:`elastic_kernels`; each takes
 all data as typed arguments. Twin of the NumPy reference in :mod:`simulate.corotation`.
@@ -11,11 +26,10 @@ all data as typed arguments. Twin of the NumPy reference in :mod:`simulate.corot
 Note: no ``from __future__ import annotations`` here: Warp resolves kernel annotations from the closure.
 """
 
-
-
 import functools
 from types import SimpleNamespace
 
+import numpy as np
 import warp as wp
 
 from simulate.corotation import POLAR_MAX_ITERATIONS  # the NumPy twin's cap: one number for both
@@ -62,6 +76,73 @@ def elastic_kernels(scalar) -> SimpleNamespace:
             H += wp.outer(u[hexes[e, a]], G_ref[a])
         R[e] = polar_rotation(wp.identity(n=3, dtype=scalar) + H / scale[e], iterations, tol)
 
+    @wp.func
+    def corner_product(K_table: wp.array3d(dtype=mat33), m: int, a: int, q: mat83) -> vec3:
+        # row a of the reference stiffness against the element-frame corner values: sum_b K[m, a, b] q_b
+        acc = vec3()
+        for b in range(8):
+            acc += K_table[m, a, b] @ q[b]
+        return acc
+
+    @wp.func
+    def corner_diagonal(K_table: wp.array3d(dtype=mat33), m: int, a: int, s: scalar, Re: mat33) -> vec3:
+        # corner a's share of the diagonal of s R K R^T
+        B = Re @ K_table[m, a, a] @ wp.transpose(Re)
+        return s * vec3(B[0, 0], B[1, 1], B[2, 2])
+
+    @wp.func
+    def relative_displacements(X: wp.array(dtype=vec3), u: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32),
+                               e: int, Rt: mat33) -> mat83:
+        # d_a = R^T x_a - X_a relative to node 0 (K ignores translations), split as R^T du + (R^T - I) dX, so
+        # float32 never subtracts world coordinates: the error scales with the element size, not |X|
+        Rt_minus_I = Rt - wp.identity(n=3, dtype=scalar)
+        n0 = hexes[e, 0]
+        X0 = X[n0]
+        u0 = u[n0]
+        d = mat83()
+        for a in range(8):
+            n = hexes[e, a]
+            d[a] = Rt @ (u[n] - u0) + Rt_minus_I @ (X[n] - X0)
+        return d
+
+    @wp.func
+    def element_frame(p: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32), e: int, Rt: mat33) -> mat83:
+        # q_a = R^T p_a: the element's corner values in its rotated frame
+        q = mat83()
+        for a in range(8):
+            q[a] = Rt @ p[hexes[e, a]]
+        return q
+
+    @wp.func
+    def masked_frame(p: wp.array(dtype=vec3), mask: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32), e: int,
+                     Rt: mat33) -> mat83:
+        # q_a = R^T (mask * p)_a
+        q = mat83()
+        for a in range(8):
+            n = hexes[e, a]
+            q[a] = Rt @ wp.cw_mul(mask[n], p[n])
+        return q
+
+    @wp.func
+    def corner_sum(offsets: wp.array(dtype=wp.int32), corners: wp.array(dtype=wp.int32), parts: wp.array(dtype=vec3),
+                   i: int) -> vec3:
+        # node i's sum of the element corners incident to it, in the CSR's fixed (element id) order: no atomics
+        acc = vec3()
+        for k in range(offsets[i], offsets[i + 1]):
+            acc += parts[corners[k]]
+        return acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def corner_gather(
+        offsets: wp.array(dtype=wp.int32),
+        corners: wp.array(dtype=wp.int32),
+        parts: wp.array(dtype=vec3),
+        out: wp.array(dtype=vec3),
+    ):
+        # pass 2 of the element products: one thread per node sums its incident corners (parts[8 e + a])
+        i = wp.tid()
+        out[i] = corner_sum(offsets, corners, parts, i)
+
     @wp.kernel(module="unique", enable_backward=False)
     def forces(
         X: wp.array(dtype=vec3),
@@ -76,37 +157,56 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         kv: wp.array(dtype=vec3),
         energy: wp.array(dtype=scalar),
     ):
-        # f_int = R K (R^T x - X), kv = R K R^T v, energy = 1/2 d.K d (per element).
-        # d is taken relative to node 0 (K ignores translations) and split as R^T du + (R^T - I) dX, so
-        # float32 never subtracts world coordinates: the error scales with the element size, not |X|.
+        # f_int = R K (R^T x - X), kv = R K R^T v, energy = 1/2 d.K d (per element); scattered with float atomics
         e = wp.tid()
         Re = R[e]
         Rt = wp.transpose(Re)
-        Rt_minus_I = Rt - wp.identity(n=3, dtype=scalar)
         m = material[e]
         s = scale[e]
-        n0 = hexes[e, 0]
-        X0 = X[n0]
-        u0 = u[n0]
-        d = mat83()
-        w = mat83()
-        for a in range(8):
-            n = hexes[e, a]
-            d[a] = Rt @ (u[n] - u0) + Rt_minus_I @ (X[n] - X0)
-            w[a] = Rt @ v[n]
+        d = relative_displacements(X, u, hexes, e, Rt)
+        w = element_frame(v, hexes, e, Rt)
         en = scalar(0.0)
         for a in range(8):
-            fa = vec3()
-            ga = vec3()
-            for b in range(8):
-                Kab = K_table[m, a, b]
-                fa += Kab @ d[b]
-                ga += Kab @ w[b]
+            fa = corner_product(K_table, m, a, d)
             en += wp.dot(d[a], fa)
             n = hexes[e, a]
             wp.atomic_add(f_int, n, s * (Re @ fa))
-            wp.atomic_add(kv, n, s * (Re @ ga))
+            wp.atomic_add(kv, n, s * (Re @ corner_product(K_table, m, a, w)))
         energy[e] = scalar(0.5) * s * en
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def forces_corners(
+        X: wp.array(dtype=vec3),
+        u: wp.array(dtype=vec3),
+        v: wp.array(dtype=vec3),
+        hexes: wp.array2d(dtype=wp.int32),
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        velocity: int,
+        parts: wp.array(dtype=vec3),
+        energy: wp.array(dtype=scalar),
+    ):
+        # pass 1 of the forces into one corner buffer, so in two launches: velocity 0 writes the corners of
+        # f_int = R K (R^T x - X) and energy[e] = 1/2 d.K d; velocity 1 the corners of kv = R K R^T v
+        e = wp.tid()
+        Re = R[e]
+        Rt = wp.transpose(Re)
+        m = material[e]
+        s = scale[e]
+        if velocity == 0:
+            d = relative_displacements(X, u, hexes, e, Rt)
+            en = scalar(0.0)
+            for a in range(8):
+                fa = corner_product(K_table, m, a, d)
+                en += wp.dot(d[a], fa)
+                parts[8 * e + a] = s * (Re @ fa)
+            energy[e] = scalar(0.5) * s * en
+        else:
+            w = element_frame(v, hexes, e, Rt)
+            for a in range(8):
+                parts[8 * e + a] = s * (Re @ corner_product(K_table, m, a, w))
 
     @wp.kernel(module="unique", enable_backward=False)
     def stiffness_apply(
@@ -119,21 +219,34 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         R: wp.array(dtype=mat33),
         out: wp.array(dtype=vec3),
     ):
-        # out += R K R^T (mask * p), scattered per element
+        # out += R K R^T (mask * p), scattered per element with float atomics
         e = wp.tid()
         Re = R[e]
-        Rt = wp.transpose(Re)
         m = material[e]
         s = scale[e]
-        q = mat83()
+        q = masked_frame(p, mask, hexes, e, wp.transpose(Re))
         for a in range(8):
-            n = hexes[e, a]
-            q[a] = Rt @ wp.cw_mul(mask[n], p[n])
+            wp.atomic_add(out, hexes[e, a], s * (Re @ corner_product(K_table, m, a, q)))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def stiffness_corners(
+        p: wp.array(dtype=vec3),
+        mask: wp.array(dtype=vec3),
+        hexes: wp.array2d(dtype=wp.int32),
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        parts: wp.array(dtype=vec3),
+    ):
+        # pass 1 of R K R^T (mask * p): parts[8 e + a] = element e's contribution to its corner a
+        e = wp.tid()
+        Re = R[e]
+        m = material[e]
+        s = scale[e]
+        q = masked_frame(p, mask, hexes, e, wp.transpose(Re))
         for a in range(8):
-            acc = vec3()
-            for b in range(8):
-                acc += K_table[m, a, b] @ q[b]
-            wp.atomic_add(out, hexes[e, a], s * (Re @ acc))
+            parts[8 * e + a] = s * (Re @ corner_product(K_table, m, a, q))
 
     @wp.kernel(module="unique", enable_backward=False)
     def stiffness_diagonal(
@@ -144,13 +257,29 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         R: wp.array(dtype=mat33),
         diag: wp.array(dtype=vec3),
     ):
+        # diag += diag(R K R^T), scattered with float atomics
         e = wp.tid()
         Re = R[e]
         m = material[e]
         s = scale[e]
         for a in range(8):
-            B = Re @ K_table[m, a, a] @ wp.transpose(Re)
-            wp.atomic_add(diag, hexes[e, a], s * vec3(B[0, 0], B[1, 1], B[2, 2]))
+            wp.atomic_add(diag, hexes[e, a], corner_diagonal(K_table, m, a, s, Re))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def diagonal_corners(
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        parts: wp.array(dtype=vec3),
+    ):
+        # pass 1 of diag(R K R^T)
+        e = wp.tid()
+        Re = R[e]
+        m = material[e]
+        s = scale[e]
+        for a in range(8):
+            parts[8 * e + a] = corner_diagonal(K_table, m, a, s, Re)
 
     @wp.kernel(module="unique", enable_backward=False)
     def operator_finalize(
@@ -376,6 +505,28 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         f[h] = vec3()
 
     @wp.kernel(module="unique", enable_backward=False)
+    def constraint_gather_masters(
+        f: wp.array(dtype=vec3),
+        master: wp.array(dtype=wp.int32),
+        master_ptr: wp.array(dtype=wp.int32),
+        hanging: wp.array(dtype=wp.int32),
+        weight: wp.array(dtype=scalar),
+    ):
+        # the master-side half of f <- P^T f without atomics: one thread per master adds w f[hanging] of its
+        # hanging nodes in a fixed (row) order; masters are never hanging, so no thread reads what another writes
+        j = wp.tid()
+        mj = master[j]
+        acc = f[mj]
+        for k in range(master_ptr[j], master_ptr[j + 1]):
+            acc += weight[k] * f[hanging[k]]
+        f[mj] = acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def constraint_clear(f: wp.array(dtype=vec3), node: wp.array(dtype=wp.int32)):
+        # the hanging-side half: a hanging node keeps no force once its masters took it
+        f[node[wp.tid()]] = vec3()
+
+    @wp.kernel(module="unique", enable_backward=False)
     def residual_of(b: wp.array(dtype=vec3), Ay: wp.array(dtype=vec3), mask: wp.array(dtype=vec3)):
         # Ay <- mask * (b - Ay), in place
         i = wp.tid()
@@ -393,6 +544,14 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         masked_copy=masked_copy,
         constraint_expand=constraint_expand,
         constraint_gather=constraint_gather,
+        constraint_gather_masters=constraint_gather_masters,
+        constraint_clear=constraint_clear,
+        corner_gather=corner_gather,
+        corner_sum=corner_sum,
+        corner_product=corner_product,
+        forces_corners=forces_corners,
+        stiffness_corners=stiffness_corners,
+        diagonal_corners=diagonal_corners,
         vec3=vec3,
         mat33=mat33,
         rotations=rotations,
@@ -416,6 +575,65 @@ def elastic_kernels(scalar) -> SimpleNamespace:
     )
 
 
+class NodeIncidence:
+    """Node -> incident (element, corner) CSR of a hex mesh, and the corner buffer of its two-pass products.
+
+    ``corners[offsets[i]:offsets[i + 1]]`` are the flat corners ``8 e + a`` with ``hexes[e, a] == i``, ascending, so
+    in element order. Pass 1 of a product writes element e's contribution to its corner a into ``parts[8 e + a]``
+    (one thread per element, no atomics); pass 2 (``corner_gather``) sums each node's entries in this order (one
+    thread per node), so every sum, and its rounding, is the same run to run and on every device. On the CPU the
+    order is the one the serial atomic scatter had, so the CPU results are unchanged to the bit.
+
+    The buffer is made on first use, once per mesh, in float64 (8 vec3d = 192 B per element); the float32 products
+    use the same memory as 8 vec3f. One buffer serves every product of the mesh (the float64 and float32 operators,
+    the diagonal, the forces): they run one after another on one stream, each writing all of it before it sums."""
+
+    def __init__(self, hexes: np.ndarray, n_nodes: int, device):
+        hexes = np.asarray(hexes)
+        if hexes.ndim != 2 or hexes.shape[1] != 8:
+            raise ValueError(f"NodeIncidence: hexes must be (E, 8), got {hexes.shape}")
+        flat = hexes.reshape(-1).astype(np.int64)
+        if flat.size >= 2**31:
+            raise ValueError(f"NodeIncidence: {hexes.shape[0]} elements: corner ids 8 e + a overflow int32")
+        if flat.size and (flat.min() < 0 or flat.max() >= n_nodes):
+            raise ValueError(f"NodeIncidence: node ids must lie in [0, {n_nodes})")
+        self.device = wp.get_device(device)
+        self.n_elements, self.n_nodes = int(hexes.shape[0]), int(n_nodes)
+        offsets = np.zeros(self.n_nodes + 1, np.int64)
+        np.cumsum(np.bincount(flat, minlength=self.n_nodes), out=offsets[1:])
+        self.offsets = wp.array(offsets.astype(np.int32), dtype=wp.int32, device=self.device)
+        self.corners = wp.array(np.argsort(flat, kind="stable").astype(np.int32), dtype=wp.int32, device=self.device)
+        self._parts64: wp.array | None = None
+        self._parts: dict = {}
+
+    def parts(self, scalar) -> wp.array:
+        """The (8 E,) corner buffer as vec3 of ``scalar`` (wp.float32 or wp.float64)."""
+        view = self._parts.get(scalar)
+        if view is None:
+            if self._parts64 is None:
+                self._parts64 = wp.empty(8 * self.n_elements, dtype=wp.vec3d, device=self.device)
+            if scalar == wp.float64 or self.n_elements == 0:
+                view = self._parts64 if scalar == wp.float64 else wp.empty(0, dtype=wp.vec3f, device=self.device)
+            else:
+                view = wp.array(ptr=self._parts64.ptr, dtype=wp.vec3f, shape=(8 * self.n_elements,),
+                                device=self.device, copy=False)
+                view._ref = self._parts64  # the view does not own the memory: keep its owner alive
+            self._parts[scalar] = view
+        return view
+
+    @property
+    def nbytes(self) -> int:
+        """Device bytes: the CSR (4 per corner, 4 per node + 4) and the corner buffer once made (192 per element)."""
+        parts = 0 if self._parts64 is None else self._parts64.capacity
+        return self.offsets.capacity + self.corners.capacity + parts
+
+    def gather(self, parts: wp.array, out: wp.array) -> None:
+        """Pass 2: out[i] = sum of the corner entries of node i, in element order (parts and out of one precision)."""
+        k = elastic_kernels(parts.dtype._wp_scalar_type_)
+        wp.launch(k.corner_gather, dim=self.n_nodes, device=self.device,
+                  inputs=[self.offsets, self.corners, parts, out])
+
+
 def _check_same_device(*arrays: wp.array) -> wp.Device:
     device = arrays[0].device
     for a in arrays[1:]:
@@ -436,30 +654,62 @@ def element_rotations(X, u, hexes, scale, G_ref, R, tol: float, iterations: int 
               inputs=[X, u, hexes, scale, G_ref, int(iterations), k.scalar(tol), R])
 
 
-def element_forces(X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy) -> None:
-    """Zero and fill f_int = sum_e R K (R^T x - X), kv = sum_e R K R^T v and per-element elastic energy."""
+def element_forces(X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy,
+                   incidence: NodeIncidence | None = None, deterministic: bool = True) -> None:
+    """Fill f_int = sum_e R K (R^T x - X), kv = sum_e R K R^T v and per-element elastic energy.
+
+    ``deterministic``: each node sums its elements' corners in the fixed order of ``incidence`` (the
+    :class:`NodeIncidence` of these hexes; None builds one here, a host round trip meant for one-off calls), so
+    the result is bit-reproducible; False scatters with float atomics (on CUDA their order, so the last bits,
+    vary run to run)."""
     k = elastic_kernels(scale.dtype)
+    if hexes.ndim != 2 or hexes.shape[1] != 8:
+        raise ValueError(f"hexes must be (E, 8), got {hexes.shape}")
     if K_table.ndim != 3 or K_table.shape[1:] != (8, 8):
         raise ValueError(f"K_table must be (M, 8, 8) of 3x3 blocks, got {K_table.shape}")
+    n_e, n = hexes.shape[0], f_int.shape[0]
+    if R.shape[0] != n_e or energy.shape[0] != n_e or kv.shape[0] != n:
+        raise ValueError("R and energy need one entry per element, f_int and kv one per node")
     device = _check_same_device(X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy)
-    f_int.zero_()
-    kv.zero_()
-    wp.launch(k.forces, dim=hexes.shape[0], device=device,
-              inputs=[X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy])
-
+    if not deterministic:
+        f_int.zero_()
+        kv.zero_()
+        wp.launch(k.forces, dim=n_e, device=device,
+                  inputs=[X, u, v, hexes, material, scale, K_table, R, f_int, kv, energy])
+        return
+    if incidence is None:
+        incidence = NodeIncidence(hexes.numpy(), n, device)
+    if incidence.device != device or incidence.n_elements != n_e or incidence.n_nodes != n:
+        raise ValueError("element_forces: the incidence is of another mesh or device")
+    parts = incidence.parts(k.scalar)
+    for velocity, out in ((0, f_int), (1, kv)):
+        wp.launch(k.forces_corners, dim=n_e, device=device,
+                  inputs=[X, u, v, hexes, material, scale, K_table, R, velocity, parts, energy])
+        incidence.gather(parts, out)
 
 
 @functools.cache
 def mixed_kernels() -> SimpleNamespace:
     """The warped-stiffness product for float32 vectors and rotations with float64 arithmetic.
 
-    The element product and the scatter run in float64 (K in float64: one 8x8 block table per
+    The element product and the node sums run in float64 (K in float64: one 8x8 block table per
     material, it stays in cache), and the result is rounded to float32 once per node. In float32 the
-    scatter's partial sums carry each element's rounding, and for smooth (bending) modes the element
+    partial sums carry each element's rounding, and for smooth (bending) modes the element
     forces cancel to a sum far smaller than its terms: the product's error then grows with the
     stiffness contrast and the mesh, and float32 CG stalls; rounded once at the end, the product is as
-    accurate as float32 can hold it."""
+    accurate as float32 can hold it. Pass 1 writes float64 corners; pass 2 is the float64 ``corner_gather``."""
     vec3d, mat33d, mat83d = wp.vec3d, wp.mat33d, wp.types.matrix((8, 3), wp.float64)
+    corner_product = elastic_kernels(wp.float64).corner_product
+
+    @wp.func
+    def masked_frame(p: wp.array(dtype=wp.vec3f), mask: wp.array(dtype=wp.vec3f), hexes: wp.array2d(dtype=wp.int32),
+                     e: int, Rt: mat33d) -> mat83d:
+        # q_a = R^T (mask * p)_a in float64
+        q = mat83d()
+        for a in range(8):
+            n = hexes[e, a]
+            q[a] = Rt @ vec3d(wp.cw_mul(mask[n], p[n]))
+        return q
 
     @wp.kernel(module="unique", enable_backward=False)
     def stiffness_apply(
@@ -472,21 +722,34 @@ def mixed_kernels() -> SimpleNamespace:
         R: wp.array(dtype=wp.mat33f),
         out: wp.array(dtype=vec3d),
     ):
-        # out += R K R^T (mask * p), in float64
+        # out += R K R^T (mask * p), in float64, scattered with float atomics
         e = wp.tid()
         Re = mat33d(R[e])
-        Rt = wp.transpose(Re)
         m = material[e]
         s = scale[e]
-        q = mat83d()
+        q = masked_frame(p, mask, hexes, e, wp.transpose(Re))
         for a in range(8):
-            n = hexes[e, a]
-            q[a] = Rt @ vec3d(wp.cw_mul(mask[n], p[n]))
+            wp.atomic_add(out, hexes[e, a], s * (Re @ corner_product(K_table, m, a, q)))
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def stiffness_corners(
+        p: wp.array(dtype=wp.vec3f),
+        mask: wp.array(dtype=wp.vec3f),
+        hexes: wp.array2d(dtype=wp.int32),
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=wp.float64),
+        K_table: wp.array3d(dtype=mat33d),
+        R: wp.array(dtype=wp.mat33f),
+        parts: wp.array(dtype=vec3d),
+    ):
+        # pass 1 of R K R^T (mask * p) in float64: parts[8 e + a] = element e's contribution to its corner a
+        e = wp.tid()
+        Re = mat33d(R[e])
+        m = material[e]
+        s = scale[e]
+        q = masked_frame(p, mask, hexes, e, wp.transpose(Re))
         for a in range(8):
-            acc = vec3d()
-            for b in range(8):
-                acc += K_table[m, a, b] @ q[b]
-            wp.atomic_add(out, hexes[e, a], s * (Re @ acc))
+            parts[8 * e + a] = s * (Re @ corner_product(K_table, m, a, q))
 
     @wp.kernel(module="unique", enable_backward=False)
     def finalize(
@@ -506,4 +769,4 @@ def mixed_kernels() -> SimpleNamespace:
         ones = vec3d(wp.float64(1.0), wp.float64(1.0), wp.float64(1.0))
         z[i] = wp.vec3f(wp.cw_mul(free, Ax) + wp.cw_mul(ones - free, xi))
 
-    return SimpleNamespace(stiffness_apply=stiffness_apply, finalize=finalize)
+    return SimpleNamespace(stiffness_apply=stiffness_apply, stiffness_corners=stiffness_corners, finalize=finalize)

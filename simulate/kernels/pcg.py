@@ -1,4 +1,8 @@
-"""Warp kernels of the Jacobi-preconditioned conjugate gradient method, and the solver loop.
+"""Warp kernels of the preconditioned conjugate gradient method, and the solver loop.
+
+The loop takes the operator as ``apply(x, out)`` and the preconditioner as an object with
+``apply(r, z)`` (simulate.preconditioner: Jacobi, multigrid); a bare diagonal-inverse array is taken
+as Jacobi.
 
 The scalars of the iteration live in a small float64 device array (inner products accumulate in
 float64 whatever the field precision), so an iteration launches its kernels without reading anything
@@ -39,6 +43,7 @@ _GROWTH = 1e12
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
+_DOT_BLOCK = wp.constant(DOT_BLOCK)  # the same, for kernels
 
 
 @functools.cache
@@ -46,14 +51,14 @@ def pcg_kernels(scalar) -> SimpleNamespace:
     vec3 = wp.types.vector(3, scalar)
 
     @wp.kernel(module="unique", enable_backward=False)
-    def dot_tiled(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int, out: wp.array(dtype=wp.float64),
-                  slot: int):
-        # one atomic per block: launch with dim padded to DOT_BLOCK and block_dim=DOT_BLOCK
+    def dot_tiled(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int, partials: wp.array(dtype=wp.float64)):
+        # stage 1: one partial sum per block (launch with dim padded to DOT_BLOCK and block_dim=DOT_BLOCK); a
+        # block's tile sum has a fixed order, and no atomics: the result is the same bits every run
         i = wp.tid()
         v = wp.float64(0.0)
         if i < n:
             v = wp.float64(wp.dot(a[i], b[i]))
-        wp.tile_atomic_add(out, wp.tile_sum(wp.tile(v)), offset=slot)
+        wp.tile_store(partials, wp.tile_sum(wp.tile(v)), offset=i // _DOT_BLOCK)
 
     @wp.kernel(module="unique", enable_backward=False)
     def dot_serial(a: wp.array(dtype=vec3), b: wp.array(dtype=vec3), n: int, out: wp.array(dtype=wp.float64),
@@ -65,36 +70,23 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         out[slot] = acc
 
     @wp.kernel(module="unique", enable_backward=False)
-    def start(
-        r: wp.array(dtype=vec3), inv_diag: wp.array(dtype=vec3), z: wp.array(dtype=vec3), p: wp.array(dtype=vec3)
-    ):
-        i = wp.tid()
-        zi = wp.cw_mul(inv_diag[i], r[i])
-        z[i] = zi
-        p[i] = zi
-
-    @wp.kernel(module="unique", enable_backward=False)
     def precondition(r: wp.array(dtype=vec3), inv_diag: wp.array(dtype=vec3), z: wp.array(dtype=vec3)):
         i = wp.tid()
         z[i] = wp.cw_mul(inv_diag[i], r[i])
 
     @wp.kernel(module="unique", enable_backward=False)
-    def update_x_r_z(
+    def update_x_r(
         state: wp.array(dtype=wp.float64),
         x: wp.array(dtype=vec3),
         r: wp.array(dtype=vec3),
-        z: wp.array(dtype=vec3),
         p: wp.array(dtype=vec3),
         Ap: wp.array(dtype=vec3),
-        inv_diag: wp.array(dtype=vec3),
     ):
         i = wp.tid()
         if state[_RR] > state[_ATOL_SQ] and state[_FLAG] == wp.float64(0.0):
             alpha = scalar(state[_RZ] / state[_PAP])
             x[i] = x[i] + alpha * p[i]
-            ri = r[i] - alpha * Ap[i]
-            r[i] = ri
-            z[i] = wp.cw_mul(inv_diag[i], ri)
+            r[i] = r[i] - alpha * Ap[i]
 
     @wp.kernel(module="unique", enable_backward=False)
     def update_p(state: wp.array(dtype=wp.float64), prev_rr: wp.array(dtype=wp.float64), z: wp.array(dtype=vec3),
@@ -128,8 +120,8 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         i = wp.tid()
         y[i] = y[i] + alpha * x[i]
 
-    return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial, start=start,
-                           precondition=precondition, update_x_r_z=update_x_r_z, update_p=update_p,
+    return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial,
+                           precondition=precondition, update_x_r=update_x_r, update_p=update_p,
                            check_curvature=check_curvature, count_and_shift=count_and_shift, axpy=axpy)
 
 
@@ -144,8 +136,32 @@ class PcgResult:
         return self.reason == CONVERGED
 
 
-class JacobiPCG:
-    """Preallocated PCG for ``A x = b`` with A given as ``apply(x, out)`` (out = A x) and a diagonal inverse."""
+class JacobiPreconditioner:
+    """``apply(r, z)``: z = inv_diag * r. The diagonal array is the caller's (it refreshes it per step)."""
+
+    def __init__(self, inv_diag: wp.array):
+        self.inv_diag = inv_diag
+
+    def apply(self, r: wp.array, z: wp.array) -> None:
+        diagonal_scale(self.inv_diag, r, z)
+
+
+def as_preconditioner(m):
+    """An object with ``apply(r, z)``; an array is taken as the inverse diagonal (Jacobi)."""
+    return JacobiPreconditioner(m) if isinstance(m, wp.array) else m
+
+
+def diagonal_scale(inv_diag: wp.array, r: wp.array, z: wp.array) -> None:
+    """z = inv_diag * r componentwise (the Jacobi preconditioner)."""
+    if inv_diag.shape != r.shape or r.shape != z.shape or inv_diag.device != r.device or z.device != r.device:
+        raise ValueError("diagonal_scale: inv_diag, r and z must match in shape and device")
+    k = pcg_kernels(r.dtype._wp_scalar_type_)
+    wp.launch(k.precondition, dim=r.shape[0], device=r.device, inputs=[r, inv_diag, z])
+
+
+class PCG:
+    """Preallocated PCG for ``A x = b`` with A given as ``apply(x, out)`` (out = A x) and a preconditioner
+    object with ``apply(r, z)`` (z = M^-1 r, M symmetric positive definite)."""
 
     def __init__(self, n: int, scalar, device, check_every: int = 1):
         self.k = pcg_kernels(scalar)
@@ -163,39 +179,47 @@ class JacobiPCG:
         self._x_low = wp.zeros(n, dtype=vec3, device=device)  # solve_reliable's correction since its last update
         self._high = None
         self._graphs: dict = {}
+        self.capture_failures: list[str] = []  #: why a block of iterations could not be captured as a graph
 
-    def _iterations(self, apply, inv_diag, x, count: int) -> None:
+    def _iterations(self, apply, precond, x, count: int) -> None:
         k, dev, n = self.k, self.device, self.n
         for _ in range(count):
             apply(self.p, self.Ap)
             self._inner(self.p, self.Ap, _PAP)
             wp.launch(k.check_curvature, dim=1, device=dev, inputs=[self.state])
-            wp.launch(k.update_x_r_z, dim=n, device=dev,
-                      inputs=[self.state, x, self.r, self.z, self.p, self.Ap, inv_diag])
+            wp.launch(k.update_x_r, dim=n, device=dev, inputs=[self.state, x, self.r, self.p, self.Ap])
+            precond.apply(self.r, self.z)
             self._inner(self.r, self.z, _RZ_NEW)
             self._inner(self.r, self.r, _RR)
             wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.prev_rr, self.z, self.p])
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
-    def _advance(self, apply, inv_diag, x, count: int, replay: bool) -> None:
+    def _advance(self, apply, precond, x, count: int, replay: bool) -> None:
         """``count`` iterations; on CUDA a full block after the first replays as a captured graph (the
         arrays are the same every solve, and the iterations read their scalars from the device)."""
         if self.device.is_cuda and count == self.check_every and replay:
-            key = (id(apply), x.ptr, inv_diag.ptr)
+            key = (id(apply), id(precond), x.ptr)
             graph = self._graphs.get(key)
             if graph is None:
-                with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                    self._iterations(apply, inv_diag, x, count)
-                graph = self._graphs[key] = capture.graph
-            wp.capture_launch(graph)
+                try:
+                    with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
+                        self._iterations(apply, precond, x, count)
+                    graph = self._graphs[key] = capture.graph
+                except RuntimeError as e:  # something in the block cannot be captured: launch it as it is
+                    graph = self._graphs[key] = False
+                    self.capture_failures.append(str(e))
+            if graph is False:
+                self._iterations(apply, precond, x, count)
+            else:
+                wp.capture_launch(graph)
         else:
-            self._iterations(apply, inv_diag, x, count)
+            self._iterations(apply, precond, x, count)
 
     def _inner(self, a, b, slot: int) -> None:
         inner_product(a, b, self.state, slot)
 
     def solve(
-        self, apply: Callable[[wp.array, wp.array], None], inv_diag: wp.array, b: wp.array, x: wp.array,
+        self, apply: Callable[[wp.array, wp.array], None], preconditioner, b: wp.array, x: wp.array,
         tol: float, maxiter: int, x_is_zero: bool = False, stagnation_window: int = 0,
     ) -> PcgResult:
         """Solve A x = b from the guess in ``x`` until |r| <= tol |b| or ``maxiter`` iterations.
@@ -205,6 +229,7 @@ class JacobiPCG:
         residual has not reached a new low (by 1%) in that many iterations. ``x_is_zero`` skips the
         product and sets x to zero."""
         k, dev, n = self.k, self.device, self.n
+        precond = as_preconditioner(preconditioner)
         self._inner(b, b, _BB)
         bb = float(self.state.numpy()[_BB])
         if not np.isfinite(bb):
@@ -220,7 +245,8 @@ class JacobiPCG:
         else:
             apply(x, self.Ap)
             wp.launch(k.axpy, dim=n, device=dev, inputs=[self.Ap, self.r, k.scalar(-1.0)])
-        wp.launch(k.start, dim=n, device=dev, inputs=[self.r, inv_diag, self.z, self.p])
+        precond.apply(self.r, self.z)
+        wp.copy(self.p, self.z)
         self._inner(self.r, self.z, _RZ)
         self._inner(self.r, self.r, _RR)
         self.state[_ATOL_SQ : _ATOL_SQ + 1].fill_(atol_sq)
@@ -234,7 +260,7 @@ class JacobiPCG:
         reason = CONVERGED if rr <= atol_sq else ITERATION_CAP
         while rr > atol_sq and it < maxiter:
             count = min(self.check_every, maxiter - it)
-            self._advance(apply, inv_diag, x, count, replay=it > 0)
+            self._advance(apply, precond, x, count, replay=it > 0)
             it += count
             state = self.state.numpy()
             rr, flag = float(state[_RR]), float(state[_FLAG])
@@ -257,7 +283,7 @@ class JacobiPCG:
 
 
     def solve_reliable(
-        self, apply: Callable[[wp.array, wp.array], None], inv_diag: wp.array,
+        self, apply: Callable[[wp.array, wp.array], None], preconditioner,
         residual: Callable[[wp.array, wp.array], None], y: wp.array, r_high: wp.array, b_norm: float,
         tol: float, maxiter: int, delta: float = 0.1, stall_updates: int = 4,
     ) -> PcgResult:
@@ -272,7 +298,8 @@ class JacobiPCG:
         updates in a row did not halve the true residual (float32 cannot resolve the operator there) or
         an update would raise it (then it is not taken), and with BREAKDOWN on p.Ap <= 0 or a float32
         residual 1e6x above the last true one; ``y`` then holds the best solution reached."""
-        k, dev, n = self.k, self.device, self.n
+        dev = self.device
+        precond = as_preconditioner(preconditioner)
         if self._high is None or self._high.device != dev:
             self._high = wp.zeros(1, dtype=wp.float64, device=dev)
         x = self._x_low
@@ -290,7 +317,8 @@ class JacobiPCG:
         scale = r_norm  # the float32 system is b - A y scaled to unit size at the start
         scaled_to_single(r_high, 1.0 / scale, self.r)
         x.zero_()
-        wp.launch(k.start, dim=n, device=dev, inputs=[self.r, inv_diag, self.z, self.p])
+        precond.apply(self.r, self.z)
+        wp.copy(self.p, self.z)
         self._inner(self.r, self.z, _RZ)
         self._inner(self.r, self.r, _RR)
         target_sq = (tol * b_norm / scale) ** 2  # the float32 residual below which an update is due anyway
@@ -305,7 +333,7 @@ class JacobiPCG:
             self.prev_rr.assign(self.state[_RR : _RR + 1])
             while it < maxiter:
                 count = min(self.check_every, maxiter - it)
-                self._advance(apply, inv_diag, x, count, replay=it > 0)
+                self._advance(apply, precond, x, count, replay=it > 0)
                 it += count
                 state = self.state.numpy()
                 if state[_FLAG] != 0.0 or not state[_RR] <= _GROWTH * true_sq or state[_RR] <= atol_sq:
@@ -334,11 +362,25 @@ class JacobiPCG:
                 reason = STAGNATION
                 break
             scaled_to_single(r_high, 1.0 / scale, self.r)
-            wp.launch(k.precondition, dim=n, device=dev, inputs=[self.r, inv_diag, self.z])
+            precond.apply(self.r, self.z)
             self._inner(self.r, self.z, _RZ)
             self._inner(self.r, self.r, _RR)
             true_sq = float(self.state.numpy()[_RR])
         return PcgResult(int(self.counter.numpy()[0]), r_norm / b_norm, reason)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _sum_partials(partials: wp.array(dtype=wp.float64), count: int, out: wp.array(dtype=wp.float64), slot: int):
+    # stage 2, one block: each thread sums a fixed stride of the partials, then one tile sum
+    t = wp.tid()
+    acc = wp.float64(0.0)
+    for k in range(t, count, _DOT_BLOCK):
+        acc += partials[k]
+    wp.tile_store(out, wp.tile_sum(wp.tile(acc)), offset=slot)
+
+
+#: per (device, blocks): the partial sums of the tiled inner product (made outside any graph capture first)
+_PARTIALS: dict = {}
 
 
 def inner_product(a: wp.array, b: wp.array, out: wp.array, slot: int = 0) -> None:
@@ -350,9 +392,18 @@ def inner_product(a: wp.array, b: wp.array, out: wp.array, slot: int = 0) -> Non
     k = pcg_kernels(a.dtype._wp_scalar_type_)
     n = a.shape[0]
     if a.device.is_cuda:
-        out[slot : slot + 1].zero_()
-        dim = -(-n // DOT_BLOCK) * DOT_BLOCK
-        wp.launch(k.dot_tiled, dim=max(dim, DOT_BLOCK), block_dim=DOT_BLOCK, device=a.device,
-                  inputs=[a, b, n, out, slot])
+        blocks = max(-(-n // DOT_BLOCK), 1)
+        key = (a.device.ordinal, blocks)
+        partials = _PARTIALS.get(key)
+        if partials is None:
+            partials = _PARTIALS[key] = wp.zeros(blocks, dtype=wp.float64, device=a.device)
+        wp.launch(k.dot_tiled, dim=blocks * DOT_BLOCK, block_dim=DOT_BLOCK, device=a.device,
+                  inputs=[a, b, n, partials])
+        wp.launch(_sum_partials, dim=DOT_BLOCK, block_dim=DOT_BLOCK, device=a.device,
+                  inputs=[partials, blocks, out, slot])
     else:
         wp.launch(k.dot_serial, dim=1, device=a.device, inputs=[a, b, n, out, slot])
+
+
+#: the landed name (a Jacobi-preconditioned PCG is PCG with a JacobiPreconditioner)
+JacobiPCG = PCG

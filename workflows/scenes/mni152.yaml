@@ -11,7 +11,8 @@ preprocess:
   - remove_islands: {min_voxels: 27}    # specks of a tissue inside another, and loose voxels outside
   - fill_holes: {}                      # enclosed void inside the brain
   - crop: {margin: 1}
-  - resample: {spacing: 0.004}          # 4 mm isotropic (nearest neighbour); the templates are 1 mm
+  - resample: {spacing: 4}             # 4 mm isotropic (nearest neighbour), in the file's unit (mm); the
+                                       # templates are 1 mm
 mesh:
   element: hex8-bbar    # nu 0.45: plain hex8 would lock (-7.9% at nu 0.45 on the bench cantilever)
 boundary:

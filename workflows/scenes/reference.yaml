@@ -1,13 +1,16 @@
-# Every scene key, with its default where it has one. Units: SI (m, Pa, kg/m^3, s, N).
-name: reference                      # default: the file name; results go to runs/<name>/
+# Every scene key, set to its default: what the loader uses when the key is left out. An "example" has no
+# default; "default: ..." says how a derived one is found. tests/test_reference_scene.py checks both ways.
+# Units: SI (m, Pa, kg/m^3, s, N).
+name: reference                      # default: the file name (derived); results go to runs/<name>/
 volume:
-  phantom: block                     # or  path: labels.nii.gz  (.nii/.nii.gz .nrrd .mha/.mhd .vti .npy/.npz .h5)
-  size: [12, 3, 3]                   # phantoms only
-  spacing: [0.01, 0.01, 0.01]        # required for phantoms and .npy/.npz; read from the header otherwise
-  origin: [0.0, 0.0, 0.0]            # centre of voxel (0,0,0) in world coordinates (npy/npz/phantoms)
-  direction: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]   # image axes as columns (npy/npz/phantoms)
+  phantom: block                     # example (one of phantom / path is required), or
+                                     #   path: labels.nii.gz  (.nii/.nii.gz .nrrd .mha/.mhd .vti .npy/.npz .h5)
+  size: [12, 3, 3]                   # phantoms only; default: the phantom's own size
+  spacing: [0.01, 0.01, 0.01]        # example: required for phantoms and .npy/.npz; read from the header otherwise
+  origin: [0.0, 0.0, 0.0]            # centre of voxel (0,0,0) in world coordinates; default: the file's, else 0
+  direction: [[1, 0, 0], [0, 1, 0], [0, 0, 1]]   # image axes as columns; default: the file's, else identity
   unit: m                            # m | mm | um for the file and these numbers (default: the file's, else m)
-materials:                           # label value (or .seg.nrrd segment name) -> material, or: void
+materials:                           # example (required): label value (or .seg.nrrd segment name) -> material, or: void
   1: {name: tissue, E: 5.0e5, nu: 0.45, density: 1050.0}
 # materials: tissues.csv             # or a label table: columns label,name,E,nu,density,role (.csv or .yaml)
 void_labels: [0]                     # labels that are empty space (default [0])
@@ -15,14 +18,16 @@ unknown_labels: error                # error | void: what a label without a mate
 preprocess: []                       # operations in order, e.g.
 #  - merge: {labels: [3, 4], into: 2}
 #  - drop: {labels: [7]}
-#  - remove_islands: {min_voxels: 50}          # or {min_voxels: {1: 50, 2: 200}}; labels; connectivity 6|18|26
-#  - fill_holes: {max_voxels: 1000}
+#  - remove_islands: {min_voxels: 50}          # or {min_voxels: {1: 50, 2: 200}}; labels: [..]; connectivity: 6|18|26
+#  - fill_holes: {max_voxels: 1000}            # default: holes of any size; connectivity: 6|18|26 (default 6)
 #  - open: {radius: 1, labels: [1]}
-#  - close: {radius: 1}
+#  - close: {radius: 1}                       # labels: as for open
 #  - crop: {margin: 2}
-#  - resample: {spacing: isotropic}            # or a spacing in metres, whatever the volume's unit
-#  - keep: {largest: 1}                        # the N largest connected pieces; connectivity 6|18|26 (default 26)
+#  - resample: {spacing: isotropic}            # or {spacing: S}: S in the volume's unit, or in unit: m|mm|um
+#  - keep: {largest: 1}                        # the N largest connected pieces; connectivity: 6|18|26 (default 26)
 #  - remove_unheld                             # drop the pieces no boundary entry (fixed/displacement) touches
+#  every operation takes allow_vanish: true: a label it removes entirely (named in a note) is then no error
+#  where that label has a material (default false: an error naming the operation and the label)
 mesh:
   coarsen: 1                         # one hexahedron per coarsen^3 voxels (block majority label)
   max_level: 0                       # > 0: material-aware octree, leaves of up to 2^max_level voxels
@@ -31,14 +36,16 @@ mesh:
   refine: []                         # boxes kept at the finest level: [{box: [[x0, y0, z0], [x1, y1, z1]]}]
   element: hex8                      # hex8 (full integration) | hex8-bbar (mean dilatation: no volumetric
                                      # locking; use it for nu >= 0.45, benchmarks/RESULTS.md bench_locking)
-boundary:
-  fixed:                             # each entry: exactly one of label / box / face; optional components
-    - {face: xmin}                   # optional within: N (element edges): the nodes within N of that plane
-  displacement:                      # prescribed motion: value [m] times its curve
+boundary:                            # example (no default: nothing held)
+  fixed:                             # each entry: exactly one of label: L, box: [[x0, y0, z0], [x1, y1, z1]]
+    - {face: xmin}                   # or face: xmin..zmax; optional components: [x, y, z]; for a face, optional
+                                     # within: N (element edges): the nodes within N of that plane
+  displacement:                      # prescribed motion: value [m] times its curve; label: / box: / face: (within:)
     - {face: xmax, value: [0.0, 0.0, -0.01], components: [z], curve: {ramp: 0.2}}
-loads:
-  gravity: {acceleration: [0, 0, -9.81]}          # curve optional
-  traction:                          # [Pa] on boundary faces whose 4 nodes lie in the selection
+loads:                               # example (no default: no load)
+  gravity: {acceleration: [0, 0, -9.81]}          # curve: optional (every load's curve defaults to constant)
+  traction:                          # [Pa] on boundary faces whose 4 nodes lie in the selection: label: / box: /
+                                     # face: (within: N), as for boundary
     - {box: [[0.0, -1, 0.0249], [0.06, 1, 1]], value: [0, 0, -200.0], curve: [[0, 0], [0.1, 1], [0.3, 1]]}
   point:                             # [N] on the nearest node
     - {at: [0.06, 0.015, 0.015], force: [0, 0.1, 0], curve: constant}
@@ -48,8 +55,8 @@ solver:
   analysis: dynamic                  # dynamic (backward Euler) | static (no inertia)
   corotational: true                 # warped stiffness (large rotations); false = linear elasticity
   dt: 0.01                           # [s]
-  steps: 30                          # or t_end: 0.3
-  rayleigh: {alpha: 0.5, beta: 0.001}   # C = alpha M + beta K
+  steps: 100                         # or t_end: T [s] instead: steps = round(T / dt) (derived; a note when rounded)
+  rayleigh: {alpha: 0.0, beta: 0.0}  # C = alpha M + beta K (e.g. {alpha: 0.5, beta: 0.001})
   tolerance: 1.0e-6                  # PCG relative residual, judged in float64 (default 1e-6 float32, 1e-8 float64)
   max_iterations: 10000              # PCG iterations per solve; a solve that reaches them has failed
   nonlinear_iterations: 10           # static co-rotational only
@@ -59,7 +66,10 @@ solver:
   on_failure: error                  # error | warn | continue: a solve that did not converge stops the run
                                      # (state before it kept in results.h5.partial), or is marked and the run goes on
   precision: float32                 # float32 (float32 iterations, float64 answer) | float64
+  preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves use Jacobi
+  multigrid_smoothing: auto          # auto | on | off: smoothed prolongations across stiffness jumps (auto: up to 60k elements)
   device: auto                       # auto | cpu | cuda
+  reproducible: true                 # fixed-order sums: bit-identical runs on CUDA (false: float atomics, faster)
   coupling: monolithic               # monolithic | hybrid (experimental: sub-domains coupled by the EFG overlap)
   overlap_layers: 2                  # hybrid: element rings each side of an interface
   coupling_iterations: 20            # hybrid: most coupling iterations per solve (each one domain-parallel solve)
@@ -67,8 +77,8 @@ solver:
   coupling_memory: 100               # hybrid: interface directions remembered across steps
   coupling_warmup: 60                # hybrid: most iterations of a solve that starts with no memory
 output:
-  every: 5                           # fields every N steps (and the last), each with a checkpoint
-  checkpoint_every: 1                # optional: also checkpoint every N steps in between (default: only with outputs)
+  every: 1                           # fields every N steps (and the last), each with a checkpoint
+  checkpoint_every: null             # N: also checkpoint every N steps in between (null: only with outputs)
   fields: [displacement, velocity, stress, von_mises, material_id]
   png: true
   vtu: true

@@ -1,0 +1,399 @@
+"""The geometric multigrid hierarchy over the hex lattice, built on the host (NumPy/SciPy).
+
+Coarse levels aggregate the fine lattice 2x2x2 (voxel grids and octrees alike): the elements smaller
+than a coarse cell are grouped by the cell that holds them, and the group is split into its connected
+pieces (elements sharing a node), one coarse cell *copy* per piece, as Dick et al. (2011) do for cuts:
+two pieces that touch only through void never share a coarse node, so the hierarchy never glues them.
+Elements as large as a cell or larger pass through as their own copy. A fine node is interpolated
+trilinearly from the corners of a copy that holds it; corners of two copies at one lattice point are
+one coarse node when some fine node interpolates from both (the copies meet there), else two.
+
+The prolongation P maps coarse nodes to the fine level's *independent* DoFs (its rows are zero on
+prescribed and hanging DoFs, whose values the operator does not solve for), and the coarse operators
+are Galerkin products P^T A P of the rest-state operator (R = I), which keeps every level symmetric
+positive definite and material-aware at any stiffness contrast without a coarse material model.
+Co-rotation reaches the coarse levels through one rotation per level-1 node (the polar part of the
+rotations of the fine elements it interpolates): A_1(R) ~ D A_1(I) D^T, exact for a rigid rotation
+(simulate.preconditioner applies it).
+
+The fine Galerkin product is summed element by element: an element whose nodes are all independent
+contributes W^T K_e W to its copy (W its 8x8 trilinear weights; elements of one material, size and
+position in their cell share one product), the others (on supports or next to hanging nodes) go
+through a sparse product of their own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+#: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
+COARSEST_NODES = 400
+#: a coarsening that keeps more than this fraction of the nodes is not worth a level: aggregate wider
+_MIN_REDUCTION = 0.6
+
+
+@dataclass(frozen=True, eq=False)
+class Lattice:
+    """One level's elements as lattice boxes: what coarsening needs of a mesh."""
+
+    node_index: np.ndarray  #: (N, 3) int64 lattice position of each node
+    elements: np.ndarray  #: (E, 8) int64 node ids
+    origin: np.ndarray  #: (E, 3) int64 lowest lattice corner of each element
+    size: np.ndarray  #: (E,) int64 edge in lattice units
+
+    @staticmethod
+    def of_mesh(node_grid_index: np.ndarray, hexes: np.ndarray) -> Lattice:
+        g = np.asarray(node_grid_index, np.int64)
+        h = np.asarray(hexes, np.int64)
+        corners = g[h]
+        origin = corners.min(axis=1)
+        size = (corners.max(axis=1) - origin)[:, 0]
+        return Lattice(g, h, origin, size)
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.node_index.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Coarsening:
+    """One coarsening step: the copies made from a level's elements and the interpolation."""
+
+    coarse: Lattice  #: the copies as the next level's elements
+    element_copy: np.ndarray  #: (E,) copy each fine element went into
+    weights: sparse.csr_matrix  #: (N_fine, N_coarse) trilinear weights (every fine node, hanging included)
+
+
+def _trilinear(points: np.ndarray, origin: np.ndarray, size: np.ndarray) -> np.ndarray:
+    """(K, 8) weights of points in boxes (origin, size) on the box corners in CORNERS order."""
+    t = (points - origin) / size[:, None].astype(np.float64)
+    w = np.ones((points.shape[0], 8))
+    for c, off in enumerate(CORNERS):
+        for d in range(3):
+            w[:, c] *= t[:, d] if off[d] else 1.0 - t[:, d]
+    return w
+
+
+#: lattice offsets of a copy's corners (unit cube), the order copies store their corner nodes in
+CORNERS = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=np.int64)
+
+
+def coarsen(fine: Lattice, cell: int) -> Coarsening:
+    """Aggregate ``fine`` into cells of edge ``cell`` (lattice units), one copy per connected piece."""
+    E = fine.elements.shape[0]
+    small = fine.size < cell
+    # the cell holding each small element; a large element is a cell of its own
+    cell_index = np.where(small[:, None], fine.origin // cell, 0)
+    dims = cell_index.max(axis=0) + 1 if E else np.ones(3, np.int64)
+    key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
+    key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))
+    # connected pieces within each cell: elements of one cell that share a node
+    node_of = fine.elements.reshape(-1)
+    elem_of = np.repeat(np.arange(E), 8)
+    order = np.lexsort((key[elem_of], node_of))
+    n_s, e_s = node_of[order], elem_of[order]
+    same = (n_s[1:] == n_s[:-1]) & (key[e_s[1:]] == key[e_s[:-1]])
+    graph = sparse.coo_matrix((np.ones(int(same.sum())), (e_s[:-1][same], e_s[1:][same])), shape=(E, E))
+    _, copy = csgraph.connected_components(graph, directed=False)
+    copy = copy.astype(np.int64)
+    n_copies = int(copy.max(initial=-1)) + 1
+    first = np.full(n_copies, E, np.int64)
+    np.minimum.at(first, copy, np.arange(E))
+    copy_origin = np.where(small[first, None], cell_index[first] * cell, fine.origin[first])
+    copy_size = np.where(small[first], cell, fine.size[first])
+
+    # (fine node, copy) incidences and the node's weights on that copy's corners
+    pair_key = node_of * n_copies + copy[elem_of]
+    pairs = np.unique(pair_key)
+    p_node, p_copy = pairs // n_copies, pairs % n_copies
+    w = _trilinear(fine.node_index[p_node].astype(np.float64), copy_origin[p_copy], copy_size[p_copy])
+    # corner instances (copy, corner) -> one coarse node per lattice point where copies meet through a node
+    inst = p_copy[:, None] * 8 + np.arange(8)[None, :]
+    corner_point = copy_origin[:, None, :] + CORNERS[None] * copy_size[:, None, None]  # (C, 8, 3)
+    point_of_inst = corner_point.reshape(-1, 3)
+    nz = w > 1e-12
+    rows = np.repeat(np.arange(len(pairs)), 8)[nz.reshape(-1)]
+    inst_nz = inst.reshape(-1)[nz.reshape(-1)]
+    # group the instances a fine node reaches by (fine node, lattice point): those are one coarse node
+    pt = point_of_inst[inst_nz]
+    order = np.lexsort((pt[:, 2], pt[:, 1], pt[:, 0], p_node[rows]))
+    a, b = inst_nz[order][:-1], inst_nz[order][1:]
+    r_s, pt_s = p_node[rows][order], pt[order]
+    same = (r_s[1:] == r_s[:-1]) & np.all(pt_s[1:] == pt_s[:-1], axis=1)
+    n_inst = n_copies * 8
+    g = sparse.coo_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(n_inst, n_inst))
+    _, root = csgraph.connected_components(g, directed=False)
+    # keep only instances some fine node reaches
+    used = np.zeros(n_inst, bool)
+    used[inst_nz] = True
+    roots_used, coarse_of_root = np.unique(root[used], return_inverse=True)
+    coarse_of_inst = np.full(n_inst, -1, np.int64)
+    coarse_of_inst[np.flatnonzero(used)] = coarse_of_root
+    # instances never reached (corners no fine node interpolates from) still name a node: the root's
+    lookup = np.full(root.max(initial=0) + 1, -1, np.int64)
+    lookup[roots_used] = np.arange(roots_used.size)
+    unreached = ~used
+    coarse_of_inst[unreached] = lookup[root[unreached]]
+    n_coarse = int(roots_used.size)
+    # unreached corners whose root is unreached too get fresh ids (copies need 8 corner nodes)
+    fresh = coarse_of_inst < 0
+    if fresh.any():
+        u_roots, inv = np.unique(root[fresh], return_inverse=True)
+        coarse_of_inst[fresh] = n_coarse + inv
+        n_coarse += u_roots.size
+    coarse_nodes = coarse_of_inst.reshape(n_copies, 8)
+    node_index = np.zeros((n_coarse, 3), np.int64)
+    node_index[coarse_nodes.reshape(-1)] = point_of_inst
+    # one weight row per fine node: from its first copy (they agree where the copies meet)
+    first_pair = np.unique(p_node, return_index=True)[1]
+    sel = nz[first_pair]
+    r = np.repeat(p_node[first_pair], 8).reshape(-1, 8)[sel]
+    c = coarse_of_inst[inst[first_pair]][sel]
+    W = sparse.csr_matrix((w[first_pair][sel], (r, c)), shape=(fine.n_nodes, n_coarse))
+    coarse = Lattice(node_index, coarse_nodes, copy_origin, copy_size)
+    return Coarsening(coarse, copy, W)
+
+
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first index of each distinct row, row -> distinct id) of a 2-D integer array (a fast
+    ``np.unique(axis=0)``: one lexsort)."""
+    order = np.lexsort(a.T[::-1])
+    s = a[order]
+    new = np.ones(len(a), bool)
+    new[1:] = np.any(s[1:] != s[:-1], axis=1)
+    ids = np.cumsum(new) - 1
+    inverse = np.empty(len(a), np.int64)
+    inverse[order] = ids
+    return order[new], inverse
+
+
+def _expand3(W: sparse.spmatrix, dof_mask: np.ndarray | None = None) -> sparse.csr_matrix:
+    """Scalar node weights -> DoF-wise (x, y, z interleaved) weights, rows masked by ``dof_mask``."""
+    P = sparse.kron(sparse.csr_matrix(W), sparse.identity(3, format="csr"), format="csr")
+    if dof_mask is not None:
+        P = sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1)) @ P
+    return P.tocsr()
+
+
+def assemble_elements(hexes: np.ndarray, blocks: np.ndarray, n_nodes: int) -> sparse.csr_matrix:
+    """(3N, 3N) sum of element matrices ``blocks`` (E, 8, 8, 3, 3) on nodes ``hexes`` (E, 8)."""
+    E = hexes.shape[0]
+    ra = np.repeat(hexes, 8, axis=1).reshape(E, 8, 8)
+    cb = np.tile(hexes, (1, 8)).reshape(E, 8, 8)
+    zero = np.zeros((3, 3), np.int64)
+    rows = (3 * ra[..., None, None] + np.arange(3)[:, None] + zero).reshape(-1)
+    cols = (3 * cb[..., None, None] + np.arange(3)[None, :] + zero).reshape(-1)
+    A = sparse.coo_matrix((blocks.reshape(-1), (rows, cols)), shape=(3 * n_nodes, 3 * n_nodes))
+    return A.tocsr()
+
+
+@dataclass(frozen=True, eq=False)
+class Hierarchy:
+    """Prolongations and Galerkin operators of the levels below the (matrix-free) fine one.
+
+    ``prolongations[l]`` maps level l+1 to level l (level 0 the fine one), DoF-wise (3 per node);
+    ``operators[l]`` is level l+1's operator. The coarsest level's operator is factorised by the
+    consumer. ``rotation_rows``/``rotation_elements``: for each level-1 node, the fine elements whose
+    rotations make its own (CSR)."""
+
+    prolongations: tuple[sparse.csr_matrix, ...]
+    operators: tuple[sparse.csr_matrix, ...]
+    rotation_rows: np.ndarray
+    rotation_elements: np.ndarray
+    #: the same prolongations as node weights (scalar, fine nodes x coarse nodes) and the fine level's DoF
+    #: mask: prolongations[0] = mask * (weights[0] (x) I3), prolongations[l] = weights[l] (x) I3 below
+    weights: tuple[sparse.csr_matrix, ...] = ()
+    fine_mask: np.ndarray | None = None
+    #: prolongation smoothing (smoothed aggregation's P = (I - omega D^-1 A) P_trilinear, D the point
+    #: diagonal) per transfer, 0.0 where unsmoothed. The fine transfer (index 0) is smoothed on the fly by the
+    #: consumer with the fine operator (``prolongations[0]`` is then the trilinear one); the coarser ones are
+    #: smoothed in ``prolongations[l]`` already (their ``weights`` no longer describe them).
+    smoothing: tuple[float, ...] = ()
+
+    @property
+    def n_levels(self) -> int:
+        """Levels including the fine one."""
+        return len(self.operators) + 1
+
+    def level_nodes(self) -> list[int]:
+        return [self.prolongations[0].shape[0] // 3] + [A.shape[0] // 3 for A in self.operators]
+
+
+def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarray, scale: np.ndarray,
+                  dof_mask: np.ndarray, C: sparse.csr_matrix | None, n_coarse: int) -> sparse.csr_matrix:
+    """P^T C^T K C P of the fine stiffness, P = mask * W (DoF-wise), summed element by element.
+
+    ``K_elem`` (M, 8, 8, 3, 3): reference element stiffness per material (element e's is scale_e K[m_e])."""
+    hexes = lattice.elements
+    node_free = np.all(dof_mask > 0, axis=1)
+    plain = node_free[hexes].all(axis=1)
+    if C is not None:
+        ident = _identity_rows(C)
+        plain &= ident[hexes].all(axis=1)
+    copy_nodes = step.coarse.elements  # (C, 8)
+    out = sparse.csr_matrix((3 * n_coarse, 3 * n_coarse))
+    idx = np.flatnonzero(plain)
+    if idx.size:
+        copy = step.element_copy[idx]
+        size = lattice.size[idx]
+        # elements of one material, size, node order and position in a copy of one size share W^T K W
+        offsets = (lattice.node_index[hexes[idx]] - lattice.origin[idx, None, :]) // size[:, None, None]
+        pattern = (offsets.reshape(idx.size, 24) << np.arange(24)).sum(axis=1)
+        ratio = step.coarse.size[copy] // size
+        pos = (lattice.origin[idx] - step.coarse.origin[copy]) // size[:, None]
+        first, inv = unique_rows(np.stack([pattern, material[idx], size, ratio, pos[:, 0], pos[:, 1], pos[:, 2]],
+                                          axis=1))
+        e_rep = idx[first]
+        pts = lattice.node_index[hexes[e_rep]].reshape(-1, 3).astype(np.float64)
+        c_rep = copy[first]
+        Wr = _trilinear(pts, np.repeat(step.coarse.origin[c_rep], 8, axis=0),
+                        np.repeat(step.coarse.size[c_rep], 8)).reshape(-1, 8, 8)  # (U, 8 nodes, 8 corners)
+        K = K_elem[material[e_rep]] * scale[e_rep, None, None, None, None]  # (U, 8, 8, 3, 3)
+        T = np.einsum("uia,uijxy,ujb->uabxy", Wr, K, Wr, optimize=True).reshape(first.size, -1)
+        # coarse element matrices: the count of each shared product per copy times the product
+        n_copies = copy_nodes.shape[0]
+        S = sparse.csr_matrix((np.ones(idx.size), (copy, inv)), shape=(n_copies, first.size))
+        Kc = np.asarray(S @ T).reshape(n_copies, 8, 8, 3, 3)
+        out = out + assemble_elements(copy_nodes, Kc, n_coarse)
+    rest = np.flatnonzero(~plain)
+    if rest.size:
+        K = K_elem[material[rest]] * scale[rest, None, None, None, None]
+        A = assemble_elements(hexes[rest], K, lattice.n_nodes)
+        P = (sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1)) @ _expand3(step.weights)).tocsr()
+        if C is not None:
+            P = _expand3(C) @ P  # the element sees its hanging nodes through their masters
+        out = out + (P.T @ A @ P)
+    return out.tocsr()
+
+
+def _identity_rows(C: sparse.csr_matrix) -> np.ndarray:
+    """Nodes whose constraint row is themselves with weight 1 (not hanging)."""
+    n = C.shape[0]
+    ok = np.diff(C.indptr) == 1
+    at = np.minimum(C.indptr[:-1], max(C.nnz - 1, 0))
+    return ok & (C.indices[at] == np.arange(n)) & (C.data[at] == 1.0)
+
+
+def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np.ndarray, scale: np.ndarray,
+                    K_elem: np.ndarray, mass: np.ndarray, dof_mask: np.ndarray, constraints_matrix,
+                    c_mass: float, c_stiff: float, coarsest_nodes: int = COARSEST_NODES,
+                    max_levels: int = 12, smooth: bool = False) -> Hierarchy:
+    """The geometric hierarchy of the operator c_mass M + c_stiff C^T K C restricted to ``dof_mask``.
+
+    ``mass``: (N,) lumped nodal masses as the fine operator has them (hanging masses on their masters);
+    ``dof_mask`` (N, 3): 1 on the DoFs the fine solve solves for (0 on prescribed and hanging ones);
+    ``constraints_matrix``: the (N, N) hanging-node interpolation (simulate.model.Constraints.matrix);
+    ``smooth``: smooth every prolongation once with damped Jacobi (operator-dependent interpolation: a
+    one-voxel stiff layer costs 54 instead of 16 CG iterations without it at 27k elements, contrast 1e4,
+    benchmarks/RESULTS.md); it assembles the fine operator on the host (about 14 KB per element)."""
+    fine = Lattice.of_mesh(node_grid_index, hexes)
+    C = constraints_matrix
+    if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
+        C = None
+    cell = 2 * int(fine.size.min(initial=1))
+    step = coarsen(fine, cell)
+    while step.coarse.n_nodes > _MIN_REDUCTION * fine.n_nodes and cell < 2 * int(fine.size.max(initial=1)):
+        cell *= 2
+        step = coarsen(fine, cell)
+    n1 = step.coarse.n_nodes
+    mask_flat = np.asarray(dof_mask, np.float64).reshape(-1)
+    P0 = (sparse.diags(mask_flat) @ _expand3(step.weights)).tocsr()
+    P0.eliminate_zeros()
+    smoothing = []
+    if smooth:
+        A_fine = assembled_operator(hexes, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
+        P0_smooth, omega = smoothed_prolongation(A_fine, P0)
+        A1 = _with_unit_diagonal_on_empty((P0_smooth.T @ A_fine @ P0_smooth).tocsr())
+        smoothing.append(omega)
+        del A_fine
+    else:
+        A1 = c_stiff * fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1)
+        if c_mass:
+            A1 = A1 + c_mass * (P0.T @ sparse.diags(np.repeat(mass, 3) * mask_flat) @ P0)
+        A1 = _with_unit_diagonal_on_empty(A1.tocsr())
+        smoothing.append(0.0)
+    # level-1 node rotations from the fine elements of the copies that have the node as a corner
+    E = hexes.shape[0]
+    pairs = np.unique(step.coarse.elements[step.element_copy].reshape(-1) * E + np.repeat(np.arange(E), 8))
+    rot_rows = np.searchsorted(pairs // E, np.arange(n1 + 1)).astype(np.int32)
+    rot_elems = (pairs % E).astype(np.int32)
+
+    prolongations, operators, weights = [P0], [A1], [step.weights.tocsr()]
+    level, A = step.coarse, A1
+    while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 1:
+        cell = 2 * int(level.size.min(initial=1))
+        nxt = coarsen(level, cell)
+        while nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes and cell < 2 * int(level.size.max(initial=1)):
+            cell *= 2
+            nxt = coarsen(level, cell)
+        if nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes:
+            break  # nothing left to aggregate
+        P = _expand3(nxt.weights)
+        omega = 0.0
+        if smooth:
+            P, omega = smoothed_prolongation(A, P)
+        smoothing.append(omega)
+        A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
+        prolongations.append(P)
+        operators.append(A)
+        weights.append(nxt.weights.tocsr())
+        level = nxt.coarse
+    return Hierarchy(tuple(prolongations), tuple(operators), rot_rows, rot_elems, tuple(weights),
+                     np.asarray(dof_mask, np.float64), tuple(smoothing))
+
+
+def point_inverse_diagonal(A: sparse.csr_matrix) -> np.ndarray:
+    """1 / diag(A), 1 where the diagonal is not positive (masked DoFs): the Jacobi inverse."""
+    d = A.diagonal()
+    out = np.ones_like(d)
+    np.divide(1.0, d, out=out, where=d > 0)
+    return out
+
+
+def smoothing_weight(A: sparse.csr_matrix, iterations: int = 30, seed: int = 0) -> float:
+    """omega = 4 / (3 lambda_max(D^-1 A)) (smoothed aggregation's choice), lambda by power iteration."""
+    dinv = point_inverse_diagonal(A)
+    x = np.random.default_rng(seed).standard_normal(A.shape[0])
+    lam = 1.0
+    for _ in range(iterations):
+        x /= np.linalg.norm(x)
+        x = dinv * (A @ x)
+        lam = float(np.linalg.norm(x))
+    return 4.0 / (3.0 * lam)
+
+
+def smoothed_prolongation(A: sparse.csr_matrix, P: sparse.csr_matrix) -> tuple[sparse.csr_matrix, float]:
+    """(I - omega D^-1 A) P and omega."""
+    omega = smoothing_weight(A)
+    dinv = point_inverse_diagonal(A)
+    return (P - omega * (sparse.diags(dinv) @ (A @ P))).tocsr(), omega
+
+
+def assembled_operator(hexes, material, scale, K_elem, mass, dof_mask, C, c_mass: float,
+                       c_stiff: float) -> sparse.csr_matrix:
+    """mask (c_mass M + c_stiff C^T K C) mask, assembled (3N x 3N): the fine operator without its identity
+    rows on masked DoFs."""
+    n = int(np.asarray(dof_mask).shape[0])
+    blocks = K_elem[material] * np.asarray(scale)[:, None, None, None, None]
+    K = assemble_elements(np.asarray(hexes, np.int64), blocks, n)
+    if C is not None:
+        C3 = _expand3(C)
+        K = (C3.T @ K @ C3).tocsr()
+    m = sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1))
+    A = c_stiff * K
+    if c_mass:
+        A = A + c_mass * sparse.diags(np.repeat(mass, 3))
+    return (m @ A @ m).tocsr()
+
+
+def _with_unit_diagonal_on_empty(A: sparse.csr_matrix) -> sparse.csr_matrix:
+    """Coarse DoFs no fine DoF interpolates from (all prescribed) get a decoupled unit row."""
+    d = A.diagonal()
+    empty = d == 0.0
+    if empty.any():
+        A = A + sparse.diags(empty.astype(np.float64))
+    return A.tocsr()

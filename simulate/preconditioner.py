@@ -1,0 +1,361 @@
+"""Preconditioners of the PCG (simulate.kernels.pcg): objects with ``apply(r, z)``, z = M^-1 r.
+
+- :class:`JacobiPreconditioner` (simulate.kernels.pcg): the inverse diagonal (the landed solver's,
+  now one choice of several).
+- :class:`MultigridPreconditioner`: one symmetric V-cycle over a simulate.multigrid.Hierarchy:
+  Chebyshev smoothing with the Jacobi (fine) or 3x3 block-Jacobi (coarse) diagonal, Galerkin coarse
+  operators as warp.sparse BSR matrices, a dense inverse on the coarsest level (applied in float64
+  whatever the vectors' precision), co-rotation through one rotation per level-1 node. Pre- and
+  post-smoothing are the same Chebyshev polynomial, so the cycle is symmetric positive definite and CG
+  stays valid with it (tests/test_multigrid.py checks it on random vectors).
+
+Every object owns its work vectors and matrices; ``rebuild`` hooks are for a changed discretisation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+import warp.sparse as wps
+from scipy import sparse
+
+from simulate.kernels import multigrid as mgk
+from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product
+from simulate.multigrid import Hierarchy
+
+__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "run_as_graph",
+           "ChebyshevSmoother", "BlockJacobi", "SparseOperator"]
+
+#: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
+#: (PETSc's GAMG default: the smoother damps the upper 90% of the spectrum; 1.1 covers the estimate)
+CHEBYSHEV_LOWER, CHEBYSHEV_UPPER = 0.1, 1.1
+CHEBYSHEV_DEGREE = 2
+_POWER_ITERATIONS = 30
+
+
+class BlockJacobi:
+    """``apply(r, z)``: z_i = B_i^-1 r_i with B_i the 3x3 diagonal blocks of a sparse matrix."""
+
+    def __init__(self, A: sparse.csr_matrix, dtype, device):
+        n = A.shape[0] // 3
+        blocks = np.zeros((n, 3, 3))
+        coo = A.tocoo()
+        same = (coo.row // 3) == (coo.col // 3)
+        np.add.at(blocks, (coo.row[same] // 3, coo.row[same] % 3, coo.col[same] % 3), coo.data[same])
+        self.inverse_np = np.linalg.inv(blocks)
+        self.blocks = wp.array(self.inverse_np.astype(dtype), dtype=wp.types.matrix((3, 3), wp.dtype_from_numpy(dtype)),
+                               device=device)
+
+    def apply(self, r: wp.array, z: wp.array) -> None:
+        mgk.block_apply(self.blocks, r, z)
+
+
+class SparseOperator:
+    """``apply(x, out)``: out = A x with A a warp.sparse BSR matrix of 3x3 blocks."""
+
+    def __init__(self, A: sparse.csr_matrix, dtype, device):
+        self.matrix = bsr_from_scipy(A, dtype, device)
+        self.n = A.shape[0] // 3
+
+    def apply(self, x: wp.array, out: wp.array) -> None:
+        wps.bsr_mv(self.matrix, x, out, alpha=1.0, beta=0.0)
+
+
+def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
+    """A scipy matrix with 3x3 blocks (rows and columns multiples of 3) as a warp.sparse BSR matrix."""
+    B = sparse.bsr_matrix(A, blocksize=(3, 3))
+    B.sort_indices()
+    scalar = wp.dtype_from_numpy(np.dtype(dtype))
+    block = wp.types.matrix((3, 3), scalar)
+    nrow, ncol = B.shape[0] // 3, B.shape[1] // 3
+    M = wps.bsr_zeros(nrow, ncol, block_type=block, device=device)
+    rows = np.repeat(np.arange(nrow, dtype=np.int32), np.diff(B.indptr))
+    wps.bsr_set_from_triplets(M, wp.array(rows, dtype=wp.int32, device=device),
+                              wp.array(B.indices.astype(np.int32), dtype=wp.int32, device=device),
+                              wp.array(B.data.astype(dtype), dtype=block, device=device))
+    return M
+
+
+def estimate_lambda_max(operator, diagonal, n: int, vec3, device, seed: int = 0) -> float:
+    """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A), by power iteration
+    from a seeded random vector."""
+    rng = np.random.default_rng(seed)
+    np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
+    x = wp.array(rng.standard_normal((n, 3)).astype(np_dtype), dtype=vec3, device=device)
+    return _power_estimate(operator.apply, diagonal.apply, x, wp.zeros_like(x), wp.zeros_like(x), _POWER_ITERATIONS)
+
+
+def _power_estimate(apply_a, apply_d, x: wp.array, y: wp.array, z: wp.array, iterations: int) -> float:
+    """Largest eigenvalue of D^-1 A by power iteration from x (overwritten)."""
+    scratch = wp.zeros(1, dtype=wp.float64, device=x.device)
+    lam = 0.0
+    for _ in range(iterations):
+        inner_product(x, x, scratch, 0)
+        norm = float(np.sqrt(scratch.numpy()[0]))
+        if not norm > 0.0:
+            return 1.0
+        apply_a(x, y)
+        apply_d(y, z)
+        inner_product(z, z, scratch, 0)
+        lam = float(np.sqrt(scratch.numpy()[0])) / norm
+        wp.copy(x, z)
+        # keep the vector at unit size (the next norm divides it out anyway; this avoids overflow)
+        x_np = x.numpy()
+        x.assign(x_np / max(np.linalg.norm(x_np), 1e-300))
+    return lam
+
+
+class ChebyshevSmoother:
+    """``smooth(b, x, x_is_zero)``: x <- x + q(D^-1 A) D^-1 (b - A x), q the degree-``degree`` Chebyshev
+    polynomial of the interval [lower, upper] * lmax (a fixed polynomial: symmetric in A).
+
+    ``inverse_diagonal``: D^-1 as an (N,) vec3 (Jacobi) or (N,) mat33 (block-Jacobi) array; each step is
+    one fused pass besides the product."""
+
+    def __init__(self, operator, inverse_diagonal: wp.array, n: int, vec3, device, lam_max: float,
+                 degree: int = CHEBYSHEV_DEGREE):
+        self.operator, self.dinv, self.degree = operator, inverse_diagonal, int(degree)
+        hi, lo = CHEBYSHEV_UPPER * lam_max, CHEBYSHEV_LOWER * lam_max
+        self.theta, self.delta = 0.5 * (hi + lo), 0.5 * (hi - lo)
+        sigma = self.theta / self.delta
+        self._coefficients = []  # (c_d, c_z) of steps 2..degree
+        rho = 1.0 / sigma
+        for _ in range(1, self.degree):
+            rho_new = 1.0 / (2.0 * sigma - rho)
+            self._coefficients.append((rho_new * rho, 2.0 * rho_new / self.delta))
+            rho = rho_new
+        self.r, self.d, self.t = (wp.zeros(n, dtype=vec3, device=device) for _ in range(3))
+
+    def smooth(self, b: wp.array, x: wp.array, x_is_zero: bool) -> None:
+        op = self.operator
+        if not x_is_zero:
+            op.apply(x, self.t)
+        mgk.chebyshev_first(b, self.t, x_is_zero, self.dinv, 1.0 / self.theta, self.r, self.d, x)
+        for c_d, c_z in self._coefficients:
+            op.apply(self.d, self.t)
+            mgk.chebyshev_next(self.t, self.dinv, c_d, c_z, self.r, self.d, x)
+
+
+def run_as_graph(device, graphs: dict, cycle, r: wp.array, z: wp.array) -> None:
+    """``cycle(r, z)``; on CUDA outside a capture replayed as a graph, one per (r, z) pair. A cycle is
+    some 80 small launches, whose Python cost alone is 3x its GPU time at 1M elements; inside a capture
+    (the PCG's iteration blocks) its launches are simply recorded."""
+    if not device.is_cuda or device.is_capturing:
+        cycle(r, z)
+        return
+    key = (r.ptr, z.ptr)
+    graph = graphs.get(key)
+    if graph is None:
+        cycle(r, z)  # loads the modules: a capture cannot
+        with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+            cycle(r, z)
+        graph = graphs[key] = capture.graph
+    wp.capture_launch(graph)
+
+
+class Transfer:
+    """Prolongation and restriction between two levels from their node weights W (scalar CSR, fine x
+    coarse), with the fine level's DoF mask where there is one: P = mask (W (x) I3), R = P^T. Both are
+    row gathers (one thread per output node), so they are deterministic; 8 bytes per weight instead of a
+    3x3 block."""
+
+    def __init__(self, W: sparse.csr_matrix, mask: np.ndarray | None, dtype, device):
+        scalar = wp.dtype_from_numpy(np.dtype(dtype))
+        vec3 = wp.types.vector(3, scalar)
+
+        def csr(M):
+            M = sparse.csr_matrix(M)
+            M.sort_indices()
+            return (wp.array(M.indptr.astype(np.int32), dtype=wp.int32, device=device),
+                    wp.array(M.indices.astype(np.int32), dtype=wp.int32, device=device),
+                    wp.array(M.data.astype(dtype), dtype=scalar, device=device))
+
+        self.prolong_csr, self.restrict_csr = csr(W), csr(W.T)
+        self.mask = None if mask is None else wp.array(np.ascontiguousarray(mask, dtype=dtype), dtype=vec3,
+                                                       device=device)
+
+    def prolong_add(self, coarse: wp.array, fine: wp.array, accumulate: bool = True) -> None:
+        """fine += P coarse (fine = P coarse without ``accumulate``)."""
+        mgk.transfer(*self.prolong_csr, coarse, fine, self.mask,
+                     mgk.MASK_OUTPUT if self.mask is not None else mgk.MASK_NONE, accumulate=accumulate)
+
+    def restrict(self, fine: wp.array, coarse: wp.array) -> None:
+        """coarse = P^T fine."""
+        mgk.transfer(*self.restrict_csr, fine, coarse, self.mask,
+                     mgk.MASK_INPUT if self.mask is not None else mgk.MASK_NONE)
+
+
+class SmoothedTransfer:
+    """A transfer whose prolongation is smoothed on the fly: P_s = (I - omega D^-1 A) P, R = P_s^T =
+    P^T (I - omega A D^-1), with the level's own operator A and Jacobi inverse D^-1 (one product more
+    each way; the host built the coarse operator as P_s^T A P_s of the rest state)."""
+
+    def __init__(self, base: Transfer, operator, inverse_diagonal: wp.array, omega: float, n: int, vec3, device):
+        self.base, self.operator, self.dinv, self.omega = base, operator, inverse_diagonal, float(omega)
+        self._w, self._t = wp.zeros(n, dtype=vec3, device=device), wp.zeros(n, dtype=vec3, device=device)
+        self._ones = wp.full(n, vec3(1.0, 1.0, 1.0), dtype=vec3, device=device)
+
+    def prolong_add(self, coarse: wp.array, fine: wp.array) -> None:
+        self.base.prolong_add(coarse, self._w, accumulate=False)
+        self.operator.apply(self._w, self._t)
+        mgk.smoothed_update(self._w, self._t, self.dinv, self.omega, fine, accumulate=True)
+
+    def restrict(self, fine: wp.array, coarse: wp.array) -> None:
+        diagonal_scale(self.dinv, fine, self._w)
+        self.operator.apply(self._w, self._t)
+        # (I - omega A D^-1) r = r - omega t: the same update with D^-1 = 1
+        mgk.smoothed_update(fine, self._t, self._ones, self.omega, self._w, accumulate=False)
+        self.base.restrict(self._w, coarse)
+
+
+class MatrixTransfer:
+    """A transfer given as a DoF-wise prolongation matrix (3x3 blocks): P and R = P^T as warp.sparse BSR."""
+
+    def __init__(self, P: sparse.csr_matrix, dtype, device):
+        self.P = bsr_from_scipy(P, dtype, device)
+        self.R = bsr_from_scipy(P.T.tocsr(), dtype, device)
+
+    def prolong_add(self, coarse: wp.array, fine: wp.array) -> None:
+        wps.bsr_mv(self.P, coarse, fine, alpha=1.0, beta=1.0)
+
+    def restrict(self, fine: wp.array, coarse: wp.array) -> None:
+        wps.bsr_mv(self.R, fine, coarse, alpha=1.0, beta=0.0)
+
+
+class _Level:
+    """One level of the cycle: its operator, smoother and vectors (b, x, residual)."""
+
+    def __init__(self, operator, smoother, n: int, vec3, device):
+        self.operator, self.smoother, self.n = operator, smoother, n
+        self.b, self.x, self.r = (wp.zeros(n, dtype=vec3, device=device) for _ in range(3))
+
+
+class MultigridPreconditioner:
+    """``apply(r, z)``: one V-cycle for A z = r, A the fine operator (matrix-free, with ``apply``).
+
+    ``fine_diagonal``: a preconditioner object giving the fine level's Jacobi inverse (its array is
+    refreshed by the owner of the rotations); call :meth:`update_rotations` with the element
+    rotations whenever they change."""
+
+    def __init__(self, hierarchy: Hierarchy, fine_operator, fine_diagonal, scalar, device,
+                 degree: int = CHEBYSHEV_DEGREE, seed: int = 0, fine_lam_max: float | None = None):
+        self.device = device = wp.get_device(device)
+        self.scalar = scalar
+        self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
+        vec3 = wp.types.vector(3, scalar)
+        mat33 = wp.types.matrix((3, 3), scalar)
+        self.hierarchy = hierarchy
+        n_fine = hierarchy.prolongations[0].shape[0] // 3
+        rng = np.random.default_rng(seed)
+        # the fine level: the caller's operator and Jacobi diagonal (fine_lam_max: the caller's estimate, so
+        # that cycles made at different moments of a run are the same cycle)
+        lam = fine_lam_max if fine_lam_max is not None else estimate_lambda_max(
+            fine_operator, fine_diagonal, n_fine, vec3, device, seed)
+        fine = _Level(fine_operator, ChebyshevSmoother(fine_operator, fine_diagonal.inv_diag, n_fine, vec3, device,
+                                                       lam, degree), n_fine, vec3, device)
+        self.levels = [fine]
+        self.transfers = []
+        smoothing = hierarchy.smoothing or (0.0,) * len(hierarchy.operators)
+        for i, A in enumerate(hierarchy.operators):
+            if i == 0:
+                t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
+                if smoothing[0]:
+                    t = SmoothedTransfer(t, fine_operator, fine_diagonal.inv_diag, smoothing[0], n_fine, vec3, device)
+            elif smoothing[i]:
+                t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
+            else:
+                t = Transfer(hierarchy.weights[i], None, self.np_dtype, device)
+            self.transfers.append(t)
+            n = A.shape[0] // 3
+            op = SparseOperator(A, self.np_dtype, device)
+            bj = BlockJacobi(A, self.np_dtype, device)
+            self.levels.append(_Level(op, None, n, vec3, device))
+            self.levels[-1].matrix_np = A
+            self.levels[-1].block_jacobi = bj
+        # smoothers of the coarse levels but the coarsest, which is factorised
+        for level in self.levels[1:-1]:
+            lam = _host_power_estimate(level.matrix_np, level.block_jacobi.inverse_np, rng)
+            level.smoother = ChebyshevSmoother(level.operator, level.block_jacobi.blocks, level.n, vec3, device, lam,
+                                               degree)
+        coarsest = self.levels[-1]
+        dense = coarsest.matrix_np.toarray()
+        inverse = np.linalg.inv(0.5 * (dense + dense.T))
+        inverse = 0.5 * (inverse + inverse.T)
+        nc = coarsest.n
+        # applied as a dense BSR matrix: warp.sparse's tiled product spreads each row over a thread block
+        self._coarse_inverse = bsr_from_scipy(sparse.csr_matrix(inverse), np.float64, device)
+        self._coarse64 = (wp.zeros(nc, dtype=wp.vec3d, device=device), wp.zeros(nc, dtype=wp.vec3d, device=device))
+        # co-rotation: one rotation per level-1 node, from the fine elements around it
+        n1 = self.levels[1].n
+        self._rot_rows = wp.array(hierarchy.rotation_rows, dtype=wp.int32, device=device)
+        self._rot_elems = wp.array(hierarchy.rotation_elements, dtype=wp.int32, device=device)
+        self.node_rotation = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (n1, 1, 1)), dtype=mat33,
+                                      device=device)
+        self._rotated = False
+        self._graphs: dict = {}
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.levels)
+
+    def update_rotations(self, R_elem: wp.array) -> None:
+        """The level-1 node rotations from the fine element rotations (float64, (E,) mat33)."""
+        mgk.node_rotations(R_elem, self._rot_rows, self._rot_elems, self.node_rotation)
+        self._rotated = True
+
+    def apply(self, r: wp.array, z: wp.array) -> None:
+        """z = V-cycle(r) (replayed as a CUDA graph where it can be: see :func:`run_as_graph`)."""
+        run_as_graph(self.device, self._graphs, self._cycle_fine, r, z)
+
+    def _cycle_fine(self, r: wp.array, z: wp.array) -> None:
+        fine = self.levels[0]
+        fine.smoother.smooth(r, z, x_is_zero=True)
+        fine.operator.apply(z, fine.r)
+        mgk.subtract(r, fine.r, fine.r)
+        lv1 = self.levels[1]
+        self.transfers[0].restrict(fine.r, lv1.b)
+        if self._rotated:
+            mgk.rotate(self.node_rotation, lv1.b, lv1.b, transpose=True)
+        self._cycle(1)
+        if self._rotated:
+            mgk.rotate(self.node_rotation, lv1.x, lv1.x, transpose=False)
+        self.transfers[0].prolong_add(lv1.x, z)
+        fine.smoother.smooth(r, z, x_is_zero=False)
+
+    def _cycle(self, i: int) -> None:
+        """levels[i].x <- V-cycle approximation of A_i^-1 levels[i].b (rest frame)."""
+        level = self.levels[i]
+        if i == len(self.levels) - 1:
+            self._coarsest(level)
+            return
+        level.smoother.smooth(level.b, level.x, x_is_zero=True)
+        level.operator.apply(level.x, level.r)
+        mgk.subtract(level.b, level.r, level.r)
+        nxt = self.levels[i + 1]
+        self.transfers[i].restrict(level.r, nxt.b)
+        self._cycle(i + 1)
+        self.transfers[i].prolong_add(nxt.x, level.x)
+        level.smoother.smooth(level.b, level.x, x_is_zero=False)
+
+    def _coarsest(self, level: _Level) -> None:
+        b64, x64 = self._coarse64
+        if self.scalar == wp.float64:
+            wps.bsr_mv(self._coarse_inverse, level.b, level.x, alpha=1.0, beta=0.0)
+            return
+        mgk.to_float64(level.b, b64)
+        wps.bsr_mv(self._coarse_inverse, b64, x64, alpha=1.0, beta=0.0)
+        mgk.from_float64(x64, level.x)
+
+
+def _host_power_estimate(A: sparse.csr_matrix, block_inverse: np.ndarray, rng, iterations: int = _POWER_ITERATIONS):
+    """Largest eigenvalue of B^-1 A (B the 3x3 block diagonal) by power iteration on the host."""
+    n = block_inverse.shape[0]
+    x = rng.standard_normal(3 * n)
+    lam = 1.0
+    for _ in range(iterations):
+        x /= np.linalg.norm(x)
+        y = A @ x
+        z = np.einsum("nij,nj->ni", block_inverse, y.reshape(n, 3)).reshape(-1)
+        lam = float(np.linalg.norm(z))
+        x = z
+    return lam

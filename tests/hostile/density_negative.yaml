@@ -1,0 +1,10 @@
+# a negative density; must fail: materials.1.density: must be > 0, got -1000
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: -1000}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: 0.01, steps: 2, device: cpu}
+output: {png: false, vtu: false}

@@ -1,0 +1,10 @@
+# dt: .nan; must fail: solver.dt: must be finite, got nan
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: .nan, steps: 2, device: cpu}
+output: {png: false, vtu: false}

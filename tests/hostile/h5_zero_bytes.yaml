@@ -1,0 +1,12 @@
+# a 0-byte .h5; must fail: vol.h5: volume.path: the file is empty (0 bytes)
+# setup: file vol.h5 empty
+# stage: preprocess
+name: X
+volume: {path: vol.h5}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: 0.01, steps: 2, device: cpu}
+output: {png: false, vtu: false}

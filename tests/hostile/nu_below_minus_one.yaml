@@ -1,0 +1,10 @@
+# Poisson's ratio -1.5 (< -1); must fail: materials.1.nu: must be > -1, got -1.5
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: -1.5, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: 0.01, steps: 2, device: cpu}
+output: {png: false, vtu: false}

@@ -1,0 +1,10 @@
+# output.every: 0 (a division by zero in the step loop); must fail: output.every: must be >= 1, got 0
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: 0.01, steps: 2, device: cpu}
+output: {every: 0, png: false, vtu: false}

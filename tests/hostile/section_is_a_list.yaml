@@ -1,0 +1,10 @@
+# a section given as a list (solver: [dt, 0.01]); must fail: solver: must be a mapping, got list
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: [dt, 0.01]
+output: {png: false, vtu: false}

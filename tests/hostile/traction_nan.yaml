@@ -1,0 +1,13 @@
+# a traction with a NaN component; must fail: loads.traction[0].value: must be 3 finite numbers, got [0, nan, 0]
+name: X
+volume: {phantom: block, size: [4, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}
+boundary:
+  fixed:
+    - {face: xmin}
+solver: {dt: 0.01, steps: 2, device: cpu}
+output: {png: false, vtu: false}
+loads:
+  traction:
+    - {face: xmax, value: [0, .nan, 0]}
