@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import __version__
+from pipeline import __version__, stop
 from pipeline.artifacts import digest, hdf5_image, stored_digest, unlink_quietly, write_file, write_hdf5, write_json
 from pipeline.errors import InputError
 from pipeline.pieces import check_pieces
@@ -393,6 +393,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                    disable=not progress, file=sys.stderr, dynamic_ncols=True, initial=sim.step_index,
                    total=settings.steps)
         for step in bar:
+            stop.raise_if_requested()  # a stop whose first raise a library callback swallowed
             try:
                 stats = sim.step()
             except FloatingPointError as exc:  # the solver met a non-finite state

@@ -12,12 +12,12 @@ import argparse
 import errno
 import os
 import re
-import signal
 import sys
 import tempfile
-import threading
 import traceback
 from pathlib import Path
+
+from pipeline import stop
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_INTERRUPTED, EXIT_TERMINATED = 130, 143  #: 128 + SIGINT, 128 + SIGTERM, as shells report them
@@ -54,14 +54,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised where the process is, so the stage closes its files as for Ctrl-C."""
-
-
-def _on_sigterm(signum, frame):
-    raise Terminated()
-
-
 def _commit() -> str:
     from pipeline.api import git_commit
 
@@ -74,8 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.artifacts import FolderInUse, remove_stale_temporaries, run_lock
     from pipeline.errors import InputError
 
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _on_sigterm)
+    stop.install()
 
     try:
         from pipeline import api
@@ -105,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     except FolderInUse as exc:
         print(f"hexcut: error: {exc}", file=sys.stderr)
         return EXIT_INPUT
-    except Terminated:
+    except stop.Terminated:
         print("hexcut: terminated (SIGTERM); a simulation keeps its checkpoint: continue with --resume",
               file=sys.stderr)
         return EXIT_TERMINATED

@@ -35,15 +35,18 @@ def _run(*args, timeout=240):
     return p.returncode, out, err
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """The uninterrupted run."""
-    d = tmp_path_factory.mktemp("crash")
+def _uninterrupted(d: Path, text: str):
     scene = d / "crash.yaml"
-    scene.write_text(SCENE)
+    scene.write_text(text)
     code, out, err = _run("run", str(scene), "--out", str(d / "ref"))
     assert code == 0, err
     return scene, d / "ref" / "results.h5"
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted run."""
+    return _uninterrupted(tmp_path_factory.mktemp("crash"), SCENE)
 
 
 def _same(a: Path, b: Path) -> None:
@@ -166,3 +169,24 @@ def test_checkpoint_every_checkpoints_between_outputs(tmp_path, monkeypatch):
     restore()
     assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
     _same(full / "results.h5", cut / "results.h5")
+
+
+def test_a_stop_whose_exception_a_library_swallowed_is_raised_again_at_the_next_step():
+    # h5py calls hexcut's journaled file from inside HDF5 and drops what the callback raises: a SIGTERM landing
+    # there used to be lost, and the run ended "finished" with exit 0 (seen once in CI: test above, exit 0)
+    from pipeline import stop
+
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    try:
+        stop.install()
+        stop.raise_if_requested()  # nothing asked yet
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+        except stop.Terminated:
+            pass  # what the library's callback wrapper does with it
+        with pytest.raises(stop.Terminated):
+            stop.raise_if_requested()
+    finally:
+        signal.signal(signal.SIGTERM, handlers[0])
+        signal.signal(signal.SIGINT, handlers[1])
