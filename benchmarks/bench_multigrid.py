@@ -38,11 +38,11 @@ def layered_beam(n: int, contrast: float) -> Model:
     return Model(mesh=mesh, materials=mats)
 
 
-def solve(model: Model, preconditioner: str, device: str, tol: float = 1e-8):
+def solve(model: Model, preconditioner: str, device: str, tol: float = 1e-8, smoothing: str = "auto"):
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     rb = resolve(model.mesh, bc, model.lumped_mass())
     s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=tol, max_iterations=50000,
-                       precision="float64", preconditioner=preconditioner)
+                       precision="float64", preconditioner=preconditioner, multigrid_smoothing=smoothing)
     t = time.perf_counter()
     sim = Simulation(model, rb, s, device=device)
     setup = time.perf_counter() - t
@@ -58,6 +58,7 @@ def main(argv=None) -> int:
     p.add_argument("--contrast-n", type=int, default=12, help="size of the contrast sweep")
     p.add_argument("--size-contrast", type=float, default=1e4, help="contrast of the size sweep")
     p.add_argument("--preconditioner", nargs="+", default=["jacobi", "multigrid"])
+    p.add_argument("--multigrid-smoothing", default="auto", choices=("auto", "on", "off"))
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
         model = layered_beam(n, contrast)
         results = {}
         for pre in args.preconditioner:
-            sim, st, setup = solve(model, pre, device)
+            sim, st, setup = solve(model, pre, device, smoothing=args.multigrid_smoothing)
             results[pre] = (sim.displacement(), st, setup, sim)
         ref = results[args.preconditioner[-1]][0]
         row, worst = [], 0.0
@@ -82,7 +83,8 @@ def main(argv=None) -> int:
                          dofs=3 * model.mesh.n_nodes, steps_per_s=1.0 / st.wall_s, iterations=st.cg_iterations,
                          error=diff, error_measure=f"rel_l2_u_vs_{args.preconditioner[-1]}",
                          peak_memory_bytes=None, command=command, sweep=sweep, n=n, contrast=contrast,
-                         preconditioner=pre, converged=st.converged, solve_s=st.wall_s, setup_s=setup,
+                         preconditioner=pre, multigrid_smoothing=args.multigrid_smoothing, converged=st.converged,
+                         solve_s=st.wall_s, setup_s=setup,
                          levels=sim.hierarchy.level_nodes() if sim.hierarchy is not None else None)
             append_records(args.out, [rec])
             row.append(f"{st.cg_iterations:>14} {st.wall_s:>12.3f}")

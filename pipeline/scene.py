@@ -704,6 +704,14 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
     return ops.Resample(spacing=p.number("spacing", gt=0.0), unit=unit)
 
 
+def _on_off(sec: _Section, key: str, choices, default: str) -> str:
+    """A choice whose values include on and off, which YAML 1.1 reads as booleans when unquoted."""
+    value = sec.data.get(key)
+    if isinstance(value, bool):
+        sec.data[key] = "on" if value else "off"
+    return sec.choice(key, choices, default)
+
+
 def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
@@ -746,7 +754,7 @@ def _solver(sec: _Section) -> SolverSettings:
         on_failure=sec.choice("on_failure", FAILURE_POLICIES, d.on_failure),
         precision=precision,
         preconditioner=preconditioner,
-        multigrid_smoothing=sec.choice("multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing),
+        multigrid_smoothing=_on_off(sec, "multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing),
         device=sec.choice("device", DEVICES, d.device),
         reproducible=sec.boolean("reproducible", d.reproducible),
         coupling=sec.choice("coupling", COUPLINGS, d.coupling),

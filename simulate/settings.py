@@ -42,8 +42,10 @@ class SolverSettings:
     precision: str = "float32"
     preconditioner: str = "multigrid"  #: PRECONDITIONERS (the hybrid's domain solves use Jacobi either way)
     #: MULTIGRID_SMOOTHING: smooth the multigrid's prolongations (operator-dependent interpolation across
-    #: stiffness jumps; assembles the fine operator on the host); auto: SMOOTHING_AUTO_CONTRAST and _ELEMENTS
-    multigrid_smoothing: str = "auto"
+    #: stiffness jumps; assembles the fine operator on the host); auto: SMOOTHING_AUTO_CONTRAST and _ELEMENTS.
+    #: Off by default: measured, it helps a thin stiff layer (54 -> 18 iterations, bench_multigrid) but hurts
+    #: the MNI152 octree at contrast 1e6 (3,441 iterations off, not converged in 6,000 on; RESULTS.md)
+    multigrid_smoothing: str = "off"
     device: str = "auto"
     #: sum every node's element contributions in a fixed order (bit-identical runs on CUDA); False scatters
     #: them with float atomics: measured on an H100 at 1M elements, the float32 product 0.174 ms instead of

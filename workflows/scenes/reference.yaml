@@ -67,7 +67,7 @@ solver:
                                      # (state before it kept in results.h5.partial), or is marked and the run goes on
   precision: float32                 # float32 (float32 iterations, float64 answer) | float64
   preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves use Jacobi
-  multigrid_smoothing: auto          # auto | on | off: smoothed prolongations across stiffness jumps (auto: up to 60k elements)
+  multigrid_smoothing: off           # off | on | auto: smoothed prolongations across stiffness jumps (auto: contrast >= 100, <= 60k elements)
   device: auto                       # auto | cpu | cuda
   reproducible: true                 # fixed-order sums: bit-identical runs on CUDA (false: float atomics, faster)
   coupling: monolithic               # monolithic | hybrid (experimental: sub-domains coupled by the EFG overlap)
