@@ -188,6 +188,31 @@ def build(spacing_mm: float, max_level: int, work: Path, log):
     return model, rb, scene, times
 
 
+def model_dir(models: Path, spacing_mm: float, max_level: int) -> Path:
+    return models / f"mni152_{spacing_mm:g}mm_L{max_level}"
+
+
+def built(spacing_mm: float, max_level: int, models: Path | None, log):
+    """build()'s answer, from ``models`` when given: built there once (model.h5 and scene.yaml of the stages),
+    read back afterwards, so that a machine without the preprocessing packages (the GPU machine) runs the
+    models built here (``--models DIR --mesh-only`` builds them)."""
+    if models is None:
+        with tempfile.TemporaryDirectory(prefix="real_data_") as tmp:
+            return build(spacing_mm, max_level, Path(tmp), log)
+    work = model_dir(models, spacing_mm, max_level).resolve()
+    if not (work / "model.h5").is_file():
+        work.mkdir(parents=True, exist_ok=True)
+        return build(spacing_mm, max_level, work, log)
+    # the scene as built, its paths moved to this machine's (the volume is not read again: model.h5 holds the mesh)
+    data = yaml.safe_load((work / "scene.yaml").read_text())
+    data["materials"] = str(work / "tissues.csv")
+    data["volume"]["path"] = str(TISSUES if TISSUES.is_file() else work / "volume.h5")
+    (work / "scene_here.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    scene = load_scene(work / "scene_here.yaml")
+    model = read_model(work / "model.h5")
+    return model, resolve(model.mesh, scene.boundary, model.lumped_mass()), scene, {"mesh_s": 0.0}
+
+
 def settings_for(scene, preconditioner: str, precision: str, max_iterations: int, device: str, smoothing=None):
     extra = {}
     if smoothing is not None and "multigrid_smoothing" in {f.name for f in dataclasses.fields(scene.solver)}:
@@ -408,8 +433,7 @@ def run_all(args, device, command, date, commit, progress, records, log) -> None
         warm_up(args.max_level, device, args.preconditioner, args.precision, log)
         log(f"warm-up: {time.perf_counter() - t0:.1f} s")
     for sp in args.spacing_mm:
-        with tempfile.TemporaryDirectory(prefix="real_data_") as tmp:
-            model, rb, scene, build_times = build(sp, args.max_level, Path(tmp), log)
+        model, rb, scene, build_times = built(sp, args.max_level, args.models, log)
         log(
             f"mni152 at {sp:g} mm, octree L{args.max_level}: {model.mesh.n_elements} elements, "
             f"{model.mesh.n_nodes} nodes ({model.constraints.count} hanging), mesh {build_times['mesh_s']:.1f} s"
@@ -462,6 +486,8 @@ def main(argv=None) -> int:
     p.add_argument("--run-time-limit-s", type=float, default=0.0, help="stop a run after this long (0: never)")
     p.add_argument("--progress-s", type=float, default=60.0, help="log the CG count this often (0: never)")
     p.add_argument("--mesh-only", action="store_true", help="only build the meshes and print their sizes")
+    p.add_argument("--models", type=Path, default=None,
+                   help="keep the built models here (mni152_<spacing>mm_L<level>/model.h5) and use them when there")
     p.add_argument("--no-warm-up", action="store_true")
     p.add_argument(
         "--u-dir",
@@ -501,10 +527,12 @@ def main(argv=None) -> int:
         ]
         for sp in args.spacing_mm:
             with tempfile.TemporaryDirectory(prefix="real_data_") as tmp:
-                model, rb, scene, times = build(sp, args.max_level, Path(tmp), log)
+                work = model_dir(args.models, sp, args.max_level) if args.models else Path(tmp)
+                work.mkdir(parents=True, exist_ok=True)
+                model, rb, scene, times = build(sp, args.max_level, work, log)
                 import h5py
 
-                with h5py.File(Path(tmp) / "volume.h5", "r") as f:
+                with h5py.File(work / "volume.h5", "r") as f:
                     labels = f["labels"][...]
                 rows.append(
                     f"| {sp:g} mm | {args.max_level} | {int(np.count_nonzero(labels)):,} "

@@ -32,8 +32,8 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, check_regular_file, segments_in
 from simulate.model import Material
-from simulate.settings import (ANALYSES, COUPLINGS, DEVICES, FAILURE_POLICIES, MULTIGRID_SMOOTHING, PRECISIONS,
-                               PRECONDITIONERS, SolverSettings)
+from simulate.settings import (ANALYSES, COUPLINGS, DEFLATION, DEVICES, FAILURE_POLICIES, MULTIGRID_SMOOTHING,
+                               PRECISIONS, PRECONDITIONERS, SolverSettings)
 
 #: element formulations (simulate.hex8.element_stiffness)
 ELEMENTS = ("hex8", "hex8-bbar")
@@ -716,7 +716,8 @@ def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
                "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
-               "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "reproducible"})
+               "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "deflation",
+               "reproducible"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -755,6 +756,7 @@ def _solver(sec: _Section) -> SolverSettings:
         precision=precision,
         preconditioner=preconditioner,
         multigrid_smoothing=_on_off(sec, "multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing),
+        deflation=_on_off(sec, "deflation", DEFLATION, d.deflation),
         device=sec.choice("device", DEVICES, d.device),
         reproducible=sec.boolean("reproducible", d.reproducible),
         coupling=sec.choice("coupling", COUPLINGS, d.coupling),

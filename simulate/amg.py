@@ -43,7 +43,8 @@ from simulate.kernels import multigrid as mgk
 from simulate.multigrid import assemble_elements
 from simulate.preconditioner import CHEBYSHEV_DEGREE, ChebyshevSmoother, estimate_lambda_max, run_as_graph
 
-__all__ = ["AmgHierarchy", "AmgPreconditioner", "assemble_operator", "build_amg_hierarchy", "rigid_body_modes"]
+__all__ = ["AmgHierarchy", "AmgPreconditioner", "assemble_operator", "bsr_blocks", "build_amg_hierarchy",
+           "dense_spd_inverse", "rigid_body_modes"]
 
 #: pyamg's smoothed-aggregation settings: its defaults but max_coarse (CG iterations at tolerance 1e-10, CPU).
 #: Strength threshold theta 0 / 0.08 / 0.25: 32 / 28 / 42 on the 16x8x8 stiff layer, 26 / 26 / 62 on the octree,
@@ -196,7 +197,7 @@ def build_amg_hierarchy(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarr
 
 
 # ----------------------------------------------------------------------------------------------- the device
-def _bsr(A: sparse.spmatrix, blocksize: tuple[int, int], dtype, device) -> wps.BsrMatrix:
+def bsr_blocks(A: sparse.spmatrix, blocksize: tuple[int, int], dtype, device) -> wps.BsrMatrix:
     """A scipy matrix as a warp.sparse BSR matrix of ``blocksize`` blocks in ``dtype``."""
     B = sparse.bsr_matrix(A, blocksize=blocksize)
     B.sort_indices()
@@ -222,7 +223,7 @@ def _symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
 
 
-def _dense_inverse(S: np.ndarray) -> np.ndarray:
+def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
     """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
     rows of candidates pyamg dropped are zero and stay so): L^-T L^-1 from the Cholesky factor, the eigenvalue
     pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (NumPy's LAPACK: SciPy's potrf
@@ -278,7 +279,7 @@ class _CoarseOperator:
     """``apply(x, out)``: out = A x, A a warp.sparse BSR matrix of (width, width) blocks."""
 
     def __init__(self, A: sparse.bsr_matrix, width: int, dtype, device):
-        self.matrix = _bsr(A, (width, width), dtype, device)
+        self.matrix = bsr_blocks(A, (width, width), dtype, device)
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         wps.bsr_mv(self.matrix, x, out, alpha=1.0, beta=0.0)
@@ -335,8 +336,8 @@ class AmgPreconditioner:
         self.prolong, self.restrict = [], []
         for i, (P, A) in enumerate(zip(hierarchy.prolongations, hierarchy.operators, strict=True)):
             rows = 3 if i == 0 else width
-            self.prolong.append(_bsr(P, (rows, width), np_dtype, device))
-            self.restrict.append(_bsr(sparse.csr_matrix(P).T, (width, rows), np_dtype, device))
+            self.prolong.append(bsr_blocks(P, (rows, width), np_dtype, device))
+            self.restrict.append(bsr_blocks(sparse.csr_matrix(P).T, (width, rows), np_dtype, device))
             n = A.shape[0] // width
             level = _Level(_CoarseOperator(A, width, np_dtype, device), None, n, vec, device)
             self.levels.append(level)
@@ -354,9 +355,9 @@ class AmgPreconditioner:
             level.smoother = _CoarseChebyshev(level.operator, dinv, level.n, vec, device,
                                               _lambda_max(A, inverse), coarse_degree)
         coarsest = self.levels[-1]
-        inverse = _dense_inverse(hierarchy.operators[-1].toarray())
+        inverse = dense_spd_inverse(hierarchy.operators[-1].toarray())
         # applied as a dense BSR matrix in float64 (warp.sparse's tiled product spreads each row over a block)
-        self._coarse_inverse = _bsr(sparse.csr_matrix(inverse), (width, width), np.float64, device)
+        self._coarse_inverse = bsr_blocks(sparse.csr_matrix(inverse), (width, width), np.float64, device)
         vecd = wp.types.vector(width, wp.float64)
         self._coarse64 = (wp.zeros(coarsest.n, dtype=vecd, device=device),
                           wp.zeros(coarsest.n, dtype=vecd, device=device))

@@ -81,6 +81,10 @@ class ElementData:
             self.c_master_hanging = wp.array(constraints.node[rows[order]].astype(np.int32), dtype=wp.int32,
                                              device=dev)
             self.c_master_weight = wp.array(constraints.weight[order].astype(self.np_dtype), dtype=scalar, device=dev)
+            terms = constrained_diagonal_terms(hexes.numpy(), constraints, self.n_nodes)
+            self.n_diagonal_masters = int(terms[0].shape[0])
+            self._diag_terms = [wp.array(a, dtype=wp.int32, device=dev) for a in terms[:4]] + [
+                wp.array(terms[4].astype(self.np_dtype), dtype=scalar, device=dev)]
         self.c_mass, self.c_stiff = float(c_mass), float(c_stiff)
         self.deterministic = bool(deterministic)
         if incidence is None:
@@ -129,7 +133,8 @@ class ElementData:
             wp.launch(k.stiffness_apply, dim=self.n_elements, device=self.device, inputs=[*inputs, out])
 
     def stiffness_diagonal(self, out: wp.array) -> None:
-        """out = diag(K_R) = sum_e s_e diag(R_e K_e R_e^T) per node (out overwritten)."""
+        """out = diag(C^T K_R C) on the independent nodes, K_R = sum_e s_e R_e K_e R_e^T (out overwritten; the
+        hanging nodes' entries are their own diag(K_R), which no solve uses). Without hanging nodes diag(K_R)."""
         k = self.k
         if self.deterministic:
             parts = self.incidence.parts(self.scalar)
@@ -140,6 +145,12 @@ class ElementData:
             out.zero_()
             wp.launch(k.stiffness_diagonal, dim=self.n_elements, device=self.device,
                       inputs=[self.hexes, self.material, self.scale, self.K_table, self.R, out])
+        if self.n_hanging and self.n_diagonal_masters:
+            # a master's diagonal also holds what its hanging nodes see: without it a master whose only stiff
+            # neighbour is behind a hanging node had a diagonal up to 556x too small (the MNI152 octree at
+            # contrast 1e6), and the Jacobi-scaled spectrum, lambda_max(D^-1 A), read 1283 instead of 14.8
+            wp.launch(k.constrained_diagonal_add, dim=self.n_diagonal_masters, device=self.device,
+                      inputs=[self.material, self.scale, self.K_table, self.R, *self._diag_terms, out])
 
     def jacobi_inverse(self, mask: wp.array, out: wp.array) -> None:
         """out = 1 / diag(c_mass M + c_stiff K_R) on the DoFs where mask > 0, 1 elsewhere."""
@@ -147,6 +158,54 @@ class ElementData:
         self.stiffness_diagonal(self._diag)
         wp.launch(k.jacobi_inverse, dim=self.n_nodes, device=self.device,
                   inputs=[self._diag, self.mass, mask, k.scalar(self.c_mass), k.scalar(self.c_stiff), out])
+
+
+def constrained_diagonal_terms(hexes: np.ndarray, constraints: Constraints, n_nodes: int):
+    """The terms diag(C^T K C) adds to diag(K) at the masters: for every element with a hanging corner, every
+    corner pair (a, b) and every master m of both corners' constraint rows, the weight C_(hex[a], m) C_(hex[b], m)
+    (a non-hanging node's row is itself with weight 1; the pairs a = b of a non-hanging corner are diag(K)'s own).
+
+    Returns (masters (J,), term_ptr (J + 1,), term_element (T,), term_corners (T,) = 8 a + b, term_weight (T,)),
+    int32 but the weights (float64), grouped by master in a fixed order (element, then corner pair)."""
+    hexes = np.asarray(hexes, np.int64)
+    C = constraints.matrix(n_nodes)
+    hanging = np.zeros(n_nodes, bool)
+    hanging[constraints.node] = True
+    elements = np.flatnonzero(hanging[hexes].any(axis=1))
+    empty = np.zeros(0, np.int32)
+    if elements.size == 0:
+        return empty, np.zeros(1, np.int32), empty, empty, np.zeros(0)
+    nodes = hexes[elements].reshape(-1)  # (E_h * 8,) corner nodes
+    counts = np.diff(C.indptr)[nodes]
+    starts = C.indptr[nodes]
+    entry = np.repeat(np.arange(nodes.size), counts)  # one per (corner, master of its row)
+    pos = starts[entry] + (np.arange(entry.size) - np.repeat(np.cumsum(counts) - counts, counts))
+    e_of = elements[entry // 8]
+    corner = entry % 8
+    master = C.indices[pos].astype(np.int64)
+    weight = C.data[pos]
+    # pair entries of one (element, master): sort by that key, then every entry with every entry of its group
+    key = e_of * n_nodes + master
+    order = np.argsort(key, kind="stable")
+    key, e_of, corner, master, weight = key[order], e_of[order], corner[order], master[order], weight[order]
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    size = np.diff(np.r_[first, key.size])
+    group_size = np.repeat(size, size)
+    left = np.repeat(np.arange(key.size), group_size)
+    group_first = np.repeat(first, size)
+    right = np.repeat(group_first, group_size) + (np.arange(left.size) - np.repeat(np.cumsum(group_size) - group_size,
+                                                                                     group_size))
+    a, b = corner[left], corner[right]
+    own = (a == b) & ~hanging[hexes[e_of[left], a]]
+    keep = ~own
+    left, right = left[keep], right[keep]
+    m = master[left]
+    by_master = np.argsort(m, kind="stable")
+    left, right, m = left[by_master], right[by_master], m[by_master]
+    masters, per = np.unique(m, return_counts=True)
+    ptr = np.concatenate([[0], np.cumsum(per)])
+    return (masters.astype(np.int32), ptr.astype(np.int32), e_of[left].astype(np.int32),
+            (8 * corner[left] + corner[right]).astype(np.int32), weight[left] * weight[right])
 
 
 class WarpedStiffnessOperator:

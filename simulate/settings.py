@@ -12,6 +12,8 @@ COUPLINGS = ("monolithic", "hybrid")
 #: pyamg smoothed aggregation with the rigid-body modes as a V-cycle (simulate.amg; pyamg on the host)
 PRECONDITIONERS = ("jacobi", "multigrid", "amg")
 MULTIGRID_SMOOTHING = ("auto", "on", "off")
+#: deflate the rigid motions of small stiff clusters (simulate.deflation): auto where the mesh has any, or off
+DEFLATION = ("auto", "off")
 #: multigrid_smoothing auto: on for a stiffness contrast (largest E / smallest E) of at least this, on meshes
 #: up to this many elements (the host assembly needs about 14 KB each). Measured (bench_multigrid, 27k
 #: elements, one-voxel layer): trilinear 10 / 54 / 55 iterations at contrast 1 / 1e4 / 1e6, smoothed 9 / 18 / 19
@@ -46,6 +48,9 @@ class SolverSettings:
     #: Off by default: measured, it helps a thin stiff layer (54 -> 18 iterations, bench_multigrid) but hurts
     #: the MNI152 octree at contrast 1e6 (3,441 iterations off, not converged in 6,000 on; RESULTS.md)
     multigrid_smoothing: str = "off"
+    #: DEFLATION: around whichever preconditioner, deflate the rigid motions of stiff clusters that hang on softer
+    #: tissue by an edge or a corner (simulate.deflation; MNI152 octree, 6 mm: 440 -> 160 host CG iterations)
+    deflation: str = "auto"
     device: str = "auto"
     #: sum every node's element contributions in a fixed order (bit-identical runs on CUDA); False scatters
     #: them with float atomics: measured on an H100 at 1M elements, the float32 product 0.174 ms instead of

@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
+from simulate.deflation import DeflatedPreconditioner, build_deflation
 from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
@@ -225,6 +226,15 @@ class Simulation:
             self.hierarchy = build_amg_hierarchy(
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
                 c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
+        #: the rigid motions of small stiff clusters, deflated around the preconditioner (simulate.deflation)
+        self.deflation = None
+        if settings.deflation == "auto":
+            try:
+                self.deflation = build_deflation(
+                    mesh.nodes, mesh.hexes, mesh.material, np.array([m.E for m in model.materials]), independent,
+                    c.matrix(self.n_nodes) if self.n_hanging else None, self._apply_host)
+            except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
+                self.notes.append(str(e))
         self._cycles: dict = {}
         if self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
@@ -273,6 +283,12 @@ class Simulation:
         self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface)
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
+
+    def _apply_host(self, x: np.ndarray) -> np.ndarray:
+        """A x on host arrays (N, 3), the float64 operator with the current rotations (the deflation's probes)."""
+        out = self._vec3_array(np.zeros((self.n_nodes, 3)))
+        self._A.apply(self._vec3_array(x), out)
+        return out.numpy()
 
     def operator(self, mask: wp.array) -> WarpedStiffnessOperator:
         """The step's float64 operator restricted to the DoFs of ``mask`` (the hybrid's domain operator)."""
@@ -324,23 +340,29 @@ class Simulation:
             self._inner.copy_rotations(self.R)
         if self.settings.corotational:
             for cycle in self._cycles.values():
-                cycle.update_rotations(self.R)
+                if hasattr(cycle, "update_rotations"):
+                    cycle.update_rotations(self.R)
 
     def _preconditioner(self, rung: int):
         """The preconditioner of the PCG on ``rung`` (PRECISION_RUNGS index): Jacobi, or the multigrid cycle
         over that rung's operator (made when first used, after the step has set the Jacobi diagonal)."""
         float64 = rung >= len(PRECISION_RUNGS) - 1
         jacobi = self._jacobi64 if float64 else self._jacobi32
-        if self.hierarchy is None:
+        if self.hierarchy is None and self.deflation is None:
             return jacobi
         cycle = self._cycles.get(rung)
         if cycle is None:
-            operator = self._A if float64 else self._inner
-            make = AmgPreconditioner if isinstance(self.hierarchy, AmgHierarchy) else MultigridPreconditioner
-            cycle = self._cycles[rung] = make(
-                self.hierarchy, operator, jacobi, wp.float64 if float64 else wp.float32, self.device,
-                fine_lam_max=self._fine_lambda)
-            if self.settings.corotational:
+            scalar = wp.float64 if float64 else wp.float32
+            cycle = jacobi
+            if self.hierarchy is not None:
+                operator = self._A if float64 else self._inner
+                make = AmgPreconditioner if isinstance(self.hierarchy, AmgHierarchy) else MultigridPreconditioner
+                cycle = make(self.hierarchy, operator, jacobi, scalar, self.device, fine_lam_max=self._fine_lambda)
+            if self.deflation is not None:
+                apply = self._apply_host if self.settings.corotational else None
+                cycle = DeflatedPreconditioner(cycle, self.deflation, self.n_nodes, scalar, self.device, apply)
+            self._cycles[rung] = cycle
+            if self.settings.corotational and hasattr(cycle, "update_rotations"):
                 cycle.update_rotations(self.R)
         return cycle
 

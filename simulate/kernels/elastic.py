@@ -91,6 +91,12 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         return s * vec3(B[0, 0], B[1, 1], B[2, 2])
 
     @wp.func
+    def pair_diagonal(K_table: wp.array3d(dtype=mat33), m: int, a: int, b: int, s: scalar, Re: mat33) -> vec3:
+        # the diagonal of s R K_ab R^T (corner pair a, b): what a master gets from two constrained corners
+        B = Re @ K_table[m, a, b] @ wp.transpose(Re)
+        return s * vec3(B[0, 0], B[1, 1], B[2, 2])
+
+    @wp.func
     def relative_displacements(X: wp.array(dtype=vec3), u: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32),
                                e: int, Rt: mat33) -> mat83:
         # d_a = R^T x_a - X_a relative to node 0 (K ignores translations), split as R^T du + (R^T - I) dX, so
@@ -280,6 +286,30 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         s = scale[e]
         for a in range(8):
             parts[8 * e + a] = corner_diagonal(K_table, m, a, s, Re)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def constrained_diagonal_add(
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        master: wp.array(dtype=wp.int32),
+        term_ptr: wp.array(dtype=wp.int32),
+        term_element: wp.array(dtype=wp.int32),
+        term_corners: wp.array(dtype=wp.int32),
+        term_weight: wp.array(dtype=scalar),
+        diag: wp.array(dtype=vec3),
+    ):
+        # diag(C^T K_R C) minus diag(K_R) at the masters: the terms w = C_im C_jm of corner pairs (a, b) of
+        # elements with a hanging corner, one thread per master in a fixed order (no atomics)
+        j = wp.tid()
+        acc = vec3()
+        for t in range(term_ptr[j], term_ptr[j + 1]):
+            e = term_element[t]
+            ab = term_corners[t]
+            acc += term_weight[t] * pair_diagonal(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
+        mj = master[j]
+        diag[mj] = diag[mj] + acc
 
     @wp.kernel(module="unique", enable_backward=False)
     def operator_finalize(
@@ -558,6 +588,7 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         forces=forces,
         stiffness_apply=stiffness_apply,
         stiffness_diagonal=stiffness_diagonal,
+        constrained_diagonal_add=constrained_diagonal_add,
         operator_finalize=operator_finalize,
         jacobi_inverse=jacobi_inverse,
         diagonal_apply=diagonal_apply,

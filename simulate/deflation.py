@@ -1,0 +1,380 @@
+"""Deflation of the rigid motions of small stiff clusters (``solver.deflation``): a wrapper around any
+preconditioner of the PCG (Jacobi, multigrid, AMG) for segmentations where stiff tissue touches the rest
+through edges and corners.
+
+Why: in a voxel segmentation a stiff material (white matter at 1e9 Pa among grey matter at 5e4 and CSF at 1e3)
+breaks into many face-connected clusters that hang on each other or on the main body by one edge or one corner:
+on the MNI152 octree at 6 mm, 78 clusters of white matter, 66 of them single voxels. Each can turn about its
+hinge held only by the soft tissue around it: six modes per cluster whose energy is the soft tissue's while
+their nodes' diagonal is the stiff tissue's, so that D^-1 A has eigenvalues ~1e-6 there. No smoother reduces
+them (a node's move is stiff) and a coarse cell spanning several tissues does not represent them. The power
+iteration of one V-cycle converges onto them (tests/test_deflation.py). A static solve there: 440 multigrid CG
+iterations, 160 with them deflated (host, benchmarks/RESULTS.md "Real data").
+
+What: Z (3N x 6k) holds the six rigid-body modes (simulate.amg.rigid_body_modes) of each of the k clusters, on
+the cluster's nodes, masked to the DoFs the solve solves for and orthonormalised per cluster; with the rest-state
+operator A_0, E = Z^T A_0 Z (dense, inverted once in float64). The preconditioner is the balancing (A-DEF2,
+Tang, Nabben, Vuik & Erlangga 2009) form
+
+    M_D^-1 = (I - Z E^-1 Z^T A_0) M^-1 (I - A_0 Z E^-1 Z^T) + Z E^-1 Z^T,
+
+which is symmetric and positive definite for any SPD M and any symmetric A_0 with E SPD (so CG stays valid
+also when the step's operator is the rotated one, not A_0), and which needs no special start vector.
+
+Which clusters (:func:`stiff_clusters`): for every material, the face-connected components (elements sharing
+four nodes) of its elements that touch (share a node with) an element at least ``ratio`` times softer, the main
+body of a tissue included (on the MNI152 octree at 6 mm: 126 multigrid CG iterations without the 2,698-element
+main white-matter body, 101 with it). A node shared by several clusters (a hinge) takes 1/m of each one's modes,
+a partition of unity: then a mechanism (every cluster rigid, the hinges continuous) lies in the span exactly
+(on the chains of tests/test_deflation.py: multigrid 647 CG iterations without the weights, 51 with them).
+
+Co-rotation: A_0 and Z are the rest state's (as the AMG hierarchy); under large rotations the deflated modes
+drift from the current ones and the benefit shrinks, never validity.
+
+Host set-up with NumPy/SciPy (assembly of the elements around the clusters only); the device part with
+warp.sparse BSR products of 3x6 blocks, E^-1 applied in float64.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+import warp.sparse as wps
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
+
+from simulate.amg import dense_spd_inverse, rigid_body_modes
+from simulate.kernels import smoothing as vk
+from simulate.preconditioner import run_as_graph
+
+__all__ = ["ROTATION_REFRESH_RAD", "DEFLATION_RATIO", "DeflatedPreconditioner", "DeflationSpace",
+           "build_deflation", "stiff_clusters"]
+
+#: a cluster is deflated when it touches an element this many times softer (the MNI152 case: WM 1e9 in GM 5e4,
+#: contrast 2e4; GM in CSF, contrast 50, is left to the smoother)
+DEFLATION_RATIO = 100.0
+#: the modes are turned and A_R Z probed anew once some cluster turned by more than this since the last time
+ROTATION_REFRESH_RAD = 0.01
+#: at most this many deflation vectors (6 per cluster): E^-1 is dense (8 B x this^2 = 288 MB at the limit)
+DEFLATION_MAX_VECTORS = 6000
+WIDTH = 6  #: modes per cluster
+
+
+def _components(hexes: np.ndarray, n_nodes: int, shared: int) -> np.ndarray:
+    """Component label per element of the graph 'elements share at least ``shared`` nodes'."""
+    m = hexes.shape[0]
+    EN = sparse.csr_matrix((np.ones(8 * m), (np.repeat(np.arange(m), 8), hexes.reshape(-1))), shape=(m, n_nodes))
+    S = (EN @ EN.T).tocoo()
+    keep = S.data >= shared
+    G = sparse.csr_matrix((np.ones(int(keep.sum())), (S.row[keep], S.col[keep])), shape=(m, m))
+    return connected_components(G, directed=False)[1]
+
+
+def stiff_clusters(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray, n_nodes: int,
+                   ratio: float = DEFLATION_RATIO, max_elements: int | None = None) -> list[np.ndarray]:
+    """Element ids of every face-connected cluster of one material that touches an element at least ``ratio``
+    times softer (and has at most ``max_elements`` elements, when given), in a fixed order (material, then
+    smallest element id). ``moduli``: Young's modulus per material index."""
+    hexes = np.asarray(hexes, np.int64)
+    material = np.asarray(material)
+    E_elem = np.asarray(moduli, np.float64)[material]
+    # the softest modulus each node touches
+    softest = np.full(n_nodes, np.inf)
+    np.minimum.at(softest, hexes.reshape(-1), np.repeat(E_elem, 8))
+    out = []
+    for mi in np.unique(material):
+        elements = np.flatnonzero(material == mi)
+        touches_soft = (softest[hexes[elements]].min(axis=1) * ratio <= moduli[mi])
+        if not touches_soft.any():
+            continue
+        label = _components(hexes[elements], n_nodes, shared=4)
+        sizes = np.bincount(label)
+        for c in np.unique(label[touches_soft]):
+            if max_elements is None or sizes[c] <= max_elements:
+                out.append(elements[label == c])
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class DeflationSpace:
+    """The rest state's deflation data (host, float64), for :class:`DeflatedPreconditioner`.
+
+    ``Z`` (3N x 6k) the modes; ``AZ`` = A_0 Z and ``E_inverse`` = (Z^T A_0 Z)^-1; ``clusters`` the element ids of
+    each cluster (for its rotation), ``supports`` the nodes where A Z of each cluster can be nonzero (its nodes'
+    elements' nodes, hanging ones through their masters), ``colours`` clusters whose supports do not overlap,
+    probed with one product per mode."""
+
+    Z: sparse.csr_matrix
+    AZ: sparse.csr_matrix
+    E_inverse: np.ndarray
+    clusters: tuple[np.ndarray, ...]
+    supports: tuple[np.ndarray, ...]
+    colours: tuple[np.ndarray, ...]
+    dof_mask: np.ndarray  #: (3N,) 1 on the DoFs the solve solves for
+    setup_s: float = 0.0
+
+    @property
+    def n_clusters(self) -> int:
+        return len(self.clusters)
+
+    @property
+    def cluster_elements(self) -> tuple[int, ...]:
+        """Elements per cluster."""
+        return tuple(int(e.size) for e in self.clusters)
+
+    @property
+    def n_vectors(self) -> int:
+        return int(self.Z.shape[1])
+
+
+def _supports(hexes: np.ndarray, cluster_nodes: list[np.ndarray], n: int, constraints_matrix) -> list[np.ndarray]:
+    """Per cluster the rows where C^T K C Z_c can be nonzero (see DeflationSpace)."""
+    EN = sparse.csr_matrix((np.ones(hexes.size), (np.repeat(np.arange(hexes.shape[0]), 8), hexes.reshape(-1))),
+                           shape=(hexes.shape[0], n))
+    C = None if constraints_matrix is None else sparse.csr_matrix(constraints_matrix)
+    out = []
+    for nodes in cluster_nodes:
+        x = np.zeros(n)
+        x[nodes] = 1.0
+        if C is not None:
+            x = C @ x  # the hanging nodes that interpolate from the cluster
+        y = EN.T @ (EN @ (x != 0).astype(np.float64))  # the nodes of the elements around them
+        if C is not None:
+            y = C.T @ y + y  # hanging rows go to their masters (and keep their own, which the mask zeroes)
+        out.append(np.flatnonzero(y))
+    return out
+
+
+def _colour(supports: list[np.ndarray], n: int) -> list[np.ndarray]:
+    """Greedy colouring: clusters of one colour have disjoint supports (their products can share one probe)."""
+    taken: list[np.ndarray] = []
+    members: list[list[int]] = []
+    for c, rows in enumerate(supports):
+        for k, t in enumerate(taken):
+            if not t[rows].any():
+                t[rows] = True
+                members[k].append(c)
+                break
+        else:
+            t = np.zeros(n, bool)
+            t[rows] = True
+            taken.append(t)
+            members.append([c])
+    return [np.array(m, np.int64) for m in members]
+
+
+def probe_products(Z: sparse.csr_matrix, supports, colours, apply, n: int) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """(A Z, (Z^T A Z)^-1) with one product ``apply`` (x (N, 3) -> A x) per colour and mode: the probe is the sum of
+    the colour's clusters' columns of that mode, and each cluster keeps the product on its own support."""
+    Zc = sparse.csc_matrix(Z)
+    rows, cols, vals = [], [], []
+    for members in colours:
+        for m in range(WIDTH):
+            idx = WIDTH * members + m
+            probe = np.asarray(Zc[:, idx].sum(axis=1)).reshape(n, 3)
+            y = np.asarray(apply(probe), np.float64).reshape(n, 3)
+            for c in members:
+                sup = supports[c]
+                dof = (3 * sup[:, None] + np.arange(3)).reshape(-1)
+                rows.append(dof)
+                cols.append(np.full(dof.size, WIDTH * c + m))
+                vals.append(y[sup].reshape(-1))
+    AZ = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=Z.shape)
+    E = (Z.T @ AZ).toarray()
+    return AZ, dense_spd_inverse(E)
+
+
+def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray,
+                    dof_mask: np.ndarray, constraints_matrix, apply, ratio: float = DEFLATION_RATIO,
+                    max_vectors: int = DEFLATION_MAX_VECTORS) -> DeflationSpace | None:
+    """The deflation space of the operator A_0 (``apply``: x (N, 3) -> A_0 x, the rest state's product on the DoFs
+    of ``dof_mask``, (N, 3), 1 where the solve solves for it), or None when the mesh has no stiff cluster.
+    ``moduli``: E per material; ``constraints_matrix``: the (N, N) hanging-node interpolation or None. Raises
+    ValueError when the clusters would need more than ``max_vectors`` vectors."""
+    t0 = time.perf_counter()
+    hexes = np.asarray(hexes, np.int64)
+    n = int(np.asarray(nodes).shape[0])
+    clusters = stiff_clusters(hexes, material, moduli, n, ratio)
+    if not clusters:
+        return None
+    if WIDTH * len(clusters) > max_vectors:
+        raise ValueError(f"solver.deflation: {len(clusters)} stiff clusters need {WIDTH * len(clusters)} vectors, "
+                         f"more than {max_vectors} (set solver.deflation: off)")
+    mask = np.asarray(dof_mask, np.float64)
+    cluster_nodes = [np.unique(hexes[e]) for e in clusters]
+    # a node shared by several clusters (a hinge) takes 1/m of each one's modes: a partition of unity over the
+    # clusters, so that a mechanism (each cluster rigid, the hinges continuous) is in the span exactly
+    multiplicity = np.bincount(np.concatenate(cluster_nodes), minlength=n).astype(np.float64)
+    rows, cols, vals = [], [], []
+    for c, cn in enumerate(cluster_nodes):
+        weight = (mask[cn] / multiplicity[cn, None])
+        B = rigid_body_modes(np.asarray(nodes)[cn], weight).reshape(len(cn) * 3, WIDTH)
+        # orthonormal per cluster; a mode the mask removes (a clamped cluster) becomes a zero column
+        w, V = np.linalg.eigh(B.T @ B)
+        live = w > 1e-10 * max(float(w.max()), 1e-300)
+        Q = B @ (V[:, live] / np.sqrt(w[live]))
+        Q = np.concatenate([Q, np.zeros((Q.shape[0], WIDTH - Q.shape[1]))], axis=1)
+        dof = (3 * cn[:, None] + np.arange(3)).reshape(-1)
+        r, k = np.nonzero(Q)
+        rows.append(dof[r])
+        cols.append(WIDTH * c + k)
+        vals.append(Q[r, k])
+    Z = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(3 * n, WIDTH * len(clusters)))
+    supports = _supports(hexes, cluster_nodes, n, constraints_matrix)
+    colours = _colour(supports, n)
+    AZ, E_inv = probe_products(Z, supports, colours, apply, n)
+    return DeflationSpace(Z, AZ, E_inv, tuple(clusters), tuple(supports), tuple(colours), mask.reshape(-1),
+                          time.perf_counter() - t0)
+
+
+def cluster_rotations(R_elem: np.ndarray, clusters) -> np.ndarray:
+    """(k, 3, 3): each cluster's rotation, the polar factor of the mean of its elements' rotations."""
+    mean = np.stack([R_elem[e].mean(axis=0) for e in clusters])
+    U, _, Vt = np.linalg.svd(mean)
+    D = np.ones((len(clusters), 3))
+    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[:, None, :]) @ Vt
+
+
+def rotated_modes(Z: sparse.csr_matrix, R_cluster: np.ndarray, dof_mask: np.ndarray) -> sparse.csr_matrix:
+    """Z with each cluster's columns turned by its rotation, node block by node block (R Z_c: the rigid modes
+    of the warped operator R K R^T are the rest ones turned), masked to ``dof_mask`` (3N,) again."""
+    coo = sparse.coo_matrix(Z)
+    node, comp, cluster = coo.row // 3, coo.row % 3, coo.col // WIDTH
+    rows, cols, vals = [], [], []
+    for d in range(3):  # entry (3i + comp, col) feeds rows 3i + d with R[d, comp]
+        rows.append(3 * node + d)
+        cols.append(coo.col)
+        vals.append(R_cluster[cluster, d, comp] * coo.data)
+    out = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=Z.shape)
+    out.sum_duplicates()
+    return (sparse.diags(np.asarray(dof_mask, np.float64)) @ out).tocsr()
+
+
+class _BlockPattern:
+    """A warp.sparse BSR matrix whose blocks (every (block row, block column) pair given, zero ones kept) stay
+    where they are: :meth:`set` writes new values into the same arrays, so that CUDA graphs captured with the
+    matrix (the PCG's iteration blocks hold the preconditioner's launches) stay valid."""
+
+    def __init__(self, block_rows: np.ndarray, block_cols: np.ndarray, shape: tuple[int, int],
+                 blocksize: tuple[int, int], dtype, device):
+        order = np.lexsort((block_cols, block_rows))  # CSR order: the order warp.sparse stores them in
+        self.rows, self.cols = block_rows[order].astype(np.int64), block_cols[order].astype(np.int64)
+        self.blocksize, self.dtype = blocksize, dtype
+        scalar = wp.dtype_from_numpy(np.dtype(dtype))
+        self.block = wp.types.matrix(blocksize, scalar)
+        self.matrix = wps.bsr_zeros(shape[0] // blocksize[0], shape[1] // blocksize[1], block_type=self.block,
+                                    device=device)
+        wps.bsr_set_from_triplets(self.matrix, wp.array(self.rows.astype(np.int32), dtype=wp.int32, device=device),
+                                  wp.array(self.cols.astype(np.int32), dtype=wp.int32, device=device),
+                                  wp.zeros(self.rows.size, dtype=self.block, device=device),
+                                  prune_numerical_zeros=False)
+        br, bc = blocksize
+        self._ri = (br * self.rows[:, None, None] + np.arange(br)[None, :, None] + 0 * np.arange(bc)).reshape(-1)
+        self._ci = (bc * self.cols[:, None, None] + 0 * np.arange(br)[None, :, None] + np.arange(bc)).reshape(-1)
+
+    def set(self, M) -> None:
+        """The blocks' values from the scipy (or dense) matrix M; M must be zero outside the pattern."""
+        if sparse.issparse(M):
+            v = np.asarray(sparse.csr_matrix(M)[self._ri, self._ci]).reshape(-1)
+        else:
+            v = np.asarray(M)[self._ri, self._ci]
+        self.matrix.values[: self.rows.size].assign(
+            np.ascontiguousarray(v.reshape(-1, *self.blocksize), dtype=self.dtype))
+
+
+class DeflatedPreconditioner:
+    """``apply(r, z)``: z = M_D^-1 r (module docstring) around the preconditioner ``inner`` (``apply(r, z)``) on
+    (N,) vec3 arrays of ``scalar``.
+
+    :meth:`update_rotations` passes the element rotations on to ``inner`` and, given ``apply_current`` (x (N, 3)
+    -> the current operator's A x, float64), turns each cluster's modes by its rotation and probes A_R Z and E
+    anew, where some cluster turned by more than ``ROTATION_REFRESH_RAD`` since the last refresh (the matrices'
+    values change in place: graphs captured with them stay valid)."""
+
+    def __init__(self, inner, space: DeflationSpace, n: int, scalar, device, apply_current=None):
+        if space.Z.shape[0] != 3 * n:
+            raise ValueError(f"DeflatedPreconditioner: the space has {space.Z.shape[0] // 3} nodes, the vectors {n}")
+        self.inner, self.space, self.n = inner, space, n
+        self.device = device = wp.get_device(device)
+        self.scalar = scalar
+        self.apply_current = apply_current
+        dt = np.float32 if scalar == wp.float32 else np.float64
+        k = space.n_vectors // WIDTH
+        vec6 = wp.types.vector(WIDTH, scalar)
+        vec6d = wp.types.vector(WIDTH, wp.float64)
+        self._t, self._u = wp.zeros(k, dtype=vec6, device=device), wp.zeros(k, dtype=vec6, device=device)
+        self._t64, self._u64 = wp.zeros(k, dtype=vec6d, device=device), wp.zeros(k, dtype=vec6d, device=device)
+        self._r1 = wp.zeros(n, dtype=wp.types.vector(3, scalar), device=device)
+        self._R_used = np.tile(np.eye(3), (space.n_clusters, 1, 1))
+        self.refreshes = 0  #: how often the rotated modes were probed anew
+        # block patterns: (node, cluster) over each cluster's nodes (Z) and support (A Z); E^-1 dense
+        z_nodes = [np.unique(space.Z[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
+        zr = np.concatenate(z_nodes)
+        zc = np.concatenate([np.full(len(x), c) for c, x in enumerate(z_nodes)])
+        ar = np.concatenate(space.supports)
+        ac = np.concatenate([np.full(len(x), c) for c, x in enumerate(space.supports)])
+        shape = space.Z.shape
+        self._Z = _BlockPattern(zr, zc, shape, (3, WIDTH), dt, device)
+        self._Zt = _BlockPattern(zc, zr, shape[::-1], (WIDTH, 3), dt, device)
+        self._AZ = _BlockPattern(ar, ac, shape, (3, WIDTH), dt, device)
+        self._AZt = _BlockPattern(ac, ar, shape[::-1], (WIDTH, 3), dt, device)
+        ei, ej = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+        self._E_inv = _BlockPattern(ei.reshape(-1), ej.reshape(-1), (k * WIDTH, k * WIDTH), (WIDTH, WIDTH), np.float64,
+                                    device)
+        self._set(space.Z, space.AZ, space.E_inverse)
+        self._graphs: dict = {}
+
+    def _set(self, Z, AZ, E_inverse) -> None:
+        Zt, AZt = Z.T.tocsr(), AZ.T.tocsr()
+        self._Z.set(Z)
+        self._Zt.set(Zt)
+        self._AZ.set(AZ)
+        self._AZt.set(AZt)
+        self._E_inv.set(E_inverse)
+
+    def update_rotations(self, R_elem: wp.array) -> None:
+        update = getattr(self.inner, "update_rotations", None)
+        if update is not None:
+            update(R_elem)
+        if self.apply_current is None:
+            return
+        R_c = cluster_rotations(R_elem.numpy().astype(np.float64), self.space.clusters)
+        # the angle of R_used^T R_c: cos = (tr - 1) / 2
+        tr = np.einsum("kji,kji->k", self._R_used, R_c)
+        angle = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
+        if not angle.max(initial=0.0) > ROTATION_REFRESH_RAD:
+            return
+        Z = rotated_modes(self.space.Z, R_c, self.space.dof_mask)
+        AZ, E_inv = probe_products(Z, self.space.supports, self.space.colours, self.apply_current, self.n)
+        self._set(Z, AZ, E_inv)
+        self._R_used = R_c
+        self.refreshes += 1
+
+    def apply(self, r: wp.array, z: wp.array) -> None:
+        """z = M_D^-1 r (replayed as a CUDA graph where it can be: simulate.preconditioner.run_as_graph)."""
+        run_as_graph(self.device, self._graphs, self._apply, r, z)
+
+    def _coarse(self, t: wp.array, u: wp.array) -> None:
+        """u = E^-1 t, in float64."""
+        if self.scalar == wp.float64:
+            wps.bsr_mv(self._E_inv.matrix, t, u, alpha=1.0, beta=0.0)
+            return
+        vk.to_float64(t, self._t64)
+        wps.bsr_mv(self._E_inv.matrix, self._t64, self._u64, alpha=1.0, beta=0.0)
+        vk.from_float64(self._u64, u)
+
+    def _apply(self, r: wp.array, z: wp.array) -> None:
+        t, u = self._t, self._u
+        wps.bsr_mv(self._Zt.matrix, r, t, alpha=1.0, beta=0.0)  # t = Z^T r
+        self._coarse(t, u)  # u = E^-1 Z^T r
+        wp.copy(self._r1, r)
+        wps.bsr_mv(self._AZ.matrix, u, self._r1, alpha=-1.0, beta=1.0)  # r1 = (I - A Z E^-1 Z^T) r
+        self.inner.apply(self._r1, z)  # y = M^-1 r1
+        wps.bsr_mv(self._AZt.matrix, z, t, alpha=-1.0, beta=1.0)  # t = Z^T r - (A Z)^T y
+        self._coarse(t, u)
+        wps.bsr_mv(self._Z.matrix, u, z, alpha=1.0, beta=1.0)  # z = y + Z E^-1 (Z^T r - Z^T A y)
