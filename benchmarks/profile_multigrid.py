@@ -42,6 +42,7 @@ def profile(n: int, device: str, precision: str = "float32") -> dict:
     steps = [sim.step() for _ in range(3)]
     dev = sim.device
     cycle = sim.preconditioner()
+    cycle = getattr(cycle, "inner", cycle)  # the multigrid cycle inside a deflation, where there is one
     fine = cycle.levels[0]
     rng = np.random.default_rng(0)
     vec3 = fine.b.dtype

@@ -47,10 +47,11 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from simulate.amg import dense_spd_inverse, rigid_body_modes
+from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
 from simulate.preconditioner import run_as_graph
 
-__all__ = ["ROTATION_REFRESH_RAD", "DEFLATION_RATIO", "DeflatedPreconditioner", "DeflationSpace",
+__all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "ROTATION_REFRESH_RAD", "DeflatedPreconditioner", "DeflationSpace",
            "build_deflation", "stiff_clusters"]
 
 #: a cluster is deflated when it touches an element this many times softer (the MNI152 case: WM 1e9 in GM 5e4,
@@ -58,6 +59,10 @@ __all__ = ["ROTATION_REFRESH_RAD", "DEFLATION_RATIO", "DeflatedPreconditioner", 
 DEFLATION_RATIO = 100.0
 #: the modes are turned and A_R Z probed anew once some cluster turned by more than this since the last time
 ROTATION_REFRESH_RAD = 0.01
+#: deflate only where some cluster is this small (a fragment hinged on the rest, as segmentations make): a
+#: stiff body that is all one piece (the steak's bone) is the coarse levels' work, and each refresh of the
+#: modes under rotation costs 6 products per colour and their host transfers
+FRAGMENT_ELEMENTS = 64
 #: at most this many deflation vectors (6 per cluster): E^-1 is dense (8 B x this^2 = 288 MB at the limit)
 DEFLATION_MAX_VECTORS = 6000
 WIDTH = 6  #: modes per cluster
@@ -191,14 +196,15 @@ def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, 
                     dof_mask: np.ndarray, constraints_matrix, apply, ratio: float = DEFLATION_RATIO,
                     max_vectors: int = DEFLATION_MAX_VECTORS) -> DeflationSpace | None:
     """The deflation space of the operator A_0 (``apply``: x (N, 3) -> A_0 x, the rest state's product on the DoFs
-    of ``dof_mask``, (N, 3), 1 where the solve solves for it), or None when the mesh has no stiff cluster.
+    of ``dof_mask``, (N, 3), 1 where the solve solves for it), or None when the mesh has no stiff cluster of at
+    most FRAGMENT_ELEMENTS elements.
     ``moduli``: E per material; ``constraints_matrix``: the (N, N) hanging-node interpolation or None. Raises
     ValueError when the clusters would need more than ``max_vectors`` vectors."""
     t0 = time.perf_counter()
     hexes = np.asarray(hexes, np.int64)
     n = int(np.asarray(nodes).shape[0])
     clusters = stiff_clusters(hexes, material, moduli, n, ratio)
-    if not clusters:
+    if not any(e.size <= FRAGMENT_ELEMENTS for e in clusters):
         return None
     if WIDTH * len(clusters) > max_vectors:
         raise ValueError(f"solver.deflation: {len(clusters)} stiff clusters need {WIDTH * len(clusters)} vectors, "
@@ -229,15 +235,6 @@ def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, 
     AZ, E_inv = probe_products(Z, supports, colours, apply, n)
     return DeflationSpace(Z, AZ, E_inv, tuple(clusters), tuple(supports), tuple(colours), mask.reshape(-1),
                           time.perf_counter() - t0)
-
-
-def cluster_rotations(R_elem: np.ndarray, clusters) -> np.ndarray:
-    """(k, 3, 3): each cluster's rotation, the polar factor of the mean of its elements' rotations."""
-    mean = np.stack([R_elem[e].mean(axis=0) for e in clusters])
-    U, _, Vt = np.linalg.svd(mean)
-    D = np.ones((len(clusters), 3))
-    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
-    return (U * D[:, None, :]) @ Vt
 
 
 def rotated_modes(Z: sparse.csr_matrix, R_cluster: np.ndarray, dof_mask: np.ndarray) -> sparse.csr_matrix:
@@ -311,6 +308,12 @@ class DeflatedPreconditioner:
         self._t64, self._u64 = wp.zeros(k, dtype=vec6d, device=device), wp.zeros(k, dtype=vec6d, device=device)
         self._r1 = wp.zeros(n, dtype=wp.types.vector(3, scalar), device=device)
         self._R_used = np.tile(np.eye(3), (space.n_clusters, 1, 1))
+        # each cluster's rotation: the polar part of the sum of its elements' (simulate.kernels.multigrid)
+        self._cluster_rows = wp.array(np.concatenate([[0], np.cumsum([e.size for e in space.clusters])]).astype(
+            np.int32), dtype=wp.int32, device=device)
+        self._cluster_elements = wp.array(np.concatenate(space.clusters).astype(np.int32), dtype=wp.int32,
+                                          device=device)
+        self._R_cluster = wp.zeros(space.n_clusters, dtype=wp.mat33d, device=device)
         self.refreshes = 0  #: how often the rotated modes were probed anew
         # block patterns: (node, cluster) over each cluster's nodes (Z) and support (A Z); E^-1 dense
         z_nodes = [np.unique(space.Z[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
@@ -343,7 +346,8 @@ class DeflatedPreconditioner:
             update(R_elem)
         if self.apply_current is None:
             return
-        R_c = cluster_rotations(R_elem.numpy().astype(np.float64), self.space.clusters)
+        mgk.node_rotations(R_elem, self._cluster_rows, self._cluster_elements, self._R_cluster)
+        R_c = self._R_cluster.numpy()
         # the angle of R_used^T R_c: cos = (tr - 1) / 2
         tr = np.einsum("kji,kji->k", self._R_used, R_c)
         angle = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))

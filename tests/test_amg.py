@@ -245,8 +245,9 @@ def test_a_simulation_with_amg_gives_jacobis_answer(analysis, precision):
         stats = [sim.step() for _ in range(2)]
         assert all(st.converged for st in stats)
         out[pre] = (sim.displacement(), sum(st.cg_iterations for st in stats))
-        if pre == "amg":
-            assert isinstance(sim.preconditioner(), AmgPreconditioner)
+        if pre == "amg":  # the layer's stiff cluster is deflated around the cycle (simulate.deflation)
+            pc = sim.preconditioner()
+            assert isinstance(getattr(pc, "inner", pc), AmgPreconditioner)
     u_j, u_a = out["jacobi"][0], out["amg"][0]
     assert np.linalg.norm(u_a - u_j) <= 1e-7 * np.linalg.norm(u_j)
     assert out["amg"][1] < out["jacobi"][1]
