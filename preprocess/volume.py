@@ -728,7 +728,13 @@ def _check_metaimage_payload(path: Path, dims, reader) -> None:
         data_path, start = path.parent / source, 0
     else:
         return  # file lists and patterns: MetaIO checks those itself
-    check_regular_file(data_path, "ElementDataFile")
+    try:
+        check_regular_file(data_path, "ElementDataFile")
+    except InputError as exc:  # name the header that points there (a truncated "LOCAL" reads as a file "L")
+        if data_path == path:
+            raise
+        raise InputError(path, "ElementDataFile", f"the data file {str(data_path)[:200]!r} it names: {exc.message}") \
+            from None
     compressed = fields.get("CompressedData", "False").lower() == "true"
     if not compressed:
         have = data_path.stat().st_size - start

@@ -45,8 +45,9 @@ class SolverSettings:
     preconditioner: str = "multigrid"  #: PRECONDITIONERS (the hybrid's domain solves use Jacobi either way)
     #: MULTIGRID_SMOOTHING: smooth the multigrid's prolongations (operator-dependent interpolation across
     #: stiffness jumps; assembles the fine operator on the host); auto: SMOOTHING_AUTO_CONTRAST and _ELEMENTS.
-    #: Off by default: measured, it helps a thin stiff layer (54 -> 18 iterations, bench_multigrid) but hurts
-    #: the MNI152 octree at contrast 1e6 (3,441 iterations off, not converged in 6,000 on; RESULTS.md)
+    #: Off by default: measured, it helps a thin stiff layer (54 -> 18 iterations, bench_multigrid); the MNI152
+    #: measurement that made it the default (3,441 off, >6,000 on) had a wrong Jacobi diagonal at hanging nodes:
+    #: with the right one 440 off, 377 on (before deflation; RESULTS.md "Real data")
     multigrid_smoothing: str = "off"
     #: DEFLATION: around whichever preconditioner, deflate the rigid motions of stiff clusters that hang on softer
     #: tissue by an edge or a corner (simulate.deflation; MNI152 octree, 6 mm: 440 -> 160 host CG iterations)

@@ -139,3 +139,16 @@ def test_random_damage_raises_input_error_or_reads(fmt, data, tmp_path_factory):
     else:  # damage the format cannot see (raw payload bytes) gives a valid volume, never garbage geometry
         assert vol.labels.ndim == 3 and vol.labels.dtype == np.int32
         assert np.all(np.isfinite(vol.spacing)) and np.all(vol.spacing > 0)
+
+
+def test_a_truncated_local_data_file_names_the_header(tmp_path):
+    """Found by the random damage above: a .mha cut inside "ElementDataFile = LOCAL" reads as a data file "L";
+    the error names the header file (the one the user gave) and the field, on one line."""
+    path = vf.write_labels(tmp_path / "v.mha", LABELS, compress=True)
+    blob = path.read_bytes()
+    cut = blob.index(b"ElementDataFile = LOCAL") + len(b"ElementDataFile = L")
+    path.write_bytes(blob[:cut])
+    with pytest.raises(InputError) as info:
+        read_volume(path)
+    msg = str(info.value)
+    assert msg.startswith(str(path)) and "ElementDataFile" in msg and "'" in msg and "\n" not in msg
