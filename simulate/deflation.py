@@ -28,11 +28,16 @@ main white-matter body, 101 with it). A node shared by several clusters (a hinge
 a partition of unity: then a mechanism (every cluster rigid, the hinges continuous) lies in the span exactly
 (on the chains of tests/test_deflation.py: multigrid 647 CG iterations without the weights, 51 with them).
 
-Co-rotation: A_0 and Z are the rest state's (as the AMG hierarchy); under large rotations the deflated modes
-drift from the current ones and the benefit shrinks, never validity.
+Co-rotation: the warped operator R K R^T has the rest modes turned as its near-null space, so at every
+rotation update each cluster's modes are turned by its rotation (the polar part of the sum of its elements'
+rotations) and A_R Z and E probed again with the matrix-free operator (DeflatedPreconditioner). Stale rest
+modes under a 1.2 rad rotation did not converge in 20,000 iterations where turned ones took 303
+(tests/test_deflation.py); in the 6 mm MNI152 load step the solves after the first took 366-431 iterations
+with stale modes, 147-165 refreshed.
 
-Host set-up with NumPy/SciPy (assembly of the elements around the clusters only); the device part with
-warp.sparse BSR products of 3x6 blocks, E^-1 applied in float64.
+Set-up on the host (NumPy/SciPy; the products A Z by probing the caller's matrix-free operator, one product per
+colour of clusters with disjoint supports and per mode); the device part with warp.sparse BSR products of 3x6
+blocks, E^-1 applied in float64.
 """
 
 from __future__ import annotations
@@ -51,14 +56,12 @@ from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
 from simulate.preconditioner import run_as_graph
 
-__all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "ROTATION_REFRESH_RAD", "DeflatedPreconditioner", "DeflationSpace",
+__all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "DeflatedPreconditioner", "DeflationSpace",
            "build_deflation", "stiff_clusters"]
 
 #: a cluster is deflated when it touches an element this many times softer (the MNI152 case: WM 1e9 in GM 5e4,
 #: contrast 2e4; GM in CSF, contrast 50, is left to the smoother)
 DEFLATION_RATIO = 100.0
-#: the modes are turned and A_R Z probed anew once some cluster turned by more than this since the last time
-ROTATION_REFRESH_RAD = 0.01
 #: deflate only where some cluster is this small (a fragment hinged on the rest, as segmentations make): a
 #: stiff body that is all one piece (the steak's bone) is the coarse levels' work, and each refresh of the
 #: modes under rotation costs 6 products per colour and their host transfers
@@ -290,8 +293,11 @@ class DeflatedPreconditioner:
 
     :meth:`update_rotations` passes the element rotations on to ``inner`` and, given ``apply_current`` (x (N, 3)
     -> the current operator's A x, float64), turns each cluster's modes by its rotation and probes A_R Z and E
-    anew, where some cluster turned by more than ``ROTATION_REFRESH_RAD`` since the last refresh (the matrices'
-    values change in place: graphs captured with them stay valid)."""
+    anew, unless no cluster's rotation changed (the matrices' values change in place: graphs captured with them
+    stay valid). A_R Z depends on the rotations of the elements around a cluster too, so a threshold on the
+    clusters' own turn does not do: at 0.01 rad the 6 mm MNI152 load step took 1,200 CG iterations, refreshed at
+    every update 1,042. Cost of a refresh: 6 products per colour (3 mm: 147 clusters, 8 colours, 48 products)
+    and E^-1 on the host: 1.35 s on the 2-core CPU, against about 100 s for one of the solves it serves."""
 
     def __init__(self, inner, space: DeflationSpace, n: int, scalar, device, apply_current=None):
         if space.Z.shape[0] != 3 * n:
@@ -347,11 +353,8 @@ class DeflatedPreconditioner:
         if self.apply_current is None:
             return
         mgk.node_rotations(R_elem, self._cluster_rows, self._cluster_elements, self._R_cluster)
-        R_c = self._R_cluster.numpy()
-        # the angle of R_used^T R_c: cos = (tr - 1) / 2
-        tr = np.einsum("kji,kji->k", self._R_used, R_c)
-        angle = np.arccos(np.clip(0.5 * (tr - 1.0), -1.0, 1.0))
-        if not angle.max(initial=0.0) > ROTATION_REFRESH_RAD:
+        R_c = self._R_cluster.numpy().copy()  # on the CPU numpy() is a view of the array the kernel rewrites
+        if np.array_equal(R_c, self._R_used):  # at rest, or the same state again: nothing turned
             return
         Z = rotated_modes(self.space.Z, R_c, self.space.dof_mask)
         AZ, E_inv = probe_products(Z, self.space.supports, self.space.colours, self.apply_current, self.n)

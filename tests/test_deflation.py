@@ -187,3 +187,10 @@ def test_the_modes_follow_the_rotations_and_keep_the_iterations(hinged, rng):
     # measured: 288 unturned, 303 turned and refreshed, not converged in 20,000 with the stale modes
     r_stale = p.solve(stale, turned_b, maxiter=3 * r_fresh.iterations)[1]
     assert not r_stale.converged
+    # a further turn is seen (the rotations read back are a copy, not a view of the device array: on the CPU a
+    # view made every later state look like the last refreshed one, and nothing was probed again)
+    p.data.R.assign(np.tile(R @ R, (model.mesh.n_elements, 1, 1)))
+    fresh.update_rotations(p.data.R)
+    assert fresh.refreshes == 2
+    p.data.R.assign(np.tile(np.eye(3), (model.mesh.n_elements, 1, 1)))
+    p.data.jacobi_inverse(p.mask, p.jacobi.inv_diag)
