@@ -76,8 +76,8 @@ class HybridCoupling:
         gamma[self.ids[overlap.interface]] = 1.0
         gamma *= independent
         self.gamma_dofs = np.flatnonzero(gamma.reshape(-1) > 0)  # interface DoFs in the (3N,) layout
-        self.domain_mask = sim._vec3_array(independent * (1.0 - gamma))
-        self.gamma_mask = sim._vec3_array(gamma)
+        self.domain_mask = sim.vec3_array(independent * (1.0 - gamma))
+        self.gamma_mask = sim.vec3_array(gamma)
         self._A_dom = sim.operator(self.domain_mask)
         # the overlap's EFG system over its free parameters (the outer boundary's stay zero)
         free = np.flatnonzero(np.repeat(~overlap.boundary, 3))
@@ -109,7 +109,7 @@ class HybridCoupling:
         self._Q = None  # (n, 3, 3) interface node rotations of the current solve (co-rotational)
         zeros = np.zeros((sim.n_nodes, 3))
         self._rhs, self._Az, self._r, self._yd, self._xg, self._y1, self._z, self._zero_b, self._corr = (
-            sim._vec3_array(zeros) for _ in range(9))
+            sim.vec3_array(zeros) for _ in range(9))
         self.stats = CouplingStats()
         self._domain_reason = "converged"
 
@@ -122,7 +122,7 @@ class HybridCoupling:
         wp.copy(self._rhs, b)
         wp.launch(k.lift_rhs, dim=s.n_nodes, device=dev, inputs=[self._rhs, self._Az, self.domain_mask])
         wp.launch(k.masked_copy, dim=s.n_nodes, device=dev, inputs=[out, self.domain_mask, self._yd])
-        res = s._pcg.solve(self._A_dom, inv_diag, self._rhs, self._yd, tol, max_iter)
+        res = s.pcg64.solve(self._A_dom, inv_diag, self._rhs, self._yd, tol, max_iter)
         wp.launch(k.add_lift, dim=s.n_nodes, device=dev, inputs=[self._yd, x_gamma, self.domain_mask, out])
         if not res.converged and self._domain_reason == "converged":
             self._domain_reason = res.reason

@@ -162,7 +162,7 @@ class Simulation:
         self.dynamic = settings.analysis == "dynamic"
         self.notes: list[str] = []  #: what the run noticed about itself (precision fallback)
 
-        vec = self._vec3_array
+        vec = self.vec3_array
         self.X = vec(mesh.nodes)
         self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
         self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
@@ -286,8 +286,8 @@ class Simulation:
 
     def _apply_host(self, x: np.ndarray) -> np.ndarray:
         """A x on host arrays (N, 3), the float64 operator with the current rotations (the deflation's probes)."""
-        out = self._vec3_array(np.zeros((self.n_nodes, 3)))
-        self._A.apply(self._vec3_array(x), out)
+        out = self.vec3_array(np.zeros((self.n_nodes, 3)))
+        self._A.apply(self.vec3_array(x), out)
         return out.numpy()
 
     def operator(self, mask: wp.array) -> WarpedStiffnessOperator:
@@ -302,7 +302,8 @@ class Simulation:
         """f <- C^T f: hanging nodes' forces to their masters (no-op without hanging nodes)."""
         self.ops.gather(f)
 
-    def _vec3_array(self, a: np.ndarray) -> wp.array:
+    def vec3_array(self, a: np.ndarray) -> wp.array:
+        """An (N, 3) host array as a float64 vec3 array on this simulation's device (the state's type)."""
         return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=self.k.vec3, device=self.device)
 
     def _patterns(self, patterns: np.ndarray, count: int) -> wp.array:
@@ -411,7 +412,7 @@ class Simulation:
                         f"({res.reason}) at a float64 residual of {res.relative_residual:.2e}")
         rel = np.inf
         for _restart in range(_RESTARTS):
-            res = self._pcg.solve(self._A, self._preconditioner(len(PRECISION_RUNGS) - 1), b, y, tol, cap - total)
+            res = self.pcg64.solve(self._A, self._preconditioner(len(PRECISION_RUNGS) - 1), b, y, tol, cap - total)
             total += res.iterations
             refinements += 1
             self._residual(b, y, self._r)
@@ -426,7 +427,7 @@ class Simulation:
         return SolveResult(total, rel, reason, refinements)
 
     @property
-    def _pcg(self) -> PCG:
+    def pcg64(self) -> PCG:
         """The float64 PCG (the float64 rung, the hybrid's domain solves)."""
         if self._pcg64 is None:
             self._pcg64 = PCG(self.n_nodes, wp.float64, self.device, check_every=self._check_every)

@@ -136,8 +136,8 @@ def test_the_memory_is_kept_in_the_corotated_frame(rng):
     sim.step()
     cpl = sim.coupling
     assert cpl.W.shape[1] > 3
-    zero = sim._vec3_array(np.zeros((sim.n_nodes, 3)))
-    z = sim._vec3_array(np.zeros((sim.n_nodes, 3)))
+    zero = sim.vec3_array(np.zeros((sim.n_nodes, 3)))
+    z = sim.vec3_array(np.zeros((sim.n_nodes, 3)))
 
     def apply_S(d):
         cpl._xg.assign(cpl._scatter(d))
