@@ -96,6 +96,7 @@ class ElementData:
             incidence.parts(scalar)  # the corner buffer now, not first inside a captured CUDA graph
         self.ones = self.vec3(np.ones((self.n_nodes, 3)))
         self._diag = self.vec3(np.zeros((self.n_nodes, 3)))
+        self._block_columns = None  #: block_jacobi_inverse's three column sums, made when first used
 
     def vec3(self, a: np.ndarray) -> wp.array:
         """A (N, 3) array of this precision on this device."""
@@ -151,6 +152,25 @@ class ElementData:
             # contrast 1e6), and the Jacobi-scaled spectrum, lambda_max(D^-1 A), read 1283 instead of 14.8
             wp.launch(k.constrained_diagonal_add, dim=self.n_diagonal_masters, device=self.device,
                       inputs=[self.material, self.scale, self.K_table, self.R, *self._diag_terms, out])
+
+    def block_jacobi_inverse(self, mask: wp.array, out: wp.array) -> None:
+        """out (N,) mat33 = the inverse of each node's 3x3 block of P (c_mass M + c_stiff C^T K_R C) P + (I - P)
+        (rotation invariant, unlike the point diagonal: the block of R K R^T is R times K's block times R^T)."""
+        k = self.k
+        if out.shape[0] != self.n_nodes or not wp.types.types_equal(out.dtype, k.mat33) or out.device != self.device:
+            raise ValueError("block_jacobi_inverse: out must be (N,) mat33 of the data's precision and device")
+        if self._block_columns is None:
+            self._block_columns = [self.vec3(np.zeros((self.n_nodes, 3))) for _ in range(3)]
+        parts = self.incidence.parts(self.scalar)
+        for column, col in enumerate(self._block_columns):
+            wp.launch(k.block_corners, dim=self.n_elements, device=self.device,
+                      inputs=[self.material, self.scale, self.K_table, self.R, column, parts])
+            self.incidence.gather(parts, col)
+            if self.n_hanging and self.n_diagonal_masters:
+                wp.launch(k.constrained_block_add, dim=self.n_diagonal_masters, device=self.device,
+                          inputs=[self.material, self.scale, self.K_table, self.R, *self._diag_terms, column, col])
+        wp.launch(k.block_jacobi_inverse, dim=self.n_nodes, device=self.device,
+                  inputs=[*self._block_columns, self.mass, mask, k.scalar(self.c_mass), k.scalar(self.c_stiff), out])
 
     def jacobi_inverse(self, mask: wp.array, out: wp.array) -> None:
         """out = 1 / diag(c_mass M + c_stiff K_R) on the DoFs where mask > 0, 1 elsewhere."""

@@ -24,7 +24,7 @@ from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_pro
 from simulate.multigrid import Hierarchy
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "run_as_graph",
-           "ChebyshevSmoother", "BlockJacobi", "SparseOperator"]
+           "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
 #: (PETSc's GAMG default: the smoother damps the upper 90% of the spectrum; 1.1 covers the estimate)
@@ -45,6 +45,17 @@ class BlockJacobi:
         self.inverse_np = np.linalg.inv(blocks)
         self.blocks = wp.array(self.inverse_np.astype(dtype), dtype=wp.types.matrix((3, 3), wp.dtype_from_numpy(dtype)),
                                device=device)
+
+    def apply(self, r: wp.array, z: wp.array) -> None:
+        mgk.block_apply(self.blocks, r, z)
+
+
+class BlockDiagonalPreconditioner:
+    """``apply(r, z)``: z_i = B_i r_i with ``blocks`` (N,) mat33 the caller's array (it refreshes it): the
+    fine level's 3x3 block-Jacobi inverse (simulate.operator.ElementData.block_jacobi_inverse)."""
+
+    def __init__(self, blocks: wp.array):
+        self.blocks = blocks
 
     def apply(self, r: wp.array, z: wp.array) -> None:
         mgk.block_apply(self.blocks, r, z)
@@ -238,7 +249,8 @@ class MultigridPreconditioner:
     rotations whenever they change."""
 
     def __init__(self, hierarchy: Hierarchy, fine_operator, fine_diagonal, scalar, device,
-                 degree: int = CHEBYSHEV_DEGREE, seed: int = 0, fine_lam_max: float | None = None):
+                 degree: int = CHEBYSHEV_DEGREE, seed: int = 0, fine_lam_max: float | None = None,
+                 fine_blocks: wp.array | None = None):
         self.device = device = wp.get_device(device)
         self.scalar = scalar
         self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
@@ -249,10 +261,14 @@ class MultigridPreconditioner:
         rng = np.random.default_rng(seed)
         # the fine level: the caller's operator and Jacobi diagonal (fine_lam_max: the caller's estimate, so
         # that cycles made at different moments of a run are the same cycle)
+        # fine_blocks: the 3x3 block-Jacobi inverse (rotation invariant) instead of the point one for the fine
+        # smoother; fine_lam_max must then be the estimate with the blocks
+        smoother_diagonal = fine_diagonal if fine_blocks is None else BlockDiagonalPreconditioner(fine_blocks)
         lam = fine_lam_max if fine_lam_max is not None else estimate_lambda_max(
-            fine_operator, fine_diagonal, n_fine, vec3, device, seed)
-        fine = _Level(fine_operator, ChebyshevSmoother(fine_operator, fine_diagonal.inv_diag, n_fine, vec3, device,
-                                                       lam, degree), n_fine, vec3, device)
+            fine_operator, smoother_diagonal, n_fine, vec3, device, seed)
+        dinv = fine_diagonal.inv_diag if fine_blocks is None else fine_blocks
+        fine = _Level(fine_operator, ChebyshevSmoother(fine_operator, dinv, n_fine, vec3, device, lam, degree),
+                      n_fine, vec3, device)
         self.levels = [fine]
         self.transfers = []
         smoothing = hierarchy.smoothing or (0.0,) * len(hierarchy.operators)

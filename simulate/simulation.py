@@ -29,12 +29,13 @@ from simulate.deflation import DeflatedPreconditioner, build_deflation
 from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
+from simulate.kernels.precision import rotations_to_single
 from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
                                   inner_product)
 from simulate.model import Model
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.preconditioner import MultigridPreconditioner, estimate_lambda_max
+from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, estimate_lambda_max
 from simulate.settings import SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
@@ -236,11 +237,18 @@ class Simulation:
             except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
                 self.notes.append(str(e))
         self._cycles: dict = {}
+        #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
+        self._blocks64 = self._blocks32 = None
         if self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
             self.ops.jacobi_inverse(self.independent, self._inv_diag)
-            self._fine_lambda = estimate_lambda_max(self._A, self._jacobi64, self.n_nodes, self.k.vec3, dev)
+            smoother_diagonal = self._jacobi64
+            if isinstance(self.hierarchy, Hierarchy):  # the geometric cycle smooths with the 3x3 node blocks
+                self._blocks64 = wp.zeros(self.n_nodes, dtype=wp.mat33d, device=dev)
+                self.ops.block_jacobi_inverse(self.independent, self._blocks64)
+                smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
+            self._fine_lambda = estimate_lambda_max(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev)
         # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
         check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
         self._check_every = check_every
@@ -254,6 +262,8 @@ class Simulation:
         self._inner_ops: dict = {}
         if self.float32_iterations:
             self._pcg32 = PCG(self.n_nodes, wp.float32, dev, check_every=check_every)
+            if self._blocks64 is not None:
+                self._blocks32 = wp.zeros(self.n_nodes, dtype=wp.mat33f, device=dev)
             self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
             self._jacobi32 = JacobiPreconditioner(self._inv_diag32)
         self.coupling = self._build_coupling()
@@ -357,8 +367,13 @@ class Simulation:
             cycle = jacobi
             if self.hierarchy is not None:
                 operator = self._A if float64 else self._inner
-                make = AmgPreconditioner if isinstance(self.hierarchy, AmgHierarchy) else MultigridPreconditioner
-                cycle = make(self.hierarchy, operator, jacobi, scalar, self.device, fine_lam_max=self._fine_lambda)
+                if isinstance(self.hierarchy, AmgHierarchy):
+                    cycle = AmgPreconditioner(self.hierarchy, operator, jacobi, scalar, self.device,
+                                              fine_lam_max=self._fine_lambda)
+                else:
+                    cycle = MultigridPreconditioner(self.hierarchy, operator, jacobi, scalar, self.device,
+                                                    fine_lam_max=self._fine_lambda,
+                                                    fine_blocks=self._blocks64 if float64 else self._blocks32)
             if self.deflation is not None:
                 apply = self._apply_host if self.settings.corotational else None
                 cycle = DeflatedPreconditioner(cycle, self.deflation, self.n_nodes, scalar, self.device, apply)
@@ -473,6 +488,10 @@ class Simulation:
         self._A_raw(self._g, self._Ag)
         wp.launch(k.lift_rhs, dim=self.n_nodes, device=dev, inputs=[self._b, self._Ag, self.independent])
         self.ops.jacobi_inverse(self.independent, self._inv_diag)
+        if self._blocks64 is not None:
+            self.ops.block_jacobi_inverse(self.independent, self._blocks64)
+            if self._blocks32 is not None:
+                rotations_to_single(self._blocks64, self._blocks32)
         if self.coupling is not None:
             iterations, _ = self.coupling.solve(self._b, self._inv_diag, self._y, s.tolerance, s.max_iterations)
             stats = self.coupling.stats

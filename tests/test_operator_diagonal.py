@@ -104,3 +104,38 @@ def test_the_jacobi_scaled_spectrum_bound_of_the_octree_stays_that_of_its_elemen
     lam = estimate_lambda_max(WarpedStiffnessOperator(data, m), JacobiPreconditioner(inv), mesh.n_nodes, data.k.vec3,
                               data.device)
     assert lam < 20.0
+
+
+@pytest.mark.parametrize("scalar", [wp.float64, wp.float32])
+@pytest.mark.parametrize("rotated", [False, True])
+def test_the_block_jacobi_inverse_is_that_of_the_constrained_operators_node_blocks(scalar, rotated, rng):
+    """Each node's 3x3 block of P (c_mass M + c_stiff C^T K_R C) P + (I - P), inverted: against the assembled
+    matrix, with hanging nodes, a partly masked node and mass."""
+    model = _octree_with_random_materials(rng)
+    mesh = model.mesh
+    n = mesh.n_nodes
+    R = np.stack([random_rotation(rng) for _ in range(mesh.n_elements)]) if rotated else \
+        np.tile(np.eye(3), (mesh.n_elements, 1, 1))
+    mass = model.constraints.matrix(n).T @ model.lumped_mass()
+    c_mass, c_stiff = 3.0, 0.5
+    data = ElementData(scalar, "cpu", wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device="cpu"),
+                       wp.array(mesh.material, dtype=wp.int32, device="cpu"), mesh.scale, model.reference_stiffness(),
+                       mass, model.constraints, c_mass, c_stiff)
+    data.R.assign(R.astype(data.np_dtype))
+    mask = np.ones((n, 3))
+    mask[model.constraints.node] = 0.0
+    mask[np.flatnonzero(mesh.nodes[:, 0] < 1e-9)[:3], 1] = 0.0  # a roller: only y held
+    out = wp.zeros(n, dtype=data.k.mat33, device="cpu")
+    data.block_jacobi_inverse(data.vec3(mask), out)
+    blocks = model.reference_stiffness()[mesh.material] * mesh.scale[:, None, None, None, None]
+    blocks = np.einsum("exy,eabyz,ewz->eabxw", R, blocks, R)
+    K = mg.assemble_elements(mesh.hexes.astype(np.int64), blocks, n)
+    C3 = sparse.kron(model.constraints.matrix(n), sparse.identity(3), format="csr")
+    A = (c_stiff * (C3.T @ K @ C3) + c_mass * sparse.diags(np.repeat(mass, 3))).tocsr()
+    m = mask.reshape(-1)
+    A = (sparse.diags(m) @ A @ sparse.diags(m) + sparse.diags(1.0 - m)).tocsr()
+    idx = (3 * np.arange(n)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+    expected = np.linalg.inv(np.asarray(A[idx.reshape(-1), np.swapaxes(idx, 1, 2).reshape(-1)]).reshape(n, 3, 3))
+    rtol = 1e-10 if scalar == wp.float64 else 1e-4
+    err = np.linalg.norm(out.numpy() - expected, axis=(1, 2)) / np.linalg.norm(expected, axis=(1, 2))
+    assert err.max() <= rtol, err.max()

@@ -97,6 +97,11 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         return s * vec3(B[0, 0], B[1, 1], B[2, 2])
 
     @wp.func
+    def pair_block(K_table: wp.array3d(dtype=mat33), m: int, a: int, b: int, s: scalar, Re: mat33) -> mat33:
+        # the 3x3 block s R K_ab R^T (corner pair a, b)
+        return s * (Re @ K_table[m, a, b] @ wp.transpose(Re))
+
+    @wp.func
     def relative_displacements(X: wp.array(dtype=vec3), u: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32),
                                e: int, Rt: mat33) -> mat83:
         # d_a = R^T x_a - X_a relative to node 0 (K ignores translations), split as R^T du + (R^T - I) dX, so
@@ -310,6 +315,76 @@ def elastic_kernels(scalar) -> SimpleNamespace:
             acc += term_weight[t] * pair_diagonal(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
         mj = master[j]
         diag[mj] = diag[mj] + acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def block_corners(
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        column: int,
+        parts: wp.array(dtype=vec3),
+    ):
+        # pass 1 of column `column` of the node blocks of K_R: each corner's own block
+        e = wp.tid()
+        Re = R[e]
+        m = material[e]
+        s = scale[e]
+        for a in range(8):
+            B = pair_block(K_table, m, a, a, s, Re)
+            parts[8 * e + a] = vec3(B[0, column], B[1, column], B[2, column])
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def constrained_block_add(
+        material: wp.array(dtype=wp.int32),
+        scale: wp.array(dtype=scalar),
+        K_table: wp.array3d(dtype=mat33),
+        R: wp.array(dtype=mat33),
+        master: wp.array(dtype=wp.int32),
+        term_ptr: wp.array(dtype=wp.int32),
+        term_element: wp.array(dtype=wp.int32),
+        term_corners: wp.array(dtype=wp.int32),
+        term_weight: wp.array(dtype=scalar),
+        column: int,
+        out: wp.array(dtype=vec3),
+    ):
+        # column `column` of the node blocks of C^T K_R C minus those of K_R, at the masters (the terms of
+        # constrained_diagonal_add, whole blocks instead of their diagonals)
+        j = wp.tid()
+        acc = vec3()
+        for t in range(term_ptr[j], term_ptr[j + 1]):
+            e = term_element[t]
+            ab = term_corners[t]
+            B = pair_block(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
+            acc += term_weight[t] * vec3(B[0, column], B[1, column], B[2, column])
+        mj = master[j]
+        out[mj] = out[mj] + acc
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def block_jacobi_inverse(
+        col0: wp.array(dtype=vec3),
+        col1: wp.array(dtype=vec3),
+        col2: wp.array(dtype=vec3),
+        mass: wp.array(dtype=scalar),
+        mask: wp.array(dtype=vec3),
+        c_mass: scalar,
+        c_stiff: scalar,
+        inverse: wp.array(dtype=mat33),
+    ):
+        # the inverse of node i's block of P (c_mass M + c_stiff K) P + (I - P)
+        i = wp.tid()
+        a, b, c = col0[i], col1[i], col2[i]
+        B = c_stiff * mat33(a[0], b[0], c[0], a[1], b[1], c[1], a[2], b[2], c[2])
+        f = mask[i]
+        for r in range(3):
+            B[r, r] = B[r, r] + c_mass * mass[i]
+        for r in range(3):
+            for q in range(3):
+                if f[r] <= scalar(0.0) or f[q] <= scalar(0.0):
+                    B[r, q] = scalar(0.0)
+            if f[r] <= scalar(0.0) or B[r, r] <= scalar(0.0):
+                B[r, r] = scalar(1.0)
+        inverse[i] = wp.inverse(B)
 
     @wp.kernel(module="unique", enable_backward=False)
     def operator_finalize(
@@ -589,6 +664,9 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         stiffness_apply=stiffness_apply,
         stiffness_diagonal=stiffness_diagonal,
         constrained_diagonal_add=constrained_diagonal_add,
+        block_corners=block_corners,
+        constrained_block_add=constrained_block_add,
+        block_jacobi_inverse=block_jacobi_inverse,
         operator_finalize=operator_finalize,
         jacobi_inverse=jacobi_inverse,
         diagonal_apply=diagonal_apply,
