@@ -19,6 +19,11 @@ DEFLATION = ("auto", "off")
 #: elements, one-voxel layer): trilinear 10 / 54 / 55 iterations at contrast 1 / 1e4 / 1e6, smoothed 9 / 18 / 19
 SMOOTHING_AUTO_CONTRAST = 100.0
 SMOOTHING_AUTO_ELEMENTS = 60_000
+#: the geometric cycle's fine smoother uses the 3x3 node blocks (rotation invariant) where some material's
+#: Poisson ratio is at least this (the directions couple): measured, the MNI152 octree (nu 0.45) took 825
+#: instead of 1,042 CG iterations in its 6 mm load step (20.6 s instead of 23.9 s); the steak of bench_step
+#: (nu 0.333) 59 instead of 61 in 4 steps, but 0.258 instead of 0.211 s a step on the CPU (the blocks cost)
+BLOCK_SMOOTHING_NU = 0.4
 #: what a step whose solve did not converge does: stop the run (keeping the last good state as a
 #: resumable partial), record it and go on with a warning, or record it and go on quietly
 FAILURE_POLICIES = ("error", "warn", "continue")

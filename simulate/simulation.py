@@ -36,7 +36,7 @@ from simulate.model import Model
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
 from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, estimate_lambda_max
-from simulate.settings import SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
+from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
 NONLINEAR_CAP = "nonlinear_cap"  #: the co-rotational fixed point did not settle in nonlinear_iterations
@@ -244,7 +244,8 @@ class Simulation:
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
             self.ops.jacobi_inverse(self.independent, self._inv_diag)
             smoother_diagonal = self._jacobi64
-            if isinstance(self.hierarchy, Hierarchy):  # the geometric cycle smooths with the 3x3 node blocks
+            nu_max = max((model.materials[i].nu for i in np.unique(mesh.material)), default=0.0)
+            if isinstance(self.hierarchy, Hierarchy) and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
                 self._blocks64 = wp.zeros(self.n_nodes, dtype=wp.mat33d, device=dev)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)

@@ -69,7 +69,7 @@ def _hierarchy(model, mask, c_mass, c_stiff, **kw) -> mg.Hierarchy:
 class _Problem:
     """The fine operator on the CPU, its Jacobi diagonal and the multigrid cycle over it."""
 
-    def __init__(self, model, mask, c_mass=0.0, c_stiff=1.0, scalar=wp.float64, **kw):
+    def __init__(self, model, mask, c_mass=0.0, c_stiff=1.0, scalar=wp.float64, blocks=False, **kw):
         mesh = model.mesh
         mass = model.constraints.matrix(mesh.n_nodes).T @ model.lumped_mass()
         dev = "cpu"
@@ -82,7 +82,11 @@ class _Problem:
         self.data.jacobi_inverse(self.mask, self.inv)
         self.jacobi = JacobiPreconditioner(self.inv)
         self.hierarchy = _hierarchy(model, mask, c_mass, c_stiff, **kw)
-        self.mg = MultigridPreconditioner(self.hierarchy, self.A, self.jacobi, wp.float64, dev)
+        fine_blocks = None
+        if blocks:  # the 3x3 node-block fine smoother (solver: where some nu >= 0.4)
+            fine_blocks = wp.zeros(mesh.n_nodes, dtype=self.data.k.mat33, device=dev)
+            self.data.block_jacobi_inverse(self.mask, fine_blocks)
+        self.mg = MultigridPreconditioner(self.hierarchy, self.A, self.jacobi, wp.float64, dev, fine_blocks=fine_blocks)
         self.n = mesh.n_nodes
 
     def cycle(self, r: np.ndarray) -> np.ndarray:
@@ -163,9 +167,12 @@ def _two_pieces():
     return model, mask
 
 
-@pytest.mark.parametrize("case", ["dirichlet", "hanging", "pieces", "dynamic"])
+@pytest.mark.parametrize("case", ["dirichlet", "hanging", "pieces", "dynamic", "hanging-blocks"])
 def test_the_cycle_is_symmetric_positive_definite(case, rng):
-    if case == "dirichlet":
+    if case == "hanging-blocks":  # the node-block fine smoother
+        model = _octree_model()
+        problem = _Problem(model, _fixed_xmin(model), blocks=True)
+    elif case == "dirichlet":
         model = _voxel_model(_layer_labels(6))
         problem = _Problem(model, _fixed_xmin(model))
     elif case == "hanging":
@@ -186,7 +193,7 @@ def test_the_cycle_is_symmetric_positive_definite(case, rng):
         assert np.all(Mx[m == 0] == 0)  # nothing leaks onto prescribed or hanging DoFs
 
 
-@pytest.mark.parametrize("case", ["layer", "pieces", "hanging"])
+@pytest.mark.parametrize("case", ["layer", "pieces", "hanging", "hanging-blocks"])
 def test_multigrid_cg_reaches_jacobis_solution_in_far_fewer_iterations(case, rng):
     # measured (this file, CPU): stiff layer (contrast 1e4) Jacobi 384 / multigrid 15 iterations; two pieces
     # through void 83 / 8; octree with hanging nodes (contrast 1e4) 1,012 / 18
@@ -197,7 +204,7 @@ def test_multigrid_cg_reaches_jacobis_solution_in_far_fewer_iterations(case, rng
         problem, factor = _Problem(*_two_pieces()), 4
     else:
         model = _octree_model()
-        problem, factor = _Problem(model, _fixed_xmin(model)), 10
+        problem, factor = _Problem(model, _fixed_xmin(model), blocks=case == "hanging-blocks"), 10
     b = rng.standard_normal((problem.n, 3)) * problem.mask.numpy()
     x_j, res_j = problem.solve(b, problem.jacobi, tol=1e-10)
     x_m, res_m = problem.solve(b, problem.mg, tol=1e-10)
