@@ -91,15 +91,22 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         return s * vec3(B[0, 0], B[1, 1], B[2, 2])
 
     @wp.func
-    def pair_diagonal(K_table: wp.array3d(dtype=mat33), m: int, a: int, b: int, s: scalar, Re: mat33) -> vec3:
-        # the diagonal of s R K_ab R^T (corner pair a, b): what a master gets from two constrained corners
-        B = Re @ K_table[m, a, b] @ wp.transpose(Re)
-        return s * vec3(B[0, 0], B[1, 1], B[2, 2])
-
-    @wp.func
     def pair_block(K_table: wp.array3d(dtype=mat33), m: int, a: int, b: int, s: scalar, Re: mat33) -> mat33:
         # the 3x3 block s R K_ab R^T (corner pair a, b)
         return s * (Re @ K_table[m, a, b] @ wp.transpose(Re))
+
+    @wp.func
+    def constrained_block(material: wp.array(dtype=wp.int32), scale: wp.array(dtype=scalar),
+                          K_table: wp.array3d(dtype=mat33), R: wp.array(dtype=mat33),
+                          term_ptr: wp.array(dtype=wp.int32), term_element: wp.array(dtype=wp.int32),
+                          term_corners: wp.array(dtype=wp.int32), term_weight: wp.array(dtype=scalar), j: int) -> mat33:
+        # master j's node block of C^T K_R C minus K_R's: sum of w s R K_ab R^T over its terms, in their order
+        acc = mat33()
+        for t in range(term_ptr[j], term_ptr[j + 1]):
+            e = term_element[t]
+            ab = term_corners[t]
+            acc += term_weight[t] * pair_block(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
+        return acc
 
     @wp.func
     def relative_displacements(X: wp.array(dtype=vec3), u: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32),
@@ -308,13 +315,9 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         # diag(C^T K_R C) minus diag(K_R) at the masters: the terms w = C_im C_jm of corner pairs (a, b) of
         # elements with a hanging corner, one thread per master in a fixed order (no atomics)
         j = wp.tid()
-        acc = vec3()
-        for t in range(term_ptr[j], term_ptr[j + 1]):
-            e = term_element[t]
-            ab = term_corners[t]
-            acc += term_weight[t] * pair_diagonal(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
+        B = constrained_block(material, scale, K_table, R, term_ptr, term_element, term_corners, term_weight, j)
         mj = master[j]
-        diag[mj] = diag[mj] + acc
+        diag[mj] = diag[mj] + vec3(B[0, 0], B[1, 1], B[2, 2])
 
     @wp.kernel(module="unique", enable_backward=False)
     def block_corners(
@@ -351,14 +354,9 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         # column `column` of the node blocks of C^T K_R C minus those of K_R, at the masters (the terms of
         # constrained_diagonal_add, whole blocks instead of their diagonals)
         j = wp.tid()
-        acc = vec3()
-        for t in range(term_ptr[j], term_ptr[j + 1]):
-            e = term_element[t]
-            ab = term_corners[t]
-            B = pair_block(K_table, material[e], ab // 8, ab % 8, scale[e], R[e])
-            acc += term_weight[t] * vec3(B[0, column], B[1, column], B[2, column])
+        B = constrained_block(material, scale, K_table, R, term_ptr, term_element, term_corners, term_weight, j)
         mj = master[j]
-        out[mj] = out[mj] + acc
+        out[mj] = out[mj] + vec3(B[0, column], B[1, column], B[2, column])
 
     @wp.kernel(module="unique", enable_backward=False)
     def block_jacobi_inverse(
