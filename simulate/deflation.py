@@ -30,7 +30,8 @@ a partition of unity: then a mechanism (every cluster rigid, the hinges continuo
 
 Co-rotation: the warped operator R K R^T has the rest modes turned as its near-null space, so at every
 rotation update each cluster's modes are turned by its rotation (the polar part of the sum of its elements'
-rotations) and A_R Z and E probed again with the matrix-free operator (DeflatedPreconditioner). Stale rest
+rotations) and A_R Z and E probed again with the matrix-free operator (TurnedModes, once per state for the
+cycles of every precision). Stale rest
 modes under a 1.2 rad rotation did not converge in 20,000 iterations where turned ones took 303
 (tests/test_deflation.py); in the 6 mm MNI152 load step the solves after the first took 366-431 iterations
 with stale modes, 147-165 refreshed.
@@ -56,7 +57,7 @@ from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
 from simulate.preconditioner import run_as_graph
 
-__all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "DeflatedPreconditioner", "DeflationSpace",
+__all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "DeflatedPreconditioner", "DeflationSpace", "TurnedModes",
            "build_deflation", "stiff_clusters"]
 
 #: a cluster is deflated when it touches an element this many times softer (the MNI152 case: WM 1e9 in GM 5e4,
@@ -287,25 +288,61 @@ class _BlockPattern:
             np.ascontiguousarray(v.reshape(-1, *self.blocksize), dtype=self.dtype))
 
 
+class TurnedModes:
+    """The deflation's host matrices as the rotations leave them: ``Z``, ``AZ`` = A_R Z, ``E_inverse``, and a
+    ``version`` that grows with every refresh. :meth:`update` turns each cluster's modes by its rotation and probes
+    A_R Z and E anew with ``apply_current`` (x (N, 3) -> the current operator's A x, float64), unless no cluster's
+    rotation changed. One object serves the preconditioners of every precision, so a state is probed once.
+
+    A_R Z depends on the rotations of the elements around a cluster too, so a threshold on the clusters' own turn
+    does not do: at 0.01 rad the 6 mm MNI152 load step took 1,200 CG iterations, refreshed at every update 1,042.
+    Cost of a refresh: 6 products per colour (3 mm: 147 clusters, 8 colours, 48 products) and E^-1 on the host:
+    1.35 s on the 2-core CPU, against about 100 s for one of the solves it serves."""
+
+    def __init__(self, space: DeflationSpace, apply_current, device):
+        self.space, self.apply_current = space, apply_current
+        self.Z, self.AZ, self.E_inverse = space.Z, space.AZ, space.E_inverse
+        self.version = 0
+        # each cluster's rotation: the polar part of the sum of its elements' (simulate.kernels.multigrid)
+        self._rows = wp.array(np.concatenate([[0], np.cumsum([e.size for e in space.clusters])]).astype(np.int32),
+                              dtype=wp.int32, device=device)
+        self._elements = wp.array(np.concatenate(space.clusters).astype(np.int32), dtype=wp.int32, device=device)
+        self._R_cluster = wp.zeros(space.n_clusters, dtype=wp.mat33d, device=device)
+        self._R_used = np.tile(np.eye(3), (space.n_clusters, 1, 1))
+
+    def update(self, R_elem: wp.array) -> None:
+        mgk.node_rotations(R_elem, self._rows, self._elements, self._R_cluster)
+        R_c = self._R_cluster.numpy().copy()  # on the CPU numpy() is a view of the array the kernel rewrites
+        if np.array_equal(R_c, self._R_used):  # at rest, or the same state again: nothing turned
+            return
+        space = self.space
+        self.Z = rotated_modes(space.Z, R_c, space.dof_mask)
+        self.AZ, self.E_inverse = probe_products(self.Z, space.supports, space.colours, self.apply_current,
+                                                 space.Z.shape[0] // 3)
+        self._R_used = R_c
+        self.version += 1
+
+
 class DeflatedPreconditioner:
     """``apply(r, z)``: z = M_D^-1 r (module docstring) around the preconditioner ``inner`` (``apply(r, z)``) on
     (N,) vec3 arrays of ``scalar``.
 
-    :meth:`update_rotations` passes the element rotations on to ``inner`` and, given ``apply_current`` (x (N, 3)
-    -> the current operator's A x, float64), turns each cluster's modes by its rotation and probes A_R Z and E
-    anew, unless no cluster's rotation changed (the matrices' values change in place: graphs captured with them
-    stay valid). A_R Z depends on the rotations of the elements around a cluster too, so a threshold on the
-    clusters' own turn does not do: at 0.01 rad the 6 mm MNI152 load step took 1,200 CG iterations, refreshed at
-    every update 1,042. Cost of a refresh: 6 products per colour (3 mm: 147 clusters, 8 colours, 48 products)
-    and E^-1 on the host: 1.35 s on the 2-core CPU, against about 100 s for one of the solves it serves."""
+    :meth:`update_rotations` passes the element rotations on to ``inner`` and to ``modes`` (a :class:`TurnedModes`,
+    shared between precisions; or one of its own made from ``apply_current``), and takes the modes' new values
+    when they changed (in place: graphs captured with the matrices stay valid). Without either the modes stay the
+    rest state's."""
 
-    def __init__(self, inner, space: DeflationSpace, n: int, scalar, device, apply_current=None):
+    def __init__(self, inner, space: DeflationSpace, n: int, scalar, device, apply_current=None,
+                 modes: TurnedModes | None = None):
         if space.Z.shape[0] != 3 * n:
             raise ValueError(f"DeflatedPreconditioner: the space has {space.Z.shape[0] // 3} nodes, the vectors {n}")
         self.inner, self.space, self.n = inner, space, n
         self.device = device = wp.get_device(device)
         self.scalar = scalar
-        self.apply_current = apply_current
+        if modes is None and apply_current is not None:
+            modes = TurnedModes(space, apply_current, device)
+        self.modes = modes
+        self._version = 0
         dt = np.float32 if scalar == wp.float32 else np.float64
         k = space.n_vectors // WIDTH
         vec6 = wp.types.vector(WIDTH, scalar)
@@ -313,16 +350,10 @@ class DeflatedPreconditioner:
         self._t, self._u = wp.zeros(k, dtype=vec6, device=device), wp.zeros(k, dtype=vec6, device=device)
         self._t64, self._u64 = wp.zeros(k, dtype=vec6d, device=device), wp.zeros(k, dtype=vec6d, device=device)
         self._r1 = wp.zeros(n, dtype=wp.types.vector(3, scalar), device=device)
-        self._R_used = np.tile(np.eye(3), (space.n_clusters, 1, 1))
-        # each cluster's rotation: the polar part of the sum of its elements' (simulate.kernels.multigrid)
-        self._cluster_rows = wp.array(np.concatenate([[0], np.cumsum([e.size for e in space.clusters])]).astype(
-            np.int32), dtype=wp.int32, device=device)
-        self._cluster_elements = wp.array(np.concatenate(space.clusters).astype(np.int32), dtype=wp.int32,
-                                          device=device)
-        self._R_cluster = wp.zeros(space.n_clusters, dtype=wp.mat33d, device=device)
-        self.refreshes = 0  #: how often the rotated modes were probed anew
+        self.refreshes = 0  #: how often this preconditioner took turned modes
         # block patterns: (node, cluster) over each cluster's nodes (Z) and support (A Z); E^-1 dense
-        z_nodes = [np.unique(space.Z[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
+        Zc = sparse.csc_matrix(space.Z)
+        z_nodes = [np.unique(Zc[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
         zr = np.concatenate(z_nodes)
         zc = np.concatenate([np.full(len(x), c) for c, x in enumerate(z_nodes)])
         ar = np.concatenate(space.supports)
@@ -339,28 +370,23 @@ class DeflatedPreconditioner:
         self._graphs: dict = {}
 
     def _set(self, Z, AZ, E_inverse) -> None:
-        Zt, AZt = Z.T.tocsr(), AZ.T.tocsr()
         self._Z.set(Z)
-        self._Zt.set(Zt)
+        self._Zt.set(Z.T.tocsr())
         self._AZ.set(AZ)
-        self._AZt.set(AZt)
+        self._AZt.set(AZ.T.tocsr())
         self._E_inv.set(E_inverse)
 
     def update_rotations(self, R_elem: wp.array) -> None:
         update = getattr(self.inner, "update_rotations", None)
         if update is not None:
             update(R_elem)
-        if self.apply_current is None:
+        if self.modes is None:
             return
-        mgk.node_rotations(R_elem, self._cluster_rows, self._cluster_elements, self._R_cluster)
-        R_c = self._R_cluster.numpy().copy()  # on the CPU numpy() is a view of the array the kernel rewrites
-        if np.array_equal(R_c, self._R_used):  # at rest, or the same state again: nothing turned
-            return
-        Z = rotated_modes(self.space.Z, R_c, self.space.dof_mask)
-        AZ, E_inv = probe_products(Z, self.space.supports, self.space.colours, self.apply_current, self.n)
-        self._set(Z, AZ, E_inv)
-        self._R_used = R_c
-        self.refreshes += 1
+        self.modes.update(R_elem)
+        if self.modes.version != self._version:
+            self._set(self.modes.Z, self.modes.AZ, self.modes.E_inverse)
+            self._version = self.modes.version
+            self.refreshes += 1
 
     def apply(self, r: wp.array, z: wp.array) -> None:
         """z = M_D^-1 r (replayed as a CUDA graph where it can be: simulate.preconditioner.run_as_graph)."""

@@ -25,7 +25,7 @@ import numpy as np
 import warp as wp
 
 from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
-from simulate.deflation import DeflatedPreconditioner, build_deflation
+from simulate.deflation import DeflatedPreconditioner, TurnedModes, build_deflation
 from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
 from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
@@ -236,6 +236,9 @@ class Simulation:
                     c.matrix(self.n_nodes) if self.n_hanging else None, self._apply_host)
             except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
                 self.notes.append(str(e))
+        #: the deflation's modes as the rotations leave them, probed once per state for every precision's cycle
+        self._turned = TurnedModes(self.deflation, self._apply_host, dev) if (
+            self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
         self._blocks64 = self._blocks32 = None
@@ -376,8 +379,8 @@ class Simulation:
                                                     fine_lam_max=self._fine_lambda,
                                                     fine_blocks=self._blocks64 if float64 else self._blocks32)
             if self.deflation is not None:
-                apply = self._apply_host if self.settings.corotational else None
-                cycle = DeflatedPreconditioner(cycle, self.deflation, self.n_nodes, scalar, self.device, apply)
+                cycle = DeflatedPreconditioner(cycle, self.deflation, self.n_nodes, scalar, self.device,
+                                               modes=self._turned)
             self._cycles[rung] = cycle
             if self.settings.corotational and hasattr(cycle, "update_rotations"):
                 cycle.update_rotations(self.R)
