@@ -16,9 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
 
 from pipeline.errors import InputError
+from pipeline.yaml_input import QUOTE_LIMIT, load_yaml, short_repr, short_text
 from simulate.boundary import (
     FACES,
     BoundaryConditions,
@@ -108,119 +108,6 @@ class Scene:
         return json.dumps({k: self.raw.get(k) for k in keys}, sort_keys=True, default=str)
 
 
-#: error messages quote a user value in at most this many characters
-QUOTE_LIMIT = 80
-#: YAML nesting deeper than this is refused (a scene nests 4 levels; deeper only exhausts the parser's stack)
-MAX_YAML_DEPTH = 64
-
-
-def _short(v, limit: int = QUOTE_LIMIT) -> str:
-    """``repr(v)`` cut to ``limit`` characters, for quoting a user value in a one-line message."""
-    try:
-        r = repr(v)
-    except (RecursionError, ValueError):  # ValueError: an int beyond the digit limit of int -> str
-        r = f"<{type(v).__name__}>"
-    return r if len(r) <= limit else f"{r[:limit - 3]}..."
-
-
-def _short_text(text, limit: int = QUOTE_LIMIT) -> str:
-    """Text (a key, a path) cut to ``limit`` characters."""
-    text = str(text)
-    return text if len(text) <= limit else f"{text[:limit - 3]}..."
-
-
-class _YamlRefused(yaml.MarkedYAMLError):
-    """What the strict loader refuses; ``context`` holds the key path (or None), ``problem`` the message."""
-
-
-class StrictLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, refusing what has no use in a scene and only hides mistakes or exhausts memory:
-    anchors and aliases (a billion-laughs alias bomb), duplicate mapping keys at any level (YAML keeps the
-    last one silently), nesting beyond MAX_YAML_DEPTH, and integers beyond Python's int digit limit."""
-
-    def __init__(self, stream):
-        super().__init__(stream)
-        self._depth = 0
-        self._paths: dict[int, str] = {}  # id(node) -> key path, for messages
-
-    def compose_node(self, parent, index):
-        event = self.peek_event()
-        anchor = getattr(event, "anchor", None)
-        if anchor is not None:
-            sign = "*" if isinstance(event, yaml.AliasEvent) else "&"
-            raise _YamlRefused(None, None, f"YAML anchors and aliases are not allowed (found {sign}"
-                               f"{_short_text(anchor, 40)}): write the value out", event.start_mark)
-        self._depth += 1
-        try:
-            if self._depth > MAX_YAML_DEPTH:
-                raise _YamlRefused(None, None, f"nested more than {MAX_YAML_DEPTH} levels deep", event.start_mark)
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
-
-    def construct_mapping(self, node, deep=False):
-        where = self._paths.get(id(node), "")
-        seen = {}
-        for key_node, value_node in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":
-                continue
-            key = self.construct_object(key_node, deep=True)
-            try:
-                first = seen.get(key)
-            except TypeError:  # an unhashable key: the base class says so
-                continue
-            path = f"{where}.{_short_text(key)}" if where else _short_text(key)
-            if first is not None:
-                second = key_node.start_mark
-                at = (f"lines {first.line + 1} and {second.line + 1}" if first.line != second.line else
-                      f"line {first.line + 1} (columns {first.column + 1} and {second.column + 1})")
-                raise _YamlRefused(path, None, f"duplicate key {_short(key)} at {at} (YAML would keep only the "
-                                   "last: remove one)", second)
-            seen[key] = key_node.start_mark
-            self._paths[id(value_node)] = path
-        return super().construct_mapping(node, deep)
-
-    def construct_sequence(self, node, deep=False):
-        where = self._paths.get(id(node), "")
-        for i, item in enumerate(node.value):
-            self._paths[id(item)] = f"{where}[{i}]"
-        return super().construct_sequence(node, deep)
-
-    def construct_yaml_int(self, node):
-        try:
-            return super().construct_yaml_int(node)
-        except ValueError:
-            raise _YamlRefused(self._paths.get(id(node)), None, f"an integer of {len(node.value)} characters is "
-                               "too long", node.start_mark) from None
-
-
-StrictLoader.add_constructor("tag:yaml.org,2002:int", StrictLoader.construct_yaml_int)
-
-
-def load_yaml(path: Path, text: str):
-    """Parse ``text`` (the contents of ``path``) with :class:`StrictLoader`; every problem is an InputError."""
-    try:
-        loader = StrictLoader(text)
-        try:
-            return loader.get_single_data()
-        finally:
-            loader.dispose()
-    except _YamlRefused as exc:
-        where = exc.context or f"line {exc.problem_mark.line + 1}"
-        raise InputError(path, where, exc.problem) from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "<file>"
-        problem = getattr(exc, "problem", None) or exc
-        context = getattr(exc, "context", None)  # "expected a single document in the stream", ...
-        problem = _short_text(f"{context}, {problem}" if context and getattr(exc, "problem", None) else problem, 160)
-        raise InputError(path, where, f"not valid YAML: {problem}") from None
-    except RecursionError:
-        raise InputError(path, "<file>", f"nested more than {MAX_YAML_DEPTH} levels deep") from None
-    except (ValueError, OverflowError) as exc:  # a constructor's own check (a date such as 2024-02-30)
-        raise InputError(path, "<file>", f"not valid YAML: {_short_text(exc, 160)}") from None
-
-
 TOP_KEYS = {"name", "volume", "materials", "void_labels", "unknown_labels", "preprocess", "mesh", "boundary", "loads",
             "solver", "output", "initial"}
 UNKNOWN_LABEL_POLICIES = ("error", "void")
@@ -238,7 +125,7 @@ class _Section:
         self.data = data
 
     def key(self, k) -> str:
-        k = _short_text(k)  # a key is user text too
+        k = short_text(k)  # a key is user text too
         return f"{self.where}.{k}" if self.where else k
 
     def fail(self, message: str, key=None):
@@ -265,7 +152,7 @@ class _Section:
             return default
         v = _as_number(self.data[k])
         if v is None:
-            self.fail(f"must be a number, got {_short(self.data[k])}", k)
+            self.fail(f"must be a number, got {short_repr(self.data[k])}", k)
         if not math.isfinite(v):
             self.fail(f"must be finite, got {v}", k)
         if gt is not None and not v > gt:
@@ -283,9 +170,9 @@ class _Section:
             return default
         v = self.data[k]
         if isinstance(v, bool) or not isinstance(v, int):
-            self.fail(f"must be an integer, got {_short(v)}", k)
+            self.fail(f"must be an integer, got {short_repr(v)}", k)
         if ge is not None and v < ge:
-            self.fail(f"must be >= {ge}, got {_short(v)}", k)
+            self.fail(f"must be >= {ge}, got {short_repr(v)}", k)
         return int(v)
 
     def boolean(self, k, default: bool) -> bool:
@@ -293,7 +180,7 @@ class _Section:
             return default
         v = self.data[k]
         if not isinstance(v, bool):
-            self.fail(f"must be true or false, got {_short(v)}", k)
+            self.fail(f"must be true or false, got {short_repr(v)}", k)
         return v
 
     def choice(self, k, choices, default=None) -> str:
@@ -303,7 +190,7 @@ class _Section:
             return default
         v = self.data[k]
         if v not in choices:
-            self.fail(f"must be one of {', '.join(choices)}, got {_short(v)}", k)
+            self.fail(f"must be one of {', '.join(choices)}, got {short_repr(v)}", k)
         return v
 
     def string(self, k, default=None) -> str:
@@ -313,7 +200,7 @@ class _Section:
             return default
         v = self.data[k]
         if not isinstance(v, str) or not v.strip():
-            self.fail(f"must be non-empty text, got {_short(v)}", k)
+            self.fail(f"must be non-empty text, got {short_repr(v)}", k)
         return v
 
     def vec3(self, k, default=None, *, positive=False) -> tuple[float, float, float]:
@@ -356,14 +243,14 @@ def _as_number(v) -> float | None:
 
 def _vec3(sec: _Section, k, v, positive=False) -> tuple[float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 3:
-        sec.fail(f"must be a list of 3 numbers, got {_short(v)}", k)
+        sec.fail(f"must be a list of 3 numbers, got {short_repr(v)}", k)
     out = []
     for x in v:
         x = _as_number(x)
         if x is None or not math.isfinite(x):
-            sec.fail(f"must be 3 finite numbers, got {_short(v)}", k)
+            sec.fail(f"must be 3 finite numbers, got {short_repr(v)}", k)
         if positive and not x > 0:
-            sec.fail(f"must be 3 positive numbers, got {_short(v)}", k)
+            sec.fail(f"must be 3 positive numbers, got {short_repr(v)}", k)
         out.append(x)
     return tuple(out)
 
@@ -384,12 +271,12 @@ def load_scene(path: Path | str) -> Scene:
                          "(every key: workflows/scenes/reference.yaml)")
     if not isinstance(data, dict):
         raise InputError(path, "<top>", f"a scene is a mapping of sections (volume:, materials:, solver:, ...), "
-                         f"got a {type(data).__name__}: {_short(data)}")
+                         f"got a {type(data).__name__}: {short_repr(data)}")
     top = _Section(path, data, "")
     top.allow(TOP_KEYS)
     name = top.string("name", default=path.stem)
     if any(c in name for c in "/\\") or name in (".", "..") or not name.isprintable():
-        top.fail(f"must be a plain name (used as a folder), got {_short(name)}", "name")
+        top.fail(f"must be a plain name (used as a folder), got {short_repr(name)}", "name")
 
     volume = _volume(top.sub("volume"), path)
     if volume.path is not None:  # before segments_in opens it: a FIFO hangs the reader, /dev/zero fills memory
@@ -398,13 +285,13 @@ def load_scene(path: Path | str) -> Scene:
     labels = _LabelNames(segments, volume.path)
     void = top.data.get("void_labels", [0])
     if not isinstance(void, list):
-        top.fail(f"must be a list of labels, got {_short(void)}", "void_labels")
+        top.fail(f"must be a list of labels, got {short_repr(void)}", "void_labels")
     void_labels = {labels.value(top, "void_labels", v) for v in void}
     materials, table_void, table = _materials(top, path, labels)
     void_labels = frozenset(void_labels | table_void)
     for m in materials:
         if m.label in void_labels:
-            top.fail(f"label {_short(m.label)} is both a material and void", "void_labels")
+            top.fail(f"label {short_repr(m.label)} is both a material and void", "void_labels")
     unknown_labels = top.choice("unknown_labels", UNKNOWN_LABEL_POLICIES, "error")
     boundary = _boundary(top.sub("boundary"), top.sub("loads"), {m.label for m in materials})
     preprocess = _preprocess(top, labels, boundary)  # remove_unheld judges pieces by the boundary
@@ -429,7 +316,7 @@ def load_scene(path: Path | str) -> Scene:
     osec.allow({"every", "fields", "png", "vtu", "checkpoint_every"})
     fields = osec.data.get("fields", list(OUTPUT_FIELDS))
     if not isinstance(fields, list) or any(f not in OUTPUT_FIELDS for f in fields):
-        osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {_short(fields)}", "fields")
+        osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {short_repr(fields)}", "fields")
     output = OutputSpec(every=osec.integer("every", 1, ge=1), fields=tuple(fields),
                         png=osec.boolean("png", True), vtu=osec.boolean("vtu", True),
                         checkpoint_every=osec.integer("checkpoint_every", ge=1) if osec.has("checkpoint_every")
@@ -477,7 +364,7 @@ def _volume(sec: _Section, scene_path: Path) -> VolumeSpec:
             s = sec.data["size"]
             whole = isinstance(s, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in s)
             if not whole or len(s) != 3:
-                sec.fail(f"must be 3 positive integers, got {_short(s)}", "size")
+                sec.fail(f"must be 3 positive integers, got {short_repr(s)}", "size")
             size = tuple(s)
         _check_phantom_size(sec, name, size)
         return VolumeSpec(phantom=name, size=size, spacing=spacing, origin=origin, direction=direction, unit=unit)
@@ -498,7 +385,7 @@ def _check_phantom_size(sec: _Section, name: str, size) -> None:
     voxels, need, limit = size[0] * size[1] * size[2], phantom_bytes(name, size), memory_limit_bytes()
     if need > limit:  # need >= 4 bytes a voxel: also every size over HEXCUT_MAX_VOXELS
         huge = need >= 10**300  # beyond a float: no number to print
-        sec.fail(f"a {name} phantom of {_short_text('x'.join(map(str, size)))} = "
+        sec.fail(f"a {name} phantom of {short_text('x'.join(map(str, size)))} = "
                  f"{'over 1e+299' if huge else f'{voxels:.4g}'} voxels would need "
                  f"{'over 1e+300 bytes' if huge else format_bytes(need)} to build, over the memory limit of "
                  f"{format_bytes(limit)} (4 bytes x HEXCUT_MAX_VOXELS = {max_voxels()}): use a smaller size or raise "
@@ -512,7 +399,7 @@ LABEL_RANGE = (-(2**31), 2**31 - 1)
 def _voxel_label(sec: _Section, key, v: int) -> int:
     lo, hi = LABEL_RANGE
     if not lo <= v <= hi:
-        sec.fail(f"label {_short(v)} is out of range for a voxel value (labels are int32: {lo} to {hi})", key)
+        sec.fail(f"label {short_repr(v)} is out of range for a voxel value (labels are int32: {lo} to {hi})", key)
     return v
 
 
@@ -526,21 +413,21 @@ class _LabelNames:
 
     def value(self, sec: _Section, key, v) -> int:
         if isinstance(v, bool):
-            sec.fail(f"a label is an integer or a segment name, got {_short(v)}", key)
+            sec.fail(f"a label is an integer or a segment name, got {short_repr(v)}", key)
         if isinstance(v, int):
             return _voxel_label(sec, key, v)
         if isinstance(v, str) and v.strip().lstrip("-").isdigit():
             if len(v.strip()) > 30:  # int() refuses 4300 digits; a label is a voxel value of at most 64 bits
-                sec.fail(f"label {_short(v.strip())} is out of range for a voxel value", key)
+                sec.fail(f"label {short_repr(v.strip())} is out of range for a voxel value", key)
             return _voxel_label(sec, key, int(v))
         if isinstance(v, str) and v in self.by_name:
             return self.by_name[v].label
         if isinstance(v, str) and _as_number(v) is not None:  # '1.5' from a CSV cell: no segment name
-            sec.fail(f"a label is an integer (a voxel value) or a segment name, got {_short(v)}", key)
+            sec.fail(f"a label is an integer (a voxel value) or a segment name, got {short_repr(v)}", key)
         if isinstance(v, str):
             names = ", ".join(sorted(self.by_name)) or "none: the volume file names no segments"
-            sec.fail(f"no segment named {_short(v)} (segments: {_short_text(names, 2 * QUOTE_LIMIT)})", key)
-        sec.fail(f"a label is an integer or a segment name, got {_short(v)}", key)
+            sec.fail(f"no segment named {short_repr(v)} (segments: {short_text(names, 2 * QUOTE_LIMIT)})", key)
+        sec.fail(f"a label is an integer or a segment name, got {short_repr(v)}", key)
 
     def default_name(self, label: int) -> str:
         s = self.by_label.get(label)
@@ -549,7 +436,7 @@ class _LabelNames:
     def values(self, sec: _Section, key) -> tuple[int, ...]:
         v = sec.data.get(key)
         if not isinstance(v, list) or not v:
-            sec.fail(f"must be a non-empty list of labels, got {_short(v)}", key)
+            sec.fail(f"must be a non-empty list of labels, got {short_repr(v)}", key)
         return tuple(self.value(sec, key, x) for x in v)
 
 
@@ -579,7 +466,7 @@ def _materials(top: _Section, path: Path, labels: _LabelNames):
         label = labels.value(owner, label_key, key)
         where = owner.where if table is not None else owner.key(key)
         if label in seen:
-            owner.fail(f"label {_short(label)} is given twice (also at {seen[label]})", label_key)
+            owner.fail(f"label {short_repr(label)} is given twice (also at {seen[label]})", label_key)
         seen[label] = where
         if fields == "void":
             void.add(label)
@@ -617,7 +504,7 @@ def _check_ranges(top: _Section, materials, table: Path | None, precision: str) 
                    f"{'use precision: float64, or ' if precision == 'float32' else ''}check the units: SI, Pa and "
                    "kg/m^3)")
             if table is not None:
-                raise InputError(table, f"label {_short(m.label)}: {key}", msg)
+                raise InputError(table, f"label {short_repr(m.label)}: {key}", msg)
             top.fail(msg, f"materials.{m.label}.{key}")
 
 
@@ -652,7 +539,7 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
     def connectivity(default=6):
         c = p.integer("connectivity", default)
         if c not in (6, 18, 26):
-            p.fail(f"must be 6, 18 or 26, got {_short(c)}", "connectivity")
+            p.fail(f"must be 6, 18 or 26, got {short_repr(c)}", "connectivity")
         return c
 
     if name == "merge":
@@ -690,7 +577,7 @@ def _operation(name: str, p: _Section, labels: _LabelNames, boundary: BoundaryCo
         return ops.Keep(largest=p.integer("largest", ge=1), connectivity=connectivity(26))
     if name == "remove_unheld":
         if p.data:
-            p.fail(f"takes no parameters, got {_short(sorted(map(str, p.data)))}; write '- remove_unheld'")
+            p.fail(f"takes no parameters, got {short_repr(sorted(map(str, p.data)))}; write '- remove_unheld'")
         if not boundary.constraints:
             p.fail("needs boundary.fixed or boundary.displacement entries: it drops the pieces none of them "
                    "touches (here: every piece)")
@@ -797,19 +684,19 @@ def _curve(sec: _Section, k) -> LoadCurve:
     if isinstance(v, dict) and set(v) == {"ramp"}:
         t = _as_number(v["ramp"])
         if t is None or not math.isfinite(t) or not t > 0:
-            sec.fail(f"ramp duration must be a positive number, got {_short(v['ramp'])}", k)
+            sec.fail(f"ramp duration must be a positive number, got {short_repr(v['ramp'])}", k)
         return LoadCurve.ramp(t)
     if isinstance(v, list) and v and all(isinstance(p, list) and len(p) == 2 for p in v):
         times = tuple(_as_number(p[0]) for p in v)
         scales = tuple(_as_number(p[1]) for p in v)
         if None in times or None in scales:
-            sec.fail(f"table entries must be [time, scale] numbers, got {_short(v)}", k)
+            sec.fail(f"table entries must be [time, scale] numbers, got {short_repr(v)}", k)
         if not all(math.isfinite(x) for x in times + scales):
             sec.fail("table entries must be finite", k)
         if any(b <= a for a, b in zip(times, times[1:], strict=False)):
-            sec.fail(f"times must increase strictly, got {_short(list(times))}", k)
+            sec.fail(f"times must increase strictly, got {short_repr(list(times))}", k)
         return LoadCurve(times, scales)
-    sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {_short(v)}", k)
+    sec.fail(f"must be 'constant', {{ramp: T}} or a table [[t, scale], ...], got {short_repr(v)}", k)
 
 
 def _selection(sec: _Section, labels: set[int]) -> Selection:
@@ -819,7 +706,7 @@ def _selection(sec: _Section, labels: set[int]) -> Selection:
     if given[0] == "label":
         lab = sec.integer("label")
         if lab not in labels:
-            sec.fail(f"label {_short(lab)} has no material", "label")
+            sec.fail(f"label {short_repr(lab)} has no material", "label")
         return Selection(label=lab)
     if given[0] == "face":
         within = sec.number("within", 0.25, ge=0.0) if sec.has("within") else None
@@ -840,7 +727,7 @@ def _components(sec: _Section) -> tuple[bool, bool, bool]:
         return (True, True, True)
     c = sec.data["components"]
     if not isinstance(c, list) or not c or any(x not in ("x", "y", "z") for x in c):
-        sec.fail(f"must be a list drawn from x, y, z, got {_short(c)}", "components")
+        sec.fail(f"must be a list drawn from x, y, z, got {short_repr(c)}", "components")
     return tuple(a in c for a in "xyz")
 
 

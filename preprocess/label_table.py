@@ -18,12 +18,12 @@ import csv
 from pathlib import Path
 
 from pipeline.errors import InputError
+from pipeline.yaml_input import short_repr, load_yaml
 
 COLUMNS = ("label", "name", "E", "nu", "density", "role")
 
 
 def read_label_table(path: Path) -> list[tuple[str, object, object]]:
-    from pipeline.scene import load_yaml
     from preprocess.volume import check_regular_file
 
     check_regular_file(path, "materials", "label table file")  # before opening: a FIFO would block for ever
@@ -44,28 +44,26 @@ def read_label_table(path: Path) -> list[tuple[str, object, object]]:
 
 
 def _csv_rows(path: Path, text: str) -> list[tuple[str, object, object]]:
-    from pipeline.scene import _short
 
     if not text.strip():
         raise InputError(path, "<file>", f"label table is empty; its first line names the columns: {','.join(COLUMNS)}")
     reader = csv.DictReader(text.splitlines())
     header = [h.strip() for h in (reader.fieldnames or [])]
     if len(header) == 1 and any(sep in header[0] for sep in ";\t|"):
-        raise InputError(path, "header", f"one column {_short(header[0])}: separate the columns with commas "
+        raise InputError(path, "header", f"one column {short_repr(header[0])}: separate the columns with commas "
                          f"({','.join(COLUMNS)})")
     if "label" not in header:
         raise InputError(path, "header", f"needs a 'label' column; columns are {', '.join(COLUMNS)}")
     unknown = [h for h in header if h not in COLUMNS]
     if unknown:
-        raise InputError(path, "header", f"unknown column {_short(unknown[0])}; columns are {', '.join(COLUMNS)}")
+        raise InputError(path, "header", f"unknown column {short_repr(unknown[0])}; columns are {', '.join(COLUMNS)}")
     try:
         return _rows(path, reader)
     except csv.Error as exc:  # a field beyond csv's size limit, a NUL byte
-        raise InputError(path, f"line {reader.line_num}", f"not a valid CSV table: {_short(str(exc))}") from None
+        raise InputError(path, f"line {reader.line_num}", f"not a valid CSV table: {short_repr(str(exc))}") from None
 
 
 def _rows(path: Path, reader: csv.DictReader) -> list[tuple[str, object, object]]:
-    from pipeline.scene import _short
 
     rows = []
     for n, raw in enumerate(reader, start=2):  # row 1 is the header
@@ -78,7 +76,7 @@ def _rows(path: Path, reader: csv.DictReader) -> list[tuple[str, object, object]
         key = int(key) if key.lstrip("-").isdigit() and len(key) <= 30 else key  # longer: the loader refuses it
         role = row.pop("role", "")
         if role not in ("", "material", "void"):
-            raise InputError(path, f"row {n}.role", f"must be material or void, got {_short(role)}")
+            raise InputError(path, f"row {n}.role", f"must be material or void, got {short_repr(role)}")
         if role == "void":
             rows.append((f"row {n}", key, "void"))
             continue

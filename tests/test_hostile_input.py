@@ -232,11 +232,11 @@ def test_strict_loader_refuses(text, field, message):
 
 
 def test_quoted_values_are_cut_to_80_characters():
-    from pipeline.scene import _short
+    from pipeline.scene import short_repr
 
-    assert _short("x" * 10_000) == "'" + "x" * 76 + "..." and len(_short("x" * 10_000)) == 80
-    assert _short([1, 2]) == "[1, 2]"
-    assert len(_short(list(range(10_000)))) == 80
+    assert short_repr("x" * 10_000) == "'" + "x" * 76 + "..." and len(short_repr("x" * 10_000)) == 80
+    assert short_repr([1, 2]) == "[1, 2]"
+    assert len(short_repr(list(range(10_000)))) == 80
 
 
 # inputs that look hostile but are fine: they must load to what the plain file gives, not fail
