@@ -38,11 +38,13 @@ def layered_beam(n: int, contrast: float) -> Model:
     return Model(mesh=mesh, materials=mats)
 
 
-def solve(model: Model, preconditioner: str, device: str, tol: float = 1e-8, smoothing: str = "auto"):
+def solve(model: Model, preconditioner: str, device: str, tol: float = 1e-8, smoothing: str = "auto",
+          coarse: str = "galerkin"):
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     rb = resolve(model.mesh, bc, model.lumped_mass())
     s = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=tol, max_iterations=50000,
-                       precision="float64", preconditioner=preconditioner, multigrid_smoothing=smoothing)
+                       precision="float64", preconditioner=preconditioner, multigrid_smoothing=smoothing,
+                       multigrid_coarse=coarse)
     t = time.perf_counter()
     sim = Simulation(model, rb, s, device=device)
     setup = time.perf_counter() - t
@@ -59,31 +61,39 @@ def main(argv=None) -> int:
     p.add_argument("--size-contrast", type=float, default=1e4, help="contrast of the size sweep")
     p.add_argument("--preconditioner", nargs="+", default=["jacobi", "multigrid"])
     p.add_argument("--multigrid-smoothing", default="auto", choices=("auto", "on", "off"))
+    p.add_argument("--coarse", nargs="+", default=["galerkin"], choices=("galerkin", "rediscretised"),
+                   help="the multigrid's coarse operators (each one a column; rediscretised runs unsmoothed)")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
     command = command_line("benchmarks.bench_multigrid", argv)
+    variants = [(pre, c) for pre in args.preconditioner for c in (args.coarse if pre == "multigrid" else ["-"])]
+    names = [pre if c in ("-", "galerkin") else f"{pre}-{c[:5]}" for pre, c in variants]
     cases = [(n, args.size_contrast, "size") for n in args.sizes]
     cases += [(args.contrast_n, c, "contrast") for c in args.contrasts]
     print(f"{'sweep':>8} {'n':>4} {'contrast':>8} {'elements':>9} " + " ".join(
-        f"{pre + ' it':>14} {pre + ' s':>12}" for pre in args.preconditioner) + "  rel diff")
+        f"{name + ' it':>14} {name + ' s':>12}" for name in names) + "  rel diff")
     for n, contrast, sweep in cases:
         model = layered_beam(n, contrast)
         results = {}
-        for pre in args.preconditioner:
-            sim, st, setup = solve(model, pre, device, smoothing=args.multigrid_smoothing)
-            results[pre] = (sim.displacement(), st, setup, sim)
-        ref = results[args.preconditioner[-1]][0]
+        for name, (pre, coarse) in zip(names, variants, strict=True):
+            smoothing = "off" if coarse == "rediscretised" else args.multigrid_smoothing
+            sim, st, setup = solve(model, pre, device, smoothing=smoothing,
+                                   coarse=coarse if coarse != "-" else "galerkin")
+            results[name] = (sim.displacement(), st, setup, sim, coarse, smoothing)
+        ref = results[names[-1]][0]
         row, worst = [], 0.0
-        for pre, (u, st, setup, sim) in results.items():
+        for name, (u, st, setup, sim, coarse, smoothing) in results.items():
+            pre = name.split("-")[0]
             diff = float(np.linalg.norm(u - ref) / np.linalg.norm(ref))
             worst = max(worst, diff)
             rec = record("bench_multigrid", device=device, elements=model.mesh.n_elements,
                          dofs=3 * model.mesh.n_nodes, steps_per_s=1.0 / st.wall_s, iterations=st.cg_iterations,
-                         error=diff, error_measure=f"rel_l2_u_vs_{args.preconditioner[-1]}",
+                         error=diff, error_measure=f"rel_l2_u_vs_{names[-1]}",
                          peak_memory_bytes=None, command=command, sweep=sweep, n=n, contrast=contrast,
-                         preconditioner=pre, multigrid_smoothing=args.multigrid_smoothing, converged=st.converged,
+                         preconditioner=pre, multigrid_smoothing=smoothing, multigrid_coarse=coarse,
+                         converged=st.converged,
                          solve_s=st.wall_s, setup_s=setup,
                          levels=sim.hierarchy.level_nodes() if sim.hierarchy is not None else None)
             append_records(args.out, [rec])

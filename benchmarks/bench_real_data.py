@@ -71,6 +71,10 @@ try:
     from simulate.settings import MULTIGRID_SMOOTHING
 except ImportError:  # older code: no choice
     MULTIGRID_SMOOTHING = ("auto",)
+try:
+    from simulate.settings import MULTIGRID_COARSE
+except ImportError:  # older code: Galerkin only
+    MULTIGRID_COARSE = ("galerkin",)
 from simulate.simulation import Simulation, init_warp  # noqa: E402
 
 SCENE = ROOT / "workflows" / "scenes" / "mni152.yaml"
@@ -213,10 +217,14 @@ def built(spacing_mm: float, max_level: int, models: Path | None, log):
     return model, resolve(model.mesh, scene.boundary, model.lumped_mass()), scene, {"mesh_s": 0.0}
 
 
-def settings_for(scene, preconditioner: str, precision: str, max_iterations: int, device: str, smoothing=None):
+def settings_for(scene, preconditioner: str, precision: str, max_iterations: int, device: str, smoothing=None,
+                 coarse=None):
     extra = {}
-    if smoothing is not None and "multigrid_smoothing" in {f.name for f in dataclasses.fields(scene.solver)}:
+    fields = {f.name for f in dataclasses.fields(scene.solver)}
+    if smoothing is not None and "multigrid_smoothing" in fields:
         extra["multigrid_smoothing"] = smoothing
+    if coarse is not None and "multigrid_coarse" in fields:
+        extra["multigrid_coarse"] = coarse
     return dataclasses.replace(
         scene.solver,
         precision=precision,
@@ -399,17 +407,20 @@ def warm_up(max_level: int, device: str, preconditioners, precisions, log) -> No
                 sim.step()
 
 
-def u_path(u_dir: Path, spacing_mm, max_level, preconditioner, precision, smoothing=None) -> Path:
-    """Where a run's displacement goes; a geometric-multigrid run with smoothing forced on or off is named so."""
+def u_path(u_dir: Path, spacing_mm, max_level, preconditioner, precision, smoothing=None, coarse=None) -> Path:
+    """Where a run's displacement goes; a geometric-multigrid run with smoothing forced on or off, or with
+    rediscretised coarse operators, is named so."""
     tail = f"_smoothing-{smoothing}" if preconditioner == "multigrid" and smoothing not in (None, "auto") else ""
+    tail += "_rediscretised" if preconditioner == "multigrid" and coarse == "rediscretised" else ""
     return Path(u_dir) / f"u_{float(spacing_mm):g}mm_L{int(max_level)}_{preconditioner}_{precision}{tail}.npz"
 
 
-def compare(u_dir: Path, spacing_mm, max_level, preconditioner, precision, smoothing=None) -> tuple[float | None, dict]:
+def compare(u_dir: Path, spacing_mm, max_level, preconditioner, precision, smoothing=None,
+            coarse=None) -> tuple[float | None, dict]:
     """||u - u_ref|| / ||u_ref|| of this run's saved displacement against the float64 multigrid one (None
     where either is missing, not finite, or they stopped after different numbers of load steps)."""
     ref_file = u_path(u_dir, spacing_mm, max_level, *REFERENCE)
-    own_file = u_path(u_dir, spacing_mm, max_level, preconditioner, precision, smoothing)
+    own_file = u_path(u_dir, spacing_mm, max_level, preconditioner, precision, smoothing, coarse)
     if not ref_file.is_file():
         return None, {"reference_steps_done": None, "reference_converged": None}
     ref = np.load(ref_file)
@@ -440,19 +451,23 @@ def run_all(args, device, command, date, commit, progress, records, log) -> None
         )
         steps = scene.solver.steps
         for pc, pr in runs:
-            settings = settings_for(scene, pc, pr, args.max_iterations, device, args.multigrid_smoothing)
+            settings = settings_for(scene, pc, pr, args.max_iterations, device, args.multigrid_smoothing,
+                                    args.multigrid_coarse)
             log(f"  {pc} {pr} (tolerance {settings.tolerance:g}, max_iterations {settings.max_iterations})")
-            own_file = u_path(args.u_dir, sp, args.max_level, pc, pr, args.multigrid_smoothing)
+            own_file = u_path(args.u_dir, sp, args.max_level, pc, pr, args.multigrid_smoothing, args.multigrid_coarse)
             own_file.parent.mkdir(parents=True, exist_ok=True)
             own_file.unlink(missing_ok=True)  # nothing compares against an earlier process's state of this run
             out = run_one(model, rb, settings, steps, device, args.run_time_limit_s, progress, log)
             r = summarise(out, model, rb, settings, sp, args.max_level, build_times, steps)
             if out["u"] is not None:
                 np.savez(own_file, u=out["u"], steps_done=r["steps_done"], converged=r["converged"])
-            r["rel_l2_error"], ref_info = compare(args.u_dir, sp, args.max_level, pc, pr, args.multigrid_smoothing)
+            r["rel_l2_error"], ref_info = compare(args.u_dir, sp, args.max_level, pc, pr, args.multigrid_smoothing,
+                                                  args.multigrid_coarse)
             r.update(ref_info)
             r["multigrid_smoothing_asked"] = args.multigrid_smoothing
-            r["reference"] = (pc, pr) == REFERENCE and args.multigrid_smoothing in (None, "auto")
+            r["multigrid_coarse_asked"] = args.multigrid_coarse
+            r["reference"] = ((pc, pr) == REFERENCE and args.multigrid_smoothing in (None, "auto")
+                              and args.multigrid_coarse in (None, "galerkin"))
             r["peak_memory_bytes"] = peak_rss_bytes() if device == "cpu" else None
             rec = to_record(r, device, command, date, commit)
             append_records(args.out, [rec])
@@ -482,6 +497,8 @@ def main(argv=None) -> int:
         help="solver.multigrid_smoothing (default: the settings' own, auto); on/off runs are saved apart and "
         "compared against the auto float64 multigrid reference",
     )
+    p.add_argument("--multigrid-coarse", default=None, choices=MULTIGRID_COARSE,
+                   help="solver.multigrid_coarse (default: the settings' own, galerkin)")
     p.add_argument("--max-iterations", type=int, default=20000, help="PCG iterations per solve")
     p.add_argument("--run-time-limit-s", type=float, default=0.0, help="stop a run after this long (0: never)")
     p.add_argument("--progress-s", type=float, default=60.0, help="log the CG count this often (0: never)")

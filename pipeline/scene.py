@@ -32,8 +32,8 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, check_regular_file, segments_in
 from simulate.model import Material
-from simulate.settings import (ANALYSES, COUPLINGS, DEFLATION, DEVICES, FAILURE_POLICIES, MULTIGRID_SMOOTHING,
-                               PRECISIONS, PRECONDITIONERS, SolverSettings)
+from simulate.settings import (ANALYSES, COUPLINGS, DEFLATION, DEVICES, FAILURE_POLICIES, MULTIGRID_COARSE,
+                               MULTIGRID_SMOOTHING, PRECISIONS, PRECONDITIONERS, SolverSettings)
 
 #: element formulations (simulate.hex8.element_stiffness)
 ELEMENTS = ("hex8", "hex8-bbar")
@@ -603,8 +603,8 @@ def _solver(sec: _Section) -> SolverSettings:
     sec.allow({"analysis", "corotational", "dt", "steps", "t_end", "rayleigh", "tolerance", "max_iterations",
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
                "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
-               "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "deflation",
-               "reproducible"})
+               "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "multigrid_coarse",
+               "deflation", "reproducible"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -626,6 +626,11 @@ def _solver(sec: _Section) -> SolverSettings:
     if preconditioner == "amg" and importlib.util.find_spec("pyamg") is None:
         sec.fail("amg needs pyamg, which is not installed here (it is in requirements.txt); use multigrid",
                  "preconditioner")
+    smoothing = _on_off(sec, "multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing)
+    coarse = sec.choice("multigrid_coarse", MULTIGRID_COARSE, d.multigrid_coarse)
+    if coarse == "rediscretised" and smoothing == "on":
+        sec.fail("smoothed prolongations need Galerkin coarse operators: multigrid_smoothing off or auto, or "
+                 "multigrid_coarse galerkin", "multigrid_coarse")
     return SolverSettings(
         analysis=sec.choice("analysis", ANALYSES, d.analysis),
         corotational=sec.boolean("corotational", d.corotational),
@@ -642,7 +647,8 @@ def _solver(sec: _Section) -> SolverSettings:
         on_failure=sec.choice("on_failure", FAILURE_POLICIES, d.on_failure),
         precision=precision,
         preconditioner=preconditioner,
-        multigrid_smoothing=_on_off(sec, "multigrid_smoothing", MULTIGRID_SMOOTHING, d.multigrid_smoothing),
+        multigrid_smoothing=smoothing,
+        multigrid_coarse=coarse,
         deflation=_on_off(sec, "deflation", DEFLATION, d.deflation),
         device=sec.choice("device", DEVICES, d.device),
         reproducible=sec.boolean("reproducible", d.reproducible),

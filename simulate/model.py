@@ -115,6 +115,18 @@ class Model:
             [hex8.stiffness_blocks(hex8.element_stiffness(X, m.E, m.nu, self.element)) for m in self.materials]
         )
 
+    def reference_lame_stiffness(self) -> np.ndarray:
+        """(2, 8, 8, 3, 3) the level-0 element's stiffness for (lambda, mu) = (1, 0) and (0, 1): it is linear
+        in the two (E = 1, nu = 0 is lambda 0, mu 1/2; E = 2.5, nu = 0.25 is lambda = mu = 1)."""
+        X = self.mesh.reference_hex
+        K_mu = 2.0 * hex8.element_stiffness(X, 1.0, 0.0, self.element)
+        K_lam = hex8.element_stiffness(X, 2.5, 0.25, self.element) - K_mu
+        return np.stack([hex8.stiffness_blocks(K_lam), hex8.stiffness_blocks(K_mu)])
+
+    def lame(self) -> np.ndarray:
+        """(M, 2) each material's (lambda, mu)."""
+        return np.array([hex8.lame_parameters(m.E, m.nu) for m in self.materials]).reshape(-1, 2)
+
     def reference_center_gradients(self) -> np.ndarray:
         """(8, 3) dN/dX at the centre of the level-0 element."""
         return hex8.center_gradients(self.mesh.reference_hex)

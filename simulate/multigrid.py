@@ -213,6 +213,9 @@ class Hierarchy:
     #: consumer with the fine operator (``prolongations[0]`` is then the trilinear one); the coarser ones are
     #: smoothed in ``prolongations[l]`` already (their ``weights`` no longer describe them).
     smoothing: tuple[float, ...] = ()
+    #: the prolongations carry DoF masks on both sides (a rediscretised hierarchy's Dirichlet DoFs on every
+    #: level): the consumer applies them as matrices, not through ``weights``
+    masked_transfers: bool = False
 
     @property
     def n_levels(self) -> int:
@@ -281,7 +284,8 @@ def _identity_rows(C: sparse.csr_matrix) -> np.ndarray:
 def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np.ndarray, scale: np.ndarray,
                     K_elem: np.ndarray, mass: np.ndarray, dof_mask: np.ndarray, constraints_matrix,
                     c_mass: float, c_stiff: float, coarsest_nodes: int = COARSEST_NODES,
-                    max_levels: int = 12, smooth: bool = False) -> Hierarchy:
+                    max_levels: int = 12, smooth: bool = False, coarse: str = "galerkin",
+                    lame: np.ndarray | None = None, K_lame: np.ndarray | None = None) -> Hierarchy:
     """The geometric hierarchy of the operator c_mass M + c_stiff C^T K C restricted to ``dof_mask``.
 
     ``mass``: (N,) lumped nodal masses as the fine operator has them (hanging masses on their masters);
@@ -289,7 +293,14 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
     ``constraints_matrix``: the (N, N) hanging-node interpolation (simulate.model.Constraints.matrix);
     ``smooth``: smooth every prolongation once with damped Jacobi (operator-dependent interpolation: a
     one-voxel stiff layer costs 54 instead of 16 CG iterations without it at 27k elements, contrast 1e4,
-    benchmarks/RESULTS.md); it assembles the fine operator on the host (about 14 KB per element)."""
+    benchmarks/RESULTS.md); it assembles the fine operator on the host (about 14 KB per element).
+    ``coarse``: "galerkin" (P^T A P) or "rediscretised" (:func:`rediscretised_operator`, which needs ``lame``
+    (M, 2) per material and ``K_lame`` (2, 8, 8, 3, 3), the level-0 element's stiffness for lambda = 1, mu = 0 and
+    lambda = 0, mu = 1); the mass term and the smoothed option stay Galerkin."""
+    if coarse not in ("galerkin", "rediscretised"):
+        raise ValueError(f"coarse operator {coarse!r}: expected galerkin or rediscretised")
+    if coarse == "rediscretised" and smooth:
+        raise ValueError("a rediscretised hierarchy has no smoothed prolongations: use the Galerkin one")
     fine = Lattice.of_mesh(node_grid_index, hexes)
     C = constraints_matrix
     if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
@@ -310,6 +321,17 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
         A1 = _with_unit_diagonal_on_empty((P0_smooth.T @ A_fine @ P0_smooth).tocsr())
         smoothing.append(omega)
         del A_fine
+    elif coarse == "rediscretised":
+        pattern, unit = fine_pattern(fine), float(fine.size[0] / scale[0]) if fine.size.size else 1.0
+        copy_of_fine = step.element_copy
+        mask = coarse_mask(step.weights, np.asarray(dof_mask, np.float64), P0)
+        P0 = (P0 @ sparse.diags(mask.reshape(-1))).tocsr()  # a clamped coarse DoF takes no correction
+        P0.eliminate_zeros()
+        M = P0.T @ sparse.diags(np.repeat(mass, 3) * mask_flat) @ P0 if c_mass else None
+        K1 = rediscretised_operator(step.coarse, material_mix(fine, copy_of_fine, step.coarse, material, lame),
+                                    K_lame, pattern, unit)
+        A1 = _masked(c_stiff * K1 + (c_mass * M if c_mass else 0.0), mask)
+        smoothing.append(0.0)
     else:
         A1 = c_stiff * fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1)
         if c_mass:
@@ -337,13 +359,80 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
         if smooth:
             P, omega = smoothed_prolongation(A, P)
         smoothing.append(omega)
-        A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
+        if coarse == "rediscretised":
+            copy_of_fine = nxt.element_copy[copy_of_fine]
+            P = (sparse.diags(mask.reshape(-1)) @ P).tocsr()
+            mask = coarse_mask(nxt.weights, mask, P)
+            P = (P @ sparse.diags(mask.reshape(-1))).tocsr()
+            P.eliminate_zeros()
+            M = P.T @ M @ P if c_mass else None  # the mass stays Galerkin: lumped masses carried down
+            K_next = rediscretised_operator(nxt.coarse, material_mix(fine, copy_of_fine, nxt.coarse, material, lame),
+                                            K_lame, pattern, unit)
+            A = _masked(c_stiff * K_next + (c_mass * M if c_mass else 0.0), mask)
+        else:
+            A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
         prolongations.append(P)
         operators.append(A)
         weights.append(nxt.weights.tocsr())
         level = nxt.coarse
     return Hierarchy(tuple(prolongations), tuple(operators), rot_rows, rot_elems, tuple(weights),
-                     np.asarray(dof_mask, np.float64), tuple(smoothing))
+                     np.asarray(dof_mask, np.float64), tuple(smoothing), masked_transfers=coarse == "rediscretised")
+
+
+def fine_pattern(lattice: Lattice) -> np.ndarray:
+    """(8,) the CORNERS index of each node of an element in the mesh's node order (one order for all)."""
+    offsets = (lattice.node_index[lattice.elements] - lattice.origin[:, None, :]) // lattice.size[:, None, None]
+    corner = offsets[..., 0] + 2 * offsets[..., 1] + 4 * offsets[..., 2]
+    if corner.size and not (corner == corner[:1]).all():
+        raise ValueError("the elements have more than one node order: no rediscretised coarse operator")
+    return corner[0] if corner.size else np.arange(8)
+
+
+def material_mix(fine: Lattice, copy_of_fine: np.ndarray, coarse: Lattice, material: np.ndarray,
+                 lame: np.ndarray) -> np.ndarray:
+    """(C, 2) Voigt (volume-weighted) mean (lambda, mu) of the fine elements in each coarse copy, void as 0."""
+    fraction = (fine.size.astype(np.float64) / coarse.size[copy_of_fine]) ** 3
+    mix = np.zeros((coarse.elements.shape[0], 2))
+    np.add.at(mix, copy_of_fine, fraction[:, None] * np.asarray(lame, np.float64)[material])
+    return mix
+
+
+def rediscretised_operator(coarse: Lattice, mix: np.ndarray, K_lame: np.ndarray, pattern: np.ndarray,
+                           unit: float) -> sparse.csr_matrix:
+    """The stiffness of the coarse copies as hexahedra of their own, each of its (lambda, mu) ``mix``.
+
+    ``K_lame`` (2, 8, 8, 3, 3): the level-0 element's stiffness for (lambda, mu) = (1, 0) and (0, 1), nodes in
+    the mesh's order, which ``pattern`` maps to CORNERS; a box ``size / unit`` times the level-0 one has that
+    many times its stiffness. Hanging corners of copies of two sizes are not tied: on an octree's coarse levels
+    this operator has cracks the Galerkin one has not."""
+    K = np.zeros_like(K_lame)
+    K[:, pattern[:, None], pattern[None, :]] = K_lame
+    size = coarse.size.astype(np.float64) / unit
+    blocks = size[:, None, None, None, None] * (mix[:, 0, None, None, None, None] * K[0]
+                                               + mix[:, 1, None, None, None, None] * K[1])
+    return assemble_elements(coarse.elements, blocks, coarse.n_nodes)
+
+
+def coarse_mask(weights: sparse.csr_matrix, fine_mask: np.ndarray, P: sparse.csr_matrix) -> np.ndarray:
+    """(N_coarse, 3) the DoFs a rediscretised coarse level solves for: a coarse node at the lattice point of a
+    fine node takes that node's mask (injection: a clamped face stays clamped); any other is free where some
+    fine DoF interpolates from it (``P``'s column is not empty)."""
+    n_coarse = weights.shape[1]
+    reached = (np.diff(sparse.csc_matrix(P).indptr) > 0).reshape(n_coarse, 3).astype(np.float64)
+    W = weights.tocoo()
+    at = W.data > 1.0 - 1e-12
+    mask = reached.copy()
+    coincident = np.zeros(n_coarse, bool)
+    coincident[W.col[at]] = True
+    mask[coincident] = 1.0
+    np.minimum.at(mask, W.col[at], np.asarray(fine_mask, np.float64).reshape(-1, 3)[W.row[at]])
+    return mask * reached
+
+
+def _masked(A: sparse.spmatrix, mask: np.ndarray) -> sparse.csr_matrix:
+    """mask A mask with a unit row on every masked or empty DoF."""
+    m = sparse.diags(mask.reshape(-1))
+    return _with_unit_diagonal_on_empty((m @ sparse.csr_matrix(A) @ m).tocsr())
 
 
 def point_inverse_diagonal(A: sparse.csr_matrix) -> np.ndarray:

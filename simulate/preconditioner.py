@@ -273,7 +273,9 @@ class MultigridPreconditioner:
         self.transfers = []
         smoothing = hierarchy.smoothing or (0.0,) * len(hierarchy.operators)
         for i, A in enumerate(hierarchy.operators):
-            if i == 0:
+            if hierarchy.masked_transfers:
+                t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
+            elif i == 0:
                 t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
                 if smoothing[0]:
                     t = SmoothedTransfer(t, fine_operator, fine_diagonal.inv_diag, smoothing[0], n_fine, vec3, device)

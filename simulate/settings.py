@@ -12,6 +12,9 @@ COUPLINGS = ("monolithic", "hybrid")
 #: pyamg smoothed aggregation with the rigid-body modes as a V-cycle (simulate.amg; pyamg on the host)
 PRECONDITIONERS = ("jacobi", "multigrid", "amg")
 MULTIGRID_SMOOTHING = ("auto", "on", "off")
+#: the geometric hierarchy's coarse operators: Galerkin products P^T A P, or the coarse cells rediscretised as
+#: hexahedra of their fine elements' volume-averaged (Voigt) Lame parameters (simulate.multigrid)
+MULTIGRID_COARSE = ("galerkin", "rediscretised")
 #: deflate the rigid motions of small stiff clusters (simulate.deflation): auto where the mesh has any, or off
 DEFLATION = ("auto", "off")
 #: multigrid_smoothing auto: on for a stiffness contrast (largest E / smallest E) of at least this, on meshes
@@ -54,6 +57,8 @@ class SolverSettings:
     #: measurement that made it the default (3,441 off, >6,000 on) had a wrong Jacobi diagonal at hanging nodes:
     #: with the right one 440 off, 377 on (before deflation; RESULTS.md "Real data")
     multigrid_smoothing: str = "off"
+    #: MULTIGRID_COARSE; galerkin by measurement (benchmarks/RESULTS.md, "Galerkin or rediscretised")
+    multigrid_coarse: str = "galerkin"
     #: DEFLATION: around whichever preconditioner, deflate the rigid motions of stiff clusters that hang on softer
     #: tissue by an edge or a corner (simulate.deflation; MNI152 octree, 6 mm: 440 -> 160 host CG iterations)
     deflation: str = "auto"

@@ -218,11 +218,13 @@ class Simulation:
             moduli = np.array([model.materials[i].E for i in present])
             contrast = float(moduli.max() / moduli.min()) if moduli.size else 1.0
             smooth = settings.multigrid_smoothing == "on" or (
-                settings.multigrid_smoothing == "auto" and contrast >= SMOOTHING_AUTO_CONTRAST
+                settings.multigrid_smoothing == "auto" and settings.multigrid_coarse == "galerkin"
+                and contrast >= SMOOTHING_AUTO_CONTRAST
                 and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
             self.hierarchy = build_hierarchy(
                 mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
-                c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff, smooth=smooth)
+                c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff, smooth=smooth,
+                coarse=settings.multigrid_coarse, lame=model.lame(), K_lame=model.reference_lame_stiffness())
         elif settings.preconditioner == "amg":
             self.hierarchy = build_amg_hierarchy(
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,

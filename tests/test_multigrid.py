@@ -306,3 +306,67 @@ def test_smoothed_prolongations_keep_iterations_within_2x_from_contrast_1_to_1e6
         assert res.converged
         its[contrast] = res.iterations
     assert its[1e4] <= 2 * its[1.0] and its[1e6] <= 2 * its[1.0], its
+
+
+# ------------------------------------------------------------------------- rediscretised coarse operators
+def _rediscretised(model, mask, c_mass=0.0, c_stiff=1.0, **kw) -> mg.Hierarchy:
+    return _hierarchy(model, mask, c_mass, c_stiff, coarse="rediscretised", lame=model.lame(),
+                      K_lame=model.reference_lame_stiffness(), **kw)
+
+
+def test_rediscretised_levels_of_a_homogeneous_block_are_its_galerkin_levels():
+    # nested trilinear spaces, integrands exact under 2x2x2 Gauss: the coarse hexahedron's own stiffness is the
+    # Galerkin product of its 8 children, on every level of a block whose cells are all full (16 x 8 x 8)
+    mesh = voxel_hex_mesh(np.ones((16, 8, 8), np.int32), np.array([0.01, 0.012, 0.008]), np.zeros(3), np.eye(3),
+                          {1: 0})
+    model = Model(mesh=mesh, materials=(Material("m", 1, 1e6, 0.3, 1000.0),))
+    lam, mu = model.lame()[0]
+    K_lame = model.reference_lame_stiffness()
+    assert np.allclose(lam * K_lame[0] + mu * K_lame[1], model.reference_stiffness()[0], rtol=0, atol=1e-12 * 1e6)
+    free = np.ones((mesh.n_nodes, 3))
+    g = _hierarchy(model, free, 0.0, 1.0, coarsest_nodes=10)
+    r = _rediscretised(model, free, coarsest_nodes=10)
+    assert r.n_levels == g.n_levels == 4 and r.masked_transfers and not g.masked_transfers
+    for A_g, A_r in zip(g.operators, r.operators, strict=True):
+        assert abs(A_g - A_r).max() <= 1e-12 * abs(A_g).max()
+
+
+def test_rediscretised_hierarchy_keeps_a_clamped_face_clamped_and_averages_the_materials():
+    model = _voxel_model(_layer_labels(6))
+    mask = _fixed_xmin(model)
+    h = _rediscretised(model, mask, coarsest_nodes=10)
+    lat = mg.Lattice.of_mesh(model.mesh.node_grid_index, model.mesh.hexes)
+    step = mg.coarsen(lat, 2)
+    clamped = step.coarse.node_index[:, 0] == lat.node_index[:, 0].min()
+    cols = abs(h.prolongations[0]).sum(axis=0).A1.reshape(-1, 3)
+    assert clamped.any() and np.all(cols[clamped] == 0) and np.all(cols[~clamped] > 0)
+    # every coarse cell of the 2x-coarsened layered beam holds 1 layer voxel row of 2: half its volume stiff
+    mix = mg.material_mix(lat, step.element_copy, step.coarse, model.mesh.material, model.lame())
+    lam = model.lame()[:, 0]
+    layer_cells = np.isclose(mix[:, 0], lam.mean())
+    assert layer_cells.any() and np.all(np.isclose(mix[~layer_cells, 0], lam[0]))
+
+
+@pytest.mark.parametrize("case", ["dirichlet", "pieces", "dynamic"])
+def test_the_rediscretised_cycle_is_spd_and_reaches_jacobis_solution(case, rng):
+    if case == "pieces":
+        model, mask = _two_pieces()
+        kw = {}
+    elif case == "dirichlet":
+        model = _voxel_model(_layer_labels(8))
+        mask, kw = _fixed_xmin(model), {}
+    else:
+        model = _voxel_model(_layer_labels(6))
+        mask, kw = np.ones((model.mesh.n_nodes, 3)), {"c_mass": 1.0, "c_stiff": 1e-4}
+    problem = _Problem(model, mask, coarse="rediscretised", lame=model.lame(),
+                       K_lame=model.reference_lame_stiffness(), **kw)
+    m = problem.mask.numpy()
+    x, y = rng.standard_normal((2, problem.n, 3)) * m
+    Mx, My = problem.cycle(x), problem.cycle(y)
+    assert abs(np.sum(y * Mx) - np.sum(x * My)) <= 1e-10 * np.linalg.norm(Mx) * np.linalg.norm(y)
+    assert np.sum(x * Mx) > 0.0 and np.all(Mx[m == 0] == 0)
+    b = rng.standard_normal((problem.n, 3)) * m
+    x_j, res_j = problem.solve(b, problem.jacobi, tol=1e-10)
+    x_r, res_r = problem.solve(b, problem.mg, tol=1e-10)
+    assert res_j.converged and res_r.converged and res_r.iterations * 3 <= res_j.iterations
+    assert np.linalg.norm(x_r - x_j) <= 1e-6 * np.linalg.norm(x_j)

@@ -303,3 +303,13 @@ def test_an_alternative_and_the_key_it_replaces_cannot_both_be_given(key, value,
     data[section][name] = value
     with pytest.raises(InputError, match=r"exactly one of 'path'|steps or t_end, not both"):
         _load(tmp_path, data)
+
+
+def test_rediscretised_coarse_operators_refuse_smoothed_prolongations_at_load(tmp_path):
+    from pipeline.errors import InputError
+
+    data = _with("solver.multigrid_coarse", "rediscretised")
+    assert _load(tmp_path, data).solver.multigrid_coarse == "rediscretised"
+    data["solver"]["multigrid_smoothing"] = "on"
+    with pytest.raises(InputError, match=r"solver\.multigrid_coarse: smoothed prolongations need Galerkin"):
+        _load(tmp_path, data)

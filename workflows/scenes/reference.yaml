@@ -68,6 +68,7 @@ solver:
   precision: float32                 # float32 (float32 iterations, float64 answer) | float64
   preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves use Jacobi
   multigrid_smoothing: off           # off | on | auto: smoothed prolongations across stiffness jumps (auto: contrast >= 100, <= 60k elements)
+  multigrid_coarse: galerkin         # galerkin (P^T A P) | rediscretised (coarse cells as hexahedra of Voigt-averaged material; measured worse)
   deflation: auto                    # auto | off: deflate the rigid motions of stiff clusters hinged on 100x softer tissue (any preconditioner)
   device: auto                       # auto | cpu | cuda
   reproducible: true                 # fixed-order sums: bit-identical runs on CUDA (false: float atomics, faster)
