@@ -94,12 +94,14 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
     target = out_dir / "volume.h5"
     if scene.volume.path is not None and not scene.volume.path.is_file():
         raise InputError(scene.volume.path, "volume.path", "file not found")
-    want = preprocess_digest(scene)
-    if not force and stored_digest(target) == want:
+    # the source is hashed for the up-to-date check only where there is an output to compare with: a file the
+    # reader refuses from its header (2e9 voxels) is refused without reading it whole
+    if not force and target.is_file() and stored_digest(target) == preprocess_digest(scene):
         log(f"preprocess: {target} is up to date")
         return target
     t0 = time.perf_counter()
     vol = load_volume(scene)
+    want = preprocess_digest(scene)
     source = scene.volume.path or scene.path
     seconds_read = time.perf_counter() - t0
     if scene.volume.path is not None and scene.volume.unit is None and not vol.provenance.get("unit_declared_by_file"):

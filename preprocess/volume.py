@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import hashlib
 import os
 import re
@@ -238,6 +239,14 @@ def supported_suffixes() -> tuple[str, ...]:
 
 
 def file_sha256(path: Path) -> str:
+    """The file's SHA-256, hashed once per process while its size, mtime and inode stay the same (every stage
+    of a run asks for its source's digest; a CT volume takes seconds to hash)."""
+    st = Path(path).stat()
+    return _sha256_of(str(Path(path).resolve()), st.st_size, st.st_mtime_ns, st.st_ino)
+
+
+@functools.lru_cache(maxsize=64)
+def _sha256_of(path: str, size: int, mtime_ns: int, inode: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

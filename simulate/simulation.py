@@ -36,6 +36,7 @@ from simulate.model import Model
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
 from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, estimate_lambda_max
+from simulate.state import DeviceState, StateArray
 from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
 #: why a static load step failed, besides a linear solve's simulate.kernels.pcg.REASONS
@@ -140,6 +141,12 @@ PRECISION_RUNGS = ("float32", "mixed", "float64")
 _RESTARTS = 3
 
 
+#: Simulation's per-node float64 vectors (simulate.state), by the state's names; those a clone inherits
+_NODE_ARRAYS = ("u", "v", "f_int", "kv", "f_ext", "f_ext_old", "target", "b", "g", "Ag", "y", "du", "r", "dy",
+                "reaction", "reaction_old", "u_start", "snap_u", "snap_v", "snap_y", "dx")
+_INHERITED = {"u", "v", "y", "u_start", "snap_u", "snap_v", "snap_y"}
+
+
 class Simulation:
     """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats.
 
@@ -150,6 +157,17 @@ class Simulation:
     climb a ladder of operators, each rung only once the cheaper one stopped paying in this run
     (``notes`` says when): PRECISION_RUNGS[0] the product in float32 (the stiffness table rounded), [1]
     in float64 on float32 vectors and rotations (static runs start here), then float64 PCG."""
+
+    # the state's arrays (simulate.state): always the current ones, also after the state grew
+    X, u, v, f_int, kv, f_ext = (StateArray(n) for n in ("X", "u", "v", "f_int", "kv", "f_ext"))
+    _f_ext_old, _target, _b, _g, _Ag, _y, _du, _r, _dy = (StateArray(n) for n in (
+        "f_ext_old", "target", "b", "g", "Ag", "y", "du", "r", "dy"))
+    _reaction, _reaction_old, _u_start, _snap_u, _snap_v, _snap_y, _dx = (StateArray(n) for n in (
+        "reaction", "reaction_old", "u_start", "snap_u", "snap_v", "snap_y", "dx"))
+    _inv_diag, _node_kinetic, _node_work, _elem_energy = (StateArray(n) for n in (
+        "inv_diag", "node_kinetic", "node_work", "elem_energy"))
+    #: the fine diagonals' float32 copy and the node-block inverses, where the run has them (else None)
+    _inv_diag32, _blocks64, _blocks32 = (StateArray(n, optional=True) for n in ("inv_diag32", "blocks64", "blocks32"))
 
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None):
         self.settings = settings
@@ -164,7 +182,10 @@ class Simulation:
         self.notes: list[str] = []  #: what the run noticed about itself (precision fallback)
 
         vec = self.vec3_array
-        self.X = vec(mesh.nodes)
+        self._jacobis: dict = {}  #: Jacobi preconditioners over the state's diagonals, per state generation
+        #: the per-node and per-element arrays that outlive a step (simulate.state; read as attributes below)
+        self.state = DeviceState(dev, self.n_nodes, self.n_elements)
+        self.state.add("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
         self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
         self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
         self.G_ref = vec(model.reference_center_gradients())
@@ -195,22 +216,18 @@ class Simulation:
         self._force_patterns = self._patterns(boundary.force_patterns, n_p)
         self._target_patterns = self._patterns(boundary.target_patterns, n_q)
 
-        # state and work arrays (element-centric: everything is per node or per element)
-        zeros = [vec(np.zeros((self.n_nodes, 3))) for _ in range(20)]
-        (self.u, self.v, self.f_int, self.kv, self.f_ext, self._f_ext_old, self._target, self._b, self._g,
-         self._Ag, self._y, self._du, self._r, self._dy, self._reaction, self._reaction_old, self._u_start,
-         self._snap_u, self._snap_v, self._snap_y) = zeros
+        # state and work arrays (element-centric: everything is per node or per element), owned by the state
+        for name in _NODE_ARRAYS:
+            self.state.add(name, "node", self.k.vec3, on_growth="inherit" if name in _INHERITED else "zero")
+        self.state.add("inv_diag", "node", self.k.vec3, np.ones((self.n_nodes, 3)), on_growth="inherit")
+        self.state.add("node_kinetic", "node", wp.float64)
+        self.state.add("node_work", "node", wp.float64)
+        self.state.add("elem_energy", "element", wp.float64)
         self._snap = None  #: (step, time, external work, prescribed work) before the last step
-        self._dx = vec(np.zeros((self.n_nodes, 3)))  # the step's increment, P y + g
-        self._inv_diag = vec(np.ones((self.n_nodes, 3)))
-        self._elem_energy = wp.zeros(self.n_elements, dtype=wp.float64, device=dev)
-        self._node_kinetic = wp.zeros(self.n_nodes, dtype=wp.float64, device=dev)
-        self._node_work = wp.zeros(self.n_nodes, dtype=wp.float64, device=dev)
         self._scalars = wp.zeros(4, dtype=wp.float64, device=dev)
 
         self._A = WarpedStiffnessOperator(self.ops, self.independent)
         self._A_raw = WarpedStiffnessOperator(self.ops, self.ops.ones)
-        self._jacobi64 = JacobiPreconditioner(self._inv_diag)
         #: the multigrid hierarchy (rest state, host); its device cycles are made per precision when first used
         self.hierarchy: Hierarchy | AmgHierarchy | None = None  #: "amg": pyamg's (simulate.amg)
         if settings.preconditioner == "multigrid":
@@ -243,7 +260,6 @@ class Simulation:
             self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
-        self._blocks64 = self._blocks32 = None
         if self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
@@ -251,7 +267,7 @@ class Simulation:
             smoother_diagonal = self._jacobi64
             nu_max = max((model.materials[i].nu for i in np.unique(mesh.material)), default=0.0)
             if isinstance(self.hierarchy, Hierarchy) and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
-                self._blocks64 = wp.zeros(self.n_nodes, dtype=wp.mat33d, device=dev)
+                self.state.add("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
             self._fine_lambda = estimate_lambda_max(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev)
@@ -269,12 +285,14 @@ class Simulation:
         if self.float32_iterations:
             self._pcg32 = PCG(self.n_nodes, wp.float32, dev, check_every=check_every)
             if self._blocks64 is not None:
-                self._blocks32 = wp.zeros(self.n_nodes, dtype=wp.mat33f, device=dev)
-            self._inv_diag32 = wp.zeros(self.n_nodes, dtype=wp.vec3f, device=dev)
-            self._jacobi32 = JacobiPreconditioner(self._inv_diag32)
+                self.state.add("blocks32", "node", wp.mat33f)
+            self.state.add("inv_diag32", "node", wp.vec3f)
         self.coupling = self._build_coupling()
         if self.coupling is not None:  # the coupling's interface memory needs float64 responses
             self.precision_rung = len(PRECISION_RUNGS) - 1
+        #: the state grew to other counts than the discretisation's (a cut's remap awaits its new operators)
+        self._grown_past_discretisation = False
+        self.state.on_growth(self._after_growth)
         self.step_index = 0
         self.time = 0.0
         self.external_work = 0.0
@@ -448,6 +466,29 @@ class Simulation:
         return SolveResult(total, rel, reason, refinements)
 
     @property
+    def _jacobi64(self) -> JacobiPreconditioner:
+        """Jacobi over the state's current float64 inverse diagonal."""
+        return self._jacobi("inv_diag")
+
+    @property
+    def _jacobi32(self) -> JacobiPreconditioner:
+        return self._jacobi("inv_diag32")
+
+    def _jacobi(self, name: str) -> JacobiPreconditioner:
+        key = (name, self.state.generation)
+        jacobi = self._jacobis.get(key)
+        if jacobi is None:
+            jacobi = self._jacobis[key] = JacobiPreconditioner(self.state[name])
+        return jacobi
+
+    def _after_growth(self, state) -> None:
+        """The state's arrays were replaced: drop what held the old ones (preconditioners and their cycles);
+        new counts also need a new discretisation (operators, hierarchy, PCG buffers), which a cut makes."""
+        self._jacobis.clear()
+        self._cycles.clear()
+        self._grown_past_discretisation = (state.n_nodes, state.n_elements) != (self.n_nodes, self.n_elements)
+
+    @property
     def pcg64(self) -> PCG:
         """The float64 PCG (the float64 rung, the hybrid's domain solves)."""
         if self._pcg64 is None:
@@ -618,6 +659,10 @@ class Simulation:
 
     # ----------------------------------------------------------------- API
     def step(self) -> StepStats:
+        if self._grown_past_discretisation:
+            raise RuntimeError(f"the state has {self.state.n_nodes} nodes and {self.state.n_elements} elements, the "
+                               f"discretisation {self.n_nodes} and {self.n_elements}: its operators, hierarchy and "
+                               "solver buffers must be made for the new topology before a step")
         start = time.perf_counter()
         k, dev, s = self.k, self.device, self.settings
         for src, dst in ((self.u, self._snap_u), (self.v, self._snap_v), (self._y, self._snap_y)):

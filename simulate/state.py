@@ -1,0 +1,156 @@
+"""The run's per-node and per-element device arrays, owned in one place, grown by parent maps.
+
+A :class:`DeviceState` holds every array of a simulation that is one entry per node or per element and
+outlives a step (displacement, velocity, forces, the PCG's warm start, snapshots, element energies), by name.
+When a cut adds nodes or elements, :meth:`DeviceState.grow` makes each array its new length from the parent
+maps: entry i of the grown array is the old entry ``parent[i]`` (a clone inherits its parent's displacement
+and velocity) or zero, as the array was declared. Existing entries keep their index, so the new ones are
+appended: a node or element id stays valid across a topology change.
+
+The arrays are replaced, not resized (a Warp array has a fixed length): whoever holds an array, an operator, a
+PCG's buffers or a captured CUDA graph, rebuilds from the state after a growth. ``generation`` counts the
+growths, and the callbacks of :meth:`DeviceState.on_growth` run after each one. What is derived from the
+topology (element tables, node incidence, constraints, the multigrid hierarchy) is not state: its owners make
+it again from the new discretisation.
+
+Simulation reads its arrays through :class:`StateArray` descriptors, so ``sim.u`` is always the state's
+current array, also after a growth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+KINDS = ("node", "element")
+GROWTH = ("inherit", "zero")
+
+
+@dataclass(frozen=True)
+class Field:
+    """What the state knows of one array: one entry per ``kind``, and what a new entry starts as."""
+
+    name: str
+    kind: str  #: KINDS
+    dtype: type  #: the Warp dtype (wp.vec3d, wp.float64, ...)
+    on_growth: str  #: GROWTH: "inherit" the parent's value, or "zero"
+
+
+class DeviceState:
+    """``state.add("u", "node", wp.vec3d)`` declares an array; ``state["u"]`` is it; ``state.grow(...)`` grows all.
+
+    ``n_nodes``, ``n_elements``: the current counts every array of that kind has."""
+
+    def __init__(self, device, n_nodes: int, n_elements: int):
+        self.device = wp.get_device(device)
+        self.n_nodes, self.n_elements = int(n_nodes), int(n_elements)
+        self.generation = 0  #: how many growths this state has had
+        self._fields: dict[str, Field] = {}
+        self._arrays: dict[str, wp.array] = {}
+        self._listeners: list[Callable[[DeviceState], None]] = []
+
+    def count(self, kind: str) -> int:
+        if kind not in KINDS:
+            raise ValueError(f"kind {kind!r}: expected one of {', '.join(KINDS)}")
+        return self.n_nodes if kind == "node" else self.n_elements
+
+    def add(self, name: str, kind: str, dtype, values: np.ndarray | None = None,
+            on_growth: str = "zero") -> wp.array:
+        """Declare ``name`` (zeros, or ``values`` with one row per node or element) and return its array."""
+        if name in self._fields:
+            raise ValueError(f"state array {name!r} is declared twice")
+        if on_growth not in GROWTH:
+            raise ValueError(f"on_growth {on_growth!r}: expected one of {', '.join(GROWTH)}")
+        n = self.count(kind)
+        if values is None:
+            array = wp.zeros(n, dtype=dtype, device=self.device)
+        else:
+            values = np.asarray(values)
+            if values.shape[0] != n:
+                raise ValueError(f"state array {name!r}: {values.shape[0]} rows for {n} {kind}s")
+            scalar = wp.dtype_to_numpy(getattr(dtype, "_wp_scalar_type_", dtype))
+            array = wp.array(np.ascontiguousarray(values, dtype=scalar), dtype=dtype, device=self.device)
+        self._fields[name] = Field(name, kind, dtype, on_growth)
+        self._arrays[name] = array
+        return array
+
+    def __getitem__(self, name: str) -> wp.array:
+        return self._arrays[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._arrays
+
+    def fields(self, kind: str | None = None) -> tuple[Field, ...]:
+        return tuple(f for f in self._fields.values() if kind is None or f.kind == kind)
+
+    def nbytes(self) -> int:
+        """Device memory the state's arrays take."""
+        return sum(a.capacity for a in self._arrays.values())
+
+    def on_growth(self, callback: Callable[[DeviceState], None]) -> None:
+        """Call ``callback(state)`` after every growth (to rebuild what held the old arrays)."""
+        self._listeners.append(callback)
+
+    def grow(self, node_parent: np.ndarray, element_parent: np.ndarray) -> None:
+        """Make every array the length of its parent map: entry i is the old entry ``parent[i]`` (or zero).
+
+        A parent map starts with the identity over the current entries (they keep their ids) and names an
+        existing entry for each appended one; anything else is a ValueError and changes nothing."""
+        maps = {"node": _checked_parents(node_parent, self.n_nodes, "node_parent"),
+                "element": _checked_parents(element_parent, self.n_elements, "element_parent")}
+        grown = {}
+        for name, field in self._fields.items():
+            parent = maps[field.kind]
+            old = self._arrays[name]
+            new = wp.zeros(parent.size, dtype=field.dtype, device=self.device)
+            if field.on_growth == "inherit":
+                # the few appended entries come from the host; the kept ones are copied on the device
+                wp.copy(new, old, count=old.shape[0])
+                added = parent[old.shape[0]:]
+                if added.size:
+                    tail = wp.array(old.numpy()[added], dtype=field.dtype, device=self.device)
+                    wp.copy(new, tail, dest_offset=old.shape[0])
+            else:
+                wp.copy(new, old, count=old.shape[0])
+            grown[name] = new
+        self._arrays.update(grown)
+        self.n_nodes, self.n_elements = maps["node"].size, maps["element"].size
+        self.generation += 1
+        for callback in self._listeners:
+            callback(self)
+
+
+def _checked_parents(parent: np.ndarray, n_old: int, what: str) -> np.ndarray:
+    parent = np.asarray(parent)
+    if parent.ndim != 1 or not np.issubdtype(parent.dtype, np.integer):
+        raise ValueError(f"{what}: a 1-D integer array, got shape {parent.shape} of {parent.dtype}")
+    if parent.size < n_old or np.any(parent[:n_old] != np.arange(n_old)):
+        raise ValueError(f"{what}: must start with the identity over the {n_old} current entries")
+    added = parent[n_old:]
+    if added.size and (added.min() < 0 or added.max() >= n_old):
+        raise ValueError(f"{what}: an appended entry's parent must be one of the {n_old} current entries")
+    return parent.astype(np.int64)
+
+
+class StateArray:
+    """A class attribute that reads the owner's ``state[name]`` (the current array, also after a growth)."""
+
+    def __init__(self, name: str, optional: bool = False):
+        self.name, self.optional = name, optional  # optional: None where the state does not have it
+
+    def __set_name__(self, owner, attribute: str):
+        self.attribute = attribute
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return self
+        if self.optional and self.name not in obj.state:
+            return None
+        return obj.state[self.name]
+
+    def __set__(self, obj, value):  # a data descriptor: an assignment would hide the state's array
+        raise AttributeError(f"{self.attribute} is the state's array {self.name!r}: assign into it (.assign, "
+                             "wp.copy), or grow the state")

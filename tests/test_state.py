@@ -1,0 +1,120 @@
+"""The one owner of the per-node and per-element device arrays (simulate.state): growth by parent maps keeps
+every existing entry, gives appended ones their parent's value or zero as declared, refuses maps that would
+renumber or point nowhere, and Simulation reads its arrays only through the state."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from simulate.boundary import LoadCurve, ResolvedBoundary
+from simulate.model import Material, Model
+from simulate.settings import SolverSettings
+from simulate.simulation import Simulation
+from simulate.state import DeviceState
+from simulate.voxel_mesh import voxel_hex_mesh
+
+
+def _state(rng, n_nodes=5, n_elements=3):
+    s = DeviceState("cpu", n_nodes, n_elements)
+    u = rng.standard_normal((n_nodes, 3))
+    s.add("u", "node", wp.vec3d, u, on_growth="inherit")
+    s.add("f", "node", wp.vec3d, rng.standard_normal((n_nodes, 3)))  # zero on growth (the default)
+    s.add("m", "node", wp.float64, rng.random(n_nodes), on_growth="inherit")
+    e = rng.random(n_elements)
+    s.add("energy", "element", wp.float64, e)
+    return s, u, e
+
+
+def test_growth_keeps_entries_and_gives_clones_their_parents_values(rng):
+    s, u, e = _state(rng)
+    f_before, m_before = s["f"].numpy().copy(), s["m"].numpy().copy()
+    seen = []
+    s.on_growth(lambda state: seen.append((state.generation, state.n_nodes, state.n_elements)))
+    node_parent = np.array([0, 1, 2, 3, 4, 2, 4, 2])  # nodes 2 and 4 cloned (2 twice)
+    element_parent = np.array([0, 1, 2, 1])
+    s.grow(node_parent, element_parent)
+    assert (s.n_nodes, s.n_elements, s.generation) == (8, 4, 1) and seen == [(1, 8, 4)]
+    assert np.array_equal(s["u"].numpy(), u[node_parent])
+    assert np.array_equal(s["m"].numpy(), m_before[node_parent])
+    f = s["f"].numpy()
+    assert np.array_equal(f[:5], f_before) and np.all(f[5:] == 0.0)
+    energy = s["energy"].numpy()
+    assert np.array_equal(energy[:3], e) and energy[3] == 0.0
+    assert all(s[f.name].shape[0] == s.count(f.kind) for f in s.fields())
+
+
+@pytest.mark.parametrize("node_parent, message", [
+    (np.array([1, 0, 2, 3, 4]), "identity"),          # renumbers existing nodes
+    (np.array([0, 1, 2, 3]), "identity"),             # drops one
+    (np.array([0, 1, 2, 3, 4, 5]), "current entries"),  # a parent that does not exist
+    (np.array([0, 1, 2, 3, 4, -1]), "current entries"),
+    (np.array([0.0, 1, 2, 3, 4]), "integer"),
+])
+def test_a_bad_parent_map_is_refused_and_changes_nothing(rng, node_parent, message):
+    s, u, _ = _state(rng)
+    with pytest.raises(ValueError, match=message):
+        s.grow(node_parent, np.arange(3))
+    assert s.n_nodes == 5 and s.generation == 0 and np.array_equal(s["u"].numpy(), u)
+
+
+def test_an_array_is_declared_once_with_one_row_per_entry(rng):
+    s, _, _ = _state(rng)
+    with pytest.raises(ValueError, match="declared twice"):
+        s.add("u", "node", wp.vec3d)
+    with pytest.raises(ValueError, match="4 rows for 5 nodes"):
+        s.add("w", "node", wp.vec3d, np.zeros((4, 3)))
+    with pytest.raises(ValueError, match="kind"):
+        s.add("w", "face", wp.float64)
+
+
+def _beam():
+    labels = np.ones((8, 3, 3), np.int32)
+    labels[:, :, 1] = 2
+    mesh = voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1})
+    model = Model(mesh=mesh, materials=(Material("soft", 1, 1e4, 0.3, 1000.0), Material("stiff", 2, 1e7, 0.3,
+                                                                                             1000.0)))
+    nodes = mesh.nodes
+    mask = np.ones((mesh.n_nodes, 3))
+    mask[nodes[:, 0] < 1e-9] = 0.0
+    load = np.zeros((1, mesh.n_nodes, 3))
+    load[0, nodes[:, 0] > nodes[:, 0].max() - 1e-9, 2] = -0.05
+    rb = ResolvedBoundary(free_mask=mask, force_patterns=load, force_curves=(LoadCurve(),),
+                          target_patterns=np.zeros((0, mesh.n_nodes, 3)), target_curves=())
+    return model, rb
+
+
+@pytest.mark.parametrize("analysis, preconditioner, precision", [
+    ("dynamic", "multigrid", "float64"), ("dynamic", "multigrid", "float32"), ("static", "jacobi", "float64"),
+    ("static", "amg", "float32")])
+def test_a_simulation_reads_its_arrays_only_through_the_state(analysis, preconditioner, precision):
+    # the arrays are replaced (same values) between steps: a run that kept using an old array would drift
+    # from the uninterrupted one, in which the state never grew
+    model, rb = _beam()
+    settings = SolverSettings(analysis=analysis, dt=0.01 if analysis == "dynamic" else 0.5, steps=3,
+                              tolerance=1e-10, precision=precision, preconditioner=preconditioner)
+    plain = Simulation(model, rb, settings, device="cpu")
+    for _ in range(3):
+        plain.step()
+    grown = Simulation(model, rb, settings, device="cpu")
+    assert grown.u is grown.state["u"] and grown._snap_y is grown.state["snap_y"]
+    old_u = grown.u
+    grown.step()
+    grown.state.grow(np.arange(grown.n_nodes), np.arange(grown.n_elements))
+    assert grown.u is not old_u and grown.state.generation == 1
+    for _ in range(2):
+        grown.step()
+    assert np.array_equal(grown.displacement(), plain.displacement())
+    assert np.array_equal(grown.velocity(), plain.velocity())
+    with pytest.raises(AttributeError, match="state's array"):
+        grown.u = old_u
+
+
+def test_a_simulation_whose_state_grew_past_its_discretisation_refuses_to_step():
+    # a cut grows the state first; until the new operators exist a step would mix two topologies
+    model, rb = _beam()
+    sim = Simulation(model, rb, SolverSettings(analysis="static", dt=1.0, steps=1, precision="float64"), device="cpu")
+    n = sim.n_nodes
+    sim.state.grow(np.concatenate([np.arange(n), [n - 1]]), np.arange(sim.n_elements))
+    assert sim.u.shape[0] == n + 1 and np.array_equal(sim.u.numpy()[n], sim.u.numpy()[n - 1])
+    with pytest.raises(RuntimeError, match="must be made for the new topology"):
+        sim.step()
