@@ -302,6 +302,27 @@ class Simulation:
         self._set_external(0.0, self.f_ext)
         self._refresh()
 
+    @classmethod
+    def continued_after_cut(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
+                            node_parent: np.ndarray) -> Simulation:
+        """The run of ``previous`` going on over the cut ``model`` (simulate.cutting: nodes cloned, appended,
+        ``node_parent`` naming where each came from), ``boundary`` resolved on it.
+
+        Every node takes its parent's displacement, velocity and warm start; step, time and work carry over.
+        The discretisation (operators, multigrid hierarchy, deflation, PCG buffers) is made for the new
+        topology here, whole: the first version of a cut, not yet the local patch the issue asks for."""
+        node_parent = np.asarray(node_parent, np.int64)
+        n_old = previous.n_nodes
+        if node_parent.size != model.mesh.n_nodes or np.any(node_parent[:n_old] != np.arange(n_old)):
+            raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
+        sim = cls(model, boundary, previous.settings, device=str(previous.device))
+        sim.notes.extend(previous.notes)
+        sim.restore(previous.step_index, previous.time, previous.external_work,
+                    previous.displacement()[node_parent], previous.velocity()[node_parent],
+                    guess=previous.solver_guess()[node_parent], prescribed_work=previous.prescribed_work,
+                    precision_rung=previous.precision_rung)
+        return sim
+
     # ----------------------------------------------------------------- helpers
     def _build_coupling(self):
         """The hybrid FEM/EFG coupling, when asked for and two sub-domains meet somewhere."""

@@ -1,0 +1,286 @@
+"""Cutting the hexahedral mesh along a blade's swept surface (paper Sections 3 and 4.4), on the host (NumPy/SciPy).
+
+A cut separates faces shared by two elements. A face is cut when the segment between the two elements' centres
+crosses the swept surface. The centres are taken in the current, deformed configuration, so the body is cut
+as it is deformed. The edit itself (which faces, which nodes) is made in the rest configuration's topology,
+as Seiler et al. (2011) recommend for robustness.
+
+After the faces are separated, each node is cloned once per connected group of its incident elements that
+the cut separates (the paper's ghost vertices). Two elements at a node are in one group when a chain of uncut
+faces through that node joins them. A node where elements met only by an edge or a corner before the cut (a
+one-voxel diagonal contact) keeps that joint: only groups the cut splits get clones. Clones are appended
+(``node_parent`` maps every new node to the node it came from) and inherit its position and motion. The
+element count does not change, so every element keeps its mass and each label's mass is conserved exactly.
+
+Only faces between two elements of one size are separated: an octree's coarse elements must first be refined
+to level 0 where the blade passes. :func:`find_cut` reports the coarse elements the surface crosses
+(``coarse_crossed``) so the caller can refuse or refine; this module does not refine.
+
+:func:`check_topology` is the validator the tests run after every cut.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from simulate import hex8
+from simulate.model import HexMesh, Model
+
+#: the six faces of a hexahedron as corner indices in simulate.hex8's node order
+HEX_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [3, 7, 6, 2], [0, 4, 7, 3], [1, 2, 6, 5]])
+
+
+@dataclass(frozen=True, eq=False)
+class FacePairs:
+    """The faces two elements share, found by their four node ids."""
+
+    elements: np.ndarray  #: (F, 2) int64 the two elements of each shared face
+    corners: np.ndarray  #: (F, 4, 2) int64 local corner of each of the face's nodes in either element
+    nodes: np.ndarray  #: (F, 4) int64 the face's node ids
+    overshared: np.ndarray  #: (K,) int64 ids of faces (as sorted node quads) shared by more than two elements
+
+
+def shared_faces(hexes: np.ndarray) -> FacePairs:
+    """Every face two elements share (identical node quads); faces of more than two elements are reported."""
+    hexes = np.asarray(hexes, np.int64)
+    quads = hexes[:, HEX_FACES].reshape(-1, 4)  # (6E, 4) element-major
+    key = np.sort(quads, axis=1)
+    order = np.lexsort(key.T[::-1])
+    k = key[order]
+    same = np.all(k[1:] == k[:-1], axis=1)
+    # runs of equal quads: length 2 is a shared face; 3 or more is a broken mesh
+    starts = np.flatnonzero(np.concatenate([[True], ~same]))
+    lengths = np.diff(np.concatenate([starts, [k.shape[0]]]))
+    pairs = starts[lengths == 2]
+    a, b = order[pairs], order[pairs + 1]
+    ea, eb = a // 6, b // 6
+    fa = a % 6
+    nodes = hexes[ea][np.arange(a.size)[:, None], HEX_FACES[fa]]  # (F, 4) in element a's face order
+    # each face node's corner in element b
+    hb = hexes[eb]  # (F, 8)
+    cb = np.argmax(hb[:, None, :] == nodes[:, :, None], axis=2)
+    ca = HEX_FACES[fa]
+    corners = np.stack([ca, cb], axis=2)
+    return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
+
+
+def _segments_cross_triangles(p: np.ndarray, q: np.ndarray, triangles: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """(S,) bool: segment p->q crosses at least one triangle (Moller-Trumbore); a segment through a triangle's
+    edge counts (else a cut could slip between two triangles of one surface)."""
+    hit = np.zeros(p.shape[0], bool)
+    if p.shape[0] == 0 or triangles.shape[0] == 0:
+        return hit
+    d = q - p
+    lo, hi = np.minimum(p, q), np.maximum(p, q)
+    for tri in triangles:
+        t_lo, t_hi = tri.min(axis=0), tri.max(axis=0)
+        cand = np.flatnonzero(np.all(hi >= t_lo, axis=1) & np.all(lo <= t_hi, axis=1) & ~hit)
+        if cand.size == 0:
+            continue
+        e1, e2 = tri[1] - tri[0], tri[2] - tri[0]
+        dc = d[cand]
+        h = np.cross(dc, e2)
+        a = h @ e1
+        scale = np.linalg.norm(dc, axis=1) * np.linalg.norm(e1) * np.linalg.norm(e2)
+        ok = np.abs(a) > eps * np.maximum(scale, 1e-300)  # segment not parallel to the triangle
+        f = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+        s = p[cand] - tri[0]
+        u = f * np.einsum("ij,ij->i", s, h)
+        qv = np.cross(s, e1)
+        v = f * np.einsum("ij,ij->i", dc, qv)
+        t = f * (qv @ e2)
+        tol = 1e-12
+        # the segment's parameter half-open, [0, 1): a surface through an element's centre cuts one of its faces
+        inside = ok & (u >= -tol) & (v >= -tol) & (u + v <= 1.0 + tol) & (t >= -tol) & (t < 1.0 - tol)
+        hit[cand[inside]] = True
+    return hit
+
+
+@dataclass(frozen=True, eq=False)
+class CutFaces:
+    """What a swept surface separates in one mesh."""
+
+    faces: FacePairs  #: the mesh's shared faces
+    cut: np.ndarray  #: (F,) bool the faces the surface crosses
+    coarse_crossed: np.ndarray  #: (K,) int64 elements above level 0 the surface crosses (to refine first)
+
+    @property
+    def n_cut(self) -> int:
+        return int(self.cut.sum())
+
+
+def element_centres(mesh: HexMesh, u: np.ndarray | None = None) -> np.ndarray:
+    """(E, 3) centres of the elements, displaced by ``u`` (N, 3) when given."""
+    x = mesh.nodes if u is None else mesh.nodes + u
+    return x[mesh.hexes].mean(axis=1)
+
+
+def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
+             faces: FacePairs | None = None) -> CutFaces:
+    """The faces of ``mesh`` that the surface ``triangles`` (T, 3, 3), world coordinates, separates, with the body
+    displaced by ``u``: a face is cut when the segment joining its two elements' centres crosses the surface."""
+    faces = shared_faces(mesh.hexes) if faces is None else faces
+    tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
+    c = element_centres(mesh, u)
+    level = np.asarray(mesh.level)
+    ea, eb = faces.elements[:, 0], faces.elements[:, 1]
+    fine = (level[ea] == 0) & (level[eb] == 0)
+    cut = np.zeros(ea.shape[0], bool)
+    idx = np.flatnonzero(fine)
+    cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
+    # a coarse element is crossed when the surface passes between its centre and one of its corners
+    coarse = np.flatnonzero(level > 0)
+    crossed = np.zeros(coarse.size, bool)
+    if coarse.size and tri.shape[0]:
+        x = mesh.nodes if u is None else mesh.nodes + u
+        for corner in range(8):
+            crossed |= _segments_cross_triangles(c[coarse], x[mesh.hexes[coarse, corner]], tri)
+    return CutFaces(faces, cut, coarse[crossed])
+
+
+@dataclass(frozen=True, eq=False)
+class Cloning:
+    """The new connectivity after separating faces: clones appended to the nodes."""
+
+    hexes: np.ndarray  #: (E, 8) int32 the elements on the grown node list
+    node_parent: np.ndarray  #: (N_new,) int64 the node each node came from (identity over the old ones)
+    groups_before: np.ndarray  #: (N_old,) int64 face-connected groups of incident elements before the cut
+    groups_after: np.ndarray  #: (N_old,) int64 the same across uncut faces only (= the node's copies after)
+
+    @property
+    def n_clones(self) -> int:
+        return int(self.node_parent.size - self.groups_before.size)
+
+
+def _incidence_groups(hexes: np.ndarray, faces: FacePairs, keep: np.ndarray) -> np.ndarray:
+    """(E * 8,) label of each (element, corner) incidence: joined across the shared faces ``keep`` selects."""
+    E = hexes.shape[0]
+    f = np.flatnonzero(keep)
+    ea, eb = faces.elements[f, 0], faces.elements[f, 1]
+    a = (ea[:, None] * 8 + faces.corners[f, :, 0]).reshape(-1)
+    b = (eb[:, None] * 8 + faces.corners[f, :, 1]).reshape(-1)
+    g = sparse.coo_matrix((np.ones(a.size), (a, b)), shape=(E * 8, E * 8))
+    return csgraph.connected_components(g, directed=False)[1]
+
+
+def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
+    """Clone each node once per group of its incident elements that the cut faces separate."""
+    hexes = np.asarray(hexes, np.int64)
+    faces = cut.faces
+    before = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
+    after = _incidence_groups(hexes, faces, ~cut.cut)
+    node_of = hexes.reshape(-1)
+    # distinct (node, before-group, after-group) triples; the first after-group of each (node, before-group)
+    # keeps the node's id (a pre-existing edge or corner joint stays one node), the others become clones
+    triples = np.unique(np.stack([node_of, before, after], axis=1), axis=0)
+    first_of_pair = np.concatenate([[True], np.any(triples[1:, :2] != triples[:-1, :2], axis=1)])
+    clone_rows = np.flatnonzero(~first_of_pair)
+    new_id = np.where(first_of_pair, triples[:, 0], 0)
+    new_id[clone_rows] = n_nodes + np.arange(clone_rows.size)
+    # each incidence takes the id of its (node, before, after) triple
+    pos = _row_lookup(triples, np.stack([node_of, before, after], axis=1))
+    new_hexes = new_id[pos].reshape(hexes.shape).astype(np.int32)
+    node_parent = np.concatenate([np.arange(n_nodes), triples[clone_rows, 0]]).astype(np.int64)
+    n_before = np.bincount(np.unique(np.stack([node_of, before], axis=1), axis=0)[:, 0], minlength=n_nodes)
+    n_after = np.bincount(triples[:, 0], minlength=n_nodes)
+    return Cloning(new_hexes, node_parent, n_before, n_after)
+
+
+def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Index in ``table`` (sorted unique rows) of each row of ``rows`` (all present)."""
+    dims = table.max(axis=0) + 1
+    key_t = np.ravel_multi_index(table.T, dims)
+    key_r = np.ravel_multi_index(rows.T, dims)
+    return np.searchsorted(key_t, key_r)
+
+
+def cut_model(model: Model, cloning: Cloning) -> Model:
+    """The model on the cloned connectivity: clones at their parents' rest positions and lattice points."""
+    mesh = model.mesh
+    parent = cloning.node_parent
+    new_mesh = dataclasses.replace(mesh, nodes=mesh.nodes[parent], hexes=cloning.hexes,
+                                   node_grid_index=mesh.node_grid_index[parent])
+    return dataclasses.replace(model, mesh=new_mesh)
+
+
+def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,
+                   rtol: float = 1e-12) -> list[str]:
+    """What is wrong with a (cut) model's topology; empty when nothing is.
+
+    - every element has positive volume (its Jacobian at the 8 Gauss points);
+    - no face is shared by more than two elements;
+    - each node's incident elements are face-connected across its shared faces, except that a node may keep
+      ``allowed_groups[i]`` groups (the joints by an edge or corner its parent had; default 1 for all);
+    - hanging-node constraints name existing, independent nodes, rows summing to 1;
+    - ``mass_before`` ({label: mass}): each label's mass is unchanged to ``rtol``."""
+    mesh = model.mesh
+    problems = []
+    X = mesh.nodes[mesh.hexes]  # (E, 8, 3)
+    pts, _ = hex8.gauss_2x2x2()
+    detJ = np.linalg.det(np.einsum("eai,qak->eqik", X, hex8.shape_gradients_reference(pts)))
+    bad = np.flatnonzero(detJ.min(axis=1) <= 0.0)
+    if bad.size:
+        problems.append(f"{bad.size} elements of non-positive volume (first {bad[0]})")
+    faces = shared_faces(mesh.hexes)
+    if faces.overshared.size:
+        problems.append(f"{faces.overshared.size} faces shared by more than two elements")
+    groups = _incidence_groups(np.asarray(mesh.hexes, np.int64), faces, np.ones(faces.elements.shape[0], bool))
+    node_of = np.asarray(mesh.hexes, np.int64).reshape(-1)
+    pairs = np.unique(np.stack([node_of, groups], axis=1), axis=0)
+    per_node = np.bincount(pairs[:, 0], minlength=mesh.n_nodes)
+    allowed = np.ones(mesh.n_nodes, np.int64) if allowed_groups is None else np.asarray(allowed_groups)
+    over = np.flatnonzero(per_node[:allowed.size] > allowed)
+    if over.size:
+        problems.append(f"{over.size} nodes join element groups no face connects (first node {over[0]}: "
+                        f"{per_node[over[0]]} groups)")
+    unused = np.flatnonzero(per_node == 0)
+    if unused.size:
+        problems.append(f"{unused.size} nodes belong to no element (first {unused[0]})")
+    c = model.constraints
+    if c.count:
+        if c.node.max() >= mesh.n_nodes or c.master.max() >= mesh.n_nodes or min(c.node.min(), c.master.min()) < 0:
+            problems.append("hanging-node constraints name nodes that do not exist")
+        elif np.isin(c.master, c.node).any():
+            problems.append("a hanging node is another hanging node's master")
+        sums = np.add.reduceat(c.weight, c.row_ptr[:-1]) if c.weight.size else np.zeros(0)
+        if sums.size and np.max(np.abs(sums - 1.0)) > 1e-12:
+            problems.append("hanging-node rows do not sum to 1")
+    if mass_before is not None:
+        now = label_masses(model)
+        for label, m in mass_before.items():
+            if abs(now.get(label, 0.0) - m) > rtol * max(abs(m), 1e-300):
+                problems.append(f"label {label}: mass {now.get(label, 0.0):.17g} instead of {m:.17g}")
+    return problems
+
+
+def label_masses(model: Model) -> dict[int, float]:
+    """{label: mass} from the lumped nodal masses each label's elements give their nodes."""
+    mesh = model.mesh
+    rho = np.array([m.density for m in model.materials])[mesh.material]
+    elem_mass = rho * model.reference_volume() * mesh.scale ** 3
+    # what each element gives its 8 nodes, summed per label over the nodes (as the solver lumps it)
+    out = {}
+    for label in np.unique(mesh.label):
+        sel = mesh.label == label
+        nodal = np.zeros(mesh.n_nodes)
+        np.add.at(nodal, mesh.hexes[sel].reshape(-1), np.repeat(elem_mass[sel] / 8.0, 8))
+        out[int(label)] = float(nodal.sum())
+    return out
+
+
+def allowed_groups_after(cloning: Cloning) -> np.ndarray:
+    """(N_new,) the groups each node of the cut mesh may join: its parent's joints before the cut for a kept
+    node, 1 for a clone (each clone is one group the cut made)."""
+    n_old = cloning.groups_before.size
+    out = np.ones(cloning.node_parent.size, np.int64)
+    out[:n_old] = cloning.groups_before
+    return out
+
+
+__all__ = ["CutFaces", "Cloning", "FacePairs", "allowed_groups_after", "check_topology",
+           "clone_nodes", "cut_model", "element_centres", "find_cut", "label_masses", "shared_faces"]

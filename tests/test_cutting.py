@@ -1,0 +1,182 @@
+"""Cutting the mesh (simulate.cutting): which faces a swept surface separates, node cloning per separated group
+of elements, the topology validator, and a run that goes on after the cut (a bar cut through falls free)."""
+
+import numpy as np
+import pytest
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from simulate import cutting as ct
+from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
+from simulate.model import Material, Model
+from simulate.settings import SolverSettings
+from simulate.simulation import Simulation
+from simulate.voxel_mesh import voxel_hex_mesh
+
+H = 0.01  # voxel edge [m]
+
+
+def _bar(nx=6, ny=3, nz=3, labels=None) -> Model:
+    lab = np.ones((nx, ny, nz), np.int32) if labels is None else labels
+    mesh = voxel_hex_mesh(lab, np.full(3, H), np.zeros(3), np.eye(3), {1: 0, 2: 1})
+    return Model(mesh, (Material("soft", 1, 1e5, 0.3, 1000.0), Material("stiff", 2, 1e7, 0.3, 2000.0)))
+
+
+def _plane_x(x0, y_range=(-1.0, 1.0), z_range=(-1.0, 1.0)) -> np.ndarray:
+    """Two triangles of the plane x = x0 over a y, z rectangle."""
+    (y0, y1), (z0, z1) = y_range, z_range
+    a, b, c, d = [x0, y0, z0], [x0, y1, z0], [x0, y1, z1], [x0, y0, z1]
+    return np.array([[a, b, c], [a, c, d]], np.float64)
+
+
+def _pieces(model) -> int:
+    h = model.mesh.hexes.astype(np.int64)
+    E = h.shape[0]
+    g = sparse.coo_matrix((np.ones(E * 8), (np.repeat(np.arange(E), 8), h.reshape(-1))),
+                          shape=(E, model.mesh.n_nodes)).tocsr()
+    return csgraph.connected_components(g @ g.T, directed=False)[0]
+
+
+def _cut(model, triangles, u=None):
+    cut = ct.find_cut(model.mesh, triangles, u)
+    cloning = ct.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, cut)
+    new = ct.cut_model(model, cloning)
+    problems = ct.check_topology(new, ct.allowed_groups_after(cloning), ct.label_masses(model))
+    assert problems == [], problems
+    return cut, cloning, new
+
+
+def test_a_plane_through_the_bar_separates_the_cross_section_and_clones_its_nodes():
+    model = _bar()  # voxel centres at x = 0, 1, ..., 5 cm: the plane x = 2.5 cm lies between columns 2 and 3
+    cut, cloning, new = _cut(model, _plane_x(0.025))
+    assert cut.n_cut == 3 * 3  # one face per voxel of the cross-section
+    assert cloning.n_clones == 4 * 4  # every node of the plane, once
+    assert new.mesh.n_nodes == model.mesh.n_nodes + 16 and _pieces(new) == 2
+    assert ct.shared_faces(new.mesh.hexes).elements.shape[0] == cut.faces.elements.shape[0] - 9
+    # clones sit at their parents' rest positions and lattice points
+    parent = cloning.node_parent
+    assert np.array_equal(new.mesh.nodes, model.mesh.nodes[parent])
+    assert np.array_equal(new.mesh.node_grid_index, model.mesh.node_grid_index[parent])
+
+
+def test_a_partial_cut_clones_only_the_nodes_it_separates_and_leaves_one_piece():
+    model = _bar()
+    # the plane covers voxel rows y = 0, 1 of 3 (centres at 0, 1, 2 cm): 6 faces, and the node rows y = -0.5,
+    # 0.5 cm on it are separated all round; the row at y = 1.5 cm is the crack front, joined around it
+    cut, cloning, new = _cut(model, _plane_x(0.025, y_range=(-1.0, 0.015)))
+    assert cut.n_cut == 6 and cloning.n_clones == 2 * 4
+    assert _pieces(new) == 1
+
+
+def test_an_edge_joint_of_the_voxels_stays_and_the_validator_knows_it():
+    labels = np.zeros((2, 2, 1), np.int32)
+    labels[0, 0, 0] = labels[1, 1, 0] = 1  # two voxels that share only an edge
+    model = _bar(labels=labels)
+    cut, cloning, new = _cut(model, np.zeros((0, 3, 3)))
+    assert cut.n_cut == 0 and cloning.n_clones == 0 and new.mesh.n_nodes == model.mesh.n_nodes
+    assert cloning.groups_before.max() == 2  # the edge's two nodes join two groups
+    assert ct.check_topology(model) != []  # ... which the strict check (one group a node) reports
+
+
+def test_the_cut_is_made_where_the_body_is_now_not_where_it_was():
+    model = _bar()
+    u = np.zeros((model.mesh.n_nodes, 3))
+    u[:, 0] = 0.01  # the whole bar moved 1 cm along x: the plane x = 2.5 cm now lies between columns 1 and 2
+    at_rest = ct.find_cut(model.mesh, _plane_x(0.025))
+    moved = ct.find_cut(model.mesh, _plane_x(0.025), u)
+    c = ct.element_centres(model.mesh)
+    left = lambda cut: np.unique(np.round(c[cut.faces.elements[cut.cut]].min(axis=1)[:, 0], 6))  # noqa: E731
+    assert left(at_rest).tolist() == [0.02] and left(moved).tolist() == [0.01]
+
+
+def test_the_validator_finds_what_is_broken():
+    model = _bar()
+    _, cloning, new = _cut(model, _plane_x(0.025))
+    # a clone folded back onto its parent: the node joins two groups no face connects
+    hexes = new.mesh.hexes.copy()
+    clone = model.mesh.n_nodes
+    hexes[hexes == clone] = cloning.node_parent[clone]
+    import dataclasses
+    glued = dataclasses.replace(new, mesh=dataclasses.replace(new.mesh, hexes=hexes))
+    assert any("no face connects" in p for p in ct.check_topology(glued, ct.allowed_groups_after(cloning)))
+    # an inverted element, a face of three elements, a mass that changed
+    flipped = new.mesh.hexes.copy()
+    flipped[0] = flipped[0][[4, 5, 6, 7, 0, 1, 2, 3]]
+    bad = dataclasses.replace(new, mesh=dataclasses.replace(new.mesh, hexes=flipped))
+    assert any("non-positive volume" in p for p in ct.check_topology(bad, ct.allowed_groups_after(cloning)))
+    m = new.mesh
+    tripled = dataclasses.replace(new, mesh=dataclasses.replace(
+        m, hexes=np.vstack([m.hexes, m.hexes[:1]]), material=np.append(m.material, m.material[0]),
+        label=np.append(m.label, m.label[0]), level=np.append(m.level, m.level[0])))
+    problems = ct.check_topology(tripled, ct.allowed_groups_after(cloning), ct.label_masses(model))
+    assert any("more than two" in p for p in problems) and any("mass" in p for p in problems)
+
+
+def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng):
+    labels = rng.integers(1, 3, size=(5, 4, 4)).astype(np.int32)
+    labels[rng.random(labels.shape) < 0.15] = 0  # holes: edge and corner joints appear
+    model = _bar(labels=labels)
+    for _ in range(20):
+        normal = rng.standard_normal(3)
+        normal /= np.linalg.norm(normal)
+        point = rng.random(3) * np.array([0.05, 0.04, 0.04])
+        a = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(normal, a)
+        r = rng.random() * 0.05
+        corners = [point + r * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        tri = np.array([[corners[0], corners[1], corners[2]], [corners[0], corners[2], corners[3]]])
+        cut, cloning, new = _cut(model, tri)
+        # each node gets one copy per group the cut made, beyond the ones it had
+        assert cloning.n_clones == int((cloning.groups_after - cloning.groups_before).sum())
+        model = new  # cut again, on the cut body
+
+
+def test_a_bar_cut_through_drops_its_free_end_in_free_fall_and_the_held_end_stays():
+    model = _bar(labels=np.full((8, 3, 3), 2, np.int32))  # E 1e7: the held end sags ~2e-5 m statically
+    g = -9.81
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, g)))
+    dt = 1e-3
+    settings = SolverSettings(analysis="dynamic", dt=dt, steps=40, tolerance=1e-10, precision="float64",
+                              preconditioner="multigrid")
+    sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()), settings, device="cpu")
+    # cut at t = 0, at rest: the free end holds no stress and falls as a rigid body
+    cut, cloning, new = _cut(model, _plane_x(0.045))
+    assert new.mesh.n_nodes == model.mesh.n_nodes + 16
+    sim = Simulation.continued_after_cut(sim, new, resolve(new.mesh, bc, new.lumped_mass()), cloning.node_parent)
+    assert sim.n_nodes == model.mesh.n_nodes + 16 and sim.state.n_nodes == sim.n_nodes
+    c = ct.element_centres(new.mesh)
+    free_nodes = np.unique(new.mesh.hexes[c[:, 0] > 0.045])
+    held_nodes = np.unique(new.mesh.hexes[c[:, 0] < 0.045])
+    assert not np.intersect1d(free_nodes, held_nodes).size
+    mass = new.lumped_mass()
+    n = 40
+    for _ in range(n):
+        assert sim.step().converged
+    u = sim.displacement()
+    com = (mass[free_nodes, None] * u[free_nodes]).sum(axis=0) / mass[free_nodes].sum()
+    # backward Euler's free fall, v_k = k g dt, z_n = g dt^2 n (n + 1) / 2; g t^2 / 2 to O(dt)
+    z_be = g * dt * dt * n * (n + 1) / 2
+    assert abs(com[2] - z_be) <= 1e-3 * abs(z_be), (com, z_be)
+    assert abs(com[2] - g * (n * dt) ** 2 / 2) <= abs(g) * dt * (n * dt)  # the scheme's O(dt) lag
+    assert abs(com[0]) < 1e-9 and abs(com[1]) < 1e-9
+    # the free end did not deform: every node fell alike
+    assert np.ptp(u[free_nodes], axis=0).max() <= 1e-6 * abs(z_be)
+    # the held end only sags: far less than the fall
+    assert np.abs(u[held_nodes]).max() < 0.01 * abs(z_be)
+
+
+@pytest.mark.parametrize("bad", ["renumbered", "short"])
+def test_a_continued_run_refuses_a_parent_map_that_does_not_fit(bad):
+    model = _bar()
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+    sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()),
+                     SolverSettings(analysis="static", dt=1.0, steps=1, precision="float64"), device="cpu")
+    _, cloning, new = _cut(model, _plane_x(0.025))
+    parent = cloning.node_parent.copy()
+    if bad == "renumbered":
+        parent[[0, 1]] = parent[[1, 0]]
+    else:
+        parent = parent[:-1]
+    with pytest.raises(ValueError, match="node_parent"):
+        Simulation.continued_after_cut(sim, new, resolve(new.mesh, bc, new.lumped_mass()), parent)
