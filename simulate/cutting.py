@@ -29,10 +29,8 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simulate import hex8
+from simulate.boundary import HEX_FACES
 from simulate.model import HexMesh, Model
-
-#: the six faces of a hexahedron as corner indices in simulate.hex8's node order
-HEX_FACES = np.array([[0, 3, 2, 1], [4, 5, 6, 7], [0, 1, 5, 4], [3, 7, 6, 2], [0, 4, 7, 3], [1, 2, 6, 5]])
 
 
 @dataclass(frozen=True, eq=False)

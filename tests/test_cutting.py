@@ -180,3 +180,70 @@ def test_a_continued_run_refuses_a_parent_map_that_does_not_fit(bad):
         parent = parent[:-1]
     with pytest.raises(ValueError, match="node_parent"):
         Simulation.continued_after_cut(sim, new, resolve(new.mesh, bc, new.lumped_mass()), parent)
+
+
+STATIC64 = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-12,
+                          precision="float64", preconditioner="multigrid")
+
+
+def test_constant_stress_parallel_to_an_internal_cut_is_reproduced_exactly():
+    # uniaxial stress sigma_yy puts no traction on the plane x = const: the crack faces are free and the body
+    # must still carry the linear field exactly; the cut (16 faces, 3 x 3 cloned nodes) stays inside
+    from simulate.boundary import prescribed_on_hull
+
+    model = _bar(6, 6, 6)
+    _, cloning, new = _cut(model, _plane_x(0.025, y_range=(0.005, 0.045), z_range=(0.005, 0.045)))
+    assert cloning.n_clones == 9 and _pieces(new) == 1
+    nu, eps = model.materials[0].nu, 1e-4
+    X = new.mesh.nodes
+    exact = np.stack([-nu * eps * X[:, 0], eps * X[:, 1], -nu * eps * X[:, 2]], axis=1)
+    sim = Simulation(new, prescribed_on_hull(new.mesh, exact), STATIC64, device="cpu")
+    assert sim.step().converged
+    u = sim.displacement()
+    assert np.max(np.abs(u - exact)) <= 1e-10 * np.max(np.abs(exact))
+    # a stress across the cut (sigma_xx) is not: the crack faces open where the hull does not hold them
+    exact_x = np.stack([eps * X[:, 0], -nu * eps * X[:, 1], -nu * eps * X[:, 2]], axis=1)
+    sim = Simulation(new, prescribed_on_hull(new.mesh, exact_x), STATIC64, device="cpu")
+    assert sim.step().converged
+    assert np.max(np.abs(sim.displacement() - exact_x)) > 1e-3 * np.max(np.abs(exact_x))
+
+
+def _crack_opening(u, model, cloning) -> float:
+    """Mean opening along x of the cloned nodes from their parents, signed: positive when the side of larger x
+    moved away from the side of smaller x (the crack is open), negative when the faces passed each other."""
+    n_old = cloning.groups_before.size
+    clones = np.arange(n_old, cloning.node_parent.size)
+    parents = cloning.node_parent[clones]
+    # which copy is on the +x side: the one whose elements' centres lie at larger x
+    c = ct.element_centres(model.mesh)
+    side = np.zeros(model.mesh.n_nodes)
+    np.add.at(side, model.mesh.hexes.reshape(-1), np.repeat(c[:, 0], 8))
+    count = np.bincount(model.mesh.hexes.reshape(-1), minlength=model.mesh.n_nodes)
+    side /= np.maximum(count, 1)
+    plus = np.where(side[clones] > side[parents], clones, parents)
+    minus = np.where(side[clones] > side[parents], parents, clones)
+    return float(np.mean(u[plus, 0] - u[minus, 0]))
+
+
+def test_a_partial_cut_under_tension_opens_and_pressing_it_shut_does_not_glue_it():
+    from simulate.boundary import LoadCurve, Traction
+
+    model = _bar(8, 4, 4)
+    # the plane x = 3.5 cm over half the cross-section (voxel rows y = 0, 1 of 4)
+    _, cloning, new = _cut(model, _plane_x(0.035, y_range=(-1.0, 0.015)))
+    assert cloning.n_clones == 2 * 5 and _pieces(new) == 1
+    # one run: pulled (t = 1), pushed (t = 2), pulled again (t = 3)
+    curve = LoadCurve((1.0, 2.0, 3.0), (1.0, -1.0, 1.0))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (1e3, 0.0, 0.0), curve),))
+    settings = SolverSettings(analysis="static", corotational=True, dt=1.0, steps=3, tolerance=1e-12,
+                              precision="float64", preconditioner="multigrid")
+    sim = Simulation(new, resolve(new.mesh, bc, new.lumped_mass()), settings, device="cpu")
+    gaps = []
+    for _ in range(3):
+        assert sim.step().converged
+        gaps.append(_crack_opening(sim.displacement(), new, cloning))
+    stretch = np.abs(sim.displacement()[:, 0]).max()
+    assert gaps[0] > 1e-3 * stretch  # open, by a measured amount
+    assert gaps[1] < 0.0  # pushed: no contact model, the faces pass each other rather than weld
+    assert abs(gaps[2] - gaps[0]) <= 1e-6 * gaps[0]  # pulled again: the same crack opens as far
