@@ -40,11 +40,11 @@ from scipy.sparse import linalg as splinalg
 
 from simulate.kernels import smoothing as amgk
 from simulate.kernels import multigrid as mgk
-from simulate.multigrid import assemble_elements
+from simulate.multigrid import assemble_elements, dense_spd_inverse, symmetric_pinv
 from simulate.preconditioner import CHEBYSHEV_DEGREE, ChebyshevSmoother, estimate_lambda_max, run_as_graph
 
 __all__ = ["AmgHierarchy", "AmgPreconditioner", "assemble_operator", "bsr_blocks", "build_amg_hierarchy",
-           "dense_spd_inverse", "rigid_body_modes"]
+           "rigid_body_modes"]
 
 #: pyamg's smoothed-aggregation settings: its defaults but max_coarse (CG iterations at tolerance 1e-10, CPU).
 #: Strength threshold theta 0 / 0.08 / 0.25: 32 / 28 / 42 on the 16x8x8 stiff layer, 26 / 26 / 62 on the octree,
@@ -212,33 +212,6 @@ def bsr_blocks(A: sparse.spmatrix, blocksize: tuple[int, int], dtype, device) ->
     return M
 
 
-def _symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
-    """Pseudo-inverse of the symmetric positive semi-definite S (eigenvalues below rtol * the largest dropped):
-    symmetric, and zero on S's null space (coarse DoFs of candidates pyamg dropped)."""
-    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
-    top = np.max(np.abs(w), axis=-1, keepdims=True)
-    keep = w > rtol * np.maximum(top, 1e-300)
-    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
-    P = (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
-    return 0.5 * (P + np.swapaxes(P, -1, -2))
-
-
-def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
-    """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
-    rows of candidates pyamg dropped are zero and stay so): L^-T L^-1 from the Cholesky factor, the eigenvalue
-    pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (NumPy's LAPACK: SciPy's potrf
-    and potri took 2.6 s each at 990 DoFs on the 2-core machine, NumPy's inverse 0.3 s.)"""
-    S = 0.5 * (S + S.T)
-    live = np.flatnonzero(np.diag(S) > 0.0)
-    sub = S[np.ix_(live, live)]
-    try:
-        L_inv = np.linalg.inv(np.linalg.cholesky(sub))
-        inv = L_inv.T @ L_inv
-    except np.linalg.LinAlgError:
-        inv = _symmetric_pinv(sub)
-    out = np.zeros_like(S)
-    out[np.ix_(live, live)] = 0.5 * (inv + inv.T)
-    return out
 
 
 def _block_diagonal(A: sparse.bsr_matrix, width: int) -> np.ndarray:
@@ -344,7 +317,7 @@ class AmgPreconditioner:
         for level, A in zip(self.levels[1:-1], hierarchy.operators[:-1], strict=True):
             D = _block_diagonal(A, width)
             if coarse_smoother == "block":
-                inverse = _symmetric_pinv(D)
+                inverse = symmetric_pinv(D)
                 dinv = wp.array(inverse.astype(np_dtype), dtype=mat, device=device)
             else:
                 d = np.einsum("nii->ni", D)

@@ -227,10 +227,7 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
     faces = shared_faces(mesh.hexes)
     if faces.overshared.size:
         problems.append(f"{faces.overshared.size} faces shared by more than two elements")
-    groups = _incidence_groups(np.asarray(mesh.hexes, np.int64), faces, np.ones(faces.elements.shape[0], bool))
-    node_of = np.asarray(mesh.hexes, np.int64).reshape(-1)
-    pairs = np.unique(np.stack([node_of, groups], axis=1), axis=0)
-    per_node = np.bincount(pairs[:, 0], minlength=mesh.n_nodes)
+    per_node = element_groups_per_node(model)
     allowed = np.ones(mesh.n_nodes, np.int64) if allowed_groups is None else np.asarray(allowed_groups)
     over = np.flatnonzero(per_node[:allowed.size] > allowed)
     if over.size:
@@ -271,6 +268,15 @@ def label_masses(model: Model) -> dict[int, float]:
     return out
 
 
+def element_groups_per_node(model: Model) -> np.ndarray:
+    """(N,) how many groups of face-connected elements meet at each node (1 but at edge and corner joints)."""
+    hexes = np.asarray(model.mesh.hexes, np.int64)
+    faces = shared_faces(hexes)
+    groups = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
+    pairs = np.unique(np.stack([hexes.reshape(-1), groups], axis=1), axis=0)
+    return np.bincount(pairs[:, 0], minlength=model.mesh.n_nodes)
+
+
 def allowed_groups_after(cloning: Cloning) -> np.ndarray:
     """(N_new,) the groups each node of the cut mesh may join: its parent's joints before the cut for a kept
     node, 1 for a clone (each clone is one group the cut made)."""
@@ -278,7 +284,3 @@ def allowed_groups_after(cloning: Cloning) -> np.ndarray:
     out = np.ones(cloning.node_parent.size, np.int64)
     out[:n_old] = cloning.groups_before
     return out
-
-
-__all__ = ["CutFaces", "Cloning", "FacePairs", "allowed_groups_after", "check_topology",
-           "clone_nodes", "cut_model", "element_centres", "find_cut", "label_masses", "shared_faces"]

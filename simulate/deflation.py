@@ -52,7 +52,8 @@ import warp.sparse as wps
 from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
-from simulate.amg import dense_spd_inverse, rigid_body_modes
+from simulate.amg import rigid_body_modes
+from simulate.multigrid import dense_spd_inverse
 from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
 from simulate.preconditioner import run_as_graph

@@ -435,6 +435,35 @@ def _masked(A: sparse.spmatrix, mask: np.ndarray) -> sparse.csr_matrix:
     return _with_unit_diagonal_on_empty((m @ sparse.csr_matrix(A) @ m).tocsr())
 
 
+def symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
+    """Pseudo-inverse of the symmetric positive semi-definite S (eigenvalues below rtol * the largest dropped):
+    symmetric, and zero on S's null space (coarse DoFs of candidates pyamg dropped)."""
+    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    top = np.max(np.abs(w), axis=-1, keepdims=True)
+    keep = w > rtol * np.maximum(top, 1e-300)
+    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
+    P = (V * inv[..., None, :]) @ np.swapaxes(V, -1, -2)
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
+    """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
+    rows of candidates pyamg dropped are zero and stay so): L^-T L^-1 from the Cholesky factor, the eigenvalue
+    pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (NumPy's LAPACK: SciPy's potrf
+    and potri took 2.6 s each at 990 DoFs on the 2-core machine, NumPy's inverse 0.3 s.)"""
+    S = 0.5 * (S + S.T)
+    live = np.flatnonzero(np.diag(S) > 0.0)
+    sub = S[np.ix_(live, live)]
+    try:
+        L_inv = np.linalg.inv(np.linalg.cholesky(sub))
+        inv = L_inv.T @ L_inv
+    except np.linalg.LinAlgError:
+        inv = symmetric_pinv(sub)
+    out = np.zeros_like(S)
+    out[np.ix_(live, live)] = 0.5 * (inv + inv.T)
+    return out
+
+
 def point_inverse_diagonal(A: sparse.csr_matrix) -> np.ndarray:
     """1 / diag(A), 1 where the diagonal is not positive (masked DoFs): the Jacobi inverse."""
     d = A.diagonal()

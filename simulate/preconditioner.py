@@ -21,7 +21,7 @@ from scipy import sparse
 
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product
-from simulate.multigrid import Hierarchy
+from simulate.multigrid import Hierarchy, dense_spd_inverse
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "run_as_graph",
            "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
@@ -296,9 +296,9 @@ class MultigridPreconditioner:
             level.smoother = ChebyshevSmoother(level.operator, level.block_jacobi.blocks, level.n, vec3, device, lam,
                                                degree)
         coarsest = self.levels[-1]
-        dense = coarsest.matrix_np.toarray()
-        inverse = np.linalg.inv(0.5 * (dense + dense.T))
-        inverse = 0.5 * (inverse + inverse.T)
+        # Cholesky, or the pseudo-inverse where the coarsest operator is only semi-definite: a cut can leave a
+        # fine node that two coarse nodes alone interpolate to (dependent columns of P); the cycle stays SPD
+        inverse = dense_spd_inverse(coarsest.matrix_np.toarray())
         nc = coarsest.n
         # applied as a dense BSR matrix: warp.sparse's tiled product spreads each row over a thread block
         self._coarse_inverse = bsr_from_scipy(sparse.csr_matrix(inverse), np.float64, device)

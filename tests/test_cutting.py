@@ -247,3 +247,39 @@ def test_a_partial_cut_under_tension_opens_and_pressing_it_shut_does_not_glue_it
     assert gaps[0] > 1e-3 * stretch  # open, by a measured amount
     assert gaps[1] < 0.0  # pushed: no contact model, the faces pass each other rather than weld
     assert abs(gaps[2] - gaps[0]) <= 1e-6 * gaps[0]  # pulled again: the same crack opens as far
+
+
+def test_random_sweeps_through_a_heterogeneous_block_while_it_moves_keep_it_valid_and_bounded(rng):
+    # dynamic, co-rotational, 1e4 stiffness contrast, gravity and a held face; each step a random blade plane
+    # sweeps part of the body as it now is: the validator passes after every step, nothing is NaN, and the
+    # energy stays below the work put in (backward Euler only takes energy out)
+    from simulate.cut_stepper import CuttingStepper
+
+    labels = rng.integers(1, 3, size=(6, 4, 4)).astype(np.int32)
+    model = _bar(labels=labels)
+    model = Model(model.mesh, (Material("soft", 1, 1e4, 0.45, 1000.0), Material("stiff", 2, 1e8, 0.3, 1500.0)))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", corotational=True, dt=2e-3, steps=30, tolerance=1e-8,
+                              precision="float64", preconditioner="multigrid", rayleigh_alpha=0.5)
+    planes = []
+    for _ in range(30):
+        normal = rng.standard_normal(3)
+        normal /= np.linalg.norm(normal)
+        a = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        b = np.cross(normal, a)
+        point, r = rng.random(3) * np.array([0.05, 0.03, 0.03]), 0.005 + rng.random() * 0.02
+        corners = [point + r * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+        planes.append(np.array([[corners[0], corners[1], corners[2]], [corners[0], corners[2], corners[3]]]))
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: planes[int(round(t0 / 2e-3))] if t0 < 0.04 else
+                         np.zeros((0, 3, 3)), device="cpu")
+    for _ in range(30):
+        stats = run.step()
+        assert stats.converged, stats.failure
+        assert run.check() == []
+        u = run.simulation.displacement()
+        assert np.isfinite(u).all()
+        energy = stats.kinetic_energy + stats.elastic_energy
+        assert energy <= stats.external_work + 1e-9 * max(abs(stats.external_work), 1e-12)
+    assert run.events and all(e.faces_cut > 0 for e in run.events)
+    assert run.simulation.n_nodes == model.mesh.n_nodes + sum(e.nodes_cloned for e in run.events)

@@ -370,3 +370,16 @@ def test_the_rediscretised_cycle_is_spd_and_reaches_jacobis_solution(case, rng):
     x_r, res_r = problem.solve(b, problem.mg, tol=1e-10)
     assert res_j.converged and res_r.converged and res_r.iterations * 3 <= res_j.iterations
     assert np.linalg.norm(x_r - x_j) <= 1e-6 * np.linalg.norm(x_j)
+
+
+def test_the_coarsest_solve_takes_a_semi_definite_operator(rng):
+    # a cut can leave a fine node that two coarse nodes alone interpolate to: P has dependent columns and the
+    # coarsest Galerkin operator is singular; its inverse is then the pseudo-inverse, symmetric, A A+ A = A
+    B = rng.standard_normal((12, 9))
+    A = B @ B.T  # rank 9 of 12
+    A[:, 11] = A[11, :] = 0.0  # and a DoF no fine DoF reaches
+    inv = mg.dense_spd_inverse(A)
+    assert np.allclose(inv, inv.T, atol=0) and np.allclose(A @ inv @ A, A, atol=1e-9 * abs(A).max())
+    assert np.all(inv[11] == 0.0)
+    full = B[:9] @ B[:9].T + np.eye(9)  # definite: the Cholesky inverse
+    assert np.allclose(mg.dense_spd_inverse(full) @ full, np.eye(9), atol=1e-10)

@@ -1,0 +1,97 @@
+"""A run that cuts: before each step, the surface the blades sweep over the step separates the faces it crosses
+in the body as it is now (simulate.cutting), and the run goes on over the cut model.
+
+``CuttingStepper(model, boundary_conditions, settings, sweep).step()`` is ``Simulation.step()`` with the cut
+first. ``sweep(t0, t1)`` gives the swept triangles (T, 3, 3) of every active blade between two times
+(simulate.blades.swept_triangles for a scene's blades; any callable in tests). Each topology change is
+recorded as a :class:`TopologyEvent` with the time its parts took.
+
+What this first version does not do yet (the cutting issue's later parts): refine coarse octree elements to
+level 0 on the blade's path (a sweep that crosses one is refused, naming it), patch the multigrid hierarchy
+and the device state locally instead of making the discretisation again (Simulation.continued_after_cut),
+and recompute the hybrid coupling's meshless distances across the cut.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from simulate import cutting
+from simulate.boundary import BoundaryConditions, resolve
+from simulate.model import Model
+from simulate.settings import SolverSettings
+from simulate.simulation import Simulation, StepStats
+
+
+@dataclass(frozen=True)
+class TopologyEvent:
+    """One cut: where in the run, how much changed, and what each part of the update took."""
+
+    step: int  #: the step the cut was made before (1-based, as StepStats.step)
+    time: float  #: the time the blades' sweep ended
+    faces_cut: int
+    nodes_cloned: int
+    nodes: int  #: node count after the cut
+    find_ms: float  #: the faces the sweep crosses
+    clone_ms: float  #: the clones and the new connectivity
+    rebuild_ms: float  #: boundary resolved again, discretisation and state carried over
+
+
+class CutError(ValueError):
+    """A cut this version cannot make (a coarse element on the blade's path)."""
+
+
+class CuttingStepper:
+    def __init__(self, model: Model, conditions: BoundaryConditions, settings: SolverSettings,
+                 sweep: Callable[[float, float], np.ndarray], device: str | None = None):
+        self.model = model
+        self.conditions = conditions
+        self.sweep = sweep
+        self.simulation = Simulation(model, resolve(model.mesh, conditions, model.lumped_mass()), settings,
+                                     device=device)
+        self.events: list[TopologyEvent] = []
+        #: each node's joints (element groups meeting only by an edge or corner) the validator allows
+        self.allowed_groups = cutting.element_groups_per_node(model)
+
+    def cut(self, t0: float, t1: float) -> TopologyEvent | None:
+        """Separate what the blades sweep between t0 and t1 in the body as it is now; None if nothing."""
+        triangles = np.asarray(self.sweep(t0, t1), np.float64).reshape(-1, 3, 3)
+        if triangles.shape[0] == 0:
+            return None
+        sim = self.simulation
+        start = time.perf_counter()
+        found = cutting.find_cut(self.model.mesh, triangles, sim.displacement())
+        if found.coarse_crossed.size:
+            raise CutError(f"the blades cross {found.coarse_crossed.size} elements above the finest level (first "
+                           f"element {found.coarse_crossed[0]}): refining them before a cut is not done yet; "
+                           "mesh the region the blades pass at level 0 (mesh.refine boxes)")
+        t_find = time.perf_counter()
+        if found.n_cut == 0:
+            return None
+        cloning = cutting.clone_nodes(self.model.mesh.hexes, self.model.mesh.n_nodes, found)
+        model = cutting.cut_model(self.model, cloning)
+        t_clone = time.perf_counter()
+        boundary = resolve(model.mesh, self.conditions, model.lumped_mass())
+        self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
+        t_rebuild = time.perf_counter()
+        self.allowed_groups = cutting.allowed_groups_after(cloning)
+        self.model = model
+        event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,
+                              1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone))
+        self.events.append(event)
+        return event
+
+    def step(self) -> StepStats:
+        """Cut what the blades sweep over the coming step, then take the step."""
+        sim = self.simulation
+        dt = sim.settings.dt
+        self.cut(sim.step_index * dt, (sim.step_index + 1) * dt)
+        return self.simulation.step()
+
+    def check(self) -> list[str]:
+        """The topology validator on the current model (simulate.cutting.check_topology)."""
+        return cutting.check_topology(self.model, self.allowed_groups)
