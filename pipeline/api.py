@@ -273,7 +273,7 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
 # --------------------------------------------------------------------------------------- simulate
 def simulate_digest(scene: Scene, model_digest: str) -> str:
     return digest("simulate", model_digest,
-                  scene.section_digest("boundary", "loads", "solver", "initial"),
+                  scene.section_digest("boundary", "loads", "solver", "initial", "blades"),
                   str(scene.output.every))
 
 
@@ -300,6 +300,12 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     model_path = out_dir / "model.h5"
     target = out_dir / "results.h5"
     partial = out_dir / "results.h5.partial"
+    if scene.blades:
+        # simulate.cut_stepper runs cuts; what the stage writes (one mesh in results.h5, one VTU topology) would
+        # show an uncut body: refuse rather than write outputs that look complete and are not
+        raise InputError(scene.path, "blades", "this version simulates cuts (simulate.cut_stepper) but cannot "
+                         "write their changing topology to results.h5 and the VTU series yet: remove blades to "
+                         "run the scene uncut")
     model_digest = stored_digest(model_path)
     if model_digest is None:
         raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")

@@ -102,6 +102,7 @@ class Scene:
     output: OutputSpec
     initial: InitialSpec
     notes: tuple[str, ...] = ()  #: what the loader decided for the user (a rounded t_end), printed by the stages
+    blades: tuple = ()  #: scripted cutting blades (simulate.blades.Blade), in the scene's order
 
     def section_digest(self, *keys: str) -> str:
         """Canonical JSON of the named top-level sections (what a stage depends on)."""
@@ -109,7 +110,7 @@ class Scene:
 
 
 TOP_KEYS = {"name", "volume", "materials", "void_labels", "unknown_labels", "preprocess", "mesh", "boundary", "loads",
-            "solver", "output", "initial"}
+            "solver", "output", "initial", "blades"}
 UNKNOWN_LABEL_POLICIES = ("error", "void")
 
 
@@ -327,7 +328,7 @@ def load_scene(path: Path | str) -> Scene:
     return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
                  void_labels=void_labels, unknown_labels=unknown_labels, preprocess=preprocess, segments=segments,
                  label_table=table, mesh=mesh, boundary=boundary, solver=solver, output=output,
-                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)))
+                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)), blades=_blades(top))
 
 
 def _solver_notes(sec: _Section, solver: SolverSettings) -> list[str]:
@@ -773,3 +774,70 @@ def _boundary(bsec: _Section, lsec: _Section, labels: set[int]) -> BoundaryCondi
         points.append(PointLoad(point=e.vec3("at"), force=e.vec3("force"), curve=_curve(e, "curve"), source=e.where))
     return BoundaryConditions(constraints=tuple(constraints), tractions=tuple(tractions), point_loads=tuple(points),
                               gravity=gravity)
+
+
+def _blades(top: _Section) -> tuple:
+    """``blades:``, a list of scripted blades (simulate.blades): an edge (``edge`` points, or ``length`` up the
+    blade frame's +z from the tip at its origin: the tip lowest, as a scalpel held upright) [m], keyframed poses
+    (``time`` [s], ``position`` [m], ``rotation`` [rad] or ``rotation_deg``), ``interpolation``, ``depth`` [m],
+    ``start``/``end`` [s]. Lengths are world metres, as boundary boxes are. Shapes and numbers are checked here;
+    what a blade as a whole must be (points not repeated, times increasing, start before end) is checked by Blade
+    itself and reported under the key it names."""
+    if not top.has("blades"):
+        return ()
+    from simulate.blades import INTERPOLATIONS, Blade, BladeError, Keyframe
+
+    out, seen = [], {}
+    for i, e in enumerate(_entries(top, "blades")):
+        e.allow({"name", "edge", "length", "keyframes", "interpolation", "depth", "start", "end"})
+        if not e.has("name"):
+            e.fail("missing: every blade needs a name (unique among blades)", "name")
+        name = e.string("name")
+        if not name.isprintable():
+            e.fail(f"must be printable text, got {short_repr(name)}", "name")
+        if name in seen:
+            e.fail(f"blade {short_repr(name)} is given twice (also blades[{seen[name]}])", "name")
+        seen[name] = i
+        if e.has("edge") == e.has("length"):
+            e.fail("give exactly one of edge (a list of [x, y, z] points in the blade frame, the tip first) or "
+                   "length (a straight edge from the tip at the origin up the blade's +z)",
+                   "length" if e.has("length") else "edge")
+        if e.has("length"):
+            edge = ((0.0, 0.0, 0.0), (0.0, 0.0, e.number("length", gt=0.0)))
+        else:
+            points = e.data["edge"]
+            if not isinstance(points, list) or len(points) < 2:
+                e.fail(f"must be a list of at least 2 [x, y, z] points (the tip first), got {short_repr(points)}",
+                       "edge")
+            edge = tuple(_vec3(e, f"edge[{j}]", p) for j, p in enumerate(points))
+        if not e.has("keyframes"):
+            e.fail("missing: a list of keyframes, each {time, position, rotation}", "keyframes")
+        frames = _entries(e, "keyframes")
+        if not frames:
+            e.fail("needs at least one keyframe {time, position, rotation}", "keyframes")
+        keyframes, given_deg = [], []
+        for k in frames:
+            k.allow({"time", "position", "rotation", "rotation_deg"})
+            if k.has("rotation") and k.has("rotation_deg"):
+                k.fail("give rotation (radians) or rotation_deg (degrees), not both", "rotation_deg")
+            given_deg.append(k.has("rotation_deg"))
+            rotation = (tuple(math.radians(x) for x in k.vec3("rotation_deg")) if k.has("rotation_deg")
+                        else k.vec3("rotation", (0.0, 0.0, 0.0)))
+            keyframes.append(Keyframe(time=k.number("time", required=True), position=k.vec3("position"),
+                                      rotation=rotation))
+        try:
+            blade = Blade(name=name, edge=edge, keyframes=tuple(keyframes),
+                          interpolation=e.choice("interpolation", INTERPOLATIONS, "linear"),
+                          depth=e.number("depth", gt=0.0) if e.has("depth") else None,
+                          start=e.number("start") if e.has("start") else None,
+                          end=e.number("end") if e.has("end") else None)
+        except BladeError as exc:
+            key = exc.key
+            if e.has("length") and key.startswith("edge"):
+                key = "length"
+            j = key.split("]", 1)[0][len("keyframes["):] if key.startswith("keyframes[") else ""
+            if key.endswith(".rotation") and j.isdigit() and given_deg[int(j)]:
+                key += "_deg"
+            e.fail(exc.message, key)
+        out.append(blade)
+    return tuple(out)

@@ -41,6 +41,17 @@ class TopologyEvent:
     rebuild_ms: float  #: boundary resolved again, discretisation and state carried over
 
 
+def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -> Callable[[float, float], np.ndarray]:
+    """``sweep(t0, t1)``: the triangles every blade's cutting edge sweeps between t0 and t1, together."""
+    from simulate.blades import swept_triangles
+
+    def sweep(t0: float, t1: float) -> np.ndarray:
+        parts = [swept_triangles(b, t0, t1, max_angle=max_angle, max_step=max_step) for b in blades]
+        return np.concatenate(parts) if parts else np.zeros((0, 3, 3))
+
+    return sweep
+
+
 class CutError(ValueError):
     """A cut this version cannot make (a coarse element on the blade's path)."""
 

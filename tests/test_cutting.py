@@ -283,3 +283,28 @@ def test_random_sweeps_through_a_heterogeneous_block_while_it_moves_keep_it_vali
         assert energy <= stats.external_work + 1e-9 * max(abs(stats.external_work), 1e-12)
     assert run.events and all(e.faces_cut > 0 for e in run.events)
     assert run.simulation.n_nodes == model.mesh.n_nodes + sum(e.nodes_cloned for e in run.events)
+
+
+def test_a_scalpel_that_enters_draws_and_leaves_cuts_a_groove_and_leaves_one_piece():
+    # a scalpel on a 12 x 3 x 3 block (voxel centres 0 .. 11 cm along x, top face at z = 2.5 cm): in to z = 0.5
+    # cm at x = 0.5 cm, along x to 10.5 cm, out again; the groove lies in the plane y = 1.5 cm, between voxel rows
+    # y = 1 and 2 (positions between voxel centres: no face is a borderline case)
+    from simulate.blades import Blade, Keyframe
+    from simulate.cut_stepper import CuttingStepper, blade_sweep
+
+    model = _bar(12, 3, 3)
+    scalpel = Blade("scalpel", ((0.0, 0.0, 0.0), (0.0, 0.0, 0.02)), (
+        Keyframe(0.0, (0.005, 0.015, 0.03)), Keyframe(0.1, (0.005, 0.015, 0.005)),
+        Keyframe(0.5, (0.105, 0.015, 0.005)), Keyframe(0.6, (0.105, 0.015, 0.03))))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="zmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", dt=0.1, steps=7, tolerance=1e-8, precision="float64")
+    run = CuttingStepper(model, bc, settings, blade_sweep([scalpel]), device="cpu")
+    for _ in range(7):
+        assert run.step().converged
+        assert run.check() == []
+    cut_faces = sum(e.faces_cut for e in run.events)
+    # the groove: faces between rows y = 1 and 2, in the top two voxel layers (centres z = 1, 2 cm), in the
+    # columns x = 1 .. 10 cm: 20 faces, none elsewhere; the body stays one piece (the bottom layer holds)
+    assert cut_faces == 20, [(e.step, e.faces_cut) for e in run.events]
+    assert _pieces(run.model) == 1
+    assert [e.step for e in run.events] == sorted(e.step for e in run.events) and len(run.events) >= 4

@@ -58,6 +58,7 @@ EXAMPLES = {
     "materials": "required",
     "boundary": "none unless given (nothing held)",
     "loads": "none unless given (no load)",
+    "blades": "none unless given (no blade)",
 }
 #: keys reference.yaml shows only in a comment, as the alternative to the key it shows
 ALTERNATIVES = {"volume.path": "volume.phantom", "solver.t_end": "solver.steps"}

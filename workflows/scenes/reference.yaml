@@ -49,6 +49,24 @@ loads:                               # example (no default: no load)
     - {box: [[0.0, -1, 0.0249], [0.06, 1, 1]], value: [0, 0, -200.0], curve: [[0, 0], [0.1, 1], [0.3, 1]]}
   point:                             # [N] on the nearest node
     - {at: [0.06, 0.015, 0.015], force: [0, 0.1, 0], curve: constant}
+blades:                              # example (no default: no blade): scripted blades, each with a unique name:
+                                     # a scalpel that enters from above, draws along x and leaves
+  - name: scalpel
+    length: 0.02                     # a straight edge [m] from the tip at the blade frame's origin up its +z; or
+                                     #   edge: [[0, 0, 0], [0, 0.002, 0.02]]  (>= 2 points [m] in the blade frame,
+                                     #   the tip first, none repeated)
+    keyframes:                       # >= 1, times increasing; each time: [s], position: [m] (the blade frame's
+                                     # origin, world), rotation: [rx, ry, rz] (axis * angle [rad], blade -> world;
+                                     # default [0, 0, 0]) or rotation_deg: the same in degrees; neighbouring
+                                     # rotations differ by under pi (the blade turns the short way)
+      - {time: 0.0, position: [0.01, 0.015, 0.03]}
+      - {time: 0.1, position: [0.01, 0.015, 0.01], rotation: [0.0, 0.0, 0.0]}
+      - {time: 0.5, position: [0.10, 0.015, 0.01], rotation_deg: [0.0, 20.0, 0.0]}
+      - {time: 0.6, position: [0.10, 0.015, 0.03], rotation_deg: [0.0, 20.0, 0.0]}
+    interpolation: smooth            # linear | smooth (Catmull-Rom; at rest at the first and last keyframe)
+    depth: 0.015                     # only the first 0.015 m of the edge from the tip cuts (default: all of it)
+    start: 0.0                       # active from (default: the first keyframe's time) ...
+    end: 0.6                         # ... until (default: the last keyframe's time); the pose is held outside them
 initial:
   velocity: [0.0, 0.0, 0.0]
 solver:

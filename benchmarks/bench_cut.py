@@ -1,0 +1,118 @@
+"""One blade step's topology and solver-state update against the faces it cuts and the body's size (issue 14).
+
+    python -m benchmarks.bench_cut                          # CPU: blocks of 10k and 100k elements
+    python -m benchmarks.bench_cut --device cuda --sizes 46 100
+
+Body: an n x n x n voxel block (1 cm voxels, two materials in layers, contrast 1e3), held at x-min, dynamic,
+co-rotational, float32, multigrid. The blade is a square in the plane x = n/2 (between two voxel columns)
+whose side is chosen so that it cuts about ``faces`` faces; it is swept in one step, before the step.
+The update is split as the issue asks (find / clone / rebuild), where rebuild is everything
+Simulation.continued_after_cut does today: the boundary resolved again, the discretisation made whole
+(operators, multigrid hierarchy, deflation) and the state carried over. Refinement is zero (voxel grid).
+Then the steps after the cut are timed against steps of the same body uncut (medians of ``--steps``,
+after one untimed warm-up step); the first step after the cut is among them (it makes its cycle anew).
+
+Records: name ``cut_update``, with update_ms and its parts, faces_cut, nodes_cloned, and
+step_ratio (median step time after the cut / uncut).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from benchmarks.records import append_records, command_line, record
+from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection
+from simulate.cut_stepper import CuttingStepper
+from simulate.model import Material, Model
+from simulate.settings import SolverSettings
+from simulate.voxel_mesh import voxel_hex_mesh
+
+HERE = Path(__file__).resolve().parent
+H = 0.01
+
+
+def layered_block(n: int) -> Model:
+    labels = np.ones((n, n, n), np.int32)
+    labels[:, :, ::4] = 2
+    mesh = voxel_hex_mesh(labels, np.full(3, H), np.zeros(3), np.eye(3), {1: 0, 2: 1})
+    return Model(mesh, (Material("soft", 1, 1e5, 0.4, 1000.0), Material("stiff", 2, 1e8, 0.3, 1500.0)))
+
+
+def square_blade(n: int, faces: int) -> np.ndarray:
+    """Two triangles in the plane between voxel columns n//2 - 1 and n//2, centred, cutting ~``faces`` faces."""
+    side = min(int(round(np.sqrt(faces))), n)
+    x0 = (n // 2 - 0.5) * H
+    lo = (n - side) / 2 * H - 0.5 * H
+    hi = lo + side * H
+    a, b, c, d = [x0, lo, lo], [x0, hi, lo], [x0, hi, hi], [x0, lo, hi]
+    return np.array([[a, b, c], [a, c, d]], np.float64)
+
+
+def measure(n: int, faces: int, steps: int, device: str, precision: str):
+    model = layered_block(n)
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=2 * steps + 2,
+                              precision=precision, preconditioner="multigrid")
+    blade = square_blade(n, faces)
+    cut_at = steps + 1  # one untimed warm-up step, steps timed, the cut, steps timed
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: blade if abs(t0 - cut_at * 1e-3) < 1e-9 else
+                         np.zeros((0, 3, 3)), device=device)
+    before, after = [], []
+    for i in range(2 * steps + 2):
+        t = time.perf_counter()
+        st = run.step()
+        wall = time.perf_counter() - t
+        if not st.converged:
+            raise RuntimeError(f"n = {n}, step {st.step}: {st.failure}")
+        if 1 <= i <= steps:
+            before.append(st.wall_s)
+        elif i > cut_at:
+            after.append(st.wall_s)
+        elif i == cut_at:
+            cut_wall = wall
+    ev = run.events[0]
+    return model, ev, statistics.median(before), statistics.median(after), cut_wall
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--sizes", type=int, nargs="+", default=[22, 46], help="block edge n (n^3 elements)")
+    p.add_argument("--faces", type=int, nargs="+", default=[100, 400], help="faces the blade cuts (about)")
+    p.add_argument("--steps", type=int, default=3, help="steps timed before and after the cut")
+    p.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
+    args = p.parse_args(argv)
+    wp.config.quiet = True
+    device = "cuda:0" if args.device == "cuda" else "cpu"
+    command = command_line("benchmarks.bench_cut", argv)
+    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'find ms':>8} {'clone ms':>9} {'rebuild ms':>11} "
+          f"{'update ms':>10} {'step s':>8} {'after/before':>12}")
+    for n in args.sizes:
+        for faces in args.faces:
+            if faces > n * n:
+                continue
+            model, ev, t_before, t_after, _ = measure(n, faces, args.steps, device, args.precision)
+            update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
+            rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
+                         steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,
+                         peak_memory_bytes=None, command=command, n=n, faces_cut=ev.faces_cut,
+                         nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=0.0,
+                         clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, step_s_before=t_before,
+                         step_s_after=t_after, step_ratio=t_after / t_before, precision=args.precision)
+            append_records(args.out, [rec])
+            print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {ev.find_ms:>8.1f} "
+                  f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {update:>10.1f} {t_after:>8.3f} "
+                  f"{t_after / t_before:>12.2f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
