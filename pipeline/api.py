@@ -162,8 +162,8 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
 
 
 def mesh_digest(scene: Scene, volume_digest: str | None) -> str:
-    # an octree refines where boundary conditions act, so it also depends on them
-    regions = scene.section_digest("boundary", "loads") if scene.mesh.max_level > 0 else ""
+    # an octree refines where boundary conditions act and where blades pass, so it also depends on them
+    regions = scene.section_digest("boundary", "loads", "blades") if scene.mesh.max_level > 0 else ""
     return digest("mesh", str(volume_digest), scene.section_digest("materials", "mesh"),
                   str(sorted(scene.void_labels)), str(scene.materials), regions)
 
@@ -209,12 +209,25 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
     write_hdf5(target, lambda f: write_model(f, Model(mesh=mesh, materials=scene.materials, metadata=meta,
                                                       domains=domains, element=scene.mesh.element, **extra)))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
+    if scene.blades:
+        from simulate.blades import misses
+
+        lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+        for blade in scene.blades:
+            if misses(blade, lo, hi):
+                log(f"mesh: warning: blade {blade.name!r} never meets the object (it spans "
+                    f"{np.round(lo, 6).tolist()}..{np.round(hi, 6).tolist()} m): it will cut nothing")
     return target
+
+
+#: voxels kept at level 0 on each side of a blade's path (the body moves under the blade; a cut that still
+#: meets a coarse element is refused by simulate.cut_stepper)
+BLADE_MARGIN_VOXELS = 2
 
 
 def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
     """Sub-domains and a 2:1 balanced octree per sub-domain (simulate.octree), with refine regions:
-    the scene's boxes, and the boxes of its fixed/displaced/loaded selections."""
+    the scene's boxes, the boxes of its fixed/displaced/loaded selections and the voxels along its blades' paths."""
     from simulate.octree import OctreeError, octree_hex_mesh
     from simulate.voxel_mesh import block_majority_labels
 
@@ -243,6 +256,12 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
         if sel.box is not None:
             boxes.append(sel.box)
     refine = None
+    if scene.blades:  # a scripted cut meets only level-0 elements: keep the blades' paths at the finest level
+        from simulate.blades import swept_voxels
+
+        refine = np.zeros(labels.shape, bool)
+        for blade in scene.blades:
+            refine |= swept_voxels(blade, labels.shape, origin, spacing, vol.direction, margin=BLADE_MARGIN_VOXELS)
     if boxes:
         idx = np.stack(np.meshgrid(*[np.arange(n) for n in labels.shape], indexing="ij"), -1).reshape(-1, 3)
         centres = origin + (idx * spacing) @ vol.direction.T
@@ -250,7 +269,7 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
         hit = np.zeros(len(idx), bool)
         for lo, hi in boxes:
             hit |= np.all((centres >= np.asarray(lo) - half) & (centres <= np.asarray(hi) + half), axis=1)
-        refine = hit.reshape(labels.shape)
+        refine = hit.reshape(labels.shape) if refine is None else refine | hit.reshape(labels.shape)
     try:
         om = octree_hex_mesh(material_of_voxel, labels, spacing, origin, vol.direction, scene.mesh.max_level,
                              refine=refine, min_voxels=scene.mesh.min_subdomain_voxels,

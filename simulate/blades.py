@@ -428,3 +428,29 @@ def misses(blade: Blade, lo, hi) -> bool:
     bounding box): a blade that never reaches the object, worth a warning at load."""
     blo, bhi = blade_bounds(blade)
     return bool(np.any(bhi < np.asarray(lo, dtype=float)) or np.any(blo > np.asarray(hi, dtype=float)))
+
+
+def swept_voxels(blade: Blade, shape, origin, spacing, direction, margin: int = 2) -> np.ndarray:
+    """(shape) bool: the voxels of a grid (voxel (i, j, k) centred at origin + direction @ ((i, j, k) * spacing))
+    within ``margin`` voxels of where the depth-clipped edge passes over the whole active interval, sampled so
+    that no edge point moves more than half a voxel between samples. The octree keeps these at level 0, so a
+    scripted cut meets only the finest elements; the margin allows for the body's motion under the blade."""
+    shape = tuple(int(n) for n in shape)
+    spacing = np.asarray(spacing, np.float64)
+    direction = np.asarray(direction, np.float64)
+    mask = np.zeros(shape, bool)
+    start, end = active_interval(blade)
+    times = swept_times(blade, start, end, max_step=0.5 * float(spacing.min())) if end > start else np.array([start])
+    edges = _edges_at(blade, times)  # (M, K, 3) world points; neighbouring samples under half a voxel apart
+    # densify each edge segment to half-voxel steps, then every point marks its voxel and the margin around it
+    a, b = edges[:, :-1], edges[:, 1:]
+    n = max(1, int(np.ceil(np.linalg.norm(b - a, axis=2).max() / (0.5 * spacing.min()))))
+    s = np.linspace(0.0, 1.0, n + 1)[None, None, :, None]
+    pts = (a[:, :, None] + s * (b - a)[:, :, None]).reshape(-1, 3)
+    index = np.unique(np.rint(((pts - np.asarray(origin, np.float64)) @ direction) / spacing).astype(np.int64), axis=0)
+    lo = np.clip(index - margin, 0, np.array(shape) - 1)
+    hi = np.clip(index + margin, -1, np.array(shape) - 1)
+    inside = np.all(index + margin >= 0, axis=1) & np.all(index - margin < np.array(shape), axis=1)
+    for (i0, j0, k0), (i1, j1, k1) in zip(lo[inside], hi[inside], strict=True):
+        mask[i0:i1 + 1, j0:j1 + 1, k0:k1 + 1] = True
+    return mask

@@ -65,6 +65,7 @@ class CuttingStepper:
         self.simulation = Simulation(model, resolve(model.mesh, conditions, model.lumped_mass()), settings,
                                      device=device)
         self.events: list[TopologyEvent] = []
+        self._faces = cutting.shared_faces(model.mesh.hexes)  #: the current model's shared faces
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
         self.allowed_groups = cutting.element_groups_per_node(model)
 
@@ -75,7 +76,7 @@ class CuttingStepper:
             return None
         sim = self.simulation
         start = time.perf_counter()
-        found = cutting.find_cut(self.model.mesh, triangles, sim.displacement())
+        found = cutting.find_cut(self.model.mesh, triangles, sim.displacement(), faces=self._faces)
         if found.coarse_crossed.size:
             raise CutError(f"the blades cross {found.coarse_crossed.size} elements above the finest level (first "
                            f"element {found.coarse_crossed[0]}): refining them before a cut is not done yet; "
@@ -91,6 +92,7 @@ class CuttingStepper:
         t_rebuild = time.perf_counter()
         self.allowed_groups = cutting.allowed_groups_after(cloning)
         self.model = model
+        self._faces = cutting.shared_faces(model.mesh.hexes)
         event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,
                               1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone))
         self.events.append(event)

@@ -127,14 +127,23 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     c = element_centres(mesh, u)
     level = np.asarray(mesh.level)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
-    fine = (level[ea] == 0) & (level[eb] == 0)
     cut = np.zeros(ea.shape[0], bool)
-    idx = np.flatnonzero(fine)
+    if tri.shape[0] == 0:
+        return CutFaces(faces, cut, np.zeros(0, np.int64))
+    # only the dual edges inside the sweep's bounds are tested against its triangles, one by one
+    t_lo, t_hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
+    near = np.all(np.maximum(c[ea], c[eb]) >= t_lo, axis=1) & np.all(np.minimum(c[ea], c[eb]) <= t_hi, axis=1)
+    idx = np.flatnonzero(near & (level[ea] == 0) & (level[eb] == 0))
     cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
+    if coarse.size:  # a coarse element whose box (its centre to its corners) reaches into the sweep's bounds
+        x = mesh.nodes if u is None else mesh.nodes + u
+        corners = x[mesh.hexes[coarse]]
+        reach = np.all(corners.max(axis=1) >= t_lo, axis=1) & np.all(corners.min(axis=1) <= t_hi, axis=1)
+        coarse = coarse[reach]
     crossed = np.zeros(coarse.size, bool)
-    if coarse.size and tri.shape[0]:
+    if coarse.size:
         x = mesh.nodes if u is None else mesh.nodes + u
         for corner in range(8):
             crossed |= _segments_cross_triangles(c[coarse], x[mesh.hexes[coarse, corner]], tri)

@@ -495,3 +495,21 @@ def test_a_scene_with_blades_is_refused_by_the_simulate_stage_before_any_result(
     assert rc == EXIT_INPUT and len(err) == 1, err
     assert f"{path}: blades: " in err[0] and "changing topology" in err[0]
     assert not (out / "results.h5").exists() and not (out / "results.h5.partial").exists()
+
+
+def test_a_blade_that_never_meets_the_object_is_named_in_a_warning(tmp_path):
+    from pipeline.api import mesh_stage, preprocess_stage
+
+    near = copy.deepcopy(SCALPEL)  # the block spans z -0.5 .. 1.5 cm: the tip goes down to 0.5 cm
+    for k in near["keyframes"]:
+        k["position"] = [k["position"][0], k["position"][1], k["position"][2] - 0.015]
+    far = copy.deepcopy(near)
+    far["name"] = "far"
+    for k in far["keyframes"]:
+        k["position"] = [k["position"][0] + 1.0, k["position"][1], k["position"][2]]  # a metre off along x
+    scene = load_scene(_write(tmp_path, [near, far]))
+    lines = []
+    preprocess_stage(scene, tmp_path / "out", log=lines.append)
+    mesh_stage(scene, tmp_path / "out", log=lines.append)
+    warnings = [ln for ln in lines if "warning" in ln]
+    assert len(warnings) == 1 and "'far' never meets the object" in warnings[0], lines

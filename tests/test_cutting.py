@@ -308,3 +308,82 @@ def test_a_scalpel_that_enters_draws_and_leaves_cuts_a_groove_and_leaves_one_pie
     assert cut_faces == 20, [(e.step, e.faces_cut) for e in run.events]
     assert _pieces(run.model) == 1
     assert [e.step for e in run.events] == sorted(e.step for e in run.events) and len(run.events) >= 4
+
+
+def test_a_sweep_through_a_coarse_octree_element_is_refused_naming_it():
+    # refining to level 0 before a cut is not done yet: the stepper says which element is in the way
+    from simulate.cut_stepper import CutError, CuttingStepper
+    from simulate.octree import octree_hex_mesh
+
+    lab = np.ones((16, 16, 16), np.int32)
+    lab[:, :, 8:] = 2
+    om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2)
+    model = Model(om.mesh, (Material("soft", 1, 1e5, 0.3, 1000.0), Material("stiff", 2, 1e7, 0.3, 1000.0)),
+                  constraints=om.constraints)
+    coarse = np.flatnonzero(model.mesh.level > 0)
+    assert coarse.size
+    target = ct.element_centres(model.mesh)[coarse[0]]
+    plane = _plane_x(target[0] + 1e-4, (target[1] - 0.004, target[1] + 0.004), (target[2] - 0.004, target[2] + 0.004))
+    assert coarse[0] in ct.find_cut(model.mesh, plane).coarse_crossed
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+    run = CuttingStepper(model, bc, SolverSettings(analysis="dynamic", dt=1e-3, steps=1, precision="float64"),
+                         lambda t0, t1: plane, device="cpu")
+    with pytest.raises(CutError, match="above the finest level"):
+        run.step()
+
+
+def test_the_voxels_along_a_blades_path_are_marked_within_the_margin():
+    from simulate.blades import Blade, Keyframe, swept_voxels
+
+    # a vertical edge from z = 0.4 to 2.4 cm drawn along x from 1 to 6 cm at y = 2 cm (voxel centres at integer
+    # cm): voxels x 1..6, y 2, z 0..2, and one more each way
+    blade = Blade("b", ((0.0, 0.0, 0.0), (0.0, 0.0, 0.02)), (Keyframe(0.0, (0.01, 0.02, 0.004)),
+                                                             Keyframe(1.0, (0.06, 0.02, 0.004))))
+    mask = swept_voxels(blade, (10, 6, 6), np.zeros(3), np.full(3, H), np.eye(3), margin=1)
+    assert mask[0:8, 1:4, 0:4].all() and mask.sum() == 8 * 3 * 4
+
+
+def test_an_octree_keeps_a_blades_path_at_level_0_so_the_scripted_cut_goes_through(tmp_path):
+    import copy
+
+    import yaml
+
+    from pipeline.api import mesh_stage, preprocess_stage
+    from pipeline.scene import load_scene
+    from simulate.cut_stepper import CuttingStepper, blade_sweep
+    from simulate.model import read_model
+
+    scene_data = {
+        "name": "octree_cut",
+        "volume": {"phantom": "block", "size": [16, 8, 8], "spacing": [H, H, H]},
+        "materials": {1: {"name": "a", "E": 1.0e5, "nu": 0.3, "density": 1000.0}},
+        "mesh": {"max_level": 2},
+        "boundary": {"fixed": [{"face": "zmin"}]},
+        "solver": {"dt": 0.1, "steps": 6, "device": "cpu", "precision": "float64"},
+        # the block spans -0.5 .. 15.5 x -0.5 .. 7.5 x -0.5 .. 7.5 cm; the scalpel goes down from above into the
+        # middle, along x, out again, through what would be its coarse interior (off voxel centres: no
+        # borderline faces)
+        "blades": [{"name": "scalpel", "length": 0.03, "keyframes": [
+            {"time": 0.0, "position": [0.045, 0.025, 0.085]}, {"time": 0.1, "position": [0.045, 0.025, 0.025]},
+            {"time": 0.5, "position": [0.105, 0.025, 0.025]}, {"time": 0.6, "position": [0.105, 0.025, 0.085]}]}],
+    }
+    models = {}
+    for name, data in (("with", scene_data), ("without", {k: v for k, v in scene_data.items() if k != "blades"})):
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(yaml.safe_dump(copy.deepcopy(data), sort_keys=False))
+        scene = load_scene(path)
+        out = tmp_path / name
+        preprocess_stage(scene, out, log=lambda *_: None)
+        models[name] = (read_model(mesh_stage(scene, out, log=lambda *_: None)), scene)
+    (plain, _), (refined, scene) = models["without"], models["with"]
+    sweep = blade_sweep(scene.blades)
+    everything = sweep(0.0, 0.6)
+    assert ct.find_cut(plain.mesh, everything).coarse_crossed.size > 0  # the octree without the path: in the way
+    assert ct.find_cut(refined.mesh, everything).coarse_crossed.size == 0
+    assert refined.mesh.n_elements > plain.mesh.n_elements
+    bc = scene.boundary
+    run = CuttingStepper(refined, bc, scene.solver, sweep, device="cpu")
+    for _ in range(6):
+        assert run.step().converged
+        assert run.check() == []
+    assert sum(e.faces_cut for e in run.events) > 0 and _pieces(run.model) == 1
