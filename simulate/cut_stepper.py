@@ -90,7 +90,7 @@ class CuttingStepper:
         boundary = resolve(model.mesh, self.conditions, model.lumped_mass())
         self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
         t_rebuild = time.perf_counter()
-        self.allowed_groups = cutting.allowed_groups_after(cloning)
+        self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
         self.model = model
         self._faces = cutting.shared_faces(model.mesh.hexes)
         event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,

@@ -156,50 +156,74 @@ class Cloning:
 
     hexes: np.ndarray  #: (E, 8) int32 the elements on the grown node list
     node_parent: np.ndarray  #: (N_new,) int64 the node each node came from (identity over the old ones)
-    groups_before: np.ndarray  #: (N_old,) int64 face-connected groups of incident elements before the cut
-    groups_after: np.ndarray  #: (N_old,) int64 the same across uncut faces only (= the node's copies after)
+    nodes: np.ndarray  #: (C,) int64 the nodes the cut could separate (those of its faces), the only ones looked at
+    groups_before: np.ndarray  #: (C,) int64 their face-connected groups of incident elements before the cut
+    groups_after: np.ndarray  #: (C,) int64 the same across uncut faces only (= the node's copies after)
+
+    @property
+    def n_old(self) -> int:
+        return int(self.node_parent.size - self.n_clones)
 
     @property
     def n_clones(self) -> int:
-        return int(self.node_parent.size - self.groups_before.size)
-
-
-def _incidence_groups(hexes: np.ndarray, faces: FacePairs, keep: np.ndarray) -> np.ndarray:
-    """(E * 8,) label of each (element, corner) incidence: joined across the shared faces ``keep`` selects."""
-    E = hexes.shape[0]
-    f = np.flatnonzero(keep)
-    ea, eb = faces.elements[f, 0], faces.elements[f, 1]
-    a = (ea[:, None] * 8 + faces.corners[f, :, 0]).reshape(-1)
-    b = (eb[:, None] * 8 + faces.corners[f, :, 1]).reshape(-1)
-    g = sparse.coo_matrix((np.ones(a.size), (a, b)), shape=(E * 8, E * 8))
-    return csgraph.connected_components(g, directed=False)[1]
+        return int((self.groups_after - self.groups_before).sum())
 
 
 def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
-    """Clone each node once per group of its incident elements that the cut faces separate."""
+    """Clone each node once per group of its incident elements that the cut faces separate.
+
+    Only the nodes of cut faces can be separated, so only their incidences, in the elements around them, are
+    grouped (the work follows the cut, not the body)."""
     hexes = np.asarray(hexes, np.int64)
     faces = cut.faces
-    before = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
-    after = _incidence_groups(hexes, faces, ~cut.cut)
-    node_of = hexes.reshape(-1)
+    cand = np.unique(faces.nodes[cut.cut])
+    is_cand = np.zeros(n_nodes, bool)
+    is_cand[cand] = True
+    elems = np.flatnonzero(is_cand[hexes].any(axis=1))
+    # the incidences (element, corner) at candidate nodes, numbered 0..I-1
+    e_loc, corner = np.nonzero(is_cand[hexes[elems]])
+    inc_elem = elems[e_loc]
+    node_of = hexes[inc_elem, corner]
+    slot = np.full((elems.size, 8), -1, np.int64)
+    slot[e_loc, corner] = np.arange(e_loc.size)
+    position = np.full(hexes.shape[0], -1, np.int64)
+    position[elems] = np.arange(elems.size)
+    # the shared faces among those elements join their incidences at candidate nodes
+    ea, eb = faces.elements[:, 0], faces.elements[:, 1]
+    near = np.flatnonzero((position[ea] >= 0) & (position[eb] >= 0))
+    a = slot[position[ea[near]][:, None], faces.corners[near, :, 0]]  # (F', 4), -1 at non-candidate nodes
+    b = slot[position[eb[near]][:, None], faces.corners[near, :, 1]]
+    kept = ~cut.cut[near]
+
+    def groups(select: np.ndarray) -> np.ndarray:
+        x, y = a[select].reshape(-1), b[select].reshape(-1)
+        ok = x >= 0  # a face's node is a candidate in both elements or in neither
+        g = sparse.coo_matrix((np.ones(int(ok.sum())), (x[ok], y[ok])), shape=(e_loc.size, e_loc.size))
+        return csgraph.connected_components(g, directed=False)[1]
+
+    before = groups(np.ones(near.size, bool))
+    after = groups(kept)
     # distinct (node, before-group, after-group) triples; the first after-group of each (node, before-group)
     # keeps the node's id (a pre-existing edge or corner joint stays one node), the others become clones
     triples = np.unique(np.stack([node_of, before, after], axis=1), axis=0)
     first_of_pair = np.concatenate([[True], np.any(triples[1:, :2] != triples[:-1, :2], axis=1)])
     clone_rows = np.flatnonzero(~first_of_pair)
-    new_id = np.where(first_of_pair, triples[:, 0], 0)
+    new_id = triples[:, 0].copy()
     new_id[clone_rows] = n_nodes + np.arange(clone_rows.size)
-    # each incidence takes the id of its (node, before, after) triple
-    pos = _row_lookup(triples, np.stack([node_of, before, after], axis=1))
-    new_hexes = new_id[pos].reshape(hexes.shape).astype(np.int32)
+    new_hexes = hexes.copy()
+    new_hexes[inc_elem, corner] = new_id[_row_lookup(triples, np.stack([node_of, before, after], axis=1))]
     node_parent = np.concatenate([np.arange(n_nodes), triples[clone_rows, 0]]).astype(np.int64)
-    n_before = np.bincount(np.unique(np.stack([node_of, before], axis=1), axis=0)[:, 0], minlength=n_nodes)
-    n_after = np.bincount(triples[:, 0], minlength=n_nodes)
-    return Cloning(new_hexes, node_parent, n_before, n_after)
+    pairs = np.unique(np.stack([node_of, before], axis=1), axis=0)
+    where = np.searchsorted(cand, pairs[:, 0])
+    n_before = np.bincount(where, minlength=cand.size)
+    n_after = np.bincount(np.searchsorted(cand, triples[:, 0]), minlength=cand.size)
+    return Cloning(new_hexes.astype(np.int32), node_parent, cand.astype(np.int64), n_before, n_after)
 
 
 def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Index in ``table`` (sorted unique rows) of each row of ``rows`` (all present)."""
+    if table.shape[0] == 0:
+        return np.zeros(0, np.int64)
     dims = table.max(axis=0) + 1
     key_t = np.ravel_multi_index(table.T, dims)
     key_r = np.ravel_multi_index(rows.T, dims)
@@ -277,6 +301,17 @@ def label_masses(model: Model) -> dict[int, float]:
     return out
 
 
+def _incidence_groups(hexes: np.ndarray, faces: FacePairs, keep: np.ndarray) -> np.ndarray:
+    """(E * 8,) label of each (element, corner) incidence: joined across the shared faces ``keep`` selects."""
+    E = hexes.shape[0]
+    f = np.flatnonzero(keep)
+    ea, eb = faces.elements[f, 0], faces.elements[f, 1]
+    a = (ea[:, None] * 8 + faces.corners[f, :, 0]).reshape(-1)
+    b = (eb[:, None] * 8 + faces.corners[f, :, 1]).reshape(-1)
+    g = sparse.coo_matrix((np.ones(a.size), (a, b)), shape=(E * 8, E * 8))
+    return csgraph.connected_components(g, directed=False)[1]
+
+
 def element_groups_per_node(model: Model) -> np.ndarray:
     """(N,) how many groups of face-connected elements meet at each node (1 but at edge and corner joints)."""
     hexes = np.asarray(model.mesh.hexes, np.int64)
@@ -286,10 +321,11 @@ def element_groups_per_node(model: Model) -> np.ndarray:
     return np.bincount(pairs[:, 0], minlength=model.mesh.n_nodes)
 
 
-def allowed_groups_after(cloning: Cloning) -> np.ndarray:
-    """(N_new,) the groups each node of the cut mesh may join: its parent's joints before the cut for a kept
-    node, 1 for a clone (each clone is one group the cut made)."""
-    n_old = cloning.groups_before.size
+def allowed_groups_after(cloning: Cloning, allowed_before: np.ndarray) -> np.ndarray:
+    """(N_new,) the groups each node of the cut mesh may join (check_topology's ``allowed_groups``): as before
+    for the nodes the cut did not reach; for the ones it reached, the joints they had before the cut (the first
+    copy of each keeps its id); 1 for a clone (each clone is one group the cut made)."""
     out = np.ones(cloning.node_parent.size, np.int64)
-    out[:n_old] = cloning.groups_before
+    out[:cloning.n_old] = allowed_before
+    out[cloning.nodes] = cloning.groups_before
     return out

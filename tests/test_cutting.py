@@ -41,7 +41,8 @@ def _cut(model, triangles, u=None):
     cut = ct.find_cut(model.mesh, triangles, u)
     cloning = ct.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, cut)
     new = ct.cut_model(model, cloning)
-    problems = ct.check_topology(new, ct.allowed_groups_after(cloning), ct.label_masses(model))
+    problems = ct.check_topology(new, ct.allowed_groups_after(cloning, ct.element_groups_per_node(model)),
+                                 ct.label_masses(model))
     assert problems == [], problems
     return cut, cloning, new
 
@@ -74,7 +75,7 @@ def test_an_edge_joint_of_the_voxels_stays_and_the_validator_knows_it():
     model = _bar(labels=labels)
     cut, cloning, new = _cut(model, np.zeros((0, 3, 3)))
     assert cut.n_cut == 0 and cloning.n_clones == 0 and new.mesh.n_nodes == model.mesh.n_nodes
-    assert cloning.groups_before.max() == 2  # the edge's two nodes join two groups
+    assert ct.element_groups_per_node(model).max() == 2  # the edge's two nodes join two groups
     assert ct.check_topology(model) != []  # ... which the strict check (one group a node) reports
 
 
@@ -92,23 +93,24 @@ def test_the_cut_is_made_where_the_body_is_now_not_where_it_was():
 def test_the_validator_finds_what_is_broken():
     model = _bar()
     _, cloning, new = _cut(model, _plane_x(0.025))
+    allowed = ct.allowed_groups_after(cloning, ct.element_groups_per_node(model))
     # a clone folded back onto its parent: the node joins two groups no face connects
     hexes = new.mesh.hexes.copy()
     clone = model.mesh.n_nodes
     hexes[hexes == clone] = cloning.node_parent[clone]
     import dataclasses
     glued = dataclasses.replace(new, mesh=dataclasses.replace(new.mesh, hexes=hexes))
-    assert any("no face connects" in p for p in ct.check_topology(glued, ct.allowed_groups_after(cloning)))
+    assert any("no face connects" in p for p in ct.check_topology(glued, allowed))
     # an inverted element, a face of three elements, a mass that changed
     flipped = new.mesh.hexes.copy()
     flipped[0] = flipped[0][[4, 5, 6, 7, 0, 1, 2, 3]]
     bad = dataclasses.replace(new, mesh=dataclasses.replace(new.mesh, hexes=flipped))
-    assert any("non-positive volume" in p for p in ct.check_topology(bad, ct.allowed_groups_after(cloning)))
+    assert any("non-positive volume" in p for p in ct.check_topology(bad, allowed))
     m = new.mesh
     tripled = dataclasses.replace(new, mesh=dataclasses.replace(
         m, hexes=np.vstack([m.hexes, m.hexes[:1]]), material=np.append(m.material, m.material[0]),
         label=np.append(m.label, m.label[0]), level=np.append(m.level, m.level[0])))
-    problems = ct.check_topology(tripled, ct.allowed_groups_after(cloning), ct.label_masses(model))
+    problems = ct.check_topology(tripled, allowed, ct.label_masses(model))
     assert any("more than two" in p for p in problems) and any("mass" in p for p in problems)
 
 
@@ -127,8 +129,9 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
         corners = [point + r * (sa * a + sb * b) for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
         tri = np.array([[corners[0], corners[1], corners[2]], [corners[0], corners[2], corners[3]]])
         cut, cloning, new = _cut(model, tri)
-        # each node gets one copy per group the cut made, beyond the ones it had
-        assert cloning.n_clones == int((cloning.groups_after - cloning.groups_before).sum())
+        # the clones, grouped locally, are the groups the whole mesh gained (counted over every node again)
+        assert cloning.n_clones == new.mesh.n_nodes - model.mesh.n_nodes
+        assert ct.element_groups_per_node(new).sum() == ct.element_groups_per_node(model).sum() + cloning.n_clones
         model = new  # cut again, on the cut body
 
 
@@ -211,7 +214,7 @@ def test_constant_stress_parallel_to_an_internal_cut_is_reproduced_exactly():
 def _crack_opening(u, model, cloning) -> float:
     """Mean opening along x of the cloned nodes from their parents, signed: positive when the side of larger x
     moved away from the side of smaller x (the crack is open), negative when the faces passed each other."""
-    n_old = cloning.groups_before.size
+    n_old = cloning.n_old
     clones = np.arange(n_old, cloning.node_parent.size)
     parents = cloning.node_parent[clones]
     # which copy is on the +x side: the one whose elements' centres lie at larger x
