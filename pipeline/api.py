@@ -310,6 +310,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     from tqdm import tqdm
 
     from simulate.boundary import SelectionError, resolve
+    from simulate.cut_stepper import CutError, CuttingStepper, blade_sweep
     from simulate.model import read_model
     from simulate.results import ResultsWriter, partial_digest
     from simulate.kernels.pcg import NON_FINITE
@@ -319,12 +320,9 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     model_path = out_dir / "model.h5"
     target = out_dir / "results.h5"
     partial = out_dir / "results.h5.partial"
-    if scene.blades:
-        # simulate.cut_stepper runs cuts; what the stage writes (one mesh in results.h5, one VTU topology) would
-        # show an uncut body: refuse rather than write outputs that look complete and are not
-        raise InputError(scene.path, "blades", "this version simulates cuts (simulate.cut_stepper) but cannot "
-                         "write their changing topology to results.h5 and the VTU series yet: remove blades to "
-                         "run the scene uncut")
+    if scene.blades and scene.solver.coupling == "hybrid":
+        raise InputError(scene.path, "blades", "cuts under coupling: hybrid are not made yet (the meshless layer "
+                         "is not recomputed across a cut): use solver.coupling: monolithic")
     model_digest = stored_digest(model_path)
     if model_digest is None:
         raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")
@@ -350,6 +348,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     except RuntimeError as exc:
         raise InputError(scene.path, "solver.device" if device is None else "--device", str(exc)) from None
     sim = Simulation(model, boundary, settings, device=dev)
+    run = None  # a cutting run (scene.blades): simulate.cut_stepper.CuttingStepper owns the simulation
+    topology = 0  # the index of the run's current topology (results.h5 /topologies)
     if sim.coupling is not None and settings.corotational and settings.coupling_iterations < 20:
         log(f"simulate: note: hybrid coupling under co-rotation with coupling_iterations "
             f"{settings.coupling_iterations}: in the bar and beams benchmarks 1 per step strayed up to 53% "
@@ -386,14 +386,20 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     elif resume and not partial.is_file() and not empty:
         log(f"simulate: no {partial.name} to resume; starting from step 0")
 
+    def cut_topology():
+        """The checkpoint's view of a cutting run's topology (None while uncut)."""
+        return (topology, run.model.mesh.hexes, run.origin) if run is not None and topology else None
+
     def output(writer, step, t):
+        model_now = run.model if run is not None else model
         u = sim.displacement()
-        sigma = element_stress(model, u, settings.corotational)
+        sigma = element_stress(model_now, u, settings.corotational)
         writer.add_output(step, t, u, sim.velocity(), sigma, von_mises(sigma), sim.external_work,
                           sim.solver_guess(),
                           sim.coupling.correction_field() if sim.coupling is not None and step > 0 else None,
                           prescribed_work=sim.prescribed_work, precision_rung=sim.precision_rung,
-                          coupling=sim.coupling.memory_state() if sim.coupling is not None else None)
+                          coupling=sim.coupling.memory_state() if sim.coupling is not None else None,
+                          topology=cut_topology())
 
     failed: list = []
     policy = settings.on_failure
@@ -403,6 +409,14 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     if resuming:
         writer = ResultsWriter(partial, model, field_dtype, want, resume=True, checkpoint_path=checkpoint_file)
         ck = writer.checkpoint()
+        if ck.topology is not None:  # a cutting run stopped after a cut: its model as the checkpoint has it
+            from simulate.cutting import copied_model
+
+            topology, hexes, origin = ck.topology
+            cut = copied_model(model, hexes, origin)
+            sim = Simulation(cut, resolve(cut.mesh, scene.boundary, cut.lumped_mass()), settings, device=dev)
+            run = CuttingStepper(cut, scene.boundary, settings, blade_sweep(scene.blades), simulation=sim,
+                                 origin=origin)
         sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
                     ck.precision_rung)
         if sim.coupling is not None and ck.coupling is not None:
@@ -413,6 +427,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         writer = ResultsWriter(partial, model, field_dtype, want,
                                overlap=sim.overlap if sim.coupling is not None else None,
                                resume_digest=resumable, checkpoint_path=checkpoint_file)
+    if scene.blades and run is None:
+        run = CuttingStepper(model, scene.boundary, settings, blade_sweep(scene.blades), simulation=sim)
     try:
         if not resuming:
             output(writer, 0, 0.0)
@@ -422,21 +438,31 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         for step in bar:
             stop.raise_if_requested()  # a stop whose first raise a library callback swallowed
             try:
-                stats = sim.step()
+                if run is None:
+                    stats = sim.step()
+                else:
+                    cuts = len(run.events)
+                    stats = run.step()
+                    sim = run.simulation
+                    for event in run.events[cuts:]:
+                        topology = writer.new_topology(run.model, run.origin, event.step, event)
             except FloatingPointError as exc:  # the solver met a non-finite state
                 raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
                                        f"or more damping") from None
+            except CutError as exc:
+                _checkpoint(sim, writer, cut_topology())
+                raise SimulationFailed(f"simulate: step {step}: {exc}") from None
             writer.add_step(stats)
             if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)) \
                     or stats.failure == NON_FINITE:
-                _keep_last_good(sim, writer)
+                _keep_last_good(sim, writer, cut_topology())
                 raise SimulationFailed(f"simulate: diverged at step {step} (t = {stats.time:g} s): "
                                        f"non-finite state; try a smaller solver.dt or more damping")
             if not stats.converged:
                 failed.append(stats)
                 what = _failure_line(stats, settings)
                 if policy == "error":
-                    _keep_last_good(sim, writer)
+                    _keep_last_good(sim, writer, cut_topology())
                     raise SimulationFailed(f"{what}; the state before it is kept in results.h5.partial "
                                            "(change the solver settings and continue with --resume; "
                                            "solver.on_failure: warn runs on)")
@@ -446,7 +472,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             if step % every == 0 or step == settings.steps:
                 output(writer, step, stats.time)  # fields and a checkpoint
             elif scene.output.checkpoint_every and step % scene.output.checkpoint_every == 0:
-                _checkpoint(sim, writer)
+                _checkpoint(sim, writer, cut_topology())
         notes = list(sim.notes)
         for note in notes[:5]:
             log(f"simulate: note: {note}")
@@ -477,7 +503,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         log(f"simulate: stopped; {partial} keeps the last checkpoint (continue with --resume)")
         raise
     with h5py.File(target, "r") as f:
-        n_out = f["fields/step"].shape[0]
+        n_out = f["fields/step"].shape[0] + sum(g["fields/step"].shape[0] for g in f.get("topologies", {}).values())
     log(f"simulate: {settings.steps} steps on {sim.device}, {n_out} output steps -> {target}")
     return target
 
@@ -503,17 +529,17 @@ def _failure_line(stats, settings) -> str:
             f"{stats.residual:.3g} (solver.tolerance {settings.tolerance:g})")
 
 
-def _keep_last_good(sim, writer) -> None:
+def _keep_last_good(sim, writer, topology=None) -> None:
     """Put the state before the failed step into the checkpoint, so the partial file resumes from it."""
     sim.rewind()
-    _checkpoint(sim, writer)
+    _checkpoint(sim, writer, topology)
 
 
-def _checkpoint(sim, writer) -> None:
-    """The simulation's state into the writer's checkpoint (and its sidecar)."""
+def _checkpoint(sim, writer, topology=None) -> None:
+    """The simulation's state into the writer's checkpoint (and its sidecar); ``topology``: a cutting run's."""
     writer.write_checkpoint(sim.step_index, sim.time, sim.external_work, sim.displacement(), sim.velocity(),
                             sim.solver_guess(), sim.prescribed_work, sim.precision_rung,
-                            sim.coupling.memory_state() if sim.coupling is not None else None)
+                            sim.coupling.memory_state() if sim.coupling is not None else None, topology)
 
 
 def _device_name(device) -> str:

@@ -31,8 +31,18 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
     mesh = model.mesh
     fields = set(scene.output.fields)
     with h5py.File(results_path, "r") as f:
-        steps = f["fields/step"][()]
-        times = f["fields/time"][()]
+        # a cutting run's outputs come in topologies: /fields on the model's mesh, then /topologies/<k>/fields
+        # on copies of its nodes (simulate.results); every other run has the first only
+        topologies = [(mesh.nodes, mesh.hexes, mesh.material, mesh.label, mesh.level, f["fields"])]
+        for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
+            g = f["topologies"][name]
+            topologies.append((mesh.nodes[g["origin"][()]], g["hexes"][()], g["material_id"][()], g["label"][()],
+                               g["level"][()], g["fields"]))
+        outputs = [(piece, k) for piece in topologies for k in range(piece[5]["step"].shape[0])]
+        steps = np.concatenate([piece[5]["step"][()] for piece in topologies])
+        times = np.concatenate([piece[5]["time"][()] for piece in topologies])
+        events = ({k: f["topology_events"][k][()] for k in f["topology_events"]} if "topology_events" in f
+                  else None)
         series = {k: f["series"][k][()] for k in f["series"]}
         if "failure" in series:
             series["failure"] = np.array(
@@ -65,44 +75,46 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             overlap = np.zeros(mesh.n_elements, np.int32)
             overlap[f["overlap/elements"][()]] = 1
         with atomic_dir(post_dir) as tmp:
-            for k, (step, t) in enumerate(zip(steps, times, strict=False)):
+            for ((nodes, hexes, material, label, level, fg), k), step, t in zip(outputs, steps, times, strict=True):
                 if not scene.output.vtu:
                     break
-                u = f["fields/displacement"][k]
+                u = fg["displacement"][k]
                 point_data = {"displacement": u}
                 if "velocity" in fields:
-                    point_data["velocity"] = f["fields/velocity"][k]
+                    point_data["velocity"] = fg["velocity"][k]
                 cell_data = {
-                    "material_id": mesh.material.astype(np.int32),
-                    "label": mesh.label.astype(np.int32),
-                    "level": mesh.level.astype(np.int32),
+                    "material_id": material.astype(np.int32),
+                    "label": label.astype(np.int32),
+                    "level": level.astype(np.int32),
                 }
                 if "subdomain" in model.domains:
                     cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
                 if overlap is not None:
                     cell_data["overlap"] = overlap
-                    point_data["efg_correction"] = f["fields/efg_correction"][k]
+                    point_data["efg_correction"] = fg["efg_correction"][k]
                 if "von_mises" in fields:
-                    cell_data["von_mises"] = f["fields/von_mises"][k]
+                    cell_data["von_mises"] = fg["von_mises"][k]
                 if "stress" in fields:
-                    cell_data["stress"] = f["fields/stress"][k]
+                    cell_data["stress"] = fg["stress"][k]
                 name = f"step_{int(step):05d}.vtu"
                 with named(tmp / name):
-                    write_step_vtu(tmp / name, mesh.nodes, mesh.hexes, point_data, cell_data)
+                    write_step_vtu(tmp / name, nodes, hexes, point_data, cell_data)
                 vtus.append(name)
                 pvd_entries.append((float(t), name))
             if vtus:
                 with named(tmp / "results.pvd"):
                     write_pvd(tmp / "results.pvd", pvd_entries)
             pngs = []
-            u_last = f["fields/displacement"][-1]
-            vm_last = f["fields/von_mises"][-1]
+            last_nodes, last_hexes, *_, last = topologies[-1] if topologies[-1][5]["step"].shape[0] else \
+                topologies[-2]
+            u_last = last["displacement"][-1]
+            vm_last = last["von_mises"][-1]
             if scene.output.png:
                 with named(tmp / "von_mises.png"):
                     render_von_mises(
                         tmp / "von_mises.png",
-                        mesh.nodes,
-                        mesh.hexes,
+                        last_nodes,
+                        last_hexes,
                         u_last,
                         vm_last,
                         f"{scene.name}: von Mises at t = {times[-1]:.4g} s",
@@ -170,6 +182,15 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "converged_steps": int(converged.sum()),
             "failed_steps": int((~converged).sum()),
             "failures": failed[:100],
+        },
+        # a cutting run: each cut (simulate.cut_stepper.TopologyEvent) and the topology it left
+        "cutting": None if events is None else {
+            "cuts": int(len(events["step"])),
+            "faces_cut": int(events["faces_cut"].sum()),
+            "nodes_cloned": int(events["nodes_cloned"].sum()),
+            "final_nodes": int(last_nodes.shape[0]),
+            "update_ms_total": float((events["find_ms"] + events["clone_ms"] + events["rebuild_ms"]).sum()),
+            "events": [{k: events[k][i].item() for k in events} for i in range(len(events["step"]))],
         },
         "converged": converged.tolist(),
         "boundary": selection,  #: per boundary/load entry: the nodes (and faces) it selected

@@ -57,13 +57,19 @@ class CutError(ValueError):
 
 
 class CuttingStepper:
+    """``simulation``: an existing Simulation of ``model`` to go on with (else one is made); ``origin``: for a
+    model that is already cut (a resumed run), the node of the uncut model each of its nodes copies."""
+
     def __init__(self, model: Model, conditions: BoundaryConditions, settings: SolverSettings,
-                 sweep: Callable[[float, float], np.ndarray], device: str | None = None):
+                 sweep: Callable[[float, float], np.ndarray], device: str | None = None,
+                 simulation: Simulation | None = None, origin: np.ndarray | None = None):
         self.model = model
         self.conditions = conditions
         self.sweep = sweep
-        self.simulation = Simulation(model, resolve(model.mesh, conditions, model.lumped_mass()), settings,
-                                     device=device)
+        self.simulation = simulation if simulation is not None else Simulation(
+            model, resolve(model.mesh, conditions, model.lumped_mass()), settings, device=device)
+        #: (N,) the node of the uncut model each node is a copy of (the identity before any cut)
+        self.origin = np.arange(model.mesh.n_nodes) if origin is None else np.asarray(origin, np.int64)
         self.events: list[TopologyEvent] = []
         self._faces = cutting.shared_faces(model.mesh.hexes)  #: the current model's shared faces
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
@@ -91,6 +97,7 @@ class CuttingStepper:
         self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
         t_rebuild = time.perf_counter()
         self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
+        self.origin = self.origin[cloning.node_parent]
         self.model = model
         self._faces = cutting.shared_faces(model.mesh.hexes)
         event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,

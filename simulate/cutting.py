@@ -232,10 +232,17 @@ def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 def cut_model(model: Model, cloning: Cloning) -> Model:
     """The model on the cloned connectivity: clones at their parents' rest positions and lattice points."""
+    return copied_model(model, cloning.hexes, cloning.node_parent)
+
+
+def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:
+    """``model`` with the connectivity ``hexes`` over copies of its nodes: node i of the result is node
+    ``origin[i]`` of ``model`` (its rest position and lattice point); a resumed cutting run rebuilds its cut
+    model so from its checkpoint."""
     mesh = model.mesh
-    parent = cloning.node_parent
-    new_mesh = dataclasses.replace(mesh, nodes=mesh.nodes[parent], hexes=cloning.hexes,
-                                   node_grid_index=mesh.node_grid_index[parent])
+    origin = np.asarray(origin, np.int64)
+    new_mesh = dataclasses.replace(mesh, nodes=mesh.nodes[origin], hexes=np.asarray(hexes, np.int32),
+                                   node_grid_index=mesh.node_grid_index[origin])
     return dataclasses.replace(model, mesh=new_mesh)
 
 

@@ -10,6 +10,12 @@
     /overlap/elements (B,) int32, /overlap/nodes (n,) int32, /overlap/interface (n,) bool   hybrid runs
     /fields/efg_correction (K, N, 3)   hybrid runs: what the coupling changed in the step's increment [m]
     /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
+    /topologies/<k>   cutting runs, one group per topology change k = 1, 2, ... (k = 0 is /mesh and /fields):
+                      hexes (E, 8), origin (N_k,) the node of /mesh each node is a copy of (rest position
+                      /mesh/nodes[origin]), material_id, label, level, attrs step (the first step it holds);
+                      fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
+    /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
+                              find_ms, clone_ms, rebuild_ms (simulate.cut_stepper.TopologyEvent)
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished),
            resume_digest (what a partial file may be resumed under: the model, loads, boundary, analysis, dt),
@@ -18,7 +24,7 @@
 The checkpoint is not in this file but beside it, in ``results.checkpoint.h5`` (built in memory, written whole,
 synced, renamed): /checkpoint/{u, v, guess} (float64), coupling/{W, SW} (hybrid memory), attrs step, time,
 external_work, prescribed_work, precision_rung: the last output or checkpoint step (a run stopped by a failed
-solve: the step before it).
+solve: the step before it); a cutting run adds /checkpoint/topology/{hexes, origin} and attrs topology (index).
 
 A run is written as ``results.h5.partial`` (complete = False) and renamed to ``results.h5`` once finished;
 however it stops, ``hexcut simulate --resume`` continues it from its checkpoint. HDF5 writes the partial
@@ -49,6 +55,30 @@ SERIES_FIELDS = tuple(f.name for f in fields(StepStats))
 _FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises")
 
 
+#: /topology_events' columns (simulate.cut_stepper.TopologyEvent's fields), the integer ones
+EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms", "clone_ms", "rebuild_ms")
+_EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes"}
+
+
+def _grow(group, name, shape, dtype, compress=True):
+    """A dataset of ``shape`` rows that grows along its first axis."""
+    opts = {"compression": "gzip", "compression_opts": 1} if compress else {}
+    return group.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype,
+                                chunks=(1,) + shape if shape else (1024,), **opts)
+
+
+def _field_datasets(group, n: int, e: int, field_dtype) -> dict:
+    """The output fields of one topology (n nodes, e elements), empty and growing."""
+    return {
+        "step": _grow(group, "step", (), np.int32, False),
+        "time": _grow(group, "time", (), np.float64, False),
+        "displacement": _grow(group, "displacement", (n, 3), field_dtype),
+        "velocity": _grow(group, "velocity", (n, 3), field_dtype),
+        "stress": _grow(group, "stress", (e, 3, 3), np.float32),
+        "von_mises": _grow(group, "von_mises", (e,), np.float32),
+    }
+
+
 @dataclass(frozen=True, eq=False)
 class Checkpoint:
     step: int
@@ -60,6 +90,8 @@ class Checkpoint:
     prescribed_work: float = 0.0
     precision_rung: int | None = None  #: simulate.simulation.PRECISION_RUNGS index the run stood on (None: unknown)
     coupling: dict | None = None  #: the hybrid coupling's memory (simulate.hybrid.HybridCoupling.memory_state)
+    #: a cutting run's topology at the checkpoint: (index, hexes (E, 8), origin (N,)); None before any cut
+    topology: tuple | None = None
 
 
 _DEFERRED_SIGNALS = {signal.SIGINT, signal.SIGTERM}
@@ -117,7 +149,10 @@ class ResultsWriter:
             self.f = h5py.File(self._io, "r+")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
             self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
-            self._truncate(self.checkpoint().step)
+            self._events = ({k: self.f["topology_events"][k] for k in EVENT_FIELDS}
+                            if "topology_events" in self.f else None)
+            ck = self.checkpoint()
+            self._truncate(ck.step, ck.topology[0] if ck.topology is not None else 0)
             self.f.attrs["inputs_digest"] = inputs_digest
             return
         self.f = h5py.File(self._io, "w")
@@ -132,26 +167,8 @@ class ResultsWriter:
         g.create_dataset("label", data=m.label.astype(np.int32))
         n, e = m.n_nodes, m.n_elements
         fg = self.f.create_group("fields")
-
-        def grow(group, name, shape, dtype, compress=True):
-            opts = {"compression": "gzip", "compression_opts": 1} if compress else {}
-            return group.create_dataset(
-                name,
-                shape=(0,) + shape,
-                maxshape=(None,) + shape,
-                dtype=dtype,
-                chunks=(1,) + shape if shape else (1024,),
-                **opts,
-            )
-
-        self._d = {
-            "step": grow(fg, "step", (), np.int32, False),
-            "time": grow(fg, "time", (), np.float64, False),
-            "displacement": grow(fg, "displacement", (n, 3), field_dtype),
-            "velocity": grow(fg, "velocity", (n, 3), field_dtype),
-            "stress": grow(fg, "stress", (e, 3, 3), np.float32),
-            "von_mises": grow(fg, "von_mises", (e,), np.float32),
-        }
+        grow = _grow
+        self._d = _field_datasets(fg, n, e, field_dtype)
         if overlap is not None:
             og = self.f.create_group("overlap")
             og.create_dataset("elements", data=overlap.elements.astype(np.int32))
@@ -169,6 +186,32 @@ class ResultsWriter:
             "failure": h5py.string_dtype(),
         }
         self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
+        self._events = None  #: the topology events' datasets, made at the first cut
+        self._field_dtype = field_dtype
+
+    @_deferring_signals
+    def new_topology(self, model: Model, origin: np.ndarray, step: int, event) -> int:
+        """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies);
+        ``event`` (simulate.cut_stepper.TopologyEvent) goes into /topology_events. Returns the topology's index."""
+        top = self.f.require_group("topologies")
+        k = len(top) + 1
+        g = top.create_group(str(k))
+        m = model.mesh
+        g.create_dataset("hexes", data=m.hexes.astype(np.int32))
+        g.create_dataset("origin", data=np.asarray(origin, np.int64))
+        g.create_dataset("material_id", data=m.material.astype(np.int32))
+        g.create_dataset("label", data=m.label.astype(np.int32))
+        g.create_dataset("level", data=m.level.astype(np.int8))
+        g.attrs["step"] = int(step)
+        self._d = _field_datasets(g.create_group("fields"), m.n_nodes, m.n_elements, self._field_dtype)
+        if self._events is None:
+            eg = self.f.create_group("topology_events")
+            self._events = {name: eg.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(256,),
+                                                    dtype=np.int64 if name in _EVENT_INTS else np.float64)
+                            for name in EVENT_FIELDS}
+        for name in EVENT_FIELDS:
+            self._append(self._events[name], getattr(event, name))
+        return k
 
     @staticmethod
     def _append(d, value) -> None:
@@ -176,13 +219,27 @@ class ResultsWriter:
         d.resize(k + 1, axis=0)
         d[k] = value
 
-    def _truncate(self, step: int) -> None:
-        keep_f = int(np.count_nonzero(self._d["step"][()] <= step))
-        for d in self._d.values():
-            d.resize(keep_f, axis=0)
+    def _truncate(self, step: int, topology: int = 0) -> None:
+        """Back to the checkpoint at ``step`` of topology ``topology``: later outputs, series rows, topologies
+        and topology events go."""
+        if "topologies" in self.f:
+            top = self.f["topologies"]
+            for name in [n for n in top if int(n) > topology]:
+                del top[name]
+            if len(top):
+                self._d = {k: v for k, v in top[str(len(top))]["fields"].items()}
+        groups = [self.f["fields"]] + ([self.f["topologies"][n]["fields"] for n in self.f["topologies"]]
+                                       if "topologies" in self.f else [])
+        for g in groups:
+            keep_f = int(np.count_nonzero(g["step"][()] <= step))
+            for d in g.values():
+                d.resize(keep_f, axis=0)
         keep_s = int(np.count_nonzero(self._s["step"][()] <= step))
         for d in self._s.values():
             d.resize(keep_s, axis=0)
+        if self._events is not None:  # event k made topology k
+            for d in self._events.values():
+                d.resize(min(topology, d.shape[0]), axis=0)
 
     @_deferring_signals
     def add_output(
@@ -199,6 +256,7 @@ class ResultsWriter:
         prescribed_work: float = 0.0,
         precision_rung: int = 0,
         coupling: dict | None = None,
+        topology: tuple | None = None,
     ) -> None:
         for name, value in (
             ("step", step),
@@ -211,7 +269,8 @@ class ResultsWriter:
             self._append(self._d[name], value)
         if "efg_correction" in self._d:
             self._append(self._d["efg_correction"], np.zeros_like(u) if efg_correction is None else efg_correction)
-        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, precision_rung, coupling)
+        self.write_checkpoint(step, time, external_work, u, v, guess, prescribed_work, precision_rung, coupling,
+                              topology)
 
     @_deferring_signals
     def write_checkpoint(
@@ -225,8 +284,10 @@ class ResultsWriter:
         prescribed_work: float = 0.0,
         precision_rung: int = 0,
         coupling: dict | None = None,
+        topology: tuple | None = None,
     ) -> None:
-        """Replace the checkpoint: the state a resumed run starts from."""
+        """Replace the checkpoint: the state a resumed run starts from (``topology``: a cutting run's
+        (index, hexes, origin))."""
         self.f.flush()  # the results up to this step are on disk (whole) before the checkpoint that points at them
         buf = io.BytesIO()
         with h5py.File(buf, "w") as f:  # built in memory: HDF5 itself never meets a failing disk
@@ -239,6 +300,10 @@ class ResultsWriter:
             c.attrs["precision_rung"] = int(precision_rung)
             for name, value in (coupling or {}).items():
                 c.create_dataset(f"coupling/{name}", data=np.asarray(value, dtype=np.float64))
+            if topology is not None:
+                c.attrs["topology"] = int(topology[0])
+                c.create_dataset("topology/hexes", data=np.asarray(topology[1], np.int32))
+                c.create_dataset("topology/origin", data=np.asarray(topology[2], np.int64))
         _replace_synced(self.checkpoint_path, buf.getbuffer())
 
     @_deferring_signals
@@ -284,6 +349,8 @@ def _checkpoint_of(c) -> Checkpoint:
         prescribed_work=float(c.attrs.get("prescribed_work", 0.0)),
         precision_rung=int(c.attrs["precision_rung"]) if "precision_rung" in c.attrs else None,
         coupling={k: v[()] for k, v in c["coupling"].items()} if "coupling" in c else None,
+        topology=(int(c.attrs["topology"]), c["topology/hexes"][()], c["topology/origin"][()])
+        if "topology" in c else None,
     )
 
 

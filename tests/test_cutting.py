@@ -390,3 +390,89 @@ def test_an_octree_keeps_a_blades_path_at_level_0_so_the_scripted_cut_goes_throu
         assert run.step().converged
         assert run.check() == []
     assert sum(e.faces_cut for e in run.events) > 0 and _pieces(run.model) == 1
+
+
+GUILLOTINE_SCENE = """
+name: guillotine
+volume: {phantom: block, size: [8, 3, 3], spacing: [0.01, 0.01, 0.01]}
+materials: {1: {name: a, E: 1.0e6, nu: 0.3, density: 1000.0}}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+solver: {analysis: dynamic, dt: 0.05, steps: 8, device: cpu, precision: float64}
+output: {every: 2}
+blades:
+  - name: guillotine           # a horizontal edge across the bar (y -1 .. 3 cm) coming down at x = 3.5 cm
+    edge: [[0, -0.01, 0], [0, 0.03, 0]]
+    keyframes:
+      - {time: 0.0, position: [0.035, 0.0, 0.03]}
+      - {time: 0.2, position: [0.035, 0.0, -0.02]}
+"""
+
+
+def _guillotine(tmp_path):
+    path = tmp_path / "guillotine.yaml"
+    path.write_text(GUILLOTINE_SCENE)
+    return path
+
+
+def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_path):
+    import json
+
+    import h5py
+    import meshio
+
+    from pipeline.cli import main
+
+    out = tmp_path / "out"
+    assert main(["run", str(_guillotine(tmp_path)), "--out", str(out), "--no-progress"]) == 0
+    with h5py.File(out / "results.h5") as f:
+        n0 = f["mesh/nodes"].shape[0]
+        events = {k: f["topology_events"][k][()] for k in f["topology_events"]}
+        cuts = len(events["step"])
+        assert cuts >= 2 and len(f["topologies"]) == cuts  # the blade passes the bar in several steps
+        assert events["faces_cut"].sum() == 9 and events["nodes_cloned"].sum() == 16  # cut through, once
+        last = f["topologies"][str(cuts)]
+        assert last["origin"].shape[0] == n0 + 16 and last["fields/displacement"].shape[1] == n0 + 16
+        steps = np.concatenate([f["fields/step"][()]] + [f["topologies"][k]["fields/step"][()] for k in
+                                                         sorted(f["topologies"], key=int)])
+        assert steps.tolist() == [0, 2, 4, 6, 8]
+        u_last = last["fields/displacement"][-1]
+        origin = last["origin"][()]
+    # the VTU of each output has that output's topology; the free end has fallen, the held one has not
+    report = json.loads((out / "report.json").read_text())
+    assert report["cutting"]["cuts"] == cuts and report["cutting"]["final_nodes"] == n0 + 16
+    vtus = report["outputs"]["vtu"]
+    assert len(vtus) == 5
+    counts = [meshio.read(out / "post" / v).points.shape[0] for v in vtus]
+    assert counts[0] == n0 and counts[-1] == n0 + 16 and counts == sorted(counts)
+    mesh = meshio.read(out / "post" / vtus[-1])
+    assert np.array_equal(mesh.points, meshio.read(out / "post" / vtus[0]).points[origin])
+    hexes = mesh.cells_dict["hexahedron"]
+    beyond = mesh.points[hexes].mean(axis=1)[:, 0] > 0.035  # the elements past the cut plane
+    free, held = np.unique(hexes[beyond]), np.unique(hexes[~beyond])
+    assert not np.intersect1d(free, held).size  # the pieces share no node
+    assert u_last[free, 2].mean() < -0.05 and abs(u_last[held, 2]).max() < 0.01  # one falls, one hangs
+
+
+def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
+    import h5py
+
+    from conftest import interrupt_simulation_at
+    from pipeline.cli import main
+
+    scene = _guillotine(tmp_path)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    restore = interrupt_simulation_at(monkeypatch, 6)  # Ctrl-C after step 6: the last checkpoint holds the cuts
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    restore()
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
+        assert sorted(a["topologies"]) == sorted(b["topologies"])
+        for k in a["topologies"]:
+            for name in ("hexes", "origin", "fields/step", "fields/displacement", "fields/velocity"):
+                assert np.array_equal(a["topologies"][k][name][()], b["topologies"][k][name][()]), (k, name)
+        for name in ("step", "faces_cut", "nodes_cloned"):
+            assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
+        for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
+            assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
