@@ -10,7 +10,9 @@ import numpy as np
 
 from pipeline.artifacts import atomic_dir, named, write_json
 from postprocess.render import plot_series, render_von_mises
-from postprocess.vtu import write_pvd, write_step_vtu
+from postprocess.vtu import write_polygons_vtp, write_pvd, write_step_vtu
+from simulate.blades import swept_triangles
+from simulate.cutting import crack_faces
 from simulate.model import read_model
 
 
@@ -34,11 +36,15 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         # a cutting run's outputs come in topologies: /fields on the model's mesh, then /topologies/<k>/fields
         # on copies of its nodes (simulate.results); every other run has the first only
         topologies = [(mesh.nodes, mesh.hexes, mesh.material, mesh.label, mesh.level, f["fields"])]
+        cracks = [None]  # per topology, the crack's faces (both sides; simulate.cutting.crack_faces)
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
-            topologies.append((mesh.nodes[g["origin"][()]], g["hexes"][()], g["material_id"][()], g["label"][()],
+            origin = g["origin"][()]
+            topologies.append((mesh.nodes[origin], g["hexes"][()], g["material_id"][()], g["label"][()],
                                g["level"][()], g["fields"]))
+            cracks.append(crack_faces(mesh.hexes, topologies[-1][1], origin))
         outputs = [(piece, k) for piece in topologies for k in range(piece[5]["step"].shape[0])]
+        crack_of = [c for piece, c in zip(topologies, cracks, strict=True) for _ in range(piece[5]["step"].shape[0])]
         steps = np.concatenate([piece[5]["step"][()] for piece in topologies])
         times = np.concatenate([piece[5]["time"][()] for piece in topologies])
         events = ({k: f["topology_events"][k][()] for k in f["topology_events"]} if "topology_events" in f
@@ -69,7 +75,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             )
         }
         selection = json.loads(_attr(f, "boundary_selection") or "[]")
-        vtus, pvd_entries = [], []
+        vtus, pvd_entries, cut_vtps, blade_vtps = [], [], [], []
         overlap = None
         if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
             overlap = np.zeros(mesh.n_elements, np.int32)
@@ -101,6 +107,21 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                     write_step_vtu(tmp / name, nodes, hexes, point_data, cell_data)
                 vtus.append(name)
                 pvd_entries.append((float(t), name))
+                crack = crack_of[len(vtus) - 1]
+                if scene.blades:  # the crack so far (rest positions, displacement as point data) ...
+                    cut_name = f"cut_{int(step):05d}.vtp"
+                    with named(tmp / cut_name):
+                        write_polygons_vtp(tmp / cut_name, nodes, crack if crack is not None else
+                                           np.zeros((0, 4), np.int64), {"displacement": u})
+                    cut_vtps.append(cut_name)
+                    # ... and what the blades swept since the output before (world coordinates)
+                    t_before = float(times[len(vtus) - 2]) if len(vtus) > 1 else float(t)
+                    swept = np.concatenate([swept_triangles(b, t_before, float(t)) for b in scene.blades])
+                    blade_name = f"blade_{int(step):05d}.vtp"
+                    with named(tmp / blade_name):
+                        write_polygons_vtp(tmp / blade_name, swept.reshape(-1, 3),
+                                           np.arange(swept.shape[0] * 3).reshape(-1, 3))
+                    blade_vtps.append(blade_name)
             if vtus:
                 with named(tmp / "results.pvd"):
                     write_pvd(tmp / "results.pvd", pvd_entries)
@@ -202,6 +223,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "post_dir": str(post_dir),
             "vtu": vtus,
             "pvd": "results.pvd" if vtus else None,
+            "cut_vtp": cut_vtps,  # a cutting run: the crack's faces per output step (post/cut_NNNNN.vtp)
+            "blade_vtp": blade_vtps,  # and the surface the blades swept since the output before
             "png": pngs,
             "results_h5": str(results_path),
         },

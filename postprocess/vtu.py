@@ -33,3 +33,20 @@ def write_pvd(path: Path, entries: list[tuple[float, str]]) -> None:
     for t, name in entries:
         ET.SubElement(coll, "DataSet", timestep=repr(float(t)), group="", part="0", file=name)
     ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
+
+
+def write_polygons_vtp(path: Path, points: np.ndarray, polygons: np.ndarray, point_data: dict | None = None) -> None:
+    """A VTP of polygons (each row of ``polygons`` the point ids of one, all of one size) with point data
+    (pyvista; meshio writes no PolyData)."""
+    import pyvista as pv
+
+    polygons = np.asarray(polygons, dtype=np.int64)
+    if polygons.size:
+        faces = np.hstack([np.full((len(polygons), 1), polygons.shape[1]), polygons]).ravel()
+        mesh = pv.PolyData(np.asarray(points, dtype=np.float64), faces)
+    else:  # the points alone (PolyData(points) would make a vertex cell of each)
+        mesh = pv.PolyData()
+        mesh.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    for name, value in (point_data or {}).items():
+        mesh.point_data[name] = np.asarray(value)
+    mesh.save(path, binary=True)

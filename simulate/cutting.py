@@ -246,6 +246,23 @@ def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:
     return dataclasses.replace(model, mesh=new_mesh)
 
 
+def crack_faces(original_hexes: np.ndarray, hexes: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """(C, 4) the crack's faces in a cut mesh, outward ordered, both sides: the faces of ``hexes`` on the
+    surface whose nodes' origins (``origin``: the node of the uncut mesh each node copies) make a face two
+    elements of ``original_hexes`` shared."""
+    from simulate.boundary import boundary_faces
+
+    surface = boundary_faces(np.asarray(hexes, np.int64))
+    inner = np.sort(shared_faces(original_hexes).nodes, axis=1)
+    if surface.shape[0] == 0 or inner.shape[0] == 0:
+        return np.zeros((0, 4), np.int64)
+    mapped = np.sort(np.asarray(origin, np.int64)[surface], axis=1)
+    both = np.concatenate([inner, mapped])
+    dims = both.max(axis=0) + 1
+    was_inner = np.isin(np.ravel_multi_index(mapped.T, dims), np.ravel_multi_index(inner.T, dims))
+    return surface[was_inner]
+
+
 def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,
                    rtol: float = 1e-12) -> list[str]:
     """What is wrong with a (cut) model's topology; empty when nothing is.

@@ -452,6 +452,26 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
     free, held = np.unique(hexes[beyond]), np.unique(hexes[~beyond])
     assert not np.intersect1d(free, held).size  # the pieces share no node
     assert u_last[free, 2].mean() < -0.05 and abs(u_last[held, 2]).max() < 0.01  # one falls, one hangs
+    # the crack per output (both sides of the 9 faces once through) and the blade's sweep between outputs
+    import vtk
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    def polydata(name):
+        r = vtk.vtkXMLPolyDataReader()
+        r.SetFileName(str(out / "post" / name))
+        r.Update()
+        return r.GetOutput()
+
+    assert len(report["outputs"]["cut_vtp"]) == len(report["outputs"]["blade_vtp"]) == 5
+    crack = polydata(report["outputs"]["cut_vtp"][-1])
+    assert crack.GetNumberOfPolys() == 2 * 9 and crack.GetNumberOfPoints() == n0 + 16
+    assert polydata(report["outputs"]["cut_vtp"][0]).GetNumberOfPolys() == 0
+    area = 0.0
+    for name in report["outputs"]["blade_vtp"]:
+        tri = polydata(name)
+        pts = vtk_to_numpy(tri.GetPoints().GetData()).reshape(-1, 3, 3) if tri.GetNumberOfPoints() else []
+        area += sum(0.5 * np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0])) for t in pts)
+    assert abs(area - 0.04 * 0.05) <= 1e-12  # the 4 cm edge came down 5 cm
 
 
 def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
