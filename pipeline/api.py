@@ -320,9 +320,6 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     model_path = out_dir / "model.h5"
     target = out_dir / "results.h5"
     partial = out_dir / "results.h5.partial"
-    if scene.blades and scene.solver.coupling == "hybrid":
-        raise InputError(scene.path, "blades", "cuts under coupling: hybrid are not made yet (the meshless layer "
-                         "is not recomputed across a cut): use solver.coupling: monolithic")
     model_digest = stored_digest(model_path)
     if model_digest is None:
         raise InputError(model_path, "model.h5", "missing or incomplete: run `hexcut mesh` first")

@@ -484,23 +484,6 @@ def test_a_bad_blade_through_the_cli_exits_2_with_one_line(case, tmp_path, capsy
     assert not out.exists()
 
 
-def test_blades_under_the_hybrid_coupling_are_refused_before_any_result(tmp_path, capsys):
-    # the meshless layer is not recomputed across a cut yet: one line, and no results
-    from pipeline.cli import EXIT_INPUT, main
-
-    data = copy.deepcopy(SCENE)
-    data["blades"] = [copy.deepcopy(SCALPEL)]
-    data["solver"]["coupling"] = "hybrid"
-    path = tmp_path / "scene.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    out = tmp_path / "out"
-    rc = main(["run", str(path), "--out", str(out), "--no-progress"])
-    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("Warp CUDA warning")]
-    assert rc == EXIT_INPUT and len(err) == 1, err
-    assert f"{path}: blades: " in err[0] and "coupling: hybrid" in err[0]
-    assert not (out / "results.h5").exists() and not (out / "results.h5.partial").exists()
-
-
 def test_a_blade_that_never_meets_the_object_is_named_in_a_warning(tmp_path):
     from pipeline.api import mesh_stage, preprocess_stage
 

@@ -496,3 +496,61 @@ def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_pa
             assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
         for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
             assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
+
+
+def test_a_cut_through_a_material_interface_lengthens_the_meshless_distances_and_keeps_the_shape_functions():
+    # a bar of two materials meeting at x = 4 cm (between voxel columns 3 and 4); the cut plane y = 1.5 cm
+    # runs from x = 1 to 7 cm over the upper half of the height, across the interface and its overlap
+    from scipy.sparse.csgraph import dijkstra
+
+    from simulate import meshless
+    from simulate.overlap import build_overlap
+
+    labels = np.ones((8, 4, 4), np.int32)
+    labels[4:] = 2
+    model = _bar(labels=labels)
+    y0 = 0.015
+    tri = np.array([[[0.01, y0, 0.015], [0.07, y0, 0.015], [0.07, y0, 0.1]],
+                    [[0.01, y0, 0.015], [0.07, y0, 0.1], [0.01, y0, 0.1]]])
+    _, cloning, cut = _cut(model, tri)
+    assert cloning.n_clones > 0
+
+    def distances(m):
+        ov = build_overlap(m, 2)
+        hexes = np.searchsorted(ov.nodes, m.mesh.hexes[ov.elements])
+        indptr, indices, weights = meshless.element_graph(hexes, m.mesh.nodes[ov.nodes], ov.m)
+        G = sparse.csr_matrix((weights, indices, indptr), shape=(ov.n, ov.n))
+        return ov, dijkstra(G, directed=False)
+
+    before, D0 = distances(model)
+    after, D1 = distances(cut)
+    # two nodes facing each other across the crack, off the crack's plane, at the interface's x
+    X = model.mesh.nodes
+    a = np.flatnonzero(np.all(np.isclose(X, [0.035, y0 - 0.01, 0.035]), axis=1))[0]  # on the top face, 2 cm
+    b = np.flatnonzero(np.all(np.isclose(X, [0.035, y0 + 0.01, 0.035]), axis=1))[0]  # above the crack's front
+    ia, ib = np.searchsorted(before.nodes, [a, b])
+    ja, jb = np.searchsorted(after.nodes, [a, b])  # the uncloned nodes keep their ids
+    assert D1[ja, jb] > 2.0 * D0[ia, ib], (D0[ia, ib], D1[ja, jb])  # around the crack's front now
+    # the cut overlap's shape functions: a partition of unity that reproduces linear fields
+    Xa = cut.mesh.nodes[after.nodes]
+    assert np.abs(after.E @ np.ones(after.n) - 1.0).max() <= 1e-10
+    assert np.abs(after.E @ Xa - Xa).max() <= 1e-10 * np.abs(Xa).max()
+
+
+def test_a_hybrid_run_goes_on_through_a_cut_across_the_interface():
+    from simulate.cut_stepper import CuttingStepper
+
+    labels = np.ones((8, 3, 3), np.int32)
+    labels[4:] = 2
+    model = _bar(labels=labels)
+    plane = _plane_x(0.045, (-1.0, 0.015), (-1.0, 1.0))  # a partial cut inside the overlap, on its stiff side
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", dt=0.01, steps=4, tolerance=1e-10, precision="float64",
+                              coupling="hybrid", corotational=False)
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    for _ in range(4):
+        assert run.step().converged
+        assert run.check() == []
+    assert run.simulation.coupling is not None and run.events[0].nodes_cloned == 2 * 4
+    assert set(run.simulation.overlap.nodes.tolist()) & set(range(model.mesh.n_nodes, run.model.mesh.n_nodes))
