@@ -145,6 +145,7 @@ class ResultsWriter:
             Path(checkpoint_path) if checkpoint_path is not None else self.path.with_name("results.checkpoint.h5")
         )
         self._io = JournaledFile(self.path, create=not resume)
+        self._field_dtype = field_dtype  #: of the fields of topologies a cutting run adds
         if resume:
             self.f = h5py.File(self._io, "r+")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
@@ -187,7 +188,6 @@ class ResultsWriter:
         }
         self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
         self._events = None  #: the topology events' datasets, made at the first cut
-        self._field_dtype = field_dtype
 
     @_deferring_signals
     def new_topology(self, model: Model, origin: np.ndarray, step: int, event) -> int:
@@ -203,7 +203,10 @@ class ResultsWriter:
         g.create_dataset("label", data=m.label.astype(np.int32))
         g.create_dataset("level", data=m.level.astype(np.int8))
         g.attrs["step"] = int(step)
-        self._d = _field_datasets(g.create_group("fields"), m.n_nodes, m.n_elements, self._field_dtype)
+        fg = g.create_group("fields")
+        self._d = _field_datasets(fg, m.n_nodes, m.n_elements, self._field_dtype)
+        if "efg_correction" in self.f["fields"]:  # a hybrid run: the coupling's correction on this topology too
+            self._d["efg_correction"] = _grow(fg, "efg_correction", (m.n_nodes, 3), self._field_dtype)
         if self._events is None:
             eg = self.f.create_group("topology_events")
             self._events = {name: eg.create_dataset(name, shape=(0,), maxshape=(None,), chunks=(256,),
