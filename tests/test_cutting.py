@@ -554,3 +554,65 @@ def test_a_hybrid_run_goes_on_through_a_cut_across_the_interface():
         assert run.check() == []
     assert run.simulation.coupling is not None and run.events[0].nodes_cloned == 2 * 4
     assert set(run.simulation.overlap.nodes.tolist()) & set(range(model.mesh.n_nodes, run.model.mesh.n_nodes))
+
+
+_OCTREE_LABELS = None
+
+
+def _octree_labels():
+    global _OCTREE_LABELS
+    if _OCTREE_LABELS is None:
+        rng = np.random.default_rng(7)
+        lab = np.ones((12, 8, 8), np.int32)
+        lab[:, :, 4:] = 2
+        lab[3:9, 2:6, 2:6] = np.where(rng.random((6, 4, 4)) < 0.5, 3, lab[3:9, 2:6, 2:6])  # a speckled inclusion
+        _OCTREE_LABELS = lab
+    return _OCTREE_LABELS
+
+
+def test_two_hundred_random_blade_paths_through_a_heterogeneous_octree_keep_it_valid_and_bounded():
+    # seeded (derandomised) hypothesis: a straight edge on two random poses (position and turn) sweeps a small
+    # octree of three materials (contrast 1e3) held at x-min, dynamic and co-rotational, for 3 steps; the octree
+    # keeps the path at level 0 (as the mesh stage does); after every step: the validator passes, the state is
+    # finite, kinetic + elastic energy stay below the work put in, and every solve converged
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from simulate.blades import Blade, Keyframe, swept_voxels
+    from simulate.cut_stepper import CuttingStepper
+    from simulate.octree import octree_hex_mesh
+
+    lab = _octree_labels()
+    mats = (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e7, 0.45, 1200.0),
+            Material("c", 3, 1e8, 0.3, 1500.0))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    solver = SolverSettings(analysis="dynamic", corotational=True, dt=0.01, steps=3, tolerance=1e-8,
+                            precision="float64", preconditioner="multigrid", rayleigh_alpha=0.5)
+    coord = st.floats(-0.01, 0.13)
+    pos = st.tuples(coord, st.floats(-0.01, 0.09), st.floats(-0.01, 0.09))
+    turn = st.tuples(*[st.floats(-0.8, 0.8)] * 3)
+    cuts = []  # faces cut per example: the paths must mostly meet the body for the test to mean something
+
+    @settings(max_examples=200, deadline=None, derandomize=True, database=None)
+    @given(length=st.floats(0.01, 0.05), p0=pos, p1=pos, r0=turn, r1=turn)
+    def one(length, p0, p1, r0, r1):
+        if np.linalg.norm(np.subtract(p1, p0)) < 1e-3 and np.linalg.norm(np.subtract(r1, r0)) < 1e-3:
+            return  # a blade at rest sweeps nothing
+        blade = Blade("b", ((0.0, 0.0, 0.0), (0.0, 0.0, length)), (Keyframe(0.0, p0, r0), Keyframe(0.03, p1, r1)))
+        refine = swept_voxels(blade, lab.shape, np.zeros(3), np.full(3, H), np.eye(3), margin=2)
+        om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2, refine=refine)
+        model = Model(om.mesh, mats, constraints=om.constraints)
+        from simulate.blades import swept_triangles
+
+        run = CuttingStepper(model, bc, solver, lambda t0, t1: swept_triangles(blade, t0, t1), device="cpu")
+        for _ in range(3):
+            stats = run.step()
+            assert stats.converged, stats.failure
+            assert run.check() == []
+            assert np.isfinite(run.simulation.displacement()).all()
+            energy = stats.kinetic_energy + stats.elastic_energy
+            assert energy <= stats.external_work + 1e-9 * max(abs(stats.external_work), 1e-12)
+        cuts.append(sum(e.faces_cut for e in run.events))
+
+    one()
+    assert len(cuts) >= 150 and np.count_nonzero(cuts) >= 0.5 * len(cuts), (len(cuts), np.count_nonzero(cuts))
