@@ -23,6 +23,7 @@ import numpy as np
 from simulate import cutting
 from simulate.boundary import BoundaryConditions, resolve
 from simulate.model import Model
+from simulate.pieces import find_pieces, hold_report
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation, StepStats
 
@@ -54,6 +55,20 @@ def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -
 
 class CutError(ValueError):
     """A cut this version cannot make (a coarse element on the blade's path)."""
+
+
+def _refuse_unheld_pieces(model: Model, boundary, step: int) -> None:
+    """A static analysis has no answer for a piece the cut freed that nothing holds: say which, before the
+    run takes the cut (a dynamic run lets it move, falling under gravity)."""
+    pieces = find_pieces(model.mesh, model.constraints)
+    report = hold_report(pieces, model.mesh, boundary.free_mask)
+    bad = np.flatnonzero(~report.held)
+    if bad.size:
+        k = int(bad[0])
+        lo, hi = (", ".join(f"{v:.4g}" for v in b[k]) for b in (pieces.lo, pieces.hi))
+        raise CutError(f"the cut before step {step} leaves piece {k + 1} of {pieces.count} ({int(pieces.elements[k])} "
+                       f"elements, bounding box [{lo}]..[{hi}] m) {report.status(k)} by the boundary conditions: a "
+                       "static analysis has no unique answer for it; hold it, or run analysis: dynamic")
 
 
 class CuttingStepper:
@@ -94,6 +109,8 @@ class CuttingStepper:
         model = cutting.cut_model(self.model, cloning)
         t_clone = time.perf_counter()
         boundary = resolve(model.mesh, self.conditions, model.lumped_mass())
+        if sim.settings.analysis == "static":
+            _refuse_unheld_pieces(model, boundary, sim.step_index + 1)
         self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
         t_rebuild = time.perf_counter()
         self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)

@@ -616,3 +616,17 @@ def test_two_hundred_random_blade_paths_through_a_heterogeneous_octree_keep_it_v
 
     one()
     assert len(cuts) >= 150 and np.count_nonzero(cuts) >= 0.5 * len(cuts), (len(cuts), np.count_nonzero(cuts))
+
+
+def test_a_static_cut_that_frees_a_piece_nothing_holds_is_refused_naming_it():
+    from simulate.cut_stepper import CutError, CuttingStepper
+
+    model = _bar(8, 3, 3)
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="static", dt=1.0, steps=2, precision="float64")
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: _plane_x(0.045) if t0 == 1.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    assert run.step().converged
+    with pytest.raises(CutError, match=r"piece 2 of 2 \(27 elements.*unheld by the boundary conditions"):
+        run.step()
+    assert run.model.mesh.n_nodes == model.mesh.n_nodes  # the cut was not taken
