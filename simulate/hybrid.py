@@ -118,7 +118,7 @@ class HybridCoupling:
         """out = (A_II^-1 (b_I - A_IG x_G), x_G): every domain in one PCG launch, the interface held;
         out's interior is the warm start."""
         s, k, dev = self.sim, self.sim.k, self.sim.device
-        s._A(x_gamma, self._Az)
+        s.step_operator(x_gamma, self._Az)
         wp.copy(self._rhs, b)
         wp.launch(k.lift_rhs, dim=s.n_nodes, device=dev, inputs=[self._rhs, self._Az, self.domain_mask])
         wp.launch(k.masked_copy, dim=s.n_nodes, device=dev, inputs=[out, self.domain_mask, self._yd])
@@ -131,7 +131,7 @@ class HybridCoupling:
     def _response(self, z: wp.array) -> np.ndarray:
         """S d from the domains' response z to interface values d under zero load: (A z)_G."""
         s = self.sim
-        s._A(z, self._r)
+        s.step_operator(z, self._r)
         return self._r.numpy().astype(np.float64).reshape(-1)[self.gamma_dofs]
 
     def _scatter(self, d: np.ndarray) -> np.ndarray:
@@ -142,7 +142,7 @@ class HybridCoupling:
     def _interface_residual(self, b: wp.array, y: wp.array) -> np.ndarray:
         """(b - A y) on the interface DoFs, (n_G,) float64."""
         s, k = self.sim, self.sim.k
-        s._A(y, self._r)
+        s.step_operator(y, self._r)
         wp.launch(k.residual_of, dim=s.n_nodes, device=s.device, inputs=[b, self._r, self.gamma_mask])
         return self._r.numpy().astype(np.float64).reshape(-1)[self.gamma_dofs]
 
@@ -265,7 +265,8 @@ class HybridCoupling:
         # the memory noise (a 5,000-step run of the beams diverged that way). The loads in b's units:
         # the step's impulse dt f_ext (dynamic; f_ext static) plus the prescribed motion's A g.
         f_ext = float(np.sqrt(wp.utils.array_inner(s.f_ext, s.f_ext)))
-        loads = (s.settings.dt * f_ext if s.dynamic else f_ext) + float(np.sqrt(wp.utils.array_inner(s._Ag, s._Ag)))
+        lift = s.prescribed_load
+        loads = (s.settings.dt * f_ext if s.dynamic else f_ext) + float(np.sqrt(wp.utils.array_inner(lift, lift)))
         floor = max(tol, min(1e-6, self.tolerance)) * loads / b_norm
         # the memory's pairs must be exact: the responses are solved tighter than the step (float64)
         tight = min(tol, 1e-12) if s.np_dtype == np.float64 else tol

@@ -345,6 +345,16 @@ class Simulation:
         self._A.apply(self.vec3_array(x), out)
         return out.numpy()
 
+    @property
+    def step_operator(self) -> WarpedStiffnessOperator:
+        """The step's float64 operator on the independent DoFs (what the step's solves invert)."""
+        return self._A
+
+    @property
+    def prescribed_load(self) -> wp.array:
+        """A g of the step: what the prescribed motion g puts on the free DoFs (the right-hand side's lift)."""
+        return self._Ag
+
     def operator(self, mask: wp.array) -> WarpedStiffnessOperator:
         """The step's float64 operator restricted to the DoFs of ``mask`` (the hybrid's domain operator)."""
         return WarpedStiffnessOperator(self.ops, mask)
