@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
-.PHONY: help demo test lint bench bench-gpu bench-coupling mni152 scenes clean distclean FORCE
+.PHONY: help demo test lint bench bench-gpu bench-coupling mni152 armadillo scenes clean distclean FORCE
 .DEFAULT_GOAL := help
 
 help:
@@ -18,6 +18,7 @@ help:
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
 	@echo "  make bench-coupling  hybrid vs monolithic (error, time), 5,000-step stability, overlap set-up (CPU, ~1 h)"
 	@echo "  make mni152     real segmentation: MNI152 tissue templates (from nilearn) -> labels -> indentation run"
+	@echo "  make armadillo  the Stanford Armadillo (Debian libcgal-demo, apt-get download) in 3 materials -> a cutting run"
 	@echo "  make scenes     run every scene in workflows/scenes into runs/<file name>/ (make -j for a batch)"
 	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
 	@echo "The first target that needs it creates $(VENV) from requirements-test.txt (pinned)."
@@ -51,6 +52,16 @@ workflows/data/mni152_tissues.nii.gz: workflows/mni152.py $(STAMP)
 mni152: workflows/data/mni152_tissues.nii.gz
 	$(PY) -m pipeline run workflows/scenes/mni152.yaml
 
+# the Stanford Armadillo (Figure 12) from Debian's libcgal-demo: downloaded with apt (no root), voxelised with VTK
+workflows/data/libcgal-demo.deb:
+	mkdir -p workflows/data && cd workflows/data && apt-get download libcgal-demo && mv libcgal-demo_*.deb libcgal-demo.deb
+
+workflows/data/armadillo_labels.nii.gz: workflows/armadillo.py workflows/data/libcgal-demo.deb $(STAMP)
+	$(PY) -m workflows.armadillo --deb workflows/data/libcgal-demo.deb --out $@
+
+armadillo: workflows/data/armadillo_labels.nii.gz
+	$(PY) -m pipeline run workflows/scenes/armadillo_cut.yaml
+
 bench-coupling: $(STAMP)
 	$(PY) -m benchmarks.bench_hybrid --steps 20
 	$(PY) -m benchmarks.bench_stability --steps 5000
@@ -62,6 +73,7 @@ bench-gpu:
 
 SCENES  := $(wildcard workflows/scenes/*.yaml)
 runs/mni152/report.json: workflows/data/mni152_tissues.nii.gz
+runs/armadillo_cut/report.json: workflows/data/armadillo_labels.nii.gz
 REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))
 
 scenes: $(REPORTS)   ## `make -j2 scenes` runs two at a time; hexcut itself skips stages that are up to date

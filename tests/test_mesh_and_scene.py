@@ -62,13 +62,15 @@ def test_phantoms_follow_the_paper():
 
 @pytest.mark.parametrize("path", sorted((ROOT / "workflows" / "scenes").glob("*.yaml")), ids=lambda p: p.name)
 def test_builtin_scenes_load(path: Path, tmp_path):
-    if path.name == "mni152.yaml" and not (ROOT / "workflows" / "data" / "mni152_tissues.nii.gz").is_file():
-        # its volume is made by `make mni152` (workflows/mni152.py); a scene whose volume is missing is a
-        # one-line error at load, so load a copy that points at a stand-in file
-        stand_in = tmp_path / "mni152_tissues.nii.gz"
+    made_by_make = {"mni152.yaml": "mni152_tissues.nii.gz", "armadillo_cut.yaml": "armadillo_labels.nii.gz"}
+    data = made_by_make.get(path.name)
+    if data is not None and not (ROOT / "workflows" / "data" / data).is_file():
+        # its volume is made by `make mni152` / `make armadillo` (workflows/mni152.py, armadillo.py); a scene
+        # whose volume is missing is a one-line error at load, so load a copy that points at a stand-in file
+        stand_in = tmp_path / data
         stand_in.write_bytes(b"")
-        copy = tmp_path / "mni152.yaml"
-        copy.write_text(path.read_text().replace("../data/mni152_tissues.nii.gz", str(stand_in))
+        copy = tmp_path / path.name
+        copy.write_text(path.read_text().replace(f"../data/{data}", str(stand_in))
                         .replace("../tables/", str(path.parent.parent / "tables") + "/"))
         path = copy
     scene = load_scene(path)

@@ -1,0 +1,35 @@
+# The paper's Figure 12: the Stanford Armadillo in three materials (a soft skin, flesh, a stiff core; made by
+# `make armadillo`: workflows/armadillo.py voxelises armadillo.off from Debian's libcgal-demo at 4 mm) standing
+# on its feet, cut by a long vertical slit through the torso: an upright scalpel, its tip 10 cm above the
+# ground and its edge 6 cm long, drawn from the back to the front at x = 9 cm (between two voxel columns).
+name: armadillo_cut
+volume:
+  path: ../data/armadillo_labels.nii.gz
+materials:
+  1: {name: skin,  E: 5.0e5, nu: 0.45, density: 1100.0}
+  2: {name: flesh, E: 1.0e5, nu: 0.45, density: 1050.0}
+  3: {name: core,  E: 1.0e8, nu: 0.3,  density: 1800.0}
+void_labels: [0]
+mesh:
+  max_level: 2               # an octree; the scalpel's path stays at the finest level
+  element: hex8-bbar         # nu 0.45: the locking-free element
+boundary:
+  fixed:
+    - {face: zmin, within: 2}                  # the feet stand on the ground
+loads:
+  gravity: {acceleration: [0, 0, -9.81]}
+blades:
+  - name: scalpel
+    length: 0.06
+    keyframes:
+      - {time: 0.0, position: [0.090, -0.01, 0.10]}
+      - {time: 0.2, position: [0.090, 0.17, 0.10]}
+solver:
+  analysis: dynamic
+  corotational: true
+  dt: 0.01
+  steps: 30
+  rayleigh: {alpha: 2.0, beta: 0.001}
+  precision: float32
+output:
+  every: 5
