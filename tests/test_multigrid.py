@@ -383,3 +383,22 @@ def test_the_coarsest_solve_takes_a_semi_definite_operator(rng):
     assert np.all(inv[11] == 0.0)
     full = B[:9] @ B[:9].T + np.eye(9)  # definite: the Cholesky inverse
     assert np.allclose(mg.dense_spd_inverse(full) @ full, np.eye(9), atol=1e-10)
+
+
+def test_element_assembly_by_node_blocks_is_the_scalar_sum(rng):
+    # the fine and coarse operators are summed as 3x3 node blocks; against the plain scalar COO sum, on an
+    # octree (elements of several sizes, shared nodes in every pattern) with random blocks
+    model = _octree_model()
+    mesh = model.mesh
+    hexes = mesh.hexes.astype(np.int64)
+    blocks = rng.standard_normal((mesh.n_elements, 8, 8, 3, 3))
+    A = mg.assemble_elements(hexes, blocks, mesh.n_nodes)
+    E = hexes.shape[0]
+    r = (3 * np.repeat(hexes, 8, axis=1).reshape(E, 8, 8)[..., None, None] + np.arange(3)[:, None]
+         + np.zeros((3, 3), np.int64)).reshape(-1)
+    c = (3 * np.tile(hexes, (1, 8)).reshape(E, 8, 8)[..., None, None] + np.arange(3)[None, :]
+         + np.zeros((3, 3), np.int64)).reshape(-1)
+    B = sparse.coo_matrix((blocks.reshape(-1), (r, c)), shape=A.shape).tocsr()
+    assert A.shape == (3 * mesh.n_nodes,) * 2 and A.nnz == B.nnz
+    assert abs(A - B).max() <= 1e-13 * abs(B).max()
+    assert mg.assemble_elements(hexes[:0], blocks[:0], mesh.n_nodes).nnz == 0
