@@ -190,3 +190,49 @@ def test_a_stop_whose_exception_a_library_swallowed_is_raised_again_at_the_next_
     finally:
         signal.signal(signal.SIGTERM, handlers[0])
         signal.signal(signal.SIGINT, handlers[1])
+
+
+CUT_SCENE = """name: crash_cut
+volume: {phantom: block, size: [8, 3, 3], spacing: [0.01, 0.01, 0.01]}
+materials: {1: {name: rubber, E: 1.0e6, nu: 0.3, density: 1000.0}}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+blades:
+  - {name: guillotine, edge: [[0, -0.01, 0], [0, 0.03, 0]],
+     keyframes: [{time: 0.0, position: [0.035, 0.0, 0.03]}, {time: 0.4, position: [0.035, 0.0, -0.02]}]}
+solver: {dt: 0.005, steps: 120, rayleigh: {alpha: 1.0, beta: 0.001}, device: cpu}
+output: {every: 3, png: false, vtu: false}
+"""
+
+
+def _same_topologies(a: Path, b: Path) -> None:
+    _same(a, b)
+    with h5py.File(a) as f, h5py.File(b) as g:
+        assert sorted(f["topologies"]) == sorted(g["topologies"]) and len(f["topologies"]) >= 2
+        for k in f["topologies"]:
+            for name in ("hexes", "origin", "fields/step", "fields/displacement", "fields/velocity"):
+                assert np.array_equal(f["topologies"][k][name][()], g["topologies"][k][name][()]), (k, name)
+        for name in ("step", "faces_cut", "nodes_cloned"):
+            assert np.array_equal(f["topology_events"][name][()], g["topology_events"][name][()]), name
+
+
+@pytest.fixture(scope="module")
+def cut_reference(tmp_path_factory):
+    """The uninterrupted cutting run: the blade passes the bar over 80 steps, a cut every few."""
+    return _uninterrupted(tmp_path_factory.mktemp("crash_cut"), CUT_SCENE)
+
+
+@pytest.mark.parametrize("trial", range(3))
+def test_a_cutting_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_result(cut_reference, tmp_path,
+                                                                                       trial):
+    scene, ref = cut_reference
+    delay = np.random.default_rng(100 + trial).uniform(0.0, 2.0)
+    out = tmp_path / "run"
+    code = _start_and_kill(scene, out, signal.SIGKILL, delay)
+    if code == 0:
+        _same_topologies(ref, out / "results.h5")
+        return
+    assert code == -signal.SIGKILL
+    code, outs, err = _run("run", str(scene), "--out", str(out), "--resume")
+    assert code == 0, err
+    _same_topologies(ref, out / "results.h5")
