@@ -79,6 +79,23 @@ class HybridCoupling:
         self.domain_mask = sim.vec3_array(independent * (1.0 - gamma))
         self.gamma_mask = sim.vec3_array(gamma)
         self._A_dom = sim.operator(self.domain_mask)
+        #: the domain solves' preconditioner: a geometric V-cycle over the domain mask where the run uses multigrid
+        #: (the interface held: the coarse levels see each domain clamped along it), else Jacobi
+        self._dom_inv = sim.vec3_array(np.ones((sim.n_nodes, 3)))
+        self._dom_cycle = None
+        if sim.settings.preconditioner == "multigrid":
+            from simulate.kernels.pcg import JacobiPreconditioner
+            from simulate.multigrid import build_hierarchy
+            from simulate.preconditioner import MultigridPreconditioner
+
+            mesh, model = sim.model.mesh, sim.model
+            C = model.constraints.matrix(sim.n_nodes) if model.constraints.count else None
+            hierarchy = build_hierarchy(mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale,
+                                        model.reference_stiffness(), sim.nodal_mass, independent * (1.0 - gamma), C,
+                                        sim.c_mass, sim.c_stiff)
+            sim.ops.jacobi_inverse(self.domain_mask, self._dom_inv)
+            self._dom_cycle = MultigridPreconditioner(hierarchy, self._A_dom, JacobiPreconditioner(self._dom_inv),
+                                                      wp.float64, sim.device)
         # the overlap's EFG system over its free parameters (the outer boundary's stay zero)
         free = np.flatnonzero(np.repeat(~overlap.boundary, 3))
         S = sim.c_stiff * overlap.K + sim.c_mass * diags(np.repeat(overlap.M, 3))
@@ -122,7 +139,8 @@ class HybridCoupling:
         wp.copy(self._rhs, b)
         wp.launch(k.lift_rhs, dim=s.n_nodes, device=dev, inputs=[self._rhs, self._Az, self.domain_mask])
         wp.launch(k.masked_copy, dim=s.n_nodes, device=dev, inputs=[out, self.domain_mask, self._yd])
-        res = s.pcg64.solve(self._A_dom, inv_diag, self._rhs, self._yd, tol, max_iter)
+        res = s.pcg64.solve(self._A_dom, self._dom_cycle if self._dom_cycle is not None else inv_diag, self._rhs,
+                            self._yd, tol, max_iter)
         wp.launch(k.add_lift, dim=s.n_nodes, device=dev, inputs=[self._yd, x_gamma, self.domain_mask, out])
         if not res.converged and self._domain_reason == "converged":
             self._domain_reason = res.reason
@@ -249,6 +267,10 @@ class HybridCoupling:
         b_norm = float(np.sqrt(wp.utils.array_inner(b, b))) or 1.0
         self._domain_reason = "converged"
         Q = self._Q = self._node_rotations() if s.settings.corotational else None
+        if self._dom_cycle is not None:  # the step's rotations: the diagonal and the cycle's coarse frames
+            s.ops.jacobi_inverse(self.domain_mask, self._dom_inv)
+            if s.settings.corotational:
+                self._dom_cycle.update_rotations(s.R)
         if Q is not None:  # the remembered pairs, from their co-rotated frame into today's
             self.W, self.SW = self._rotate(Q, self.W), self._rotate(Q, self.SW)
         # step 1: domain solve around the predicted interface values (the warm start)

@@ -50,7 +50,7 @@ class SolverSettings:
     anderson_depth: int = 5  #: static co-rotational: fixed-point iterates Anderson mixing combines (0: plain)
     on_failure: str = "error"  #: FAILURE_POLICIES: a solve that did not converge stops the run, or is marked
     precision: str = "float32"
-    preconditioner: str = "multigrid"  #: PRECONDITIONERS (the hybrid's domain solves use Jacobi either way)
+    preconditioner: str = "multigrid"  #: PRECONDITIONERS (the hybrid's domain solves: multigrid or else Jacobi)
     #: MULTIGRID_SMOOTHING: smooth the multigrid's prolongations (operator-dependent interpolation across
     #: stiffness jumps; assembles the fine operator on the host); auto: SMOOTHING_AUTO_CONTRAST and _ELEMENTS.
     #: Off by default: measured, it helps a thin stiff layer (54 -> 18 iterations, bench_multigrid); the MNI152

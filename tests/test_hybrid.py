@@ -215,3 +215,24 @@ def test_the_simulate_stage_warns_of_co_rotation_with_few_coupling_iterations(tm
     assert main(["run", str(scene), "--out", str(tmp_path / "out32"), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "hybrid coupling solves in float64" in out and "co-rotation" not in out
+
+
+def test_multigrid_domain_solves_reach_the_same_coupled_answer_in_far_fewer_iterations():
+    # the domain-parallel solves (interface held) under the geometric V-cycle of the domain mask, against
+    # Jacobi: the coupling converged to the monolithic solution either way; measured here 750 vs 7,482
+    # domain CG iterations at contrast 1e3 on a 30 x 4 x 4 bar
+    model = _bar(1e3, shape=(30, 4, 4))
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (0.0, 0.0, -1e3)),))
+    rb = resolve(model.mesh, bc, model.lumped_mass())
+    ref = Simulation(model, rb, SolverSettings(**BASE), device="cpu")
+    ref.step()
+    out = {}
+    for pre in ("jacobi", "multigrid"):
+        sim = Simulation(model, rb, SolverSettings(**BASE, preconditioner=pre, coupling="hybrid",
+                                                   coupling_iterations=60, coupling_tolerance=1e-12), device="cpu")
+        assert sim.step().converged
+        out[pre] = (sim.displacement(), sim.coupling.stats.domain_cg_iterations)
+    for u, _ in out.values():
+        assert np.linalg.norm(u - ref.displacement()) <= 1e-7 * np.linalg.norm(ref.displacement())
+    assert out["multigrid"][1] * 5 <= out["jacobi"][1], (out["multigrid"][1], out["jacobi"][1])

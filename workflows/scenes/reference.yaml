@@ -84,7 +84,7 @@ solver:
   on_failure: error                  # error | warn | continue: a solve that did not converge stops the run
                                      # (state before it kept in results.h5.partial), or is marked and the run goes on
   precision: float32                 # float32 (float32 iterations, float64 answer) | float64
-  preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves use Jacobi
+  preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves: multigrid, else Jacobi
   multigrid_smoothing: off           # off | on | auto: smoothed prolongations across stiffness jumps (auto: contrast >= 100, <= 60k elements)
   multigrid_coarse: galerkin         # galerkin (P^T A P) | rediscretised (coarse cells as hexahedra of Voigt-averaged material; measured worse)
   deflation: auto                    # auto | off: deflate the rigid motions of stiff clusters hinged on 100x softer tissue (any preconditioner)
