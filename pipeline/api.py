@@ -442,7 +442,9 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     stats = run.step()
                     sim = run.simulation
                     for event in run.events[cuts:]:
-                        topology = writer.new_topology(run.model, run.origin, event.step, event)
+                        topology = writer.new_topology(
+                            run.model, run.origin, event.step, event,
+                            sim.overlap.elements if sim.coupling is not None else None)
             except FloatingPointError as exc:  # the solver met a non-finite state
                 raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
                                        f"or more damping") from None

@@ -37,14 +37,18 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         # on copies of its nodes (simulate.results); every other run has the first only
         topologies = [(mesh.nodes, mesh.hexes, mesh.material, mesh.label, mesh.level, f["fields"])]
         cracks = [None]  # per topology, the crack's faces (both sides; simulate.cutting.crack_faces)
+        overlaps = [f["overlap/elements"][()] if "overlap" in f else None]  # per topology, a hybrid run's overlap
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
             origin = g["origin"][()]
             topologies.append((mesh.nodes[origin], g["hexes"][()], g["material_id"][()], g["label"][()],
                                g["level"][()], g["fields"]))
             cracks.append(crack_faces(mesh.hexes, topologies[-1][1], origin))
+            overlaps.append(g["overlap_elements"][()] if "overlap_elements" in g else overlaps[0])
         outputs = [(piece, k) for piece in topologies for k in range(piece[5]["step"].shape[0])]
-        crack_of = [c for piece, c in zip(topologies, cracks, strict=True) for _ in range(piece[5]["step"].shape[0])]
+        counts = [piece[5]["step"].shape[0] for piece in topologies]  # outputs per topology
+        crack_of = [c for c, n in zip(cracks, counts, strict=True) for _ in range(n)]
+        overlap_of = [o for o, n in zip(overlaps, counts, strict=True) for _ in range(n)]
         steps = np.concatenate([piece[5]["step"][()] for piece in topologies])
         times = np.concatenate([piece[5]["time"][()] for piece in topologies])
         events = ({k: f["topology_events"][k][()] for k in f["topology_events"]} if "topology_events" in f
@@ -95,8 +99,9 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                 }
                 if "subdomain" in model.domains:
                     cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
-                if overlap is not None:
-                    cell_data["overlap"] = overlap
+                if overlap is not None:  # the overlap of this output's topology
+                    cell_data["overlap"] = np.zeros(mesh.n_elements, np.int32)
+                    cell_data["overlap"][overlap_of[len(vtus)]] = 1
                     point_data["efg_correction"] = fg["efg_correction"][k]
                 if "von_mises" in fields:
                     cell_data["von_mises"] = fg["von_mises"][k]

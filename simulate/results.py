@@ -12,7 +12,8 @@
     /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
     /topologies/<k>   cutting runs, one group per topology change k = 1, 2, ... (k = 0 is /mesh and /fields):
                       hexes (E, 8), origin (N_k,) the node of /mesh each node is a copy of (rest position
-                      /mesh/nodes[origin]), material_id, label, level, attrs step (the first step it holds);
+                      /mesh/nodes[origin]), material_id, label, level, attrs step (the first step it holds),
+                      overlap_elements (a hybrid run's overlap, made anew on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
                               find_ms, clone_ms, rebuild_ms (simulate.cut_stepper.TopologyEvent)
@@ -190,9 +191,11 @@ class ResultsWriter:
         self._events = None  #: the topology events' datasets, made at the first cut
 
     @_deferring_signals
-    def new_topology(self, model: Model, origin: np.ndarray, step: int, event) -> int:
+    def new_topology(self, model: Model, origin: np.ndarray, step: int, event,
+                     overlap_elements: np.ndarray | None = None) -> int:
         """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies);
-        ``event`` (simulate.cut_stepper.TopologyEvent) goes into /topology_events. Returns the topology's index."""
+        ``event`` (simulate.cut_stepper.TopologyEvent) goes into /topology_events; ``overlap_elements``: a
+        hybrid run's overlap on the cut model. Returns the topology's index."""
         top = self.f.require_group("topologies")
         k = len(top) + 1
         g = top.create_group(str(k))
@@ -203,6 +206,8 @@ class ResultsWriter:
         g.create_dataset("label", data=m.label.astype(np.int32))
         g.create_dataset("level", data=m.level.astype(np.int8))
         g.attrs["step"] = int(step)
+        if overlap_elements is not None:
+            g.create_dataset("overlap_elements", data=np.asarray(overlap_elements, np.int32))
         fg = g.create_group("fields")
         self._d = _field_datasets(fg, m.n_nodes, m.n_elements, self._field_dtype)
         if "efg_correction" in self.f["fields"]:  # a hybrid run: the coupling's correction on this topology too

@@ -630,3 +630,36 @@ def test_a_static_cut_that_frees_a_piece_nothing_holds_is_refused_naming_it():
     with pytest.raises(CutError, match=r"piece 2 of 2 \(27 elements.*unheld by the boundary conditions"):
         run.step()
     assert run.model.mesh.n_nodes == model.mesh.n_nodes  # the cut was not taken
+
+
+def test_a_hybrid_cutting_run_marks_each_topologys_own_overlap(tmp_path):
+    import h5py
+    import meshio
+
+    from pipeline.cli import main
+
+    scene = tmp_path / "hybrid_cut.yaml"
+    scene.write_text("""
+name: hybrid_cut
+volume: {phantom: bar, size: [20, 3, 3], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: soft, E: 1.0e6, nu: 0.3, density: 1000.0}
+  2: {name: stiff, E: 3.0e7, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e6, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+blades:
+  - {name: cleaver, edge: [[0, -0.01, 0], [0, 0.03, 0]],
+     keyframes: [{time: 0.0, position: [0.125, 0.0, 0.03]}, {time: 0.02, position: [0.125, 0.0, 0.005]}]}
+solver: {dt: 0.01, steps: 3, coupling: hybrid, corotational: false, precision: float64, device: cpu}
+output: {every: 1, png: false}
+""")
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    with h5py.File(out / "results.h5") as f:
+        assert "overlap" in f and len(f["topologies"]) >= 1
+        last = f["topologies"][str(len(f["topologies"]))]
+        want = np.zeros(last["hexes"].shape[0], np.int32)
+        want[last["overlap_elements"][()]] = 1
+    final = meshio.read(out / "post" / "step_00003.vtu")
+    assert np.array_equal(final.cell_data["overlap"][0], want) and want.sum() > 0
