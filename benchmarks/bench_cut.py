@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -66,19 +65,15 @@ def measure(n: int, faces: int, steps: int, device: str, precision: str):
                          np.zeros((0, 3, 3)), device=device)
     before, after = [], []
     for i in range(2 * steps + 2):
-        t = time.perf_counter()
         st = run.step()
-        wall = time.perf_counter() - t
         if not st.converged:
             raise RuntimeError(f"n = {n}, step {st.step}: {st.failure}")
         if 1 <= i <= steps:
             before.append(st.wall_s)
         elif i > cut_at:
             after.append(st.wall_s)
-        elif i == cut_at:
-            cut_wall = wall
     ev = run.events[0]
-    return model, ev, statistics.median(before), statistics.median(after), cut_wall
+    return model, ev, statistics.median(before), statistics.median(after)
 
 
 def main(argv=None) -> int:
@@ -99,7 +94,7 @@ def main(argv=None) -> int:
         for faces in args.faces:
             if faces > n * n:
                 continue
-            model, ev, t_before, t_after, _ = measure(n, faces, args.steps, device, args.precision)
+            model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision)
             update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
             rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
                          steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,

@@ -124,7 +124,8 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     displaced by ``u``: a face is cut when the segment joining its two elements' centres crosses the surface."""
     faces = shared_faces(mesh.hexes) if faces is None else faces
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    c = element_centres(mesh, u)
+    x = mesh.nodes if u is None else mesh.nodes + u
+    c = x[mesh.hexes].mean(axis=1)
     level = np.asarray(mesh.level)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cut = np.zeros(ea.shape[0], bool)
@@ -138,13 +139,11 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
     if coarse.size:  # a coarse element whose box (its centre to its corners) reaches into the sweep's bounds
-        x = mesh.nodes if u is None else mesh.nodes + u
         corners = x[mesh.hexes[coarse]]
         reach = np.all(corners.max(axis=1) >= t_lo, axis=1) & np.all(corners.min(axis=1) <= t_hi, axis=1)
         coarse = coarse[reach]
     crossed = np.zeros(coarse.size, bool)
     if coarse.size:
-        x = mesh.nodes if u is None else mesh.nodes + u
         for corner in range(8):
             crossed |= _segments_cross_triangles(c[coarse], x[mesh.hexes[coarse, corner]], tri)
     return CutFaces(faces, cut, coarse[crossed])

@@ -81,8 +81,7 @@ class HybridCoupling:
         self._A_dom = sim.operator(self.domain_mask)
         #: the domain solves' preconditioner: a geometric V-cycle over the domain mask where the run uses multigrid
         #: (the interface held: the coarse levels see each domain clamped along it), else Jacobi
-        self._dom_inv = sim.vec3_array(np.ones((sim.n_nodes, 3)))
-        self._dom_cycle = None
+        self._dom_inv = self._dom_cycle = None
         if sim.settings.preconditioner == "multigrid":
             from simulate.kernels.pcg import JacobiPreconditioner
             from simulate.multigrid import build_hierarchy
@@ -93,6 +92,7 @@ class HybridCoupling:
             hierarchy = build_hierarchy(mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale,
                                         model.reference_stiffness(), sim.nodal_mass, independent * (1.0 - gamma), C,
                                         sim.c_mass, sim.c_stiff)
+            self._dom_inv = sim.vec3_array(np.ones((sim.n_nodes, 3)))
             sim.ops.jacobi_inverse(self.domain_mask, self._dom_inv)
             self._dom_cycle = MultigridPreconditioner(hierarchy, self._A_dom, JacobiPreconditioner(self._dom_inv),
                                                       wp.float64, sim.device)

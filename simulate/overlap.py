@@ -22,6 +22,7 @@ import numpy as np
 from scipy import sparse
 
 from simulate import hex8, meshless
+from simulate.cutting import shared_faces
 from simulate.model import Model
 
 #: Support radius in units of (material distance / local element size): 2.2 gives every point of a
@@ -56,16 +57,7 @@ def element_subdomains(model: Model) -> np.ndarray:
     if "subdomain" in model.domains:
         return np.asarray(model.domains["subdomain"])
     hexes = model.mesh.hexes
-    faces = np.array(((0, 1, 2, 3), (4, 5, 6, 7), (0, 1, 5, 4), (1, 2, 6, 5), (2, 3, 7, 6), (3, 0, 4, 7)))
-    f = np.sort(hexes[:, faces], axis=2).reshape(-1, 4).astype(np.int64)
-    owner = np.repeat(np.arange(len(hexes)), 6)
-    # a face as two int64 keys (sorted node pairs); equal faces sort next to each other
-    n = np.int64(model.mesh.n_nodes)
-    k1, k2 = f[:, 0] * n + f[:, 1], f[:, 2] * n + f[:, 3]
-    order = np.lexsort((k2, k1))
-    k1, k2, own_s = k1[order], k2[order], owner[order]
-    pair = (k1[1:] == k1[:-1]) & (k2[1:] == k2[:-1])
-    a, b = own_s[:-1][pair], own_s[1:][pair]
+    a, b = shared_faces(hexes).elements.T
     same = model.mesh.material[a] == model.mesh.material[b]
     g = sparse.csr_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(len(hexes), len(hexes)))
     return connected_components(g, directed=False)[1].astype(np.int32)

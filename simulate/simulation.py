@@ -182,7 +182,7 @@ class Simulation:
         self.notes: list[str] = []  #: what the run noticed about itself (precision fallback)
 
         vec = self.vec3_array
-        self._jacobis: dict = {}  #: Jacobi preconditioners over the state's diagonals, per state generation
+        self._jacobis: dict = {}  #: Jacobi preconditioners over the state's diagonals (dropped when it grows)
         #: the per-node and per-element arrays that outlive a step (simulate.state; read as attributes below)
         self.state = DeviceState(dev, self.n_nodes, self.n_elements)
         self.state.add("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
@@ -506,10 +506,9 @@ class Simulation:
         return self._jacobi("inv_diag32")
 
     def _jacobi(self, name: str) -> JacobiPreconditioner:
-        key = (name, self.state.generation)
-        jacobi = self._jacobis.get(key)
+        jacobi = self._jacobis.get(name)
         if jacobi is None:
-            jacobi = self._jacobis[key] = JacobiPreconditioner(self.state[name])
+            jacobi = self._jacobis[name] = JacobiPreconditioner(self.state[name])
         return jacobi
 
     def _after_growth(self, state) -> None:

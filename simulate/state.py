@@ -86,10 +86,6 @@ class DeviceState:
     def fields(self, kind: str | None = None) -> tuple[Field, ...]:
         return tuple(f for f in self._fields.values() if kind is None or f.kind == kind)
 
-    def nbytes(self) -> int:
-        """Device memory the state's arrays take."""
-        return sum(a.capacity for a in self._arrays.values())
-
     def on_growth(self, callback: Callable[[DeviceState], None]) -> None:
         """Call ``callback(state)`` after every growth (to rebuild what held the old arrays)."""
         self._listeners.append(callback)
