@@ -51,6 +51,8 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--no-progress", action="store_true", help="no progress bar")
             s.add_argument("--resume", action="store_true",
                            help="continue an interrupted run from results.h5.partial's checkpoint")
+    # Commands that are not one scene's stage add their parser here and set ``command`` (a function of
+    # the parsed arguments, run under ``guarded``): e.g. s.set_defaults(command=_sweep).
     return p
 
 
@@ -63,32 +65,43 @@ def _commit() -> str:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     os.environ.setdefault("WARP_CACHE_PATH", str(Path(".warp-cache").resolve()))
-    from pipeline.artifacts import FolderInUse, remove_stale_temporaries, run_lock
+    stop.install()
+    command = getattr(args, "command", None) or _stage
+    return guarded(lambda: command(args))
+
+
+def _stage(args) -> None:
+    """One stage (or ``run``) of one scene, under the run folder's lock."""
+    from pipeline import api
+    from pipeline.artifacts import remove_stale_temporaries, run_lock
+    from pipeline.scene import load_scene
+
+    scene = load_scene(args.scene)
+    out = api.run_dir(scene, args.out)
+    _quiet_warp()
+    with run_lock(out):  # one process writes a run folder at a time
+        remove_stale_temporaries(out)
+        if args.stage == "preprocess":
+            api.preprocess_stage(scene, out, args.force)
+        elif args.stage == "mesh":
+            api.mesh_stage(scene, out, args.force)
+        elif args.stage == "simulate":
+            api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
+        elif args.stage == "post":
+            api.post_stage(scene, out, args.force)
+        else:
+            report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
+            print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
+                  f"report {report.resolve()})")
+
+
+def guarded(action) -> int:
+    """Run ``action()`` and turn what it raises into the exit codes of the module docstring (one line each)."""
+    from pipeline.artifacts import FolderInUse
     from pipeline.errors import InputError
 
-    stop.install()
-
     try:
-        from pipeline import api
-        from pipeline.scene import load_scene
-
-        scene = load_scene(args.scene)
-        out = api.run_dir(scene, args.out)
-        _quiet_warp()
-        with run_lock(out):  # one process writes a run folder at a time
-            remove_stale_temporaries(out)
-            if args.stage == "preprocess":
-                api.preprocess_stage(scene, out, args.force)
-            elif args.stage == "mesh":
-                api.mesh_stage(scene, out, args.force)
-            elif args.stage == "simulate":
-                api.simulate_stage(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
-            elif args.stage == "post":
-                api.post_stage(scene, out, args.force)
-            else:
-                report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
-                print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
-                      f"report {report.resolve()})")
+        action()
         return EXIT_OK
     except InputError as exc:
         print(f"hexcut: error: {exc}", file=sys.stderr)
