@@ -310,7 +310,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     from tqdm import tqdm
 
     from simulate.boundary import SelectionError, resolve
-    from simulate.cut_stepper import CutError, CuttingStepper, blade_sweep
+    from simulate.cut_stepper import CutError, CuttingStepper, blade_sweep, replayed
     from simulate.model import read_model
     from simulate.results import ResultsWriter, partial_digest
     from simulate.kernels.pcg import NON_FINITE
@@ -410,8 +410,15 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
             from simulate.cutting import copied_model
 
             topology, hexes, origin = ck.topology
-            cut = copied_model(model, hexes, origin)
-            sim = Simulation(cut, resolve(cut.mesh, scene.boundary, cut.lumped_mass()), settings, device=dev)
+            chain = writer.topology_chain(topology)
+            if chain is not None:  # the run's cuts made again in order: its own patched hierarchy
+                sim, cut, replayed_origin = replayed(sim, model, scene.boundary, chain)
+                if not (np.array_equal(cut.mesh.hexes, hexes) and np.array_equal(replayed_origin, origin)):
+                    raise InputError(partial, "results.h5.partial", "its topologies do not lead to its checkpoint's "
+                                     "(a damaged file): start over with --force")
+            else:  # written before the parent maps were kept: the cut model built whole
+                cut = copied_model(model, hexes, origin)
+                sim = Simulation(cut, resolve(cut.mesh, scene.boundary, cut.lumped_mass()), settings, device=dev)
             run = CuttingStepper(cut, scene.boundary, settings, blade_sweep(scene.blades), simulation=sim,
                                  origin=origin)
         sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
@@ -441,10 +448,10 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     cuts = len(run.events)
                     stats = run.step()
                     sim = run.simulation
-                    for event in run.events[cuts:]:
+                    for event, parent in zip(run.events[cuts:], run.node_parents[cuts:], strict=True):
                         topology = writer.new_topology(
                             run.model, run.origin, event.step, event,
-                            sim.overlap.elements if sim.coupling is not None else None)
+                            sim.overlap.elements if sim.coupling is not None else None, node_parent=parent)
             except FloatingPointError as exc:  # the solver met a non-finite state
                 raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
                                        f"or more damping") from None

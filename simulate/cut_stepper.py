@@ -8,8 +8,8 @@ recorded as a :class:`TopologyEvent` with the time its parts took.
 
 What this first version does not do yet (the cutting issue's later parts): refine coarse octree elements to
 level 0 on the blade's path (a sweep that crosses one is refused, naming it), patch the multigrid hierarchy
-and the device state locally instead of making the discretisation again (Simulation.continued_after_cut),
-and recompute the hybrid coupling's meshless distances across the cut.
+and the device state locally instead of making the operators again (Simulation.continued_after_cut patches the
+multigrid hierarchy and makes the rest anew), and recompute the hybrid coupling's meshless distances across the cut.
 """
 
 from __future__ import annotations
@@ -53,6 +53,20 @@ def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -
     return sweep
 
 
+def replayed(simulation: Simulation, model: Model, conditions: BoundaryConditions,
+             chain: list[tuple[np.ndarray, np.ndarray]]) -> tuple[Simulation, Model, np.ndarray]:
+    """(simulation, model, origin) after the recorded cuts ``chain`` [(hexes, node_parent), ...], made in order
+    from ``simulation`` of ``model``: a resumed run makes the run's own updates again (its multigrid hierarchy is
+    patched cut by cut, so it is the run's bit for bit); the state is the caller's to restore."""
+    origin = np.arange(model.mesh.n_nodes)
+    for hexes, parent in chain:
+        model = cutting.copied_model(model, hexes, parent)
+        boundary = resolve(model.mesh, conditions, model.lumped_mass())
+        simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
+        origin = origin[parent]
+    return simulation, model, origin
+
+
 class CutError(ValueError):
     """A cut this version cannot make (a coarse element on the blade's path)."""
 
@@ -86,6 +100,7 @@ class CuttingStepper:
         #: (N,) the node of the uncut model each node is a copy of (the identity before any cut)
         self.origin = np.arange(model.mesh.n_nodes) if origin is None else np.asarray(origin, np.int64)
         self.events: list[TopologyEvent] = []
+        self.node_parents: list[np.ndarray] = []  #: per event, the node of the model before each node copies
         self._faces = cutting.shared_faces(model.mesh.hexes)  #: the current model's shared faces
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
         self.allowed_groups = cutting.element_groups_per_node(model)
@@ -120,6 +135,7 @@ class CuttingStepper:
         event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,
                               1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone))
         self.events.append(event)
+        self.node_parents.append(cloning.node_parent)
         return event
 
     def step(self) -> StepStats:

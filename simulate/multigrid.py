@@ -66,6 +66,7 @@ class Coarsening:
     coarse: Lattice  #: the copies as the next level's elements
     element_copy: np.ndarray  #: (E,) copy each fine element went into
     weights: sparse.csr_matrix  #: (N_fine, N_coarse) trilinear weights (every fine node, hanging included)
+    cell: int = 0  #: the cell edge (lattice units) the small elements were grouped by
 
 
 def _trilinear(points: np.ndarray, origin: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -155,7 +156,7 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     c = coarse_of_inst[inst[first_pair]][sel]
     W = sparse.csr_matrix((w[first_pair][sel], (r, c)), shape=(fine.n_nodes, n_coarse))
     coarse = Lattice(node_index, coarse_nodes, copy_origin, copy_size)
-    return Coarsening(coarse, copy, W)
+    return Coarsening(coarse, copy, W, cell)
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -224,6 +225,9 @@ class Hierarchy:
     #: the prolongations carry DoF masks on both sides (a rediscretised hierarchy's Dirichlet DoFs on every
     #: level): the consumer applies them as matrices, not through ``weights``
     masked_transfers: bool = False
+    #: the fine level's coarsening (copies, element -> copy, weights): what a cut patches (:func:`patch_hierarchy`)
+    fine_coarsening: Coarsening | None = None
+    fine_lattice: Lattice | None = None  #: the fine level's element boxes (a cut keeps them)
 
     @property
     def n_levels(self) -> int:
@@ -346,21 +350,18 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
             A1 = A1 + c_mass * (P0.T @ sparse.diags(np.repeat(mass, 3) * mask_flat) @ P0)
         A1 = _with_unit_diagonal_on_empty(A1.tocsr())
         smoothing.append(0.0)
-    # level-1 node rotations from the fine elements of the copies that have the node as a corner
-    E = hexes.shape[0]
-    pairs = np.unique(step.coarse.elements[step.element_copy].reshape(-1) * E + np.repeat(np.arange(E), 8))
-    rot_rows = np.searchsorted(pairs // E, np.arange(n1 + 1)).astype(np.int32)
-    rot_elems = (pairs % E).astype(np.int32)
+    rot_rows, rot_elems = rotation_map(step)
 
+    if not smooth and coarse == "galerkin":
+        lower = galerkin_levels(step.coarse, A1, coarsest_nodes, max_levels)
+        return Hierarchy((P0, *lower[0]), (A1, *lower[1]), rot_rows, rot_elems, (step.weights.tocsr(), *lower[2]),
+                         np.asarray(dof_mask, np.float64), tuple(smoothing) + (0.0,) * len(lower[1]),
+                         fine_coarsening=step, fine_lattice=fine)
     prolongations, operators, weights = [P0], [A1], [step.weights.tocsr()]
     level, A = step.coarse, A1
     while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 1:
-        cell = 2 * int(level.size.min(initial=1))
-        nxt = coarsen(level, cell)
-        while nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes and cell < 2 * int(level.size.max(initial=1)):
-            cell *= 2
-            nxt = coarsen(level, cell)
-        if nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes:
+        nxt = next_coarsening(level)
+        if nxt is None:
             break  # nothing left to aggregate
         P = _expand3(nxt.weights)
         omega = 0.0
@@ -384,7 +385,44 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
         weights.append(nxt.weights.tocsr())
         level = nxt.coarse
     return Hierarchy(tuple(prolongations), tuple(operators), rot_rows, rot_elems, tuple(weights),
-                     np.asarray(dof_mask, np.float64), tuple(smoothing), masked_transfers=coarse == "rediscretised")
+                     np.asarray(dof_mask, np.float64), tuple(smoothing), masked_transfers=coarse == "rediscretised",
+                     fine_coarsening=step, fine_lattice=fine)
+
+
+def galerkin_levels(level: Lattice, A: sparse.csr_matrix, coarsest_nodes: int, max_levels: int):
+    """(prolongations, operators, weights) of the Galerkin levels below ``level`` (operator ``A``), trilinear
+    transfers, until ``coarsest_nodes`` or ``max_levels`` levels in all (the fine one and ``level`` counted)."""
+    prolongations, operators, weights = [], [], []
+    while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 2:
+        nxt = next_coarsening(level)
+        if nxt is None:
+            break  # nothing left to aggregate
+        P = _expand3(nxt.weights)
+        A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
+        prolongations.append(P)
+        operators.append(A)
+        weights.append(nxt.weights.tocsr())
+        level = nxt.coarse
+    return tuple(prolongations), tuple(operators), tuple(weights)
+
+
+def next_coarsening(level: Lattice) -> Coarsening | None:
+    """The coarsening of ``level`` by the smallest cell that reduces it enough (None: nothing left to aggregate)."""
+    cell = 2 * int(level.size.min(initial=1))
+    nxt = coarsen(level, cell)
+    while nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes and cell < 2 * int(level.size.max(initial=1)):
+        cell *= 2
+        nxt = coarsen(level, cell)
+    return None if nxt.coarse.n_nodes > _MIN_REDUCTION * level.n_nodes else nxt
+
+
+def rotation_map(step: Coarsening) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, elements) CSR: for each level-1 node, the fine elements of the copies that have it as a corner
+    (their rotations make the node's own)."""
+    corner = step.coarse.elements[step.element_copy].reshape(-1)  # element-major: a stable sort keeps e ascending
+    order = np.argsort(corner, kind="stable")  # a copy's 8 corners are 8 nodes: no (node, element) pair twice
+    rows = np.searchsorted(corner[order], np.arange(step.coarse.n_nodes + 1))
+    return rows.astype(np.int32), (order // 8).astype(np.int32)
 
 
 def fine_pattern(lattice: Lattice) -> np.ndarray:

@@ -23,7 +23,7 @@ from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product
 from simulate.multigrid import Hierarchy, dense_spd_inverse
 
-__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "run_as_graph",
+__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "power_estimate", "run_as_graph",
            "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
@@ -90,14 +90,23 @@ def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
 def estimate_lambda_max(operator, diagonal, n: int, vec3, device, seed: int = 0) -> float:
     """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A), by power iteration
     from a seeded random vector."""
-    rng = np.random.default_rng(seed)
+    return power_estimate(operator, diagonal, n, vec3, device, seed=seed)[0]
+
+
+def power_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, start: np.ndarray | None = None,
+                   iterations: int = _POWER_ITERATIONS) -> tuple[float, np.ndarray]:
+    """(largest eigenvalue of D^-1 A, the unit vector the power iteration ended on), from ``start`` (N, 3) or
+    a seeded random vector. A cut changes the operator near the crack only: from the vector before it, a few
+    iterations find the new top of the spectrum."""
     np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
-    x = wp.array(rng.standard_normal((n, 3)).astype(np_dtype), dtype=vec3, device=device)
-    return _power_estimate(operator.apply, diagonal.apply, x, wp.zeros_like(x), wp.zeros_like(x), _POWER_ITERATIONS)
+    x0 = np.random.default_rng(seed).standard_normal((n, 3)) if start is None else np.asarray(start)
+    x = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
+    lam = _power_estimate(operator.apply, diagonal.apply, x, wp.zeros_like(x), wp.zeros_like(x), iterations)
+    return lam, x.numpy().astype(np.float64)
 
 
 def _power_estimate(apply_a, apply_d, x: wp.array, y: wp.array, z: wp.array, iterations: int) -> float:
-    """Largest eigenvalue of D^-1 A by power iteration from x (overwritten)."""
+    """Largest eigenvalue of D^-1 A by power iteration from x (overwritten by the unit vector it ends on)."""
     scratch = wp.zeros(1, dtype=wp.float64, device=x.device)
     lam = 0.0
     for _ in range(iterations):

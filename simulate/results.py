@@ -12,7 +12,9 @@
     /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
     /topologies/<k>   cutting runs, one group per topology change k = 1, 2, ... (k = 0 is /mesh and /fields):
                       hexes (E, 8), origin (N_k,) the node of /mesh each node is a copy of (rest position
-                      /mesh/nodes[origin]), material_id, label, level, attrs step (the first step it holds),
+                      /mesh/nodes[origin]), node_parent (N_k,) the node of topology k - 1 each node copies,
+                      element_parent (E,) likewise (a cut keeps the elements: the identity), material_id, label,
+                      level, attrs step (the first step it holds),
                       overlap_elements (a hybrid run's overlap, made anew on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
@@ -192,16 +194,20 @@ class ResultsWriter:
 
     @_deferring_signals
     def new_topology(self, model: Model, origin: np.ndarray, step: int, event,
-                     overlap_elements: np.ndarray | None = None) -> int:
-        """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies);
-        ``event`` (simulate.cut_stepper.TopologyEvent) goes into /topology_events; ``overlap_elements``: a
-        hybrid run's overlap on the cut model. Returns the topology's index."""
+                     overlap_elements: np.ndarray | None = None, node_parent: np.ndarray | None = None) -> int:
+        """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies;
+        ``node_parent``: the node of the topology before each node copies); ``event``
+        (simulate.cut_stepper.TopologyEvent) goes into /topology_events; ``overlap_elements``: a hybrid run's
+        overlap on the cut model. Returns the topology's index."""
         top = self.f.require_group("topologies")
         k = len(top) + 1
         g = top.create_group(str(k))
         m = model.mesh
         g.create_dataset("hexes", data=m.hexes.astype(np.int32))
         g.create_dataset("origin", data=np.asarray(origin, np.int64))
+        if node_parent is not None:
+            g.create_dataset("node_parent", data=np.asarray(node_parent, np.int64))
+            g.create_dataset("element_parent", data=np.arange(m.n_elements, dtype=np.int64))  # a cut keeps them
         g.create_dataset("material_id", data=m.material.astype(np.int32))
         g.create_dataset("label", data=m.label.astype(np.int32))
         g.create_dataset("level", data=m.level.astype(np.int8))
@@ -220,6 +226,18 @@ class ResultsWriter:
         for name in EVENT_FIELDS:
             self._append(self._events[name], getattr(event, name))
         return k
+
+    def topology_chain(self, upto: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
+        """[(hexes, node_parent)] of topologies 1..``upto``, in order: the cuts a resumed run makes again (None:
+        a file written before the parent maps were kept)."""
+        top = self.f.get("topologies")
+        chain = []
+        for k in range(1, upto + 1):
+            g = top[str(k)] if top is not None and str(k) in top else None
+            if g is None or "node_parent" not in g:
+                return None
+            chain.append((g["hexes"][()], g["node_parent"][()]))
+        return chain
 
     @staticmethod
     def _append(d, value) -> None:

@@ -35,7 +35,8 @@ from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STA
 from simulate.model import Model
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, estimate_lambda_max
+from simulate.hierarchy_patch import patch_hierarchy
+from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, power_estimate
 from simulate.state import DeviceState, StateArray
 from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
@@ -139,6 +140,8 @@ PRECISION_RUNGS = ("float32", "mixed", "float64")
 
 #: float64 PCG restarts from the true residual when its recursive one converged ahead of it
 _RESTARTS = 3
+#: power iterations for the smoother's bound after a cut, started from the vector before it (30 from random)
+_CUT_POWER_ITERATIONS = 6
 
 
 #: Simulation's per-node float64 vectors (simulate.state), by the state's names; those a clone inherits
@@ -169,7 +172,10 @@ class Simulation:
     #: the fine diagonals' float32 copy and the node-block inverses, where the run has them (else None)
     _inv_diag32, _blocks64, _blocks32 = (StateArray(n, optional=True) for n in ("inv_diag32", "blocks64", "blocks32"))
 
-    def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None):
+    def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None,
+                 *, cut_from: tuple[Simulation, np.ndarray] | None = None):
+        """``cut_from``: (the simulation of the model before a cut, the cut's node parent map): the multigrid
+        hierarchy and the smoother's spectrum bound are patched from that one's (see :meth:`continued_after_cut`)."""
         self.settings = settings
         self.device = dev = wp.get_device(device or pick_device(settings.device))
         self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
@@ -238,10 +244,13 @@ class Simulation:
                 settings.multigrid_smoothing == "auto" and settings.multigrid_coarse == "galerkin"
                 and contrast >= SMOOTHING_AUTO_CONTRAST
                 and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
-            self.hierarchy = build_hierarchy(
-                mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
-                c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff, smooth=smooth,
-                coarse=settings.multigrid_coarse, lame=model.lame(), K_lame=model.reference_lame_stiffness())
+            arguments = (mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
+                         c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
+            if cut_from is not None and isinstance(cut_from[0].hierarchy, Hierarchy):
+                self.hierarchy = patch_hierarchy(cut_from[0].hierarchy, cut_from[1], *arguments)
+            if self.hierarchy is None:
+                self.hierarchy = build_hierarchy(*arguments, smooth=smooth, coarse=settings.multigrid_coarse,
+                                                 lame=model.lame(), K_lame=model.reference_lame_stiffness())
         elif settings.preconditioner == "amg":
             self.hierarchy = build_amg_hierarchy(
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
@@ -259,6 +268,7 @@ class Simulation:
         self._turned = TurnedModes(self.deflation, self._apply_host, dev) if (
             self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
+        self._fine_vector = None  #: (N, 3) host: where the power iteration for the smoother's bound ended
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
         if self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
@@ -270,7 +280,17 @@ class Simulation:
                 self.state.add("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
-            self._fine_lambda = estimate_lambda_max(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev)
+            before = cut_from[0] if cut_from is not None else None
+            if before is not None and before._fine_vector is not None:
+                # after a cut: from the spectrum's top before it (never below it: an upper bound too low would let
+                # the smoother amplify what it should damp)
+                lam, self._fine_vector = power_estimate(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev,
+                                                        start=before._fine_vector[cut_from[1]],
+                                                        iterations=_CUT_POWER_ITERATIONS)
+                self._fine_lambda = max(lam, before._fine_lambda)
+            else:
+                self._fine_lambda, self._fine_vector = power_estimate(self._A, smoother_diagonal, self.n_nodes,
+                                                                      self.k.vec3, dev)
         # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
         check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
         self._check_every = check_every
@@ -309,13 +329,15 @@ class Simulation:
         ``node_parent`` naming where each came from), ``boundary`` resolved on it.
 
         Every node takes its parent's displacement, velocity and warm start; step, time and work carry over.
-        The discretisation (operators, multigrid hierarchy, deflation, PCG buffers) is made for the new
-        topology here, whole: the first version of a cut, not yet the local patch the issue asks for."""
+        The operators, deflation and PCG buffers are made for the new topology; the multigrid hierarchy is patched
+        locally from ``previous``'s (simulate.hierarchy_patch; built anew where it cannot be), and the smoother's
+        spectrum bound is found from the vector before the cut. Both depend only on the rest state and the cut,
+        so a resumed run that replays its cuts in order makes the same ones."""
         node_parent = np.asarray(node_parent, np.int64)
         n_old = previous.n_nodes
         if node_parent.size != model.mesh.n_nodes or np.any(node_parent[:n_old] != np.arange(n_old)):
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
-        sim = cls(model, boundary, previous.settings, device=str(previous.device))
+        sim = cls(model, boundary, previous.settings, device=str(previous.device), cut_from=(previous, node_parent))
         sim.notes.extend(previous.notes)
         sim.restore(previous.step_index, previous.time, previous.external_work,
                     previous.displacement()[node_parent], previous.velocity()[node_parent],
