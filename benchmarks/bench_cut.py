@@ -7,8 +7,9 @@ Body: an n x n x n voxel block (1 cm voxels, two materials in layers, contrast 1
 co-rotational, float32, multigrid. The blade is a square in the plane x = n/2 (between two voxel columns)
 whose side is chosen so that it cuts about ``faces`` faces; it is swept in one step, before the step.
 The update is split as the issue asks (find / clone / rebuild), where rebuild is everything
-Simulation.continued_after_cut does today: the boundary resolved again, the discretisation made whole
-(operators, multigrid hierarchy, deflation) and the state carried over. Refinement is zero (voxel grid).
+Simulation.continued_after_cut does: the boundary resolved again, the operators and deflation made anew, the
+multigrid hierarchy patched (hierarchy_ms), the smoother's bound and the device cycle made (preconditioner_ms),
+and the state carried over. Refinement is zero (voxel grid).
 Then the steps after the cut are timed against steps of the same body uncut (medians of ``--steps``,
 after one untimed warm-up step); the first step after the cut is among them (it makes its cycle anew).
 
@@ -54,7 +55,7 @@ def square_blade(n: int, faces: int) -> np.ndarray:
     return np.array([[a, b, c], [a, c, d]], np.float64)
 
 
-def measure(n: int, faces: int, steps: int, device: str, precision: str):
+def measure(n: int, faces: int, steps: int, device: str, precision: str, patch: bool = True):
     model = layered_block(n)
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=2 * steps + 2,
@@ -62,7 +63,7 @@ def measure(n: int, faces: int, steps: int, device: str, precision: str):
     blade = square_blade(n, faces)
     cut_at = steps + 1  # one untimed warm-up step, steps timed, the cut, steps timed
     run = CuttingStepper(model, bc, settings, lambda t0, t1: blade if abs(t0 - cut_at * 1e-3) < 1e-9 else
-                         np.zeros((0, 3, 3)), device=device)
+                         np.zeros((0, 3, 3)), device=device, patch=patch)
     before, after = [], []
     for i in range(2 * steps + 2):
         st = run.step()
@@ -83,29 +84,31 @@ def main(argv=None) -> int:
     p.add_argument("--faces", type=int, nargs="+", default=[100, 400], help="faces the blade cuts (about)")
     p.add_argument("--steps", type=int, default=3, help="steps timed before and after the cut")
     p.add_argument("--precision", default="float32", choices=("float32", "float64"))
+    p.add_argument("--hierarchy", nargs="+", default=["patched"], choices=("patched", "whole"),
+                   help="patch the multigrid hierarchy at the cut, or build it anew (both: compared in one run)")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
     command = command_line("benchmarks.bench_cut", argv)
-    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'find ms':>8} {'clone ms':>9} {'rebuild ms':>11} "
-          f"{'update ms':>10} {'step s':>8} {'after/before':>12}")
-    for n in args.sizes:
-        for faces in args.faces:
-            if faces > n * n:
-                continue
-            model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision)
-            update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
-            rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
-                         steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,
-                         peak_memory_bytes=None, command=command, n=n, faces_cut=ev.faces_cut,
-                         nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=0.0,
-                         clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, step_s_before=t_before,
-                         step_s_after=t_after, step_ratio=t_after / t_before, precision=args.precision)
-            append_records(args.out, [rec])
-            print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {ev.find_ms:>8.1f} "
-                  f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {update:>10.1f} {t_after:>8.3f} "
-                  f"{t_after / t_before:>12.2f}", flush=True)
+    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'hierarchy':>9} {'find ms':>8} {'clone ms':>9} "
+          f"{'rebuild ms':>11} {'of it: mg':>10} {'cycle':>7} {'update ms':>10} {'step s':>8} {'after/before':>12}")
+    for n, faces, how in ((n, f, h) for n in args.sizes for f in args.faces for h in args.hierarchy):
+        if faces > n * n:
+            continue
+        model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision, how == "patched")
+        update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
+        rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
+                     steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,
+                     peak_memory_bytes=None, command=command, n=n, faces_cut=ev.faces_cut,
+                     nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=0.0,
+                     clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, hierarchy_ms=ev.hierarchy_ms,
+                     preconditioner_ms=ev.preconditioner_ms, step_s_before=t_before, step_s_after=t_after,
+                     step_ratio=t_after / t_before, precision=args.precision, hierarchy=how)
+        append_records(args.out, [rec])
+        print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {how:>9} {ev.find_ms:>8.1f} "
+              f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {ev.hierarchy_ms:>10.1f} {ev.preconditioner_ms:>7.1f} "
+              f"{update:>10.1f} {t_after:>8.3f} {t_after / t_before:>12.2f}", flush=True)
     return 0
 
 

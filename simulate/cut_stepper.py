@@ -39,7 +39,9 @@ class TopologyEvent:
     nodes: int  #: node count after the cut
     find_ms: float  #: the faces the sweep crosses
     clone_ms: float  #: the clones and the new connectivity
-    rebuild_ms: float  #: boundary resolved again, discretisation and state carried over
+    rebuild_ms: float  #: boundary resolved again, discretisation and state carried over (the next two included)
+    hierarchy_ms: float = 0.0  #: of which: the multigrid hierarchy patched (or built where it cannot be)
+    preconditioner_ms: float = 0.0  #: of which: the device cycle made over it (and the smoother's bound)
 
 
 def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -> Callable[[float, float], np.ndarray]:
@@ -87,12 +89,14 @@ def _refuse_unheld_pieces(model: Model, boundary, step: int) -> None:
 
 class CuttingStepper:
     """``simulation``: an existing Simulation of ``model`` to go on with (else one is made); ``origin``: for a
-    model that is already cut (a resumed run), the node of the uncut model each of its nodes copies."""
+    model that is already cut (a resumed run), the node of the uncut model each of its nodes copies;
+    ``patch``: patch the multigrid hierarchy at each cut (False: build it anew, for comparison)."""
 
     def __init__(self, model: Model, conditions: BoundaryConditions, settings: SolverSettings,
                  sweep: Callable[[float, float], np.ndarray], device: str | None = None,
-                 simulation: Simulation | None = None, origin: np.ndarray | None = None):
+                 simulation: Simulation | None = None, origin: np.ndarray | None = None, patch: bool = True):
         self.model = model
+        self.patch = patch
         self.conditions = conditions
         self.sweep = sweep
         self.simulation = simulation if simulation is not None else Simulation(
@@ -126,14 +130,17 @@ class CuttingStepper:
         boundary = resolve(model.mesh, self.conditions, model.lumped_mass())
         if sim.settings.analysis == "static":
             _refuse_unheld_pieces(model, boundary, sim.step_index + 1)
-        self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
+        self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent, patch=self.patch)
         t_rebuild = time.perf_counter()
         self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
         self.origin = self.origin[cloning.node_parent]
         self.model = model
         self._faces = cutting.shared_faces(model.mesh.hexes)
+        setup = self.simulation.setup_ms
         event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,
-                              1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone))
+                              1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone),
+                              setup.get("hierarchy", 0.0), setup.get("smoother_bound", 0.0)
+                              + setup.get("preconditioner", 0.0))
         self.events.append(event)
         self.node_parents.append(cloning.node_parent)
         return event

@@ -18,7 +18,8 @@
                       overlap_elements (a hybrid run's overlap, made anew on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
-                              find_ms, clone_ms, rebuild_ms (simulate.cut_stepper.TopologyEvent)
+                              find_ms, clone_ms, rebuild_ms, hierarchy_ms, preconditioner_ms
+                              (simulate.cut_stepper.TopologyEvent)
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished),
            resume_digest (what a partial file may be resumed under: the model, loads, boundary, analysis, dt),
@@ -59,7 +60,8 @@ _FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises
 
 
 #: /topology_events' columns (simulate.cut_stepper.TopologyEvent's fields), the integer ones
-EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms", "clone_ms", "rebuild_ms")
+EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms", "clone_ms", "rebuild_ms",
+                "hierarchy_ms", "preconditioner_ms")
 _EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes"}
 
 
@@ -153,8 +155,14 @@ class ResultsWriter:
             self.f = h5py.File(self._io, "r+")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
             self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
-            self._events = ({k: self.f["topology_events"][k] for k in EVENT_FIELDS}
-                            if "topology_events" in self.f else None)
+            self._events = None
+            if "topology_events" in self.f:
+                eg = self.f["topology_events"]
+                for name in EVENT_FIELDS:  # a column a file of an earlier version lacks: zeros
+                    if name not in eg:
+                        eg.create_dataset(name, data=np.zeros(eg["step"].shape[0]), maxshape=(None,), chunks=(256,),
+                                          dtype=np.int64 if name in _EVENT_INTS else np.float64)
+                self._events = {k: eg[k] for k in EVENT_FIELDS}
             ck = self.checkpoint()
             self._truncate(ck.step, ck.topology[0] if ck.topology is not None else 0)
             self.f.attrs["inputs_digest"] = inputs_digest

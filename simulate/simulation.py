@@ -186,6 +186,8 @@ class Simulation:
         self.n_nodes, self.n_elements = mesh.n_nodes, mesh.n_elements
         self.dynamic = settings.analysis == "dynamic"
         self.notes: list[str] = []  #: what the run noticed about itself (precision fallback)
+        #: what parts of the set-up took [ms]: hierarchy, smoother_bound, preconditioner (after a cut)
+        self.setup_ms: dict[str, float] = {}
 
         vec = self.vec3_array
         self._jacobis: dict = {}  #: Jacobi preconditioners over the state's diagonals (dropped when it grows)
@@ -246,11 +248,13 @@ class Simulation:
                 and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
             arguments = (mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
                          c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
+            started = time.perf_counter()
             if cut_from is not None and isinstance(cut_from[0].hierarchy, Hierarchy):
                 self.hierarchy = patch_hierarchy(cut_from[0].hierarchy, cut_from[1], *arguments)
             if self.hierarchy is None:
                 self.hierarchy = build_hierarchy(*arguments, smooth=smooth, coarse=settings.multigrid_coarse,
                                                  lame=model.lame(), K_lame=model.reference_lame_stiffness())
+            self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
         elif settings.preconditioner == "amg":
             self.hierarchy = build_amg_hierarchy(
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
@@ -280,6 +284,7 @@ class Simulation:
                 self.state.add("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
+            started = time.perf_counter()
             before = cut_from[0] if cut_from is not None else None
             if before is not None and before._fine_vector is not None:
                 # after a cut: from the spectrum's top before it (never below it: an upper bound too low would let
@@ -291,6 +296,7 @@ class Simulation:
             else:
                 self._fine_lambda, self._fine_vector = power_estimate(self._A, smoother_diagonal, self.n_nodes,
                                                                       self.k.vec3, dev)
+            self.setup_ms["smoother_bound"] = 1e3 * (time.perf_counter() - started)
         # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
         check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
         self._check_every = check_every
@@ -324,7 +330,7 @@ class Simulation:
 
     @classmethod
     def continued_after_cut(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
-                            node_parent: np.ndarray) -> Simulation:
+                            node_parent: np.ndarray, patch: bool = True) -> Simulation:
         """The run of ``previous`` going on over the cut ``model`` (simulate.cutting: nodes cloned, appended,
         ``node_parent`` naming where each came from), ``boundary`` resolved on it.
 
@@ -332,17 +338,22 @@ class Simulation:
         The operators, deflation and PCG buffers are made for the new topology; the multigrid hierarchy is patched
         locally from ``previous``'s (simulate.hierarchy_patch; built anew where it cannot be), and the smoother's
         spectrum bound is found from the vector before the cut. Both depend only on the rest state and the cut,
-        so a resumed run that replays its cuts in order makes the same ones."""
+        so a resumed run that replays its cuts in order makes the same ones. ``patch=False`` builds the hierarchy
+        and the bound anew instead (benchmarks.bench_cut compares the two)."""
         node_parent = np.asarray(node_parent, np.int64)
         n_old = previous.n_nodes
         if node_parent.size != model.mesh.n_nodes or np.any(node_parent[:n_old] != np.arange(n_old)):
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
-        sim = cls(model, boundary, previous.settings, device=str(previous.device), cut_from=(previous, node_parent))
+        sim = cls(model, boundary, previous.settings, device=str(previous.device),
+                  cut_from=(previous, node_parent) if patch else None)
         sim.notes.extend(previous.notes)
         sim.restore(previous.step_index, previous.time, previous.external_work,
                     previous.displacement()[node_parent], previous.velocity()[node_parent],
                     guess=previous.solver_guess()[node_parent], prescribed_work=previous.prescribed_work,
                     precision_rung=previous.precision_rung)
+        started = time.perf_counter()
+        sim._preconditioner(sim.precision_rung)  # part of the cut's update, not of the next step
+        sim.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
         return sim
 
     # ----------------------------------------------------------------- helpers
