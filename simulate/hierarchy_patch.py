@@ -13,8 +13,8 @@ ever separates: a piece splits, copies that met through a cloned node may meet n
 3. the weights are recomputed for the fine nodes of the copies involved;
 4. the level-1 Galerkin operator A_1 = P^T A P changes only in the rows and columns of the coarse nodes of step
    2 (Q): every fine entry the cut changed lies between fine nodes whose weights all fall on Q. Those rows are
-   recomputed as P[F, Q]^T A[F, :] P from the fine operator's rows F (the fine nodes that interpolate from Q),
-   assembled from the elements around them; the rest of A_1 is kept as it was.
+   summed anew over the elements with a node that interpolates from Q, element by element as the whole build
+   sums them (simulate.multigrid.fine_galerkin); the rest of A_1 is kept as it was.
 
 The levels below are made again from the patched level 1 (8x and more smaller than the fine level). A patch is a
 pure function of the hierarchy before and the cut model, so a resumed run that replays the cuts gets the same
@@ -31,7 +31,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, _expand3, _trilinear,
-                                _identity_rows, _with_unit_diagonal_on_empty, assemble_elements, galerkin_levels,
+                                _identity_rows, _with_unit_diagonal_on_empty, fine_galerkin, galerkin_levels,
                                 rotation_map)
 
 
@@ -69,8 +69,8 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     mask_flat = dof_mask.reshape(-1)
     P0 = (sparse.diags(mask_flat) @ _expand3(new_step.weights)).tocsr()
     P0.eliminate_zeros()
-    A1 = _patched_operator(previous.operators[0], P0, _dofs(Q), fine, material, scale, K_elem, mass, dof_mask, C,
-                           c_mass, c_stiff)
+    A1 = _patched_operator(previous.operators[0], P0, _dofs(Q), fine, new_step, material, scale, K_elem, mass,
+                           dof_mask, C, c_mass, c_stiff)
     rot_rows, rot_elems = rotation_map(new_step)
     prolongations, operators, weights = galerkin_levels(new_step.coarse, A1, coarsest_nodes, max_levels)
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
@@ -208,48 +208,33 @@ def _pieces(elements: np.ndarray, key: np.ndarray) -> np.ndarray:
 
 
 def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,
-                      material, scale, K_elem, mass, dof_mask, C, c_mass: float, c_stiff: float) -> sparse.csr_matrix:
-    """A_1 with its rows and columns ``Qd`` (DoFs) made anew as P[F, Qd]^T A[F, :] P, the rest as in ``A_old``."""
+                      step: Coarsening, material, scale, K_elem, mass, dof_mask, C, c_mass: float,
+                      c_stiff: float) -> sparse.csr_matrix:
+    """A_1 with its rows and columns ``Qd`` (DoFs) made anew from the elements around them, the rest as in
+    ``A_old``. Row q of P^T A P sums the elements with a node that interpolates from q (the fine nodes F of P's
+    columns Qd), element by element as simulate.multigrid.fine_galerkin sums them all."""
     n1d = P0.shape[1]
     A_old = _resized(A_old, n1d, n1d)
     P_Q = P0.tocsc()[:, Qd]
-    F_dofs = np.unique(P_Q.indices)
-    F_nodes = np.unique(F_dofs // 3)
-    Fd = _dofs(F_nodes)
-    rows = _fine_operator_rows(F_nodes, fine.elements, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff,
-                               fine.n_nodes)
-    R = (P_Q.tocsr()[Fd].T @ (rows @ P0)).tocsr()  # (|Qd|, n1d)
+    near = np.zeros(fine.n_nodes, bool)
+    near[np.unique(P_Q.indices // 3)] = True
+    if C is not None:  # an element sees a hanging node through its masters: the hanging nodes of F count too
+        reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
+        near[reach] = True
+    elements = np.flatnonzero(near[fine.elements].any(axis=1))
+    select = sparse.csr_matrix((np.ones(Qd.size), (np.arange(Qd.size), Qd)), shape=(Qd.size, n1d))
+    K = fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1d // 3, elements=elements)
+    R = c_stiff * (select @ K)
+    if c_mass:
+        masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
+        R = R + c_mass * (P_Q.T @ sparse.diags(masked_mass) @ P0)
+    R = sparse.csr_matrix(R)
     keep = np.ones(n1d)
     keep[Qd] = 0.0
     Z = sparse.diags(keep)
-    place = sparse.csr_matrix((np.ones(Qd.size), (Qd, np.arange(Qd.size))), shape=(n1d, Qd.size))
-    R_full = (place @ R).tocsr()
+    R_full = (select.T @ R).tocsr()
     A = (Z @ A_old @ Z + R_full + (R_full @ Z).T).tocsr()
     return _with_unit_diagonal_on_empty(A)
-
-
-def _fine_operator_rows(nodes: np.ndarray, hexes: np.ndarray, material, scale, K_elem, mass, dof_mask, C,
-                        c_mass: float, c_stiff: float, n_nodes: int) -> sparse.csr_matrix:
-    """Rows of the fine operator mask (c_mass M + c_stiff C^T K C) mask at the DoFs of ``nodes`` (3 per node, in
-    order), (3 len(nodes), 3 n_nodes), assembled from the elements around them."""
-    dofs = _dofs(nodes)
-    if C is not None:
-        C3 = _expand3(C)
-        C_cols = C3.tocsc()[:, dofs]  # the nodes whose constraint rows reach ``nodes``
-        reach = np.unique(C_cols.indices // 3)
-    else:
-        reach = nodes
-    near = np.zeros(n_nodes, bool)
-    near[reach] = True
-    elems = np.flatnonzero(near[hexes].any(axis=1))
-    blocks = K_elem[material[elems]] * np.asarray(scale)[elems, None, None, None, None]
-    K = assemble_elements(hexes[elems], blocks, n_nodes)
-    K_rows = (C_cols.T @ K @ C3).tocsr() if C is not None else K[dofs]
-    mask = np.asarray(dof_mask, np.float64).reshape(-1)
-    M_rows = sparse.csr_matrix((np.repeat(np.asarray(mass, np.float64)[nodes], 3), (np.arange(dofs.size), dofs)),
-                               shape=(dofs.size, 3 * n_nodes))
-    A = c_stiff * K_rows + (c_mass * M_rows if c_mass else 0.0)
-    return (sparse.diags(mask[dofs]) @ A @ sparse.diags(mask)).tocsr()
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:

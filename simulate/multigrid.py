@@ -239,8 +239,10 @@ class Hierarchy:
 
 
 def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarray, scale: np.ndarray,
-                  dof_mask: np.ndarray, C: sparse.csr_matrix | None, n_coarse: int) -> sparse.csr_matrix:
-    """P^T C^T K C P of the fine stiffness, P = mask * W (DoF-wise), summed element by element.
+                  dof_mask: np.ndarray, C: sparse.csr_matrix | None, n_coarse: int,
+                  elements: np.ndarray | None = None) -> sparse.csr_matrix:
+    """P^T C^T K C P of the fine stiffness, P = mask * W (DoF-wise), summed element by element (over
+    ``elements`` only where given: a cut's patch sums the elements around the coarse nodes it recomputes).
 
     ``K_elem`` (M, 8, 8, 3, 3): reference element stiffness per material (element e's is scale_e K[m_e])."""
     hexes = lattice.elements
@@ -249,9 +251,13 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
     if C is not None:
         ident = _identity_rows(C)
         plain &= ident[hexes].all(axis=1)
+    chosen = np.ones(hexes.shape[0], bool)
+    if elements is not None:
+        chosen[:] = False
+        chosen[elements] = True
     copy_nodes = step.coarse.elements  # (C, 8)
     out = sparse.csr_matrix((3 * n_coarse, 3 * n_coarse))
-    idx = np.flatnonzero(plain)
+    idx = np.flatnonzero(plain & chosen)
     if idx.size:
         copy = step.element_copy[idx]
         size = lattice.size[idx]
@@ -270,11 +276,11 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
         K = K_elem[material[e_rep]] * scale[e_rep, None, None, None, None]  # (U, 8, 8, 3, 3)
         T = np.einsum("uia,uijxy,ujb->uabxy", Wr, K, Wr, optimize=True).reshape(first.size, -1)
         # coarse element matrices: the count of each shared product per copy times the product
-        n_copies = copy_nodes.shape[0]
-        S = sparse.csr_matrix((np.ones(idx.size), (copy, inv)), shape=(n_copies, first.size))
-        Kc = np.asarray(S @ T).reshape(n_copies, 8, 8, 3, 3)
-        out = out + assemble_elements(copy_nodes, Kc, n_coarse)
-    rest = np.flatnonzero(~plain)
+        copies, local = np.unique(copy, return_inverse=True)
+        S = sparse.csr_matrix((np.ones(idx.size), (local, inv)), shape=(copies.size, first.size))
+        Kc = np.asarray(S @ T).reshape(copies.size, 8, 8, 3, 3)
+        out = out + assemble_elements(copy_nodes[copies], Kc, n_coarse)
+    rest = np.flatnonzero(~plain & chosen)
     if rest.size:
         K = K_elem[material[rest]] * scale[rest, None, None, None, None]
         A = assemble_elements(hexes[rest], K, lattice.n_nodes)
