@@ -7,12 +7,16 @@ export WARP_CACHE_PATH := $(CURDIR)/.warp-cache
 export PYTHONPATH := $(CURDIR)
 
 .PHONY: help demo test lint bench bench-gpu bench-coupling mni152 armadillo scenes clean distclean FORCE
+.PHONY: sweep sweep-cases
+.PHONY: test-paraview
 .DEFAULT_GOAL := help
 
 help:
 	@echo "hexcut targets:"
 	@echo "  make demo       run the built-in steak scene end to end (mesh -> simulate -> post) and say where results are"
 	@echo "  make test       lint (ruff), then unit, physics and end-to-end tests on the CPU (pytest)"
+	@echo "  make test-paraview  ParaView's own readers open the demo, octree, hybrid and cut outputs (PVD, XDMF,"
+	@echo "                  VTKHDF) under xvfb-run; installs Debian's ParaView first if pvpython is missing (root)"
 	@echo "  make lint       ruff over the code and tests"
 	@echo "  make bench      speed vs error benchmarks on this machine; appends benchmarks/results.jsonl"
 	@echo "  make bench-gpu  the same on a CUDA device (run it on the GPU machine)"
@@ -20,6 +24,8 @@ help:
 	@echo "  make mni152     real segmentation: MNI152 tissue templates (from nilearn) -> labels -> indentation run"
 	@echo "  make armadillo  the Stanford Armadillo (Debian libcgal-demo, apt-get download) in 3 materials -> a cutting run"
 	@echo "  make scenes     run every scene in workflows/scenes into runs/<file name>/ (make -j for a batch)"
+	@echo "  make sweep SWEEP=workflows/sweeps/steak_study.yaml  plan a sweep, run its out-of-date cases (-j N at a"
+	@echo "                  time, -k to go on past a failure, GPUS=\"0 1\" one device per job), then its report"
 	@echo "  make clean      remove runs/ and caches;  make distclean also removes the venv"
 	@echo "The first target that needs it creates $(VENV) from requirements-test.txt (pinned)."
 
@@ -39,6 +45,14 @@ lint: $(STAMP)
 
 test: lint
 	$(PY) -m pytest -q tests
+
+# tests/test_paraview.py with ParaView required (a missing pvpython fails instead of skipping); the runs and the
+# screenshots stay in runs/test-paraview
+test-paraview: $(STAMP)
+	@command -v pvpython >/dev/null || { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q \
+		--no-install-recommends paraview python3-paraview xvfb xauth; }
+	rm -rf runs/test-paraview
+	HEXCUT_REQUIRE_PARAVIEW=1 HEXCUT_PARAVIEW_OUT=$(CURDIR)/runs/test-paraview $(PY) -m pytest -q tests/test_paraview.py
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
@@ -82,6 +96,29 @@ runs/%/report.json: workflows/scenes/%.yaml $(STAMP) FORCE
 	$(PY) -m pipeline run $< --out runs/$* --no-progress
 
 FORCE:
+
+# Sweeps (pipeline/sweep.py): `hexcut sweep plan` writes runs/<sweep>/<case>/scene.yaml, manifest.json and
+# cases.mk (each only when it changes), and prints where cases.mk is; a second make includes it and runs, through
+# the pattern rule below, each case whose report.json is missing or older than its scene.yaml (-j and -k reach it
+# through MAKEFLAGS); the report is written whatever happened. SWEEP_OUT: another folder than runs/<sweep>.
+# make -n or -q sweep: plans (it writes nothing new when the sweep is unchanged) but writes no report
+SWEEP_DRY = $(findstring n,$(firstword -$(MAKEFLAGS)))$(findstring q,$(firstword -$(MAKEFLAGS)))
+sweep: $(STAMP)
+	@test -n "$(SWEEP)" || { echo "make sweep: name the sweep file, e.g. make sweep SWEEP=workflows/sweeps/steak_study.yaml" >&2; exit 2; }
+	+@cases_mk=$$($(PY) -m pipeline sweep plan "$(SWEEP)" $(if $(SWEEP_OUT),--out "$(SWEEP_OUT)") --print-cases-mk) || exit $$?; \
+	$(MAKE) --no-print-directory -f $(firstword $(MAKEFILE_LIST)) sweep-cases SWEEP_CASES_MK="$$cases_mk"; status=$$?; \
+	$(if $(SWEEP_DRY),,$(PY) -m pipeline sweep report "$(SWEEP)" $(if $(SWEEP_OUT),--out "$(SWEEP_OUT)") || [ $$status -ne 0 ] || status=1;) \
+	exit $$status
+
+ifdef SWEEP_CASES_MK
+include $(SWEEP_CASES_MK)
+sweep-cases: $(SWEEP_CASES:%=$(SWEEP_DIR)/%/report.json)
+
+# one case: `hexcut run` in a child (failed.json keeps its exit code and error line; no report.json is left, so
+# the next make runs it again); GPUS="0 1" sets CUDA_VISIBLE_DEVICES round-robin by the case's index
+$(SWEEP_DIR)/%/report.json: $(SWEEP_DIR)/%/scene.yaml
+	$(PY) -m pipeline sweep case $(@D) $(if $(GPUS),--gpus "$(GPUS)")
+endif
 
 clean:
 	rm -rf runs workflows/data .warp-cache .pytest_cache .hypothesis

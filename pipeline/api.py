@@ -5,7 +5,8 @@ simulate -> results.h5, post -> VTU/PNG/report.
     runs/<scene>/preprocess.json  preprocess stage (input hash, every operation and what it changed)
     runs/<scene>/model.h5      mesh stage      (nodes, hexes, materials, levels; simulate.model)
     runs/<scene>/results.h5    simulate stage  (full time series; simulate.results)
-    runs/<scene>/post/         post stage      (step_NNNNN.vtu, results.pvd, von_mises.png, energy.png)
+    runs/<scene>/post/         post stage      (step_NNNNN.vtu + results.pvd or results.vtkhdf, results.xdmf(2),
+                                                von_mises.png, energy.png)
     runs/<scene>/report.json   post stage      (per-step times, CG iterations, residuals, energies)
 
 Each stage skips its work when its artifact's stored digest matches its inputs (pipeline.artifacts).
@@ -557,7 +558,9 @@ def _device_name(device) -> str:
 
 # ------------------------------------------------------------------------------------------- post
 def post_digest(scene: Scene, results_digest: str) -> str:
-    return digest("post", results_digest, scene.section_digest("output"))
+    # output.format by its value too (the section's text alone would be enough today); "xdmf": a post made
+    # before the XDMF sidecars is out of date
+    return digest("post", results_digest, scene.section_digest("output"), f"format {scene.output.format}", "xdmf")
 
 
 def post_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = print) -> Path:
@@ -577,7 +580,8 @@ def post_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
         return report
     t0 = time.perf_counter()
     write_post(scene, out_dir / "model.h5", results, out_dir / "post", report, want)
-    log(f"post: VTU/PVD/PNG in {out_dir / 'post'}, report {report} ({time.perf_counter() - t0:.1f} s)")
+    series = "VTKHDF" if scene.output.format == "vtkhdf" else "VTU/PVD"
+    log(f"post: {series}/XDMF/PNG in {out_dir / 'post'}, report {report} ({time.perf_counter() - t0:.1f} s)")
     return report
 
 

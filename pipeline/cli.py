@@ -53,7 +53,29 @@ def _parser() -> argparse.ArgumentParser:
                            help="continue an interrupted run from results.h5.partial's checkpoint")
     # Commands that are not one scene's stage add their parser here and set ``command`` (a function of
     # the parsed arguments, run under ``guarded``): e.g. s.set_defaults(command=_sweep).
+    _add_sweep(sub)
+    _add_view(sub)
     return p
+
+
+def _add_view(sub) -> None:
+    """``hexcut view RUN --png FILE``: a run's outputs in ParaView (postprocess/paraview/open_run.py)."""
+    text = "a run in ParaView (pvpython; xvfb-run without a display): von Mises, materials, the cut"
+    s = sub.add_parser("view", help=text, description=text)
+    s.add_argument("run", type=Path, help="run folder (runs/<scene>)")
+    s.add_argument("--png", type=Path, default=None, help="save a screenshot here (default: interactive)")
+    s.add_argument("--step", type=int, default=None, help="simulation step of an output (default: the last)")
+    s.add_argument("--source", choices=("auto", "pvd", "vtkhdf", "xdmf", "xdmf2"), default="auto",
+                   help="which output ParaView opens (default: the PVD, else VTKHDF, else XDMF)")
+    s.set_defaults(command=_view)
+
+
+def _view(args) -> None:
+    from postprocess.paraview import view
+
+    code = view(args.run, args.png, args.step, args.source)
+    if code:
+        raise SystemExit(code)  # open_run.py's status (2: no such run or step); its message is on stderr
 
 
 def _commit() -> str:
@@ -91,8 +113,56 @@ def _stage(args) -> None:
             api.post_stage(scene, out, args.force)
         else:
             report = api.run_all(scene, out, args.force, args.device, not args.no_progress, resume=args.resume)
-            print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / 'results.pvd'} in ParaView; "
+            series = "results.vtkhdf" if scene.output.format == "vtkhdf" else "results.pvd"
+            print(f"results: {out.resolve()}  (open {out.resolve() / 'post' / series} in ParaView; "
                   f"report {report.resolve()})")
+
+
+def _add_sweep(sub) -> None:
+    """``hexcut sweep plan|run|report|case``: parameter sweeps of one base scene (pipeline.sweep)."""
+    text = "parameter sweeps: one scene per combination under runs/<sweep>/<case>/, run by make or Snakemake"
+    s = sub.add_parser("sweep", help=text, description=text)
+    actions = s.add_subparsers(dest="sweep_action", required=True, metavar="ACTION")
+    helps = {"plan": "write <case>/scene.yaml, manifest.json and cases.mk (only what changed)",
+             "run": "plan, then run the out-of-date cases with `make sweep` (-j N jobs), then report",
+             "report": "report.csv, report.md and a plot of every case's parameters and results"}
+    for name, help_text in helps.items():
+        a = actions.add_parser(name, help=help_text, description=help_text)
+        a.add_argument("sweep", type=Path, help="sweep file (YAML)")
+        a.add_argument("--out", type=Path, default=None, help="the sweep's folder (default: runs/<sweep name>)")
+    actions.choices["plan"].add_argument("--print-cases-mk", action="store_true",
+                                         help="print only cases.mk's path on stdout (for the Makefile)")
+    run = actions.choices["run"]
+    run.add_argument("-j", "--jobs", type=int, default=None, help="cases at a time (make -j)")
+    run.add_argument("-k", "--keep-going", action="store_true", help="run the other cases when one fails (make -k)")
+    report = actions.choices["report"]
+    report.add_argument("--result", default=None, help="the plot's y: a result column (default: the sweep's report:)")
+    report.add_argument("--against", default=None, help="the plot's x: a parameter's key path")
+    case = actions.add_parser("case", help="run one planned case (what make and Snakemake call); a failure "
+                              "leaves <case>/failed.json")
+    case.add_argument("case", type=Path, help="the case's folder (runs/<sweep>/<case>)")
+    for a in (run, case):
+        a.add_argument("--gpus", default=None, help="devices to spread the cases over, e.g. '0 1': "
+                       "CUDA_VISIBLE_DEVICES by case index, round-robin (default: the scene's solver.device)")
+    s.set_defaults(command=_sweep)
+
+
+def _sweep(args) -> None:
+    from pipeline import sweep
+
+    if args.sweep_action == "plan":
+        sweep.plan_command(args.sweep, args.out, args.print_cases_mk)
+    elif args.sweep_action == "report":
+        sweep.report_command(args.sweep, args.out, args.result, args.against)
+    elif args.sweep_action == "run":
+        sweep.load_sweep(args.sweep)  # a bad sweep file is one line here, not make's error
+        code = sweep.run_with_make(args.sweep, args.out, args.jobs, args.keep_going, args.gpus)
+        if code:
+            raise SystemExit(code)  # make's status: 2 when a case failed
+    else:
+        code = sweep.run_case(args.case, sweep.parse_gpus(args.gpus))
+        if code:
+            raise SystemExit(code)  # the case's own exit code, for make -k and Snakemake
 
 
 def guarded(action) -> int:

@@ -39,6 +39,8 @@ from simulate.settings import (ANALYSES, COUPLINGS, DEFLATION, DEVICES, FAILURE_
 ELEMENTS = ("hex8", "hex8-bbar")
 
 OUTPUT_FIELDS = ("displacement", "velocity", "stress", "von_mises", "material_id")
+#: output.format: the mesh series as per-step VTU files and a PVD, or one VTKHDF file (postprocess.vtkhdf)
+OUTPUT_FORMATS = ("vtu", "vtkhdf")
 
 #: Default PCG tolerance by precision (relative residual, judged in float64 either way). float32 runs its
 #: iterations in float32 inside a float64 defect correction, so its answer is float64's to the tolerance:
@@ -75,7 +77,8 @@ class OutputSpec:
     checkpoint_every: int | None = None  #: also checkpoint every N steps between outputs (None: at outputs)
     fields: tuple[str, ...] = OUTPUT_FIELDS
     png: bool = True
-    vtu: bool = True
+    vtu: bool = True  #: write the mesh series at all (in ``format``)
+    format: str = "vtu"  #: OUTPUT_FORMATS: per-step VTU + PVD, or one transient VTKHDF file
 
 
 @dataclass(frozen=True)
@@ -314,21 +317,26 @@ def load_scene(path: Path | str) -> Scene:
         top.fail("a static analysis needs at least one fixed or prescribed region", "boundary")
 
     osec = top.sub("output")
-    osec.allow({"every", "fields", "png", "vtu", "checkpoint_every"})
+    osec.allow({"every", "fields", "png", "vtu", "checkpoint_every", "format"})
     fields = osec.data.get("fields", list(OUTPUT_FIELDS))
     if not isinstance(fields, list) or any(f not in OUTPUT_FIELDS for f in fields):
         osec.fail(f"must be a list drawn from {', '.join(OUTPUT_FIELDS)}, got {short_repr(fields)}", "fields")
     output = OutputSpec(every=osec.integer("every", 1, ge=1), fields=tuple(fields),
                         png=osec.boolean("png", True), vtu=osec.boolean("vtu", True),
                         checkpoint_every=osec.integer("checkpoint_every", ge=1) if osec.has("checkpoint_every")
-                        else None)
+                        else None, format=osec.choice("format", OUTPUT_FORMATS, "vtu"))
+    blades = _blades(top)
+    if output.format == "vtkhdf" and blades:
+        # one VTKHDF file holds one mesh for the series; a cut changes the mesh between outputs
+        osec.fail("vtkhdf holds one topology for the whole series, and this scene's blades change it as "
+                  "they cut: use vtu (a PVD follows each topology)", "format")
     isec = top.sub("initial")
     isec.allow({"velocity"})
     initial = InitialSpec(velocity=isec.vec3("velocity", (0.0, 0.0, 0.0)))
     return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
                  void_labels=void_labels, unknown_labels=unknown_labels, preprocess=preprocess, segments=segments,
                  label_table=table, mesh=mesh, boundary=boundary, solver=solver, output=output,
-                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)), blades=_blades(top))
+                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)), blades=blades)
 
 
 def _solver_notes(sec: _Section, solver: SolverSettings) -> list[str]:

@@ -11,6 +11,12 @@ def deformation_scale(nodes: np.ndarray, displacement: np.ndarray, visible: floa
     """Warp factor that makes the largest displacement about ``visible`` of the body's size (1, 2, 5 x 10^k; >= 1)."""
     size = float(np.linalg.norm(nodes.max(0) - nodes.min(0)))
     umax = float(np.linalg.norm(displacement, axis=1).max()) if len(displacement) else 0.0
+    return warp_factor(size, umax, visible)
+
+
+def warp_factor(size: float, umax: float, visible: float = 0.05) -> float:
+    """:func:`deformation_scale` from the body's diagonal ``size`` and largest displacement ``umax`` (ParaView's
+    view, postprocess/paraview/open_run.py, has these two from its data information)."""
     if umax <= 0.0 or umax >= visible * size:
         return 1.0
     raw = visible * size / umax

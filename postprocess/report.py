@@ -1,4 +1,5 @@
-"""The post stage: results.h5 -> per-step VTU + PVD, PNG previews and report.json."""
+"""The post stage: results.h5 -> per-step VTU + PVD (or one VTKHDF), the XDMF sidecars, PNG previews and
+report.json."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import numpy as np
 
 from pipeline.artifacts import atomic_dir, named, write_json
 from postprocess.render import plot_series, render_von_mises
+from postprocess.vtkhdf import write_vtkhdf
 from postprocess.vtu import write_polygons_vtp, write_pvd, write_step_vtu
+from postprocess.xdmf import write_xdmf
 from simulate.blades import swept_triangles
 from simulate.cutting import crack_faces
 from simulate.model import read_model
@@ -84,35 +87,46 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
             overlap = np.zeros(mesh.n_elements, np.int32)
             overlap[f["overlap/elements"][()]] = 1
+        def step_arrays(i: int) -> tuple[dict, dict]:
+            """Output ``i``'s point and cell data, as the VTU (and the VTKHDF) has them."""
+            (_, _, material, label, level, fg), k = outputs[i]
+            point_data = {"displacement": fg["displacement"][k]}
+            if "velocity" in fields:
+                point_data["velocity"] = fg["velocity"][k]
+            cell_data = {
+                "material_id": material.astype(np.int32),
+                "label": label.astype(np.int32),
+                "level": level.astype(np.int32),
+            }
+            if "subdomain" in model.domains:
+                cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
+            if overlap is not None:  # the overlap of this output's topology
+                cell_data["overlap"] = np.zeros(mesh.n_elements, np.int32)
+                cell_data["overlap"][overlap_of[i]] = 1
+                point_data["efg_correction"] = fg["efg_correction"][k]
+            if "von_mises" in fields:
+                cell_data["von_mises"] = fg["von_mises"][k]
+            if "stress" in fields:
+                cell_data["stress"] = fg["stress"][k]
+            return point_data, cell_data
+
+        vtkhdf = None
         with atomic_dir(post_dir) as tmp:
-            for ((nodes, hexes, material, label, level, fg), k), step, t in zip(outputs, steps, times, strict=True):
-                if not scene.output.vtu:
+            if scene.output.vtu and scene.output.format == "vtkhdf":  # one topology (scene: no blades)
+                vtkhdf = "results.vtkhdf"
+                with named(tmp / vtkhdf):
+                    write_vtkhdf(tmp / vtkhdf, mesh.nodes, mesh.hexes, times, step_arrays)
+            for i, (((nodes, hexes, *_), _), step, t) in enumerate(zip(outputs, steps, times, strict=True)):
+                if not scene.output.vtu or vtkhdf:
                     break
-                u = fg["displacement"][k]
-                point_data = {"displacement": u}
-                if "velocity" in fields:
-                    point_data["velocity"] = fg["velocity"][k]
-                cell_data = {
-                    "material_id": material.astype(np.int32),
-                    "label": label.astype(np.int32),
-                    "level": level.astype(np.int32),
-                }
-                if "subdomain" in model.domains:
-                    cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
-                if overlap is not None:  # the overlap of this output's topology
-                    cell_data["overlap"] = np.zeros(mesh.n_elements, np.int32)
-                    cell_data["overlap"][overlap_of[len(vtus)]] = 1
-                    point_data["efg_correction"] = fg["efg_correction"][k]
-                if "von_mises" in fields:
-                    cell_data["von_mises"] = fg["von_mises"][k]
-                if "stress" in fields:
-                    cell_data["stress"] = fg["stress"][k]
+                point_data, cell_data = step_arrays(i)
+                u = point_data["displacement"]
                 name = f"step_{int(step):05d}.vtu"
                 with named(tmp / name):
                     write_step_vtu(tmp / name, nodes, hexes, point_data, cell_data)
                 vtus.append(name)
                 pvd_entries.append((float(t), name))
-                crack = crack_of[len(vtus) - 1]
+                crack = crack_of[i]
                 if scene.blades:  # the crack so far (rest positions, displacement as point data) ...
                     cut_name = f"cut_{int(step):05d}.vtp"
                     with named(tmp / cut_name):
@@ -120,7 +134,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                                            np.zeros((0, 4), np.int64), {"displacement": u})
                     cut_vtps.append(cut_name)
                     # ... and what the blades swept since the output before (world coordinates)
-                    t_before = float(times[len(vtus) - 2]) if len(vtus) > 1 else float(t)
+                    t_before = float(times[i - 1]) if i > 0 else float(t)
                     swept = np.concatenate([swept_triangles(b, t_before, float(t)) for b in scene.blades])
                     blade_name = f"blade_{int(step):05d}.vtp"
                     with named(tmp / blade_name):
@@ -130,6 +144,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             if vtus:
                 with named(tmp / "results.pvd"):
                     write_pvd(tmp / "results.pvd", pvd_entries)
+            # results.h5 and model.h5 as ParaView's XDMF readers open them (paths relative to post/)
+            xdmf = write_xdmf(tmp, results_path, model_path, final_folder=post_dir, title=scene.name)
             pngs = []
             last_nodes, last_hexes, *_, last = topologies[-1] if topologies[-1][5]["step"].shape[0] else \
                 topologies[-2]
@@ -228,6 +244,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "post_dir": str(post_dir),
             "vtu": vtus,
             "pvd": "results.pvd" if vtus else None,
+            "vtkhdf": vtkhdf,  # output.format: vtkhdf: the whole series in one file
+            "xdmf": xdmf,  # results.xdmf (Xdmf3 readers), results.xdmf2 (XDMF Reader) [, xdmf_arrays.h5]
             "cut_vtp": cut_vtps,  # a cutting run: the crack's faces per output step (post/cut_NNNNN.vtp)
             "blade_vtp": blade_vtps,  # and the surface the blades swept since the output before
             "png": pngs,

@@ -152,6 +152,8 @@ SITES = [
     Site("post folder", "post", "mkdir", "*/.post.tmp-*", "{run}/post"),
     Site("step VTU", "post", "split", "*/.post.tmp-*/step_00002.vtu", "{run}/post/step_00002.vtu"),
     Site("results.pvd", "post", "split", "*/.post.tmp-*/results.pvd", "{run}/post/results.pvd"),
+    Site("results.xdmf", "post", "split", "*/.post.tmp-*/results.xdmf", "{run}/post/results.xdmf"),
+    Site("results.xdmf2", "post", "split", "*/.post.tmp-*/results.xdmf2", "{run}/post/results.xdmf2"),
     Site("von_mises.png", "post", "split", "*/.post.tmp-*/von_mises.png", "{run}/post/von_mises.png", png=True),
     Site("energy.png", "post", "split", "*/.post.tmp-*/energy.png", "{run}/post/energy.png", png=True),
     Site("post rename", "post", "replace", "*/post", "{run}/post"),
@@ -338,7 +340,7 @@ def test_an_io_error_at_a_write_site_is_one_line_exit_1_and_leaves_nothing_that_
         report = json.loads((run / "report.json").read_text())
         assert report["outputs"]["vtu"] == [f"step_{s:05d}.vtu" for s in (0, 2, 4, 6, 8)]
         assert sorted(p.name for p in (run / "post").iterdir()) == sorted(
-            report["outputs"]["vtu"] + ["results.pvd"] + report["outputs"]["png"]
+            report["outputs"]["vtu"] + ["results.pvd"] + report["outputs"]["xdmf"] + report["outputs"]["png"]
         )
     assert leftovers(run) == []
 

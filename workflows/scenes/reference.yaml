@@ -101,4 +101,5 @@ output:
   checkpoint_every: null             # N: also checkpoint every N steps in between (null: only with outputs)
   fields: [displacement, velocity, stress, von_mises, material_id]
   png: true
-  vtu: true
+  vtu: true                          # the mesh series (false: none), in format:
+  format: vtu                        # vtu (per-step VTU + results.pvd) or vtkhdf (one post/results.vtkhdf; not with blades)
