@@ -45,6 +45,7 @@ import io
 import os
 import signal
 import struct
+import threading
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -108,14 +109,27 @@ def signals_deferred():
     (:class:`JournaledFile`), so an interrupt could otherwise land inside an HDF5 operation half done (a flush
     cut short: that output's checkpoint lost, HDF5's state undefined as it then closes the file); deferred, it
     is raised as the block ends, in hexcut's own code, after the checkpoint being written is complete."""
-    if not hasattr(signal, "pthread_sigmask"):
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         yield
         return
+    # a signal that reached the process just before the mask has its Python handler run at the next bytecode,
+    # which may be inside the block (in HDF5's callback into the journaled file): while the block runs, the
+    # handlers only note it, and the run's own handler gets it once the block is done
+    noted = []
+    handlers = {s: signal.signal(s, lambda signum, frame: noted.append(signum)) for s in _DEFERRED_SIGNALS}
     old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED_SIGNALS)
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)  # one that waited behind the mask goes to its handler now
+        for signum in noted:
+            handler = handlers[signum]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(signum)
 
 
 def _deferring_signals(method):

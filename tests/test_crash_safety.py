@@ -236,3 +236,37 @@ def test_a_cutting_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_re
     code, outs, err = _run("run", str(scene), "--out", str(out), "--resume")
     assert code == 0, err
     _same_topologies(ref, out / "results.h5")
+
+
+def test_a_signal_whose_handler_runs_inside_an_hdf5_write_waits_until_the_write_is_done():
+    # CI once sent SIGTERM just before a checkpoint's write: the signal reached the process before the mask, its
+    # Python handler ran inside HDF5's flush callback, HDF5 made it "driver write request failed", exit 3
+    import os
+
+    from simulate.results import signals_deferred
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def handler(signum, frame):
+        seen.append("handler")
+        raise Stop
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        with pytest.raises(Stop):
+            with signals_deferred():
+                # what Python does with a signal that tripped just before the mask: the current handler, here
+                signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)
+                seen.append("block done")
+        assert seen == ["block done", "handler"]
+        seen.clear()
+        with pytest.raises(Stop):
+            with signals_deferred():
+                os.kill(os.getpid(), signal.SIGTERM)  # sent inside: it waits behind the mask
+                seen.append("block done")
+        assert seen == ["block done", "handler"]
+    finally:
+        signal.signal(signal.SIGTERM, old)
