@@ -48,7 +48,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.artifacts import atomic_file, write_json
+from pipeline.artifacts import atomic_file, write_file, write_json
 from pipeline.errors import InputError
 from pipeline.yaml_input import load_yaml, short_repr, short_text
 
@@ -595,8 +595,7 @@ def _write_if_changed(target: Path, text: str) -> bool:
             return False
     except (OSError, UnicodeDecodeError):
         pass
-    with atomic_file(target) as tmp:
-        tmp.write_text(text, encoding="utf-8")
+    write_file(target, text.encode("utf-8"))
     return True
 
 
@@ -724,20 +723,15 @@ def write_report(sweep: Sweep, out: Path | None = None, result: str | None = Non
     writer.writeheader()
     for row in rows:
         writer.writerow({k: _csv_cell(v) for k, v in row.items()})
-    _write_text(csv_path, buf.getvalue())
+    write_file(csv_path, buf.getvalue().encode("utf-8"))
     plot_path = folder / f"report_{_safe(spec.result)}_vs_{_safe(sweep_param(sweep, spec.against).label)}.png"
     plotted = _plot_png(plot_path, sweep, rows, spec)
-    _write_text(md_path, _markdown(sweep, rows, columns, plot_path if plotted else None, spec))
+    write_file(md_path, _markdown(sweep, rows, columns, plot_path if plotted else None, spec).encode("utf-8"))
     return Report(csv=csv_path, markdown=md_path, plot=plot_path if plotted else None, rows=tuple(rows))
 
 
 def sweep_param(sweep: Sweep, key: str) -> Parameter:
     return next(p for p in sweep.parameters if p.key == key)
-
-
-def _write_text(target: Path, text: str) -> None:
-    with atomic_file(target) as tmp:
-        tmp.write_text(text, encoding="utf-8")
 
 
 def _case_result(case_dir: Path) -> dict:

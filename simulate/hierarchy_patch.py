@@ -28,9 +28,9 @@ import dataclasses
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse import csgraph
 
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, _expand3, _trilinear,
+                                cell_pieces, corner_groups,
                                 _identity_rows, _with_unit_diagonal_on_empty, fine_galerkin, galerkin_levels,
                                 rotation_map)
 
@@ -102,7 +102,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
     if not np.array_equal(np.isin(step.element_copy, old_copies), region):
         return None  # a copy of those cells holds an element of another cell: not a coarsening this code made
     reg = np.flatnonzero(region)
-    piece = _pieces(fine.elements[reg], key[reg])
+    piece = cell_pieces(fine.elements[reg], key[reg])
     n_pieces = int(piece.max()) + 1
     first = np.full(n_pieces, reg.size, np.int64)
     np.minimum.at(first, piece, np.arange(reg.size))
@@ -149,13 +149,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
     e_pair, e_corner = np.nonzero(reach)
     e_inst = instance_of[p_copy[e_pair] * 8 + e_corner]
     point = copy_origin[inst_copy] + CORNERS[inst_corner] * copy_size[inst_copy][:, None]
-    # corners one fine node reaches at one lattice point are one coarse node
-    order = np.lexsort((point[e_inst, 2], point[e_inst, 1], point[e_inst, 0], p_node[e_pair]))
-    a, b = e_inst[order][:-1], e_inst[order][1:]
-    n_s, pt_s = p_node[e_pair][order], point[e_inst][order]
-    same = (n_s[1:] == n_s[:-1]) & np.all(pt_s[1:] == pt_s[:-1], axis=1)
-    graph = sparse.coo_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(n_inst, n_inst))
-    n_comp, comp = csgraph.connected_components(graph, directed=False)
+    n_comp, comp = corner_groups(p_node[e_pair], point[e_inst], e_inst, n_inst)
     comp_old = np.full(n_comp, -1, np.int64)
     comp_old[comp] = inst_old
     if np.any(comp_old[comp] != inst_old):
@@ -193,18 +187,6 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
     Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     return Coarsening(coarse, element_copy, W, cell), Q
-
-
-def _pieces(elements: np.ndarray, key: np.ndarray) -> np.ndarray:
-    """Connected pieces of elements (E, 8) within each cell ``key``: elements of one cell sharing a node."""
-    E = elements.shape[0]
-    node_of = elements.reshape(-1)
-    elem_of = np.repeat(np.arange(E), 8)
-    order = np.lexsort((key[elem_of], node_of))
-    n_s, e_s = node_of[order], elem_of[order]
-    same = (n_s[1:] == n_s[:-1]) & (key[e_s[1:]] == key[e_s[:-1]])
-    graph = sparse.coo_matrix((np.ones(int(same.sum())), (e_s[:-1][same], e_s[1:][same])), shape=(E, E))
-    return csgraph.connected_components(graph, directed=False)[1].astype(np.int64)
 
 
 def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,

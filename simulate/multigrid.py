@@ -92,15 +92,9 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     dims = cell_index.max(axis=0) + 1 if E else np.ones(3, np.int64)
     key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
     key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))
-    # connected pieces within each cell: elements of one cell that share a node
+    copy = cell_pieces(fine.elements, key)
     node_of = fine.elements.reshape(-1)
     elem_of = np.repeat(np.arange(E), 8)
-    order = np.lexsort((key[elem_of], node_of))
-    n_s, e_s = node_of[order], elem_of[order]
-    same = (n_s[1:] == n_s[:-1]) & (key[e_s[1:]] == key[e_s[:-1]])
-    graph = sparse.coo_matrix((np.ones(int(same.sum())), (e_s[:-1][same], e_s[1:][same])), shape=(E, E))
-    _, copy = csgraph.connected_components(graph, directed=False)
-    copy = copy.astype(np.int64)
     n_copies = int(copy.max(initial=-1)) + 1
     first = np.full(n_copies, E, np.int64)
     np.minimum.at(first, copy, np.arange(E))
@@ -119,15 +113,8 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     nz = w > 1e-12
     rows = np.repeat(np.arange(len(pairs)), 8)[nz.reshape(-1)]
     inst_nz = inst.reshape(-1)[nz.reshape(-1)]
-    # group the instances a fine node reaches by (fine node, lattice point): those are one coarse node
-    pt = point_of_inst[inst_nz]
-    order = np.lexsort((pt[:, 2], pt[:, 1], pt[:, 0], p_node[rows]))
-    a, b = inst_nz[order][:-1], inst_nz[order][1:]
-    r_s, pt_s = p_node[rows][order], pt[order]
-    same = (r_s[1:] == r_s[:-1]) & np.all(pt_s[1:] == pt_s[:-1], axis=1)
     n_inst = n_copies * 8
-    g = sparse.coo_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(n_inst, n_inst))
-    _, root = csgraph.connected_components(g, directed=False)
+    root = corner_groups(p_node[rows], point_of_inst[inst_nz], inst_nz, n_inst)[1]
     # keep only instances some fine node reaches
     used = np.zeros(n_inst, bool)
     used[inst_nz] = True
@@ -157,6 +144,32 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     W = sparse.csr_matrix((w[first_pair][sel], (r, c)), shape=(fine.n_nodes, n_coarse))
     coarse = Lattice(node_index, coarse_nodes, copy_origin, copy_size)
     return Coarsening(coarse, copy, W, cell)
+
+
+def cell_pieces(elements: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """(E,) the connected piece of each element (E, 8) within its cell ``key``: elements of one cell that share a
+    node are one piece (numbered over all cells)."""
+    E = elements.shape[0]
+    node_of = elements.reshape(-1)
+    elem_of = np.repeat(np.arange(E), 8)
+    order = np.lexsort((key[elem_of], node_of))
+    n_s, e_s = node_of[order], elem_of[order]
+    same = (n_s[1:] == n_s[:-1]) & (key[e_s[1:]] == key[e_s[:-1]])
+    graph = sparse.coo_matrix((np.ones(int(same.sum())), (e_s[:-1][same], e_s[1:][same])), shape=(E, E))
+    return csgraph.connected_components(graph, directed=False)[1].astype(np.int64)
+
+
+def corner_groups(node: np.ndarray, point: np.ndarray, instance: np.ndarray,
+                  n_instances: int) -> tuple[int, np.ndarray]:
+    """(count, group of each corner instance): the corner instances one fine node reaches at one lattice point are one
+    coarse node. ``node``, ``point`` (K, 3), ``instance``: the (fine node, the instance's lattice point, instance)
+    of every nonzero weight."""
+    order = np.lexsort((point[:, 2], point[:, 1], point[:, 0], node))
+    a, b = instance[order][:-1], instance[order][1:]
+    n_s, pt_s = node[order], point[order]
+    same = (n_s[1:] == n_s[:-1]) & np.all(pt_s[1:] == pt_s[:-1], axis=1)
+    graph = sparse.coo_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(n_instances, n_instances))
+    return csgraph.connected_components(graph, directed=False)
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
