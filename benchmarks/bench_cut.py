@@ -55,11 +55,12 @@ def square_blade(n: int, faces: int) -> np.ndarray:
     return np.array([[a, b, c], [a, c, d]], np.float64)
 
 
-def measure(n: int, faces: int, steps: int, device: str, precision: str, patch: bool = True):
+def measure(n: int, faces: int, steps: int, device: str, precision: str, patch: bool = True,
+            smoothing: str = "off"):
     model = layered_block(n)
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=2 * steps + 2,
-                              precision=precision, preconditioner="multigrid")
+                              precision=precision, preconditioner="multigrid", multigrid_smoothing=smoothing)
     blade = square_blade(n, faces)
     cut_at = steps + 1  # one untimed warm-up step, steps timed, the cut, steps timed
     run = CuttingStepper(model, bc, settings, lambda t0, t1: blade if abs(t0 - cut_at * 1e-3) < 1e-9 else
@@ -86,17 +87,22 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="float32", choices=("float32", "float64"))
     p.add_argument("--hierarchy", nargs="+", default=["patched"], choices=("patched", "whole"),
                    help="patch the multigrid hierarchy at the cut, or build it anew (both: compared in one run)")
+    p.add_argument("--smoothing", nargs="+", default=["off"], choices=("off", "on"),
+                   help="multigrid prolongation smoothing (solver.multigrid_smoothing); several: each in turn")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
     command = command_line("benchmarks.bench_cut", argv)
-    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'hierarchy':>9} {'find ms':>8} {'clone ms':>9} "
+    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'smoothed':>8} {'hierarchy':>9} {'find ms':>8} "
+          f"{'clone ms':>9} "
           f"{'rebuild ms':>11} {'of it: mg':>10} {'cycle':>7} {'update ms':>10} {'step s':>8} {'after/before':>12}")
-    for n, faces, how in ((n, f, h) for n in args.sizes for f in args.faces for h in args.hierarchy):
+    for n, faces, smoothing, how in ((n, f, s, h) for n in args.sizes for f in args.faces for s in args.smoothing
+                                     for h in args.hierarchy):
         if faces > n * n:
             continue
-        model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision, how == "patched")
+        model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision, how == "patched",
+                                               smoothing)
         update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
         rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
                      steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,
@@ -104,9 +110,11 @@ def main(argv=None) -> int:
                      nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=0.0,
                      clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, hierarchy_ms=ev.hierarchy_ms,
                      preconditioner_ms=ev.preconditioner_ms, step_s_before=t_before, step_s_after=t_after,
-                     step_ratio=t_after / t_before, precision=args.precision, hierarchy=how)
+                     step_ratio=t_after / t_before, precision=args.precision, hierarchy=how,
+                     smoothing=smoothing)
         append_records(args.out, [rec])
-        print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {how:>9} {ev.find_ms:>8.1f} "
+        print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {smoothing:>8} {how:>9} "
+              f"{ev.find_ms:>8.1f} "
               f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {ev.hierarchy_ms:>10.1f} {ev.preconditioner_ms:>7.1f} "
               f"{update:>10.1f} {t_after:>8.3f} {t_after / t_before:>12.2f}", flush=True)
     return 0

@@ -16,10 +16,19 @@ ever separates: a piece splits, copies that met through a cloned node may meet n
    summed anew over the elements with a node that interpolates from Q, element by element as the whole build
    sums them (simulate.multigrid.fine_galerkin); the rest of A_1 is kept as it was.
 
-The levels below are made again from the patched level 1 (8x and more smaller than the fine level). A patch is a
-pure function of the hierarchy before and the cut model, so a resumed run that replays the cuts gets the same
-hierarchy bit for bit. Smoothed or rediscretised hierarchies, and a cut through an element as large as a coarse
-cell, are not patched (None: the caller builds anew).
+Smoothed prolongations (P_s = (I - omega D^-1 A) P, multigrid_smoothing) are patched with the omega of before:
+A_1 = P_s^T A P_s changes in the rows reached by P_s's changed rows, which lie one ring around A's and P's, and
+those rows are summed from the fine operator assembled over the elements two rings around them only.
+
+The levels below are patched the same way, level by level (:func:`_patched_levels`): a coarse node split at
+one level is a cloned node for the next, a copy split off is an appended element, and the next operator's rows
+and columns that change are summed anew from the sparse operator above (:func:`_patched_galerkin`). Where the
+cut makes a level too large to stop at (it had the fewest nodes before), the levels below it are built anew:
+they are the smallest. Each level keeps its cell edge (a level built anew picks its edge from the node counts,
+which a cut changes a little; the tests compare the two where both pick the same). A patch is a pure function
+of the hierarchy before and the cut model, so a resumed run that replays the cuts gets the same hierarchy bit
+for bit. Rediscretised hierarchies, and a cut through an element as large as a coarse cell, are not patched
+(None: the caller builds anew).
 """
 
 from __future__ import annotations
@@ -30,9 +39,9 @@ import numpy as np
 from scipy import sparse
 
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, _expand3, _trilinear,
-                                cell_pieces, corner_groups,
+                                assembled_operator, cell_pieces, corner_groups,
                                 _identity_rows, _with_unit_diagonal_on_empty, fine_galerkin, galerkin_levels,
-                                rotation_map)
+                                point_inverse_diagonal, rotation_map)
 
 
 def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_index: np.ndarray, hexes: np.ndarray,
@@ -44,7 +53,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     ``node_parent`` (N_new,): the node each node of the cut model copies (the identity over the old ones); the
     other arguments as simulate.multigrid.build_hierarchy takes them, of the cut model."""
     step = previous.fine_coarsening
-    if step is None or previous.masked_transfers or any(previous.smoothing) or previous.fine_lattice is None:
+    if step is None or previous.masked_transfers or previous.fine_lattice is None:
         return None
     node_parent = np.asarray(node_parent, np.int64)
     n_old = step.weights.shape[0]
@@ -56,7 +65,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     patched = patch_coarsening(step, fine, changed)
     if patched is None:
         return None
-    new_step, Q = patched
+    new_step, Q, coarse_parent, copy_parent = patched
     dof_mask = np.asarray(dof_mask, np.float64)
     old_mask = previous.fine_mask
     if old_mask is not None:  # a node whose support changed: its coarse nodes' rows change too
@@ -69,27 +78,131 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     mask_flat = dof_mask.reshape(-1)
     P0 = (sparse.diags(mask_flat) @ _expand3(new_step.weights)).tocsr()
     P0.eliminate_zeros()
-    A1 = _patched_operator(previous.operators[0], P0, _dofs(Q), fine, new_step, material, scale, K_elem, mass,
-                           dof_mask, C, c_mass, c_stiff)
+    smoothing = previous.smoothing or (0.0,)
+    if smoothing[0]:
+        seeds = changed if old_mask is None else np.union1d(changed, moved)
+        A1, Qd = _patched_smoothed_operator(previous.operators[0], previous.prolongations[0], P0, smoothing[0],
+                                            seeds, fine, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
+    else:
+        Qd = _dofs(Q)
+        A1 = _patched_operator(previous.operators[0], P0, Qd, fine, new_step, material, scale, K_elem, mass,
+                               dof_mask, C, c_mass, c_stiff)
     rot_rows, rot_elems = rotation_map(new_step)
-    prolongations, operators, weights = galerkin_levels(new_step.coarse, A1, coarsest_nodes, max_levels)
+    prolongations, operators, weights, lower, coarsenings = _patched_levels(
+        previous, new_step.coarse, A1, Qd, coarse_parent, copy_parent, coarsest_nodes, max_levels)
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
-                     (new_step.weights, *weights), dof_mask, (0.0,) * (len(operators) + 1),
-                     fine_coarsening=new_step, fine_lattice=fine)
+                     (new_step.weights, *weights), dof_mask, (smoothing[0], *lower),
+                     fine_coarsening=new_step, fine_lattice=fine, coarsenings=coarsenings)
 
 
-def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tuple[Coarsening, np.ndarray] | None:
-    """``step`` made for ``fine`` (the cut lattice: the same element boxes, new connectivity) where the nodes
-    ``changed`` (cloned ones and their clones) were cut, and the coarse nodes whose operator rows change (Q).
+def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, changed_dofs: np.ndarray,
+                    node_parent: np.ndarray, element_parent: np.ndarray, coarsest_nodes: int, max_levels: int):
+    """The levels below level 1 (lattice ``level``, operator ``A`` changed in the rows and columns
+    ``changed_dofs``) as simulate.multigrid.galerkin_levels returns them, each patched from ``previous``'s as
+    level 1 is: its coarsening (patch_coarsening, with the nodes and copies split at the level above and their
+    parents), its transfer (smoothed ones in the rows that change), its Galerkin operator in the rows and columns
+    that change. Where a level cannot be patched, or ``previous`` stopped above it, the rest is built anew."""
+    prolongations, operators, weights, smoothing, coarsenings = [], [], [], [], []
+    old_smoothing = previous.smoothing[1:]
+    l = 0  # the transfer from level l + 1 to l + 2
+    while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 2:
+        if l >= len(previous.coarsenings):
+            break
+        old_step = previous.coarsenings[l]
+        n_old = old_step.weights.shape[0]
+        split = np.flatnonzero(node_parent != np.arange(node_parent.size))
+        changed = np.unique(np.concatenate([split, node_parent[split]]))
+        patched = patch_coarsening(old_step, level, changed, element_parent)
+        if patched is None:
+            break
+        step, _, coarse_parent, copy_parent = patched
+        omega = old_smoothing[l] if l < len(old_smoothing) else 0.0
+        P, A_next, changed_dofs = _patched_galerkin(previous.operators[l], A, changed_dofs,
+                                                    _expand3(old_step.weights), _expand3(step.weights),
+                                                    previous.prolongations[l + 1], omega, previous.operators[l + 1],
+                                                    3 * n_old)
+        prolongations.append(P)
+        operators.append(A_next)
+        weights.append(step.weights)
+        smoothing.append(omega)
+        coarsenings.append(step)
+        level, A, node_parent, element_parent = step.coarse, A_next, coarse_parent, copy_parent
+        l += 1
+    else:
+        return tuple(prolongations), tuple(operators), tuple(weights), tuple(smoothing), tuple(coarsenings)
+    # built anew from here (with the old smoothing weights where there were any)
+    smooth = bool(previous.smoothing and previous.smoothing[0])
+    rest = galerkin_levels(level, A, coarsest_nodes, max_levels - len(operators),
+                           old_smoothing[l:] if smooth else None)
+    return (tuple(prolongations) + rest[0], tuple(operators) + rest[1], tuple(weights) + rest[2],
+            tuple(smoothing) + rest[3], tuple(coarsenings) + rest[4])
+
+
+def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_dofs: np.ndarray,
+                      P_old: sparse.csr_matrix, P: sparse.csr_matrix, Ps_old: sparse.csr_matrix, omega: float,
+                      G_old: sparse.csr_matrix, n_old: int):
+    """(P_s, G, changed) for a coarse level: the transfer P_s = (I - omega D^-1 A) P (P where omega is 0) and the
+    next level's G = P_s^T A P_s after a patch, from their values before (``Ps_old``, ``G_old``), with ``A``
+    changed from ``A_old`` in the rows and columns ``changed_dofs`` and the trilinear ``P`` from ``P_old`` (the
+    first ``n_old`` rows) in some rows; ``changed``: G's rows and columns made anew.
+
+    Rows of P_s change where A's do or (smoothed) where a neighbour's row of P does; an entry (q, r) of G changes
+    only where a changed row of P_s, before or after, reaches q or r (every changed entry of A lies in a changed
+    row of P_s, or of A where unsmoothed); those rows and columns of G are summed anew from A's rows one ring
+    around P_s's columns, the rest kept."""
+    n, nc = P.shape
+    nc_old = P_old.shape[1]
+    A_old = _resized(A_old, n, n)
+    P_before = _resized(P_old, n, nc)
+    differ = abs(P_before - P).tocsr()
+    differ.eliminate_zeros()
+    rows = np.zeros(n, bool)
+    rows[np.repeat(np.arange(n), np.diff(differ.indptr))] = True
+    rows[n_old:] = True
+    rows[changed_dofs] = True  # (unsmoothed: A's changed rows are P^T A P's through P's columns there)
+    if omega:
+        pattern = (abs(A) + abs(A_old)).tocsr()
+        rows |= (pattern @ rows.astype(np.float64)) > 0
+        rows[changed_dofs] = True
+        r = np.flatnonzero(rows)
+        pick = sparse.csr_matrix((np.ones(r.size), (np.arange(r.size), r)), shape=(r.size, n))
+        A_r = pick @ A
+        dinv = point_inverse_diagonal(A)[r]
+        new_rows = pick @ P - sparse.diags(omega * dinv) @ (A_r @ P)
+        keep = sparse.diags((~rows).astype(np.float64))
+        Ps = (keep @ _resized(Ps_old, n, nc) + pick.T @ new_rows).tocsr()
+        Ps_before = _resized(Ps_old, n, nc)
+    else:
+        Ps, Ps_before = P.tocsr(), P_before
+    r = np.flatnonzero(rows)
+    Qc = np.union1d(np.unique(Ps[r].indices), np.unique(Ps_before[r].indices))
+    Qc = np.union1d(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
+    select = sparse.csr_matrix((np.ones(Qc.size), (np.arange(Qc.size), Qc)), shape=(Qc.size, nc))
+    Y = A @ (Ps @ select.T)  # A P_s[:, Qc]
+    G = _with_unit_diagonal_on_empty(_with_rows_replaced(_resized(G_old, nc, nc), Qc, Y.T @ Ps))
+    return Ps, G, Qc
+
+
+def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, element_parent: np.ndarray | None = None):
+    """(coarsening, Q, node_parent, copy_parent): ``step`` made for ``fine`` (the cut lattice: the element boxes of
+    before, new connectivity, elements appended that copy ``element_parent``'s boxes) where the nodes ``changed``
+    (split ones and their new copies) were cut; Q the coarse nodes whose operator rows change; the parents of the
+    coarse nodes and copies (the identity over the old ones), which the level below is patched with.
     None: a cut element is as large as a coarse cell (not a small element of one)."""
     old = step.coarse
     cell = step.cell
     n_copies_old, n1_old = old.elements.shape[0], old.n_nodes
+    n_elements_old = step.element_copy.shape[0]
+    old_copy = step.element_copy
+    if fine.elements.shape[0] > n_elements_old:  # appended elements sit in their parents' copies before the cut
+        old_copy = np.concatenate([old_copy, old_copy[np.asarray(element_parent, np.int64)[n_elements_old:]]])
     is_changed = np.zeros(fine.n_nodes, bool)
     is_changed[changed] = True
     touched = is_changed[fine.elements].any(axis=1)
+    touched[n_elements_old:] = True
     if not touched.any():
-        return dataclasses.replace(step, weights=_resized(step.weights, fine.n_nodes, n1_old)), np.zeros(0, np.int64)
+        return (dataclasses.replace(step, weights=_resized(step.weights, fine.n_nodes, n1_old)),
+                np.zeros(0, np.int64), np.arange(n1_old), np.arange(n_copies_old))
     small = fine.size < cell
     if not small[touched].all() or cell <= 0:
         return None
@@ -98,16 +211,16 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
     dims = cell_index.max(axis=0) + 1
     key = np.where(small, np.ravel_multi_index(cell_index.T, dims), -1)
     region = small & np.isin(key, np.unique(key[touched]))
-    old_copies = np.unique(step.element_copy[region])
-    if not np.array_equal(np.isin(step.element_copy, old_copies), region):
+    old_copies = np.unique(old_copy[region])
+    if not np.array_equal(np.isin(old_copy, old_copies), region):
         return None  # a copy of those cells holds an element of another cell: not a coarsening this code made
     reg = np.flatnonzero(region)
     piece = cell_pieces(fine.elements[reg], key[reg])
     n_pieces = int(piece.max()) + 1
     first = np.full(n_pieces, reg.size, np.int64)
     np.minimum.at(first, piece, np.arange(reg.size))
-    piece_parent = step.element_copy[reg][first]
-    if np.any(step.element_copy[reg] != piece_parent[piece]):
+    piece_parent = old_copy[reg][first]
+    if np.any(old_copy[reg] != piece_parent[piece]):
         return None  # a piece across two old copies: cuts only separate, so this is not a cut of this lattice
     by_first = np.argsort(first)
     keeps = np.zeros(n_pieces, bool)
@@ -119,7 +232,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
     n_copies = n_copies_old + extra.size
     copy_origin = np.concatenate([old.origin, old.origin[piece_parent[extra]]])
     copy_size = np.concatenate([old.size, old.size[piece_parent[extra]]])
-    element_copy = step.element_copy.copy()
+    element_copy = old_copy.copy()
     element_copy[reg] = piece_copy[piece]
 
     # 2. the corners to group again: every corner of the pieces, and the other copies' corners at their nodes
@@ -186,7 +299,9 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray) -> tu
                           shape=(fine.n_nodes, n1))
     Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
-    return Coarsening(coarse, element_copy, W, cell), Q
+    node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])
+    copy_parent = np.concatenate([np.arange(n_copies_old), piece_parent[extra]])
+    return Coarsening(coarse, element_copy, W, cell), Q, node_parent, copy_parent
 
 
 def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,
@@ -210,13 +325,84 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
     if c_mass:
         masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
         R = R + c_mass * (P_Q.T @ sparse.diags(masked_mass) @ P0)
-    R = sparse.csr_matrix(R)
-    keep = np.ones(n1d)
-    keep[Qd] = 0.0
-    Z = sparse.diags(keep)
-    R_full = (select.T @ R).tocsr()
-    A = (Z @ A_old @ Z + R_full + (R_full @ Z).T).tocsr()
-    return _with_unit_diagonal_on_empty(A)
+    return _with_unit_diagonal_on_empty(_with_rows_replaced(A_old, Qd, R))
+
+
+def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matrix, P0: sparse.csr_matrix,
+                               omega: float, seeds: np.ndarray, fine: Lattice, material, scale, K_elem, mass,
+                               dof_mask, C, c_mass: float, c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """A_1 = P_s^T A P_s of the smoothed prolongation P_s = (I - omega D^-1 A) P0 after a cut, with the old omega,
+    made anew in the rows and columns where it changed and kept elsewhere.
+
+    The fine operator A changes only in the rows one ring around ``seeds`` (cloned nodes, their clones, nodes
+    whose mask changed): Ra. A row of P_s changes where A's row or a neighbour's row of P0 changed: Rs. An entry
+    (q, r) of A_1 changes only if a changed row of P_s reaches q or r (before or after the cut): Q_s, the columns
+    of P0 one ring around Rs. The columns Q_s of P_s lie one ring around P0's, F; their rows of P_s need A one ring
+    further, S2: A is assembled only over the elements reaching S2."""
+    n, n1d = P0.shape[0] // 3, P0.shape[1]
+    A_old = _resized(A_old, n1d, n1d)
+    incidence = sparse.csr_matrix((np.ones(fine.elements.size), (np.repeat(np.arange(fine.elements.shape[0]), 8),
+                                   fine.elements.reshape(-1))), shape=(fine.elements.shape[0], n))
+    depends = abs(C).tocsr() if C is not None else None  # depends[i, s] != 0: node i follows node s
+
+    def followers(nodes):  # the nodes that move with ``nodes`` (themselves and their hanging nodes)
+        return nodes if depends is None else (depends @ nodes.astype(np.float64)) > 0
+
+    def ring(nodes):  # the nodes the operator couples to ``nodes`` (themselves included)
+        near = (incidence.T @ (incidence @ followers(nodes).astype(np.float64))) > 0
+        return near if depends is None else (depends.T @ near.astype(np.float64)) > 0
+
+    def columns(P, nodes):  # the coarse DoFs of P's rows at ``nodes``
+        return np.unique(P[_dofs(np.flatnonzero(nodes))].indices)
+
+    seed = np.zeros(n, bool)
+    seed[seeds] = True
+    n_old = P0_old.shape[0] // 3
+    n1_old = P0_old.shape[1]
+    differ = abs(P0[:3 * n_old, :n1_old] - P0_old).tocsr()
+    differ.eliminate_zeros()
+    grown = np.zeros(n, bool)
+    grown[np.unique(np.concatenate([np.repeat(np.arange(3 * n_old), np.diff(differ.indptr)),
+                                    P0[:3 * n_old, n1_old:].tocoo().row])) // 3] = True
+    grown[n_old:] = True
+    changed_rows = ring(seed) | ring(grown)
+    reach = ring(changed_rows)
+    Qd = np.union1d(columns(P0, reach), columns(P0_old, reach[:n_old]))
+    F = ring(np.isin(np.arange(n), np.unique(P0.tocsc()[:, Qd].indices // 3)))
+    S2 = ring(F)
+    elements = np.flatnonzero((incidence @ followers(S2).astype(np.float64)) > 0)
+    A = assembled_operator(fine.elements[elements], material[elements], scale[elements], K_elem, mass, dof_mask, C,
+                           c_mass, c_stiff)
+    rows = sparse.diags(np.repeat(S2, 3).astype(np.float64))
+    A_rows = (rows @ A).tocsr()  # exact on S2, dropped elsewhere
+    Ps = (rows @ P0 - omega * (sparse.diags(point_inverse_diagonal(A)) @ (A_rows @ P0))).tocsr()  # exact on S2
+    select = sparse.csr_matrix((np.ones(Qd.size), (np.arange(Qd.size), Qd)), shape=(Qd.size, n1d))
+    Y = A_rows @ (Ps @ select.T)  # A P_s[:, Qd]: P_s's columns Qd lie in F, their product in S2
+    return _with_unit_diagonal_on_empty(_with_rows_replaced(A_old, Qd, Y.T @ Ps)), Qd
+
+
+def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr_matrix:
+    """The symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose.
+    (A mask on the data in place of diagonal products, which were most of a patch at 97k elements, and one
+    full-size array made besides the result: fresh memory is what costs here.)"""
+    n = A.shape[0]
+    rows = np.asarray(rows, np.int64)
+    keep = np.ones(n, bool)
+    keep[rows] = False
+    data = A.data * keep[A.indices]  # the columns
+    start, count = A.indptr[rows].astype(np.int64), np.diff(A.indptr)[rows].astype(np.int64)
+    data[np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())] = 0.0  # and the rows
+    canonical = A.has_canonical_format  # then A's index arrays can be shared: SciPy sorts none in place
+    kept = sparse.csr_matrix((data, A.indices if canonical else A.indices.copy(), A.indptr.copy()), shape=A.shape)
+    kept.has_canonical_format = canonical
+    R = sparse.coo_matrix(R)
+    r, c = rows[R.row], R.col.astype(np.int64)
+    off = keep[c]  # R's entries outside the replaced block appear twice: in the row and, mirrored, the column
+    new = sparse.csr_matrix((np.concatenate([R.data, R.data[off]]), (np.concatenate([r, c[off]]),
+                                                                       np.concatenate([c, r[off]]))), shape=(n, n))
+    out = (kept + new).tocsr()
+    out.eliminate_zeros()
+    return out
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:
@@ -229,5 +415,8 @@ def _resized(A: sparse.spmatrix, rows: int, cols: int) -> sparse.csr_matrix:
     if A.shape == (rows, cols):
         return A
     indptr = np.concatenate([A.indptr, np.full(rows - A.shape[0], A.indptr[-1], A.indptr.dtype)])
-    return sparse.csr_matrix((A.data, A.indices, indptr), shape=(rows, cols))
+    out = sparse.csr_matrix((A.data, A.indices, indptr), shape=(rows, cols))
+    # empty rows appended keep a canonical matrix canonical (SciPy would otherwise sort it again at each sum)
+    out.has_canonical_format = A.has_canonical_format
+    return out
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
+from scipy.linalg import lapack
 from scipy.sparse import csgraph
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
@@ -241,6 +242,8 @@ class Hierarchy:
     #: the fine level's coarsening (copies, element -> copy, weights): what a cut patches (:func:`patch_hierarchy`)
     fine_coarsening: Coarsening | None = None
     fine_lattice: Lattice | None = None  #: the fine level's element boxes (a cut keeps them)
+    #: the coarsening of level l into level l + 1 for l = 1, 2, ... (Galerkin hierarchies): what a cut patches below
+    coarsenings: tuple[Coarsening, ...] = ()
 
     @property
     def n_levels(self) -> int:
@@ -316,7 +319,8 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
                     K_elem: np.ndarray, mass: np.ndarray, dof_mask: np.ndarray, constraints_matrix,
                     c_mass: float, c_stiff: float, coarsest_nodes: int = COARSEST_NODES,
                     max_levels: int = 12, smooth: bool = False, coarse: str = "galerkin",
-                    lame: np.ndarray | None = None, K_lame: np.ndarray | None = None) -> Hierarchy:
+                    lame: np.ndarray | None = None, K_lame: np.ndarray | None = None,
+                    smoothing_weights: tuple[float, ...] = ()) -> Hierarchy:
     """The geometric hierarchy of the operator c_mass M + c_stiff C^T K C restricted to ``dof_mask``.
 
     ``mass``: (N,) lumped nodal masses as the fine operator has them (hanging masses on their masters);
@@ -327,7 +331,9 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
     benchmarks/RESULTS.md); it assembles the fine operator on the host (about 14 KB per element).
     ``coarse``: "galerkin" (P^T A P) or "rediscretised" (:func:`rediscretised_operator`, which needs ``lame``
     (M, 2) per material and ``K_lame`` (2, 8, 8, 3, 3), the level-0 element's stiffness for lambda = 1, mu = 0 and
-    lambda = 0, mu = 1); the mass term and the smoothed option stay Galerkin."""
+    lambda = 0, mu = 1); the mass term and the smoothed option stay Galerkin.
+    ``smoothing_weights``: omega per smoothed transfer where given (a cut keeps its hierarchy's: see
+    simulate.hierarchy_patch), by power iteration for the others."""
     if coarse not in ("galerkin", "rediscretised"):
         raise ValueError(f"coarse operator {coarse!r}: expected galerkin or rediscretised")
     if coarse == "rediscretised" and smooth:
@@ -348,7 +354,7 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
     smoothing = []
     if smooth:
         A_fine = assembled_operator(hexes, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
-        P0_smooth, omega = smoothed_prolongation(A_fine, P0)
+        P0_smooth, omega = smoothed_prolongation(A_fine, P0, _given(smoothing_weights, 0))
         A1 = _with_unit_diagonal_on_empty((P0_smooth.T @ A_fine @ P0_smooth).tocsr())
         smoothing.append(omega)
         del A_fine
@@ -371,58 +377,64 @@ def build_hierarchy(node_grid_index: np.ndarray, hexes: np.ndarray, material: np
         smoothing.append(0.0)
     rot_rows, rot_elems = rotation_map(step)
 
-    if not smooth and coarse == "galerkin":
-        lower = galerkin_levels(step.coarse, A1, coarsest_nodes, max_levels)
+    if coarse == "galerkin":
+        lower = galerkin_levels(step.coarse, A1, coarsest_nodes, max_levels,
+                                smoothing_weights[1:] if smooth else None)
         return Hierarchy((P0, *lower[0]), (A1, *lower[1]), rot_rows, rot_elems, (step.weights.tocsr(), *lower[2]),
-                         np.asarray(dof_mask, np.float64), tuple(smoothing) + (0.0,) * len(lower[1]),
-                         fine_coarsening=step, fine_lattice=fine)
+                         np.asarray(dof_mask, np.float64), tuple(smoothing) + lower[3],
+                         fine_coarsening=step, fine_lattice=fine, coarsenings=lower[4])
+    # rediscretised: every level's stiffness from the fine elements' materials, the transfers masked
     prolongations, operators, weights = [P0], [A1], [step.weights.tocsr()]
-    level, A = step.coarse, A1
+    level = step.coarse
     while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 1:
         nxt = next_coarsening(level)
         if nxt is None:
             break  # nothing left to aggregate
-        P = _expand3(nxt.weights)
-        omega = 0.0
-        if smooth:
-            P, omega = smoothed_prolongation(A, P)
-        smoothing.append(omega)
-        if coarse == "rediscretised":
-            copy_of_fine = nxt.element_copy[copy_of_fine]
-            P = (sparse.diags(mask.reshape(-1)) @ P).tocsr()
-            mask = coarse_mask(nxt.weights, mask, P)
-            P = (P @ sparse.diags(mask.reshape(-1))).tocsr()
-            P.eliminate_zeros()
-            M = P.T @ M @ P if c_mass else None  # the mass stays Galerkin: lumped masses carried down
-            K_next = rediscretised_operator(nxt.coarse, material_mix(fine, copy_of_fine, nxt.coarse, material, lame),
-                                            K_lame, pattern, unit)
-            A = _masked(c_stiff * K_next + (c_mass * M if c_mass else 0.0), mask)
-        else:
-            A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
+        copy_of_fine = nxt.element_copy[copy_of_fine]
+        P = (sparse.diags(mask.reshape(-1)) @ _expand3(nxt.weights)).tocsr()
+        mask = coarse_mask(nxt.weights, mask, P)
+        P = (P @ sparse.diags(mask.reshape(-1))).tocsr()
+        P.eliminate_zeros()
+        M = P.T @ M @ P if c_mass else None  # the mass stays Galerkin: lumped masses carried down
+        K_next = rediscretised_operator(nxt.coarse, material_mix(fine, copy_of_fine, nxt.coarse, material, lame),
+                                        K_lame, pattern, unit)
         prolongations.append(P)
-        operators.append(A)
+        operators.append(_masked(c_stiff * K_next + (c_mass * M if c_mass else 0.0), mask))
         weights.append(nxt.weights.tocsr())
+        smoothing.append(0.0)
         level = nxt.coarse
     return Hierarchy(tuple(prolongations), tuple(operators), rot_rows, rot_elems, tuple(weights),
-                     np.asarray(dof_mask, np.float64), tuple(smoothing), masked_transfers=coarse == "rediscretised",
+                     np.asarray(dof_mask, np.float64), tuple(smoothing), masked_transfers=True,
                      fine_coarsening=step, fine_lattice=fine)
 
 
-def galerkin_levels(level: Lattice, A: sparse.csr_matrix, coarsest_nodes: int, max_levels: int):
-    """(prolongations, operators, weights) of the Galerkin levels below ``level`` (operator ``A``), trilinear
-    transfers, until ``coarsest_nodes`` or ``max_levels`` levels in all (the fine one and ``level`` counted)."""
-    prolongations, operators, weights = [], [], []
+def galerkin_levels(level: Lattice, A: sparse.csr_matrix, coarsest_nodes: int, max_levels: int,
+                    smoothing_weights: tuple[float, ...] | None = None):
+    """(prolongations, operators, weights, smoothing, coarsenings) of the Galerkin levels below ``level``
+    (operator ``A``), until ``coarsest_nodes`` or ``max_levels`` levels in all (the fine one and ``level``
+    counted). Trilinear transfers, or smoothed ones where ``smoothing_weights`` is given (omega per transfer;
+    power iteration past its end)."""
+    prolongations, operators, weights, smoothing, coarsenings = [], [], [], [], []
     while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 2:
         nxt = next_coarsening(level)
         if nxt is None:
             break  # nothing left to aggregate
         P = _expand3(nxt.weights)
+        omega = 0.0
+        if smoothing_weights is not None:
+            P, omega = smoothed_prolongation(A, P, _given(smoothing_weights, len(operators)))
         A = _with_unit_diagonal_on_empty((P.T @ A @ P).tocsr())
         prolongations.append(P)
         operators.append(A)
         weights.append(nxt.weights.tocsr())
+        smoothing.append(omega)
+        coarsenings.append(nxt)
         level = nxt.coarse
-    return tuple(prolongations), tuple(operators), tuple(weights)
+    return tuple(prolongations), tuple(operators), tuple(weights), tuple(smoothing), tuple(coarsenings)
+
+
+def _given(values: tuple[float, ...], index: int) -> float | None:
+    return float(values[index]) if index < len(values) and values[index] > 0 else None
 
 
 def next_coarsening(level: Lattice) -> Coarsening | None:
@@ -513,19 +525,22 @@ def symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
 
 def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
     """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
-    rows of candidates pyamg dropped are zero and stay so): L^-T L^-1 from the Cholesky factor, the eigenvalue
-    pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (NumPy's LAPACK: SciPy's potrf
-    and potri took 2.6 s each at 990 DoFs on the 2-core machine, NumPy's inverse 0.3 s.)"""
+    rows of candidates pyamg dropped are zero and stay so): LAPACK's Cholesky inverse (potrf, potri), the
+    eigenvalue pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (At 1,200 DoFs on the
+    2-core machine, one thread: 68 ms, against 187 ms for NumPy's L^-T L^-1 and 127 ms for its LU inverse;
+    benchmarks/RESULTS.md, "The coarsest inverse", has the command.)"""
     S = 0.5 * (S + S.T)
     live = np.flatnonzero(np.diag(S) > 0.0)
-    sub = S[np.ix_(live, live)]
-    try:
-        L_inv = np.linalg.inv(np.linalg.cholesky(sub))
-        inv = L_inv.T @ L_inv
-    except np.linalg.LinAlgError:
-        inv = symmetric_pinv(sub)
+    sub = np.asfortranarray(S[np.ix_(live, live)])
+    factor, info = lapack.dpotrf(sub, lower=1, clean=1, overwrite_a=1)
+    if info == 0:
+        inv, info = lapack.dpotri(factor, lower=1, overwrite_c=1)
+    if info == 0:
+        inv = np.tril(inv) + np.tril(inv, -1).T  # potri fills the lower triangle only
+    else:
+        inv = symmetric_pinv(S[np.ix_(live, live)])
     out = np.zeros_like(S)
-    out[np.ix_(live, live)] = 0.5 * (inv + inv.T)
+    out[np.ix_(live, live)] = inv
     return out
 
 
@@ -549,9 +564,11 @@ def smoothing_weight(A: sparse.csr_matrix, iterations: int = 30, seed: int = 0) 
     return 4.0 / (3.0 * lam)
 
 
-def smoothed_prolongation(A: sparse.csr_matrix, P: sparse.csr_matrix) -> tuple[sparse.csr_matrix, float]:
-    """(I - omega D^-1 A) P and omega."""
-    omega = smoothing_weight(A)
+def smoothed_prolongation(A: sparse.csr_matrix, P: sparse.csr_matrix,
+                          omega: float | None = None) -> tuple[sparse.csr_matrix, float]:
+    """(I - omega D^-1 A) P and omega (:func:`smoothing_weight` where not given)."""
+    if omega is None:
+        omega = smoothing_weight(A)
     dinv = point_inverse_diagonal(A)
     return (P - omega * (sparse.diags(dinv) @ (A @ P))).tocsr(), omega
 

@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -241,8 +242,6 @@ def test_a_cutting_run_killed_at_a_random_moment_resumes_to_the_uninterrupted_re
 def test_a_signal_whose_handler_runs_inside_an_hdf5_write_waits_until_the_write_is_done():
     # CI once sent SIGTERM just before a checkpoint's write: the signal reached the process before the mask, its
     # Python handler ran inside HDF5's flush callback, HDF5 made it "driver write request failed", exit 3
-    import os
-
     from simulate.results import signals_deferred
 
     class Stop(Exception):
@@ -265,7 +264,9 @@ def test_a_signal_whose_handler_runs_inside_an_hdf5_write_waits_until_the_write_
         seen.clear()
         with pytest.raises(Stop):
             with signals_deferred():
-                os.kill(os.getpid(), signal.SIGTERM)  # sent inside: it waits behind the mask
+                # sent inside, to this thread: it waits behind the mask (a signal sent to the process could be
+                # taken by another thread of the test process, whose handler would note it a moment later)
+                signal.pthread_kill(threading.main_thread().ident, signal.SIGTERM)
                 seen.append("block done")
         assert seen == ["block done", "handler"]
     finally:

@@ -9,6 +9,7 @@ from scipy.sparse import csgraph
 
 from simulate import cutting as ct
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
+from simulate import hierarchy_patch
 from simulate.hierarchy_patch import patch_hierarchy
 from simulate.model import Material, Model
 from simulate.multigrid import assembled_operator, build_hierarchy
@@ -64,9 +65,16 @@ def _fine_space(h, levels: int):
     return (P @ A @ P.T).tocsr(), (P @ P.T).tocsr()
 
 
+def _rebuilt(model, patched, smooth: bool, **kw):
+    """The hierarchy built anew on ``model``, with the patched one's smoothing weights (a patch keeps them)."""
+    return build_hierarchy(*_arguments(model), smooth=smooth, smoothing_weights=patched.smoothing if smooth else (),
+                           **kw)
+
+
 def _assert_same_hierarchy(patched, rebuilt, model):
     assert patched is not None
     assert patched.level_nodes() == rebuilt.level_nodes()
+    assert patched.smoothing == rebuilt.smoothing
     for levels in range(1, rebuilt.n_levels):
         (Fp, Sp), (Fr, Sr) = _fine_space(patched, levels), _fine_space(rebuilt, levels)
         assert abs(Fp - Fr).max() <= 1e-12 * abs(Fr).max(), levels
@@ -74,7 +82,12 @@ def _assert_same_hierarchy(patched, rebuilt, model):
     # and level 1 is the Galerkin product of the cut model's assembled fine operator
     a = _arguments(model)
     A0 = assembled_operator(a[1], a[2], a[3], a[4], a[5], a[6], a[7], C_MASS, C_STIFF)
-    G = (patched.prolongations[0].T @ A0 @ patched.prolongations[0]).tocsr()
+    P = patched.prolongations[0]
+    if patched.smoothing[0]:  # smoothed aggregation's P_s = (I - omega D^-1 A) P, D the point diagonal
+        d = A0.diagonal()
+        dinv = np.divide(1.0, d, out=np.ones_like(d), where=d > 0)
+        P = P - patched.smoothing[0] * (sparse.diags(dinv) @ (A0 @ P))
+    G = (P.T @ A0 @ P).tocsr()
     live = G.diagonal() > 0
     diff = (patched.operators[0] - G).tocsr()[live][:, live]
     assert abs(diff).max() <= 1e-12 * abs(G).max()
@@ -86,10 +99,12 @@ def _cut(model, triangles):
     return ct.cut_model(model, cloning), cloning, found
 
 
-def test_cut_after_cut_the_patched_hierarchy_is_the_one_built_anew():
+@pytest.mark.parametrize("smooth", [False, True], ids=["trilinear", "smoothed"])
+def test_cut_after_cut_the_patched_hierarchy_is_the_one_built_anew(smooth):
     n = 12
     model = _layered(n)
-    h = build_hierarchy(*_arguments(model))
+    h = build_hierarchy(*_arguments(model), smooth=smooth)
+    assert bool(h.smoothing[0]) == smooth
     cuts = [_square(0, (n // 2 + 0.5) * H),  # through the middle of a row of cells, all the way: two pieces
             _square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)),  # partial, meeting the first
             _square(1, (n // 3 + 1.5) * H, lo=((n // 4) * H, -1.0))]  # a second partial one beside it
@@ -97,11 +112,34 @@ def test_cut_after_cut_the_patched_hierarchy_is_the_one_built_anew():
         cut, cloning, found = _cut(model, triangles)
         assert found.n_cut > 0 and cloning.n_clones > 0
         patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut))
-        _assert_same_hierarchy(patched, build_hierarchy(*_arguments(cut)), cut)
+        _assert_same_hierarchy(patched, _rebuilt(cut, patched, smooth), cut)
         model, h = cut, patched
 
 
-def test_an_octree_with_hanging_nodes_is_patched_as_it_is_built():
+@pytest.mark.parametrize("smooth", [False, True], ids=["trilinear", "smoothed"])
+def test_the_levels_below_level_1_are_patched_too(smooth, monkeypatch):
+    """Four levels (a coarsest level of at most 60 nodes, before the cuts and after): every level's coarsening
+    and operator patched, none built anew, and still the hierarchy built anew on the cut model."""
+    n = 12
+    model = _layered(n)
+    h = build_hierarchy(*_arguments(model), smooth=smooth, coarsest_nodes=60)
+    assert h.n_levels >= 4 and len(h.coarsenings) == h.n_levels - 2
+
+    def built_anew(*args, **kw):
+        raise AssertionError("a level below level 1 was built anew")
+
+    monkeypatch.setattr(hierarchy_patch, "galerkin_levels", built_anew)
+    for triangles in (_square(0, (n // 2 + 0.5) * H),  # all the way through: two pieces on every level
+                      _square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H))):
+        cut, cloning, found = _cut(model, triangles)
+        patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut), coarsest_nodes=60)
+        _assert_same_hierarchy(patched, _rebuilt(cut, patched, smooth, coarsest_nodes=60), cut)
+        assert len(patched.coarsenings) == patched.n_levels - 2
+        model, h = cut, patched
+
+
+@pytest.mark.parametrize("smooth", [False, True], ids=["trilinear", "smoothed"])
+def test_an_octree_with_hanging_nodes_is_patched_as_it_is_built(smooth):
     lab = np.ones((16, 8, 8), np.int32)
     lab[:, :, 5:] = 2
     refine = np.zeros(lab.shape, bool)
@@ -110,11 +148,11 @@ def test_an_octree_with_hanging_nodes_is_patched_as_it_is_built():
     model = Model(om.mesh, (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e8, 0.3, 1500.0)),
                   constraints=om.constraints)
     assert model.constraints.count > 0 and model.mesh.level.max() > 0
-    h = build_hierarchy(*_arguments(model))
+    h = build_hierarchy(*_arguments(model), smooth=smooth)
     cut, cloning, found = _cut(model, _square(0, 7.7 * H, hi=(1.0, 0.055)))
     assert found.n_cut > 0 and found.coarse_crossed.size == 0
-    _assert_same_hierarchy(patch_hierarchy(h, cloning.node_parent, *_arguments(cut)),
-                           build_hierarchy(*_arguments(cut)), cut)
+    patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut))
+    _assert_same_hierarchy(patched, _rebuilt(cut, patched, smooth), cut)
 
 
 def test_a_patched_hierarchy_never_glues_the_pieces_a_cut_separates():
