@@ -526,9 +526,9 @@ def symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
 def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
     """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
     rows of candidates pyamg dropped are zero and stay so): LAPACK's Cholesky inverse (potrf, potri), the
-    eigenvalue pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (At 1,200 DoFs on the
-    2-core machine, one thread: 68 ms, against 187 ms for NumPy's L^-T L^-1 and 127 ms for its LU inverse;
-    benchmarks/RESULTS.md, "The coarsest inverse", has the command.)"""
+    eigenvalue pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (1,029 DoFs, one BLAS
+    thread on the 2-core machine: 52 ms, against 118-126 ms for NumPy's L^-T L^-1 and 85 ms for its LU inverse;
+    benchmarks.bench_coarsest_inverse.)"""
     S = 0.5 * (S + S.T)
     live = np.flatnonzero(np.diag(S) > 0.0)
     sub = np.asfortranarray(S[np.ix_(live, live)])
