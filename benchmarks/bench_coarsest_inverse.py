@@ -4,8 +4,9 @@
 
 The operators are the coarsest levels of bench_cut's layered blocks (contrast 1e3, dynamic step operator),
 built by simulate.multigrid.build_hierarchy. Each way of inverting is timed ``--repeat`` times (median) in one
-process, one after the other: LAPACK's Cholesky inverse (potrf + potri: what hexcut uses), NumPy's L^-T L^-1
-from its Cholesky factor (what it used before), NumPy's LU inverse. Error: max |S S^-1 - I| over the live DoFs.
+process, one after the other: LAPACK's Cholesky inverse (potrf + potri), NumPy's L^-T L^-1 from its Cholesky
+factor (what hexcut uses: simulate.multigrid.dense_spd_inverse says why), NumPy's LU inverse.
+Error: max |S S^-1 - I| over the live DoFs.
 Records: name ``coarsest_inverse``, fields ``method``, ``n_dofs``, ``median_ms``.
 """
 
@@ -18,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import lapack
 
 from benchmarks.bench_cut import layered_block
 from benchmarks.records import append_records, command_line, record
@@ -27,12 +29,13 @@ from simulate.boundary import BoundaryConditions, Constraint, Selection, resolve
 HERE = Path(__file__).resolve().parent
 
 
-def numpy_cholesky_inverse(S: np.ndarray) -> np.ndarray:
-    L_inv = np.linalg.inv(np.linalg.cholesky(S))
-    return L_inv.T @ L_inv
+def lapack_cholesky_inverse(S: np.ndarray) -> np.ndarray:
+    factor, info = lapack.dpotrf(np.asfortranarray(S), lower=1, clean=1)
+    inv, info = lapack.dpotri(factor, lower=1)
+    return np.tril(inv) + np.tril(inv, -1).T  # potri fills the lower triangle only
 
 
-METHODS = {"lapack_potri": mg.dense_spd_inverse, "numpy_cholesky_inv": numpy_cholesky_inverse,
+METHODS = {"lapack_potri": lapack_cholesky_inverse, "numpy_cholesky_inv": mg.dense_spd_inverse,
            "numpy_inv": np.linalg.inv}
 
 

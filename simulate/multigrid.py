@@ -28,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import sparse
-from scipy.linalg import lapack
 from scipy.sparse import csgraph
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
@@ -525,22 +524,25 @@ def symmetric_pinv(S: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
 
 def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
     """Inverse of the symmetric positive (semi-)definite coarsest operator on its live DoFs (nonzero diagonal; the
-    rows of candidates pyamg dropped are zero and stay so): LAPACK's Cholesky inverse (potrf, potri), the
-    eigenvalue pseudo-inverse where Cholesky fails (a singular level). Symmetric either way. (1,029 DoFs, one BLAS
-    thread on the 2-core machine: 52 ms, against 118-126 ms for NumPy's L^-T L^-1 and 85 ms for its LU inverse;
-    benchmarks.bench_coarsest_inverse.)"""
+    rows of candidates pyamg dropped are zero and stay so): L^-T L^-1 from the Cholesky factor, the eigenvalue
+    pseudo-inverse where Cholesky fails (a singular level). Symmetric either way.
+
+    LAPACK's potrf + potri is 2.3x faster here (1,029 DoFs: 52 ms against 118-126 ms, one BLAS thread,
+    benchmarks.bench_coarsest_inverse) and as accurate, but kept out: the float32 run of bench_hard_cases' nu = 0.49
+    hex8-bbar case, whose coarsest operator is nearly singular, then took 1,009 CG iterations instead of 93 (the
+    inverse's rounding alone; with LAPACK's trtri for L^-1, 344). Iteration counts that hang on the last bits of
+    the coarsest inverse are a fragility of that case, not fixed here (benchmarks/RESULTS.md, "The coarsest
+    inverse")."""
     S = 0.5 * (S + S.T)
     live = np.flatnonzero(np.diag(S) > 0.0)
-    sub = np.asfortranarray(S[np.ix_(live, live)])
-    factor, info = lapack.dpotrf(sub, lower=1, clean=1, overwrite_a=1)
-    if info == 0:
-        inv, info = lapack.dpotri(factor, lower=1, overwrite_c=1)
-    if info == 0:
-        inv = np.tril(inv) + np.tril(inv, -1).T  # potri fills the lower triangle only
-    else:
-        inv = symmetric_pinv(S[np.ix_(live, live)])
+    sub = S[np.ix_(live, live)]
+    try:
+        L_inv = np.linalg.inv(np.linalg.cholesky(sub))
+        inv = L_inv.T @ L_inv
+    except np.linalg.LinAlgError:
+        inv = symmetric_pinv(sub)
     out = np.zeros_like(S)
-    out[np.ix_(live, live)] = inv
+    out[np.ix_(live, live)] = 0.5 * (inv + inv.T)
     return out
 
 
