@@ -161,25 +161,18 @@ def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_do
     rows[n_old:] = True
     rows[changed_dofs] = True  # (unsmoothed: A's changed rows are P^T A P's through P's columns there)
     if omega:
-        pattern = (abs(A) + abs(A_old)).tocsr()
-        rows |= (pattern @ rows.astype(np.float64)) > 0
-        rows[changed_dofs] = True
+        rows |= ((abs(A) + abs(A_old)) @ rows.astype(np.float64)) > 0  # one ring out: P_s = P - omega D^-1 A P
         r = np.flatnonzero(rows)
-        pick = sparse.csr_matrix((np.ones(r.size), (np.arange(r.size), r)), shape=(r.size, n))
-        A_r = pick @ A
-        dinv = point_inverse_diagonal(A)[r]
-        new_rows = pick @ P - sparse.diags(omega * dinv) @ (A_r @ P)
-        keep = sparse.diags((~rows).astype(np.float64))
-        Ps = (keep @ _resized(Ps_old, n, nc) + pick.T @ new_rows).tocsr()
+        new_rows = P[r] - sparse.diags(omega * point_inverse_diagonal(A)[r]) @ (A[r] @ P)
         Ps_before = _resized(Ps_old, n, nc)
+        pick = sparse.csr_matrix((np.ones(r.size), (r, np.arange(r.size))), shape=(n, r.size))
+        Ps = (sparse.diags((~rows).astype(np.float64)) @ Ps_before + pick @ new_rows).tocsr()
     else:
         Ps, Ps_before = P.tocsr(), P_before
     r = np.flatnonzero(rows)
     Qc = np.union1d(np.unique(Ps[r].indices), np.unique(Ps_before[r].indices))
     Qc = np.union1d(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
-    select = sparse.csr_matrix((np.ones(Qc.size), (np.arange(Qc.size), Qc)), shape=(Qc.size, nc))
-    Y = A @ (Ps @ select.T)  # A P_s[:, Qc]
-    G = _with_unit_diagonal_on_empty(_with_rows_replaced(_resized(G_old, nc, nc), Qc, Y.T @ Ps))
+    G = _galerkin_rows_replaced(_resized(G_old, nc, nc), A, Ps, Qc)
     return Ps, G, Qc
 
 
@@ -319,9 +312,8 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
         reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
         near[reach] = True
     elements = np.flatnonzero(near[fine.elements].any(axis=1))
-    select = sparse.csr_matrix((np.ones(Qd.size), (np.arange(Qd.size), Qd)), shape=(Qd.size, n1d))
     K = fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1d // 3, elements=elements)
-    R = c_stiff * (select @ K)
+    R = c_stiff * K[Qd]
     if c_mass:
         masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
         R = R + c_mass * (P_Q.T @ sparse.diags(masked_mass) @ P0)
@@ -376,9 +368,15 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
     rows = sparse.diags(np.repeat(S2, 3).astype(np.float64))
     A_rows = (rows @ A).tocsr()  # exact on S2, dropped elsewhere
     Ps = (rows @ P0 - omega * (sparse.diags(point_inverse_diagonal(A)) @ (A_rows @ P0))).tocsr()  # exact on S2
-    select = sparse.csr_matrix((np.ones(Qd.size), (np.arange(Qd.size), Qd)), shape=(Qd.size, n1d))
-    Y = A_rows @ (Ps @ select.T)  # A P_s[:, Qd]: P_s's columns Qd lie in F, their product in S2
-    return _with_unit_diagonal_on_empty(_with_rows_replaced(A_old, Qd, Y.T @ Ps)), Qd
+    # P_s's columns Qd lie in F, and A P_s[:, Qd] in S2, where A_rows is exact
+    return _galerkin_rows_replaced(A_old, A_rows, Ps, Qd), Qd
+
+
+def _galerkin_rows_replaced(G_old: sparse.csr_matrix, A: sparse.csr_matrix, Ps: sparse.csr_matrix,
+                            changed: np.ndarray) -> sparse.csr_matrix:
+    """G_old with the rows and columns ``changed`` of P_s^T A P_s summed anew (A P_s[:, changed] first: thin)."""
+    Y = A @ Ps[:, changed]
+    return _with_unit_diagonal_on_empty(_with_rows_replaced(G_old, changed, Y.T @ Ps))
 
 
 def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr_matrix:
