@@ -2,6 +2,7 @@
 
     python -m benchmarks.bench_cut                          # CPU: blocks of 10k and 100k elements
     python -m benchmarks.bench_cut --device cuda --sizes 46 100
+    python -m benchmarks.bench_cut --body octree --sizes 32 64    # refined on contact (simulate.refinement)
 
 Body: an n x n x n voxel block (1 cm voxels, two materials in layers, contrast 1e3), held at x-min, dynamic,
 co-rotational, float32, multigrid. The blade is a square in the plane x = n/2 (between two voxel columns)
@@ -9,7 +10,10 @@ whose side is chosen so that it cuts about ``faces`` faces; it is swept in one s
 The update is split as the issue asks (find / clone / rebuild), where rebuild is everything
 Simulation.continued_after_cut does: the boundary resolved again, the operators and deflation made anew, the
 multigrid hierarchy patched (hierarchy_ms), the smoother's bound and the device cycle made (preconditioner_ms),
-and the state carried over. Refinement is zero (voxel grid).
+and the state carried over. Refinement is zero on the voxel grid (``--body block``). ``--body octree`` meshes the
+block as an octree (two materials in halves along z, leaves up to 8 voxels, nothing kept fine for the blade):
+the blade crosses coarse elements, which the cut refines first (refine_ms; the simulation is then made anew
+for the refined mesh, inside rebuild_ms, its hierarchy built whole).
 Then the steps after the cut are timed against steps of the same body uncut (medians of ``--steps``,
 after one untimed warm-up step); the first step after the cut is among them (it makes its cycle anew).
 
@@ -55,9 +59,19 @@ def square_blade(n: int, faces: int) -> np.ndarray:
     return np.array([[a, b, c], [a, c, d]], np.float64)
 
 
+def halved_octree(n: int) -> Model:
+    from simulate.octree import octree_hex_mesh
+
+    labels = np.ones((n, n, n), np.int32)
+    labels[:, :, n // 2:] = 2
+    om = octree_hex_mesh(labels - 1, labels, np.full(3, H), np.zeros(3), np.eye(3), max_level=3)
+    return Model(om.mesh, (Material("soft", 1, 1e5, 0.4, 1000.0), Material("stiff", 2, 1e8, 0.3, 1500.0)),
+                 constraints=om.constraints)
+
+
 def measure(n: int, faces: int, steps: int, device: str, precision: str, patch: bool = True,
-            smoothing: str = "off"):
-    model = layered_block(n)
+            smoothing: str = "off", body: str = "block"):
+    model = layered_block(n) if body == "block" else halved_octree(n)
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=2 * steps + 2,
                               precision=precision, preconditioner="multigrid", multigrid_smoothing=smoothing)
@@ -89,32 +103,35 @@ def main(argv=None) -> int:
                    help="patch the multigrid hierarchy at the cut, or build it anew (both: compared in one run)")
     p.add_argument("--smoothing", nargs="+", default=["off"], choices=("off", "on"),
                    help="multigrid prolongation smoothing (solver.multigrid_smoothing); several: each in turn")
+    p.add_argument("--body", default="block", choices=("block", "octree"),
+                   help="voxel grid (no refinement), or an octree the cut refines on contact")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
     command = command_line("benchmarks.bench_cut", argv)
     print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'smoothed':>8} {'hierarchy':>9} {'find ms':>8} "
-          f"{'clone ms':>9} "
+          f"{'refined':>8} {'refine ms':>9} {'clone ms':>9} "
           f"{'rebuild ms':>11} {'of it: mg':>10} {'cycle':>7} {'update ms':>10} {'step s':>8} {'after/before':>12}")
     for n, faces, smoothing, how in ((n, f, s, h) for n in args.sizes for f in args.faces for s in args.smoothing
                                      for h in args.hierarchy):
         if faces > n * n:
             continue
         model, ev, t_before, t_after = measure(n, faces, args.steps, device, args.precision, how == "patched",
-                                               smoothing)
-        update = ev.find_ms + ev.clone_ms + ev.rebuild_ms
+                                               smoothing, args.body)
+        update = ev.find_ms + ev.refine_ms + ev.clone_ms + ev.rebuild_ms
         rec = record("cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes,
                      steps_per_s=1.0 / t_after, iterations=None, error=None, error_measure=None,
                      peak_memory_bytes=None, command=command, n=n, faces_cut=ev.faces_cut,
-                     nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=0.0,
+                     nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=ev.refine_ms,
                      clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, hierarchy_ms=ev.hierarchy_ms,
                      preconditioner_ms=ev.preconditioner_ms, step_s_before=t_before, step_s_after=t_after,
                      step_ratio=t_after / t_before, precision=args.precision, hierarchy=how,
-                     smoothing=smoothing)
+                     smoothing=smoothing, body=args.body, elements_refined=ev.elements_refined,
+                     elements_after=ev.elements)
         append_records(args.out, [rec])
         print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {smoothing:>8} {how:>9} "
-              f"{ev.find_ms:>8.1f} "
+              f"{ev.find_ms:>8.1f} {ev.elements_refined:>8} {ev.refine_ms:>9.1f} "
               f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {ev.hierarchy_ms:>10.1f} {ev.preconditioner_ms:>7.1f} "
               f"{update:>10.1f} {t_after:>8.3f} {t_after / t_before:>12.2f}", flush=True)
     return 0

@@ -228,7 +228,8 @@ BLADE_MARGIN_VOXELS = 2
 
 def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
     """Sub-domains and a 2:1 balanced octree per sub-domain (simulate.octree), with refine regions:
-    the scene's boxes, the boxes of its fixed/displaced/loaded selections and the voxels along its blades' paths."""
+    the scene's boxes, the boxes of its fixed/displaced/loaded selections and the voxels along its blades' paths
+    (mesh.blade_refinement: ahead)."""
     from simulate.octree import OctreeError, octree_hex_mesh
     from simulate.voxel_mesh import block_majority_labels
 
@@ -257,7 +258,9 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
         if sel.box is not None:
             boxes.append(sel.box)
     refine = None
-    if scene.blades:  # a scripted cut meets only level-0 elements: keep the blades' paths at the finest level
+    if scene.blades and scene.mesh.blade_refinement == "ahead":
+        # a cut meets only level-0 elements: keep the blades' scripted paths at the finest level (what the
+        # deformed body brings into a blade's way beyond the margin is refined during the run)
         from simulate.blades import swept_voxels
 
         refine = np.zeros(labels.shape, bool)
@@ -412,8 +415,9 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
 
             topology, hexes, origin = ck.topology
             chain = writer.topology_chain(topology)
+            cut_faces = None
             if chain is not None:  # the run's cuts made again in order: its own patched hierarchy
-                sim, cut, replayed_origin = replayed(sim, model, scene.boundary, chain)
+                sim, cut, replayed_origin, cut_faces = replayed(sim, model, scene.boundary, chain)
                 if not (np.array_equal(cut.mesh.hexes, hexes) and np.array_equal(replayed_origin, origin)):
                     raise InputError(partial, "results.h5.partial", "its topologies do not lead to its checkpoint's "
                                      "(a damaged file): start over with --force")
@@ -421,7 +425,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                 cut = copied_model(model, hexes, origin)
                 sim = Simulation(cut, resolve(cut.mesh, scene.boundary, cut.lumped_mass()), settings, device=dev)
             run = CuttingStepper(cut, scene.boundary, settings, blade_sweep(scene.blades), simulation=sim,
-                                 origin=origin)
+                                 origin=origin, cut_faces=cut_faces)
         sim.restore(ck.step, ck.time, ck.external_work, ck.u, ck.v, ck.guess, ck.prescribed_work,
                     ck.precision_rung)
         if sim.coupling is not None and ck.coupling is not None:
@@ -449,10 +453,10 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     cuts = len(run.events)
                     stats = run.step()
                     sim = run.simulation
-                    for event, parent in zip(run.events[cuts:], run.node_parents[cuts:], strict=True):
+                    for event, change in zip(run.events[cuts:], run.changes[cuts:], strict=True):
                         topology = writer.new_topology(
                             run.model, run.origin, event.step, event,
-                            sim.overlap.elements if sim.coupling is not None else None, node_parent=parent)
+                            sim.overlap.elements if sim.coupling is not None else None, change=change)
             except FloatingPointError as exc:  # the solver met a non-finite state
                 raise SimulationFailed(f"simulate: diverged at step {step}: {exc}; try a smaller solver.dt "
                                        f"or more damping") from None

@@ -69,6 +69,12 @@ class MeshSpec:
     small_subdomains: str = "merge"  #: "merge" into the neighbour holding most faces, or "drop"
     refine: tuple = ()  #: boxes ((lo, hi), ...) [m] kept at the finest level
     element: str = "hex8"  #: ELEMENTS: "hex8" (full integration) or "hex8-bbar" (locking-free, nu near 0.5)
+    #: where an octree is refined for the blades: "ahead" (the mesh stage keeps their scripted paths at level 0)
+    #: or "on_contact" (the run refines the coarse elements a sweep crosses, in the body as it is deformed)
+    blade_refinement: str = "ahead"
+
+
+BLADE_REFINEMENTS = ("ahead", "on_contact")
 
 
 @dataclass(frozen=True)
@@ -301,7 +307,8 @@ def load_scene(path: Path | str) -> Scene:
     preprocess = _preprocess(top, labels, boundary)  # remove_unheld judges pieces by the boundary
 
     msec = top.sub("mesh")
-    msec.allow({"coarsen", "max_level", "min_subdomain_voxels", "small_subdomains", "refine", "element"})
+    msec.allow({"coarsen", "max_level", "min_subdomain_voxels", "small_subdomains", "refine", "element",
+                "blade_refinement"})
     refine = []
     for e in _entries(msec, "refine"):
         e.allow({"box"})
@@ -309,7 +316,8 @@ def load_scene(path: Path | str) -> Scene:
     mesh = MeshSpec(coarsen=msec.integer("coarsen", 1, ge=1), max_level=msec.integer("max_level", 0, ge=0),
                     min_subdomain_voxels=msec.integer("min_subdomain_voxels", 1, ge=1),
                     small_subdomains=msec.choice("small_subdomains", ("merge", "drop"), "merge"),
-                    refine=tuple(refine), element=msec.choice("element", ELEMENTS, "hex8"))
+                    refine=tuple(refine), element=msec.choice("element", ELEMENTS, "hex8"),
+                    blade_refinement=msec.choice("blade_refinement", BLADE_REFINEMENTS, "ahead"))
 
     solver = _solver(top.sub("solver"))
     _check_ranges(top, materials, table, solver.precision)

@@ -782,7 +782,8 @@ def _final_fields(results: Path, material_names: list) -> dict:
         groups = [(f["mesh/nodes"][()], f["mesh/hexes"][()], f["mesh/material_id"][()], f["fields"])]
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
-            groups.append((f["mesh/nodes"][()][g["origin"][()]], g["hexes"][()], g["material_id"][()], g["fields"]))
+            nodes = g["nodes"][()] if "nodes" in g else f["mesh/nodes"][()][g["origin"][()]]
+            groups.append((nodes, g["hexes"][()], g["material_id"][()], g["fields"]))
         nodes, hexes, material, fields = next(g for g in reversed(groups) if g[3]["step"].shape[0])
         u = fields["displacement"][-1].astype(np.float64)
         vm = fields["von_mises"][-1].astype(np.float64)

@@ -15,7 +15,7 @@ from postprocess.vtkhdf import write_vtkhdf
 from postprocess.vtu import write_polygons_vtp, write_pvd, write_step_vtu
 from postprocess.xdmf import write_xdmf
 from simulate.blades import swept_triangles
-from simulate.cutting import crack_faces
+from simulate.cutting import crack_faces, crack_faces_on_lattice
 from simulate.model import read_model
 
 
@@ -40,17 +40,22 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         # on copies of its nodes (simulate.results); every other run has the first only
         topologies = [(mesh.nodes, mesh.hexes, mesh.material, mesh.label, mesh.level, f["fields"])]
         cracks = [None]  # per topology, the crack's faces (both sides; simulate.cutting.crack_faces)
+        subdomains = [model.domains.get("subdomain")]  # per topology, an octree model's sub-domain of each element
         overlaps = [f["overlap/elements"][()] if "overlap" in f else None]  # per topology, a hybrid run's overlap
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
             origin = g["origin"][()]
-            topologies.append((mesh.nodes[origin], g["hexes"][()], g["material_id"][()], g["label"][()],
+            nodes = g["nodes"][()] if "nodes" in g else mesh.nodes[origin]  # files before refinement: copies
+            topologies.append((nodes, g["hexes"][()], g["material_id"][()], g["label"][()],
                                g["level"][()], g["fields"]))
-            cracks.append(crack_faces(mesh.hexes, topologies[-1][1], origin))
+            subdomains.append(g["subdomain"][()] if "subdomain" in g else subdomains[0])
+            cracks.append(crack_faces_on_lattice(topologies[-1][1], g["node_grid_index"][()])
+                          if "node_grid_index" in g else crack_faces(mesh.hexes, topologies[-1][1], origin))
             overlaps.append(g["overlap_elements"][()] if "overlap_elements" in g else overlaps[0])
         outputs = [(piece, k) for piece in topologies for k in range(piece[5]["step"].shape[0])]
         counts = [piece[5]["step"].shape[0] for piece in topologies]  # outputs per topology
         crack_of = [c for c, n in zip(cracks, counts, strict=True) for _ in range(n)]
+        subdomain_of = [d for d, n in zip(subdomains, counts, strict=True) for _ in range(n)]
         overlap_of = [o for o, n in zip(overlaps, counts, strict=True) for _ in range(n)]
         steps = np.concatenate([piece[5]["step"][()] for piece in topologies])
         times = np.concatenate([piece[5]["time"][()] for piece in topologies])
@@ -98,10 +103,10 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                 "label": label.astype(np.int32),
                 "level": level.astype(np.int32),
             }
-            if "subdomain" in model.domains:
-                cell_data["subdomain"] = np.asarray(model.domains["subdomain"], dtype=np.int32)
+            if subdomain_of[i] is not None:
+                cell_data["subdomain"] = np.asarray(subdomain_of[i], dtype=np.int32)
             if overlap is not None:  # the overlap of this output's topology
-                cell_data["overlap"] = np.zeros(mesh.n_elements, np.int32)
+                cell_data["overlap"] = np.zeros(material.shape[0], np.int32)
                 cell_data["overlap"][overlap_of[i]] = 1
                 point_data["efg_correction"] = fg["efg_correction"][k]
             if "von_mises" in fields:
@@ -231,7 +236,10 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "faces_cut": int(events["faces_cut"].sum()),
             "nodes_cloned": int(events["nodes_cloned"].sum()),
             "final_nodes": int(last_nodes.shape[0]),
-            "update_ms_total": float((events["find_ms"] + events["clone_ms"] + events["rebuild_ms"]).sum()),
+            "elements_refined": int(events["elements_refined"].sum()) if "elements_refined" in events else 0,
+            "final_elements": int(last_hexes.shape[0]),
+            "update_ms_total": float((events["find_ms"] + events.get("refine_ms", 0.0) + events["clone_ms"]
+                                      + events["rebuild_ms"]).sum()),
             "events": [{k: events[k][i].item() for k in events} for i in range(len(events["step"]))],
         },
         "converged": converged.tolist(),

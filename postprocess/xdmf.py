@@ -14,9 +14,10 @@ The row of a step is written in two ways, one file each, because ParaView's read
 - ``results.xdmf2`` (XDMF 2; ParaView opens ``.xdmf2`` with its "XDMF Reader", the Xdmf2 library): the row as
   the XDMF model's ``ItemType="HyperSlab"``, which the Xdmf2 library reads and does not take the other way.
 
-Two arrays neither HDF5 file holds as such go into ``xdmf_arrays.h5`` beside them: the rest positions of each
-cut topology's nodes (``/mesh/nodes[origin]``: XDMF has no gather by a 1-D index) and a hybrid run's overlap as
-a per-element mark (results.h5 lists the overlap's elements), as the VTU has it.
+Arrays neither HDF5 file holds as such go into ``xdmf_arrays.h5`` beside them: a hybrid run's overlap as a
+per-element mark (results.h5 lists the overlap's elements), as the VTU has it, and, for a file written before
+results.h5 kept each topology's rest positions, those (``/mesh/nodes[origin]``: XDMF has no gather by a 1-D
+index).
 """
 
 from __future__ import annotations
@@ -99,11 +100,17 @@ def _grids(results: h5py.File, model: h5py.File, extra: dict) -> list[_Grid]:
                     "level": array("model", "/mesh/level")}
             overlap_here = overlap
         else:
-            extra[f"{top}/nodes"] = nodes[results[f"{top}/origin"][()]]
-            hexes, geometry = array("results", f"{top}/hexes"), array("arrays", f"{top}/nodes")
+            if "nodes" in results[top]:  # the topology's own rest positions (a refinement adds nodes)
+                geometry = array("results", f"{top}/nodes")
+            else:  # a file written before they were kept: copies of /mesh's
+                extra[f"{top}/nodes"] = nodes[results[f"{top}/origin"][()]]
+                geometry = array("arrays", f"{top}/nodes")
+            hexes = array("results", f"{top}/hexes")
             cell = {k: array("results", f"{top}/{k}") for k in ("material_id", "label", "level")}
             overlap_here = results[top]["overlap_elements"][()] if "overlap_elements" in results[top] else overlap
-        if "domains/subdomain" in model:  # a cut keeps the elements and their order: the same sub-domains
+        if top is not None and "subdomain" in results[top]:  # the topology's own (a refinement splits elements)
+            cell["subdomain"] = array("results", f"{top}/subdomain")
+        elif "domains/subdomain" in model:  # a cut alone keeps the elements and their order
             cell["subdomain"] = array("model", "/domains/subdomain")
         if overlap_here is not None:
             mark = np.zeros(hexes.shape[0], np.int32)

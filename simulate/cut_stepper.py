@@ -6,21 +6,23 @@ first. ``sweep(t0, t1)`` gives the swept triangles (T, 3, 3) of every active bla
 (simulate.blades.swept_triangles for a scene's blades; any callable in tests). Each topology change is
 recorded as a :class:`TopologyEvent` with the time its parts took.
 
-What this first version does not do yet (the cutting issue's later parts): refine coarse octree elements to
-level 0 on the blade's path (a sweep that crosses one is refused, naming it), patch the multigrid hierarchy
-and the device state locally instead of making the operators again (Simulation.continued_after_cut patches the
-multigrid hierarchy and makes the rest anew), and recompute the hybrid coupling's meshless distances across the cut.
+A sweep that crosses elements above level 0 refines them first (simulate.refinement: split to level 0, the
+octree balanced again, earlier cuts kept, the state carried over by interpolation), then cuts; the
+simulation is then made anew for the refined mesh (Simulation.continued_after_refinement). A cut alone keeps
+the elements and appends clones: Simulation.continued_after_cut patches the multigrid hierarchy and makes the
+operators anew; a hybrid run's overlap and meshless distances are made anew on the cut model.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from simulate import cutting
+from simulate import cutting, refinement
 from simulate.boundary import BoundaryConditions, resolve
 from simulate.model import Model
 from simulate.pieces import find_pieces, hold_report
@@ -42,6 +44,19 @@ class TopologyEvent:
     rebuild_ms: float  #: boundary resolved again, discretisation and state carried over (the next two included)
     hierarchy_ms: float = 0.0  #: of which: the multigrid hierarchy patched (or built where it cannot be)
     preconditioner_ms: float = 0.0  #: of which: the device cycle made over it (and the smoother's bound)
+    elements_refined: int = 0  #: elements above level 0 the sweep crossed, split to level 0 before the cut
+    elements: int = 0  #: element count after the change
+    refine_ms: float = 0.0  #: the refinement, with the finds it makes again on the refined mesh
+
+
+@dataclass(frozen=True, eq=False)
+class TopologyChange:
+    """How one event's topology comes from the one before: what a resumed run makes again."""
+
+    node_parent: np.ndarray  #: (N,) the node of the cut's own model (the refined one, if refined) each copies
+    element_parent: np.ndarray  #: (E,) the element of the topology before each element lies in
+    refined: np.ndarray  #: (K,) the elements of the topology before refined first (none: a cut alone)
+    cut_faces: np.ndarray  #: (F, 2) every face cut so far, as sorted pairs of this topology's elements
 
 
 def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -> Callable[[float, float], np.ndarray]:
@@ -56,21 +71,48 @@ def blade_sweep(blades, max_angle: float = 0.1, max_step: float | None = None) -
 
 
 def replayed(simulation: Simulation, model: Model, conditions: BoundaryConditions,
-             chain: list[tuple[np.ndarray, np.ndarray]]) -> tuple[Simulation, Model, np.ndarray]:
-    """(simulation, model, origin) after the recorded cuts ``chain`` [(hexes, node_parent), ...], made in order
-    from ``simulation`` of ``model``: a resumed run makes the run's own updates again (its multigrid hierarchy is
-    patched cut by cut, so it is the run's bit for bit); the state is the caller's to restore."""
+             chain: list[tuple]) -> tuple[Simulation, Model, np.ndarray, np.ndarray]:
+    """(simulation, model, origin, cut_faces) after the recorded changes ``chain`` [(hexes, node_parent,
+    refined, cut_faces), ...], made in order from ``simulation`` of ``model``: a resumed run makes the run's own
+    updates again (its multigrid hierarchy is patched cut by cut, so it is the run's bit for bit); the state is
+    the caller's to restore."""
     origin = np.arange(model.mesh.n_nodes)
-    for hexes, parent in chain:
-        model = cutting.copied_model(model, hexes, parent)
-        boundary = resolve(model.mesh, conditions, model.lumped_mass())
-        simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
-        origin = origin[parent]
-    return simulation, model, origin
+    cut_faces = np.zeros((0, 2), np.int64)
+    for hexes, parent, refined, faces_after in chain:
+        if len(refined):
+            ref = refinement.refine(model, refined, cut_faces)
+            model = cutting.copied_model(ref.model, hexes, parent)
+            boundary = resolve(model.mesh, conditions, model.lumped_mass())
+            simulation = Simulation.continued_after_refinement(simulation, model, boundary, ref.transfer[parent])
+            origin = _kept(origin, ref.node_source)[parent]
+        else:
+            model = cutting.copied_model(model, hexes, parent)
+            boundary = resolve(model.mesh, conditions, model.lumped_mass())
+            simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
+            origin = origin[parent]
+        cut_faces = faces_after
+    return simulation, model, origin, cut_faces
+
+
+def _member(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(P,) bool: each row of ``pairs`` (P, 2) is a row of ``table`` (T, 2)."""
+    if len(table) == 0 or len(pairs) == 0:
+        return np.zeros(len(pairs), bool)
+    width = int(max(pairs.max(), table.max())) + 1
+    return np.isin(pairs[:, 0] * width + pairs[:, 1], table[:, 0] * width + table[:, 1])
+
+
+def _kept(origin: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """The uncut model's node each node of a refined mesh copies (-1: a node the refinement made)."""
+    return np.where(source >= 0, origin[np.maximum(source, 0)], -1)
 
 
 class CutError(ValueError):
-    """A cut this version cannot make (a coarse element on the blade's path)."""
+    """A cut this run cannot make (a piece a static run cannot hold, coarse elements refining cannot clear)."""
+
+
+#: refinements of one sweep before it is refused: each splits what the last one left crossed (in practice one)
+MAX_REFINEMENTS = 4
 
 
 def _refuse_unheld_pieces(model: Model, boundary, step: int) -> None:
@@ -90,59 +132,107 @@ def _refuse_unheld_pieces(model: Model, boundary, step: int) -> None:
 class CuttingStepper:
     """``simulation``: an existing Simulation of ``model`` to go on with (else one is made); ``origin``: for a
     model that is already cut (a resumed run), the node of the uncut model each of its nodes copies;
-    ``patch``: patch the multigrid hierarchy at each cut (False: build it anew, for comparison)."""
+    ``patch``: patch the multigrid hierarchy at each cut (False: build it anew, for comparison); ``refine``:
+    split coarse elements a sweep crosses (False: refuse the sweep, naming them); ``cut_faces``: for a model
+    that is already cut, the faces cut so far (TopologyChange.cut_faces)."""
 
     def __init__(self, model: Model, conditions: BoundaryConditions, settings: SolverSettings,
                  sweep: Callable[[float, float], np.ndarray], device: str | None = None,
-                 simulation: Simulation | None = None, origin: np.ndarray | None = None, patch: bool = True):
+                 simulation: Simulation | None = None, origin: np.ndarray | None = None, patch: bool = True,
+                 refine: bool = True, cut_faces: np.ndarray | None = None):
         self.model = model
         self.patch = patch
+        self.refine = refine
         self.conditions = conditions
         self.sweep = sweep
         self.simulation = simulation if simulation is not None else Simulation(
             model, resolve(model.mesh, conditions, model.lumped_mass()), settings, device=device)
-        #: (N,) the node of the uncut model each node is a copy of (the identity before any cut)
+        #: (N,) the node of the uncut model each node is a copy of (the identity before any cut; -1 for a node
+        #: a refinement made)
         self.origin = np.arange(model.mesh.n_nodes) if origin is None else np.asarray(origin, np.int64)
         self.events: list[TopologyEvent] = []
-        self.node_parents: list[np.ndarray] = []  #: per event, the node of the model before each node copies
+        self.changes: list[TopologyChange] = []  #: per event, how its topology comes from the one before
+        #: (F, 2) every face cut so far, sorted element pairs: a cut face whose four nodes all lie on its crack's
+        #: front separates nothing yet, and the nodes alone would forget it before the crack grows past it
+        self.cut_faces = np.zeros((0, 2), np.int64) if cut_faces is None else np.asarray(cut_faces, np.int64)
         self._faces = cutting.shared_faces(model.mesh.hexes)  #: the current model's shared faces
+        #: its face-adjacent pairs with a coarse element (what a sweep must refine before it cuts there)
+        self._coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh) if refine else None
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
         self.allowed_groups = cutting.element_groups_per_node(model)
 
     def cut(self, t0: float, t1: float) -> TopologyEvent | None:
-        """Separate what the blades sweep between t0 and t1 in the body as it is now; None if nothing."""
+        """Separate what the blades sweep between t0 and t1 in the body as it is now (refining the coarse
+        elements it crosses first); None if nothing changed."""
         triangles = np.asarray(self.sweep(t0, t1), np.float64).reshape(-1, 3, 3)
         if triangles.shape[0] == 0:
             return None
         sim = self.simulation
         start = time.perf_counter()
-        found = cutting.find_cut(self.model.mesh, triangles, sim.displacement(), faces=self._faces)
-        if found.coarse_crossed.size:
-            raise CutError(f"the blades cross {found.coarse_crossed.size} elements above the finest level (first "
-                           f"element {found.coarse_crossed[0]}): refining them before a cut is not done yet; "
-                           "mesh the region the blades pass at level 0 (mesh.refine boxes)")
+        model, faces, u = self.model, self._faces, sim.displacement()
+        found = cutting.find_cut(model.mesh, triangles, u, faces=faces, coarse_pairs=self._coarse_pairs)
         t_find = time.perf_counter()
-        if found.n_cut == 0:
+        refined, rounds = None, 0  # the refinement of the model before, redone from it with each round's additions
+        while found.coarse_crossed.size:
+            if not self.refine:
+                raise CutError(f"the blades cross {found.coarse_crossed.size} elements above the finest level "
+                               f"(first element {found.coarse_crossed[0]}) and refining is off")
+            if rounds == MAX_REFINEMENTS:
+                raise CutError(f"the blades still cross {found.coarse_crossed.size} elements above the finest "
+                               f"level after {MAX_REFINEMENTS} refinements (first element {found.coarse_crossed[0]})")
+            asked = found.coarse_crossed if refined is None else \
+                np.union1d(refined.refined, refined.element_parent[found.coarse_crossed])
+            refined, rounds = refinement.refine(self.model, asked, self.cut_faces), rounds + 1
+            model = refined.model
+            u = refined.transfer @ sim.displacement()
+            faces = cutting.shared_faces(model.mesh.hexes)
+            found = cutting.find_cut(model.mesh, triangles, u, faces=faces,
+                                     coarse_pairs=refinement.coarse_neighbour_pairs(model.mesh))
+        t_refine = time.perf_counter()
+        # the faces cut before stay cut (where their nodes do not show it yet, too)
+        before = self.cut_faces if refined is None else refined.cut_pairs
+        remembered = _member(np.sort(found.faces.elements, axis=1), before)
+        new_faces = found.cut & ~remembered
+        if not new_faces.any() and refined is None:
             return None
-        cloning = cutting.clone_nodes(self.model.mesh.hexes, self.model.mesh.n_nodes, found)
-        model = cutting.cut_model(self.model, cloning)
+        found = dataclasses.replace(found, cut=found.cut | remembered)
+        cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
+        cut = cutting.cut_model(model, cloning)
         t_clone = time.perf_counter()
-        boundary = resolve(model.mesh, self.conditions, model.lumped_mass())
+        cut_faces = np.unique(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)]),
+                              axis=0).astype(np.int64)
+        boundary = resolve(cut.mesh, self.conditions, cut.lumped_mass())
         if sim.settings.analysis == "static":
-            _refuse_unheld_pieces(model, boundary, sim.step_index + 1)
-        self.simulation = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent, patch=self.patch)
+            _refuse_unheld_pieces(cut, boundary, sim.step_index + 1)
+        if refined is None:
+            self.simulation = Simulation.continued_after_cut(sim, cut, boundary, cloning.node_parent,
+                                                             patch=self.patch)
+            self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
+            self.origin = self.origin[cloning.node_parent]
+            change = TopologyChange(cloning.node_parent, np.arange(cut.mesh.n_elements), np.zeros(0, np.int64),
+                                    cut_faces)
+        else:
+            r = refined
+            self.simulation = Simulation.continued_after_refinement(sim, cut, boundary,
+                                                                    r.transfer[cloning.node_parent])
+            self.allowed_groups = cutting.allowed_groups_after(cloning, r.allowed_groups)
+            self.origin = _kept(self.origin, r.node_source)[cloning.node_parent]
+            change = TopologyChange(cloning.node_parent, r.element_parent, r.refined, cut_faces)
         t_rebuild = time.perf_counter()
-        self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
-        self.origin = self.origin[cloning.node_parent]
-        self.model = model
-        self._faces = cutting.shared_faces(model.mesh.hexes)
+        self.model = cut
+        self.cut_faces = cut_faces
+        self._faces = cutting.shared_faces(cut.mesh.hexes)
+        if refined is not None:
+            self._coarse_pairs = refinement.coarse_neighbour_pairs(cut.mesh)
         setup = self.simulation.setup_ms
-        event = TopologyEvent(sim.step_index + 1, t1, found.n_cut, cloning.n_clones, model.mesh.n_nodes,
-                              1e3 * (t_find - start), 1e3 * (t_clone - t_find), 1e3 * (t_rebuild - t_clone),
+        event = TopologyEvent(sim.step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,
+                              1e3 * (t_find - start), 1e3 * (t_clone - t_refine), 1e3 * (t_rebuild - t_clone),
                               setup.get("hierarchy", 0.0), setup.get("smoother_bound", 0.0)
-                              + setup.get("preconditioner", 0.0))
+                              + setup.get("preconditioner", 0.0),
+                              elements_refined=0 if refined is None else int(refined.refined.size),
+                              elements=cut.mesh.n_elements, refine_ms=1e3 * (t_refine - t_find))
         self.events.append(event)
-        self.node_parents.append(cloning.node_parent)
+        self.changes.append(change)
         return event
 
     def step(self) -> StepStats:

@@ -14,7 +14,7 @@ element count does not change, so every element keeps its mass and each label's 
 
 Only faces between two elements of one size are separated: an octree's coarse elements must first be refined
 to level 0 where the blade passes. :func:`find_cut` reports the coarse elements the surface crosses
-(``coarse_crossed``) so the caller can refuse or refine; this module does not refine.
+(``coarse_crossed``) so the caller can refine them (simulate.refinement) or refuse.
 
 :func:`check_topology` is the validator the tests run after every cut.
 """
@@ -119,9 +119,13 @@ def element_centres(mesh: HexMesh, u: np.ndarray | None = None) -> np.ndarray:
 
 
 def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
-             faces: FacePairs | None = None) -> CutFaces:
+             faces: FacePairs | None = None, coarse_pairs: np.ndarray | None = None) -> CutFaces:
     """The faces of ``mesh`` that the surface ``triangles`` (T, 3, 3), world coordinates, separates, with the body
-    displaced by ``u``: a face is cut when the segment joining its two elements' centres crosses the surface."""
+    displaced by ``u``: a face is cut when the segment joining its two elements' centres crosses the surface.
+
+    A coarse element is crossed (to be refined first) when the surface passes between its centre and a corner,
+    or crosses the segment to a face neighbour's centre (``coarse_pairs``: the face-adjacent pairs with a coarse
+    member, simulate.refinement.coarse_neighbour_pairs), where a cut is due that its size does not allow."""
     faces = shared_faces(mesh.hexes) if faces is None else faces
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
     x = mesh.nodes if u is None else mesh.nodes + u
@@ -146,7 +150,15 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     if coarse.size:
         for corner in range(8):
             crossed |= _segments_cross_triangles(c[coarse], x[mesh.hexes[coarse, corner]], tri)
-    return CutFaces(faces, cut, coarse[crossed])
+    found = [coarse[crossed]]
+    if coarse_pairs is not None and len(coarse_pairs):
+        pa, pb = np.asarray(coarse_pairs)[:, 0], np.asarray(coarse_pairs)[:, 1]
+        near = np.flatnonzero(np.all(np.maximum(c[pa], c[pb]) >= t_lo, axis=1)
+                              & np.all(np.minimum(c[pa], c[pb]) <= t_hi, axis=1))
+        hit = near[_segments_cross_triangles(c[pa[near]], c[pb[near]], tri)]
+        both = np.concatenate([pa[hit], pb[hit]])
+        found.append(both[level[both] > 0])
+    return CutFaces(faces, cut, np.unique(np.concatenate(found)).astype(np.int64))
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,6 +272,23 @@ def crack_faces(original_hexes: np.ndarray, hexes: np.ndarray, origin: np.ndarra
     dims = both.max(axis=0) + 1
     was_inner = np.isin(np.ravel_multi_index(mapped.T, dims), np.ravel_multi_index(inner.T, dims))
     return surface[was_inner]
+
+
+def crack_faces_on_lattice(hexes: np.ndarray, node_grid_index: np.ndarray) -> np.ndarray:
+    """(C, 4) the crack's faces in a cut mesh, outward ordered, both sides: the faces on the surface whose
+    lattice points make the face of another one on the surface (in a mesh the cuts have not opened, faces at
+    one lattice quad share their nodes; refined meshes have no node of the uncut one to compare with)."""
+    from simulate.boundary import boundary_faces
+
+    surface = boundary_faces(np.asarray(hexes, np.int64))
+    if surface.shape[0] == 0:
+        return np.zeros((0, 4), np.int64)
+    grid = np.asarray(node_grid_index, np.int64)
+    dims = grid.max(axis=0) + 1
+    point = np.ravel_multi_index(grid.T, dims)
+    quads = np.sort(point[surface], axis=1)
+    _, inverse, counts = np.unique(quads, axis=0, return_inverse=True, return_counts=True)
+    return surface[counts[inverse.reshape(-1)] == 2]
 
 
 def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,

@@ -11,10 +11,13 @@
     /fields/efg_correction (K, N, 3)   hybrid runs: what the coupling changed in the step's increment [m]
     /series/converged, /series/failure   per step: every solve converged, else why not (simulate.simulation)
     /topologies/<k>   cutting runs, one group per topology change k = 1, 2, ... (k = 0 is /mesh and /fields):
-                      hexes (E, 8), origin (N_k,) the node of /mesh each node is a copy of (rest position
-                      /mesh/nodes[origin]), node_parent (N_k,) the node of topology k - 1 each node copies,
-                      element_parent (E,) likewise (a cut keeps the elements: the identity), material_id, label,
-                      level, attrs step (the first step it holds),
+                      nodes (N_k, 3) rest positions, node_grid_index (N_k, 3), hexes (E, 8), origin (N_k,) the
+                      node of /mesh each node is a copy of (-1: a node a refinement made), refined (K,) the
+                      elements of topology k - 1 split to level 0 before the cut (none: a cut alone),
+                      node_parent (N_k,) the node of topology k - 1 (after that refinement, if any) each node
+                      copies, element_parent (E,) the element of topology k - 1 each element lies in (a cut
+                      alone: the identity), cut_faces (F, 2) every face cut so far as its two elements,
+                      material_id, label, level, subdomain (octree models), attrs step (the first step it holds),
                       overlap_elements (a hybrid run's overlap, made anew on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
@@ -62,8 +65,8 @@ _FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises
 
 #: /topology_events' columns (simulate.cut_stepper.TopologyEvent's fields), the integer ones
 EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms", "clone_ms", "rebuild_ms",
-                "hierarchy_ms", "preconditioner_ms")
-_EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes"}
+                "hierarchy_ms", "preconditioner_ms", "elements_refined", "elements", "refine_ms")
+_EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes", "elements_refined", "elements"}
 
 
 def _grow(group, name, shape, dtype, compress=True):
@@ -216,20 +219,26 @@ class ResultsWriter:
 
     @_deferring_signals
     def new_topology(self, model: Model, origin: np.ndarray, step: int, event,
-                     overlap_elements: np.ndarray | None = None, node_parent: np.ndarray | None = None) -> int:
-        """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies;
-        ``node_parent``: the node of the topology before each node copies); ``event``
+                     overlap_elements: np.ndarray | None = None, change=None) -> int:
+        """From ``step`` on, outputs are of the cut ``model`` (``origin``: the /mesh node each node copies);
+        ``change`` (simulate.cut_stepper.TopologyChange): how it comes from the topology before; ``event``
         (simulate.cut_stepper.TopologyEvent) goes into /topology_events; ``overlap_elements``: a hybrid run's
         overlap on the cut model. Returns the topology's index."""
         top = self.f.require_group("topologies")
         k = len(top) + 1
         g = top.create_group(str(k))
         m = model.mesh
+        g.create_dataset("nodes", data=m.nodes.astype(np.float64))
+        g.create_dataset("node_grid_index", data=m.node_grid_index.astype(np.int32))
         g.create_dataset("hexes", data=m.hexes.astype(np.int32))
         g.create_dataset("origin", data=np.asarray(origin, np.int64))
-        if node_parent is not None:
-            g.create_dataset("node_parent", data=np.asarray(node_parent, np.int64))
-            g.create_dataset("element_parent", data=np.arange(m.n_elements, dtype=np.int64))  # a cut keeps them
+        if change is not None:
+            g.create_dataset("node_parent", data=np.asarray(change.node_parent, np.int64))
+            g.create_dataset("element_parent", data=np.asarray(change.element_parent, np.int64))
+            g.create_dataset("refined", data=np.asarray(change.refined, np.int64))
+            g.create_dataset("cut_faces", data=np.asarray(change.cut_faces, np.int64).reshape(-1, 2))
+        if "subdomain" in model.domains:
+            g.create_dataset("subdomain", data=np.asarray(model.domains["subdomain"], np.int32))
         g.create_dataset("material_id", data=m.material.astype(np.int32))
         g.create_dataset("label", data=m.label.astype(np.int32))
         g.create_dataset("level", data=m.level.astype(np.int8))
@@ -249,16 +258,18 @@ class ResultsWriter:
             self._append(self._events[name], getattr(event, name))
         return k
 
-    def topology_chain(self, upto: int) -> list[tuple[np.ndarray, np.ndarray]] | None:
-        """[(hexes, node_parent)] of topologies 1..``upto``, in order: the cuts a resumed run makes again (None:
-        a file written before the parent maps were kept)."""
+    def topology_chain(self, upto: int) -> list[tuple] | None:
+        """[(hexes, node_parent, refined, cut_faces)] of topologies 1..``upto``, in order: the changes a resumed
+        run makes again (simulate.cut_stepper.replayed; None: a file written before the parent maps were kept)."""
         top = self.f.get("topologies")
         chain = []
         for k in range(1, upto + 1):
             g = top[str(k)] if top is not None and str(k) in top else None
             if g is None or "node_parent" not in g:
                 return None
-            chain.append((g["hexes"][()], g["node_parent"][()]))
+            chain.append((g["hexes"][()], g["node_parent"][()],
+                          g["refined"][()] if "refined" in g else np.zeros(0, np.int64),
+                          g["cut_faces"][()] if "cut_faces" in g else np.zeros((0, 2), np.int64)))
         return chain
 
     @staticmethod

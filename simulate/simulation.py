@@ -356,6 +356,29 @@ class Simulation:
         sim.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
         return sim
 
+    @classmethod
+    def continued_after_refinement(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
+                                   transfer) -> Simulation:
+        """The run of ``previous`` going on over ``model``, whose elements and nodes a refinement changed
+        (simulate.refinement; a cut after it included): ``transfer`` (N_new, N_old) carries displacement,
+        velocity and warm start over (a kept node takes its own values, a new one the interpolation inside its
+        old element). Step, time and work carry over; everything else, the multigrid hierarchy included, is
+        made for the new mesh, from the rest state only, so a resumed run that refines alike makes the same."""
+        n_old = previous.n_nodes
+        if transfer.shape != (model.mesh.n_nodes, n_old):
+            raise ValueError(f"transfer: shape {transfer.shape}, not (new nodes, old nodes) = "
+                             f"({model.mesh.n_nodes}, {n_old})")
+        sim = cls(model, boundary, previous.settings, device=str(previous.device))
+        sim.notes.extend(previous.notes)
+        sim.restore(previous.step_index, previous.time, previous.external_work,
+                    transfer @ previous.displacement(), transfer @ previous.velocity(),
+                    guess=transfer @ previous.solver_guess(), prescribed_work=previous.prescribed_work,
+                    precision_rung=previous.precision_rung)
+        started = time.perf_counter()
+        sim._preconditioner(sim.precision_rung)
+        sim.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
+        return sim
+
     # ----------------------------------------------------------------- helpers
     def _build_coupling(self):
         """The hybrid FEM/EFG coupling, when asked for and two sub-domains meet somewhere."""

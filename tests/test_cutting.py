@@ -313,8 +313,7 @@ def test_a_scalpel_that_enters_draws_and_leaves_cuts_a_groove_and_leaves_one_pie
     assert [e.step for e in run.events] == sorted(e.step for e in run.events) and len(run.events) >= 4
 
 
-def test_a_sweep_through_a_coarse_octree_element_is_refused_naming_it():
-    # refining to level 0 before a cut is not done yet: the stepper says which element is in the way
+def test_a_sweep_through_a_coarse_octree_element_refines_it_first_or_with_refining_off_is_refused():
     from simulate.cut_stepper import CutError, CuttingStepper
     from simulate.octree import octree_hex_mesh
 
@@ -326,13 +325,24 @@ def test_a_sweep_through_a_coarse_octree_element_is_refused_naming_it():
     coarse = np.flatnonzero(model.mesh.level > 0)
     assert coarse.size
     target = ct.element_centres(model.mesh)[coarse[0]]
-    plane = _plane_x(target[0] + 1e-4, (target[1] - 0.004, target[1] + 0.004), (target[2] - 0.004, target[2] + 0.004))
+    # a plane a voxel and a half wide past the centre of a level-1 element: once split, the faces between its
+    # children's two columns are cut over the middle of it
+    plane = _plane_x(target[0] + 1e-4, (target[1] - 0.006, target[1] + 0.006), (target[2] - 0.006, target[2] + 0.006))
     assert coarse[0] in ct.find_cut(model.mesh, plane).coarse_crossed
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
-    run = CuttingStepper(model, bc, SolverSettings(analysis="dynamic", dt=1e-3, steps=1, precision="float64"),
-                         lambda t0, t1: plane, device="cpu")
+    settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=1, precision="float64")
+    refusing = CuttingStepper(model, bc, settings, lambda t0, t1: plane, device="cpu", refine=False)
     with pytest.raises(CutError, match="above the finest level"):
-        run.step()
+        refusing.step()
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane, device="cpu")
+    assert run.step().converged
+    (event,) = run.events
+    assert event.elements_refined >= 1 and event.elements == run.model.mesh.n_elements > model.mesh.n_elements
+    children = run.changes[0].element_parent == coarse[0]
+    assert children.sum() == 8 ** model.mesh.level[coarse[0]] and np.all(run.model.mesh.level[children] == 0)
+    assert event.faces_cut == 4  # the 2 x 2 faces between the children's two columns the plane covers
+    assert run.check() == [] and ct.check_topology(run.model, run.allowed_groups, ct.label_masses(model)) == []
+    assert (run.origin < 0).any()  # nodes the refinement made copy no node of the model before
 
 
 def test_the_voxels_along_a_blades_path_are_marked_within_the_margin():
@@ -390,6 +400,24 @@ def test_an_octree_keeps_a_blades_path_at_level_0_so_the_scripted_cut_goes_throu
         assert run.step().converged
         assert run.check() == []
     assert sum(e.faces_cut for e in run.events) > 0 and _pieces(run.model) == 1
+    # the octree meshed without the path, refined where the sweep meets it during the run, cuts the same
+    # faces (the blade passes off cell centres: the small difference in deformation moves no face across it)
+    contact = CuttingStepper(plain, bc, scene.solver, sweep, device="cpu")
+    for _ in range(6):
+        assert contact.step().converged
+        assert contact.check() == []
+    assert sum(e.elements_refined for e in contact.events) > 0 and _pieces(contact.model) == 1
+    assert contact.model.mesh.n_elements < run.model.mesh.n_elements  # only where the blade went, no margin
+    assert sum(e.faces_cut for e in contact.events) == sum(e.faces_cut for e in run.events)
+
+    def crack_cells(m):
+        from simulate.refinement import cut_face_cells
+
+        pairs = cut_face_cells(m.mesh)  # (F, 2, 3): each face's two cells, in either order
+        rows = np.array([np.concatenate(sorted(map(tuple, p))) for p in pairs])
+        return rows[np.lexsort(rows.T[::-1])]
+
+    assert np.array_equal(crack_cells(contact.model), crack_cells(run.model))
 
 
 GUILLOTINE_SCENE = """
@@ -663,3 +691,64 @@ output: {every: 1, png: false}
         want[last["overlap_elements"][()]] = 1
     final = meshio.read(out / "post" / "step_00003.vtu")
     assert np.array_equal(final.cell_data["overlap"][0], want) and want.sum() > 0
+
+
+ON_CONTACT_SCENE = """
+name: on_contact
+volume: {phantom: block, size: [16, 8, 8], spacing: [0.01, 0.01, 0.01]}
+materials: {1: {name: a, E: 1.0e5, nu: 0.3, density: 1000.0}}
+mesh: {max_level: 2, blade_refinement: on_contact}
+boundary: {fixed: [{face: zmin}]}
+solver: {dt: 0.1, steps: 6, device: cpu, precision: float64}
+blades:
+  - name: scalpel            # down into the middle of the block, along x through its coarse interior, out
+    length: 0.03
+    keyframes:
+      - {time: 0.0, position: [0.045, 0.025, 0.085]}
+      - {time: 0.1, position: [0.045, 0.025, 0.025]}
+      - {time: 0.5, position: [0.105, 0.025, 0.025]}
+      - {time: 0.6, position: [0.105, 0.025, 0.085]}
+"""
+
+
+def test_a_run_that_refines_on_contact_writes_each_topology_and_resumes_to_the_same_result(tmp_path, monkeypatch):
+    import json
+
+    import h5py
+    import meshio
+
+    from conftest import interrupt_simulation_at
+    from pipeline.cli import main
+    from simulate.model import read_model
+
+    scene = tmp_path / "on_contact.yaml"
+    scene.write_text(ON_CONTACT_SCENE)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    model = read_model(full / "model.h5")
+    assert model.mesh.level.max() > 0 and ct.find_cut(model.mesh, np.zeros((0, 3, 3))).n_cut == 0
+    with h5py.File(full / "results.h5") as f:
+        ev = {k: f["topology_events"][k][()] for k in f["topology_events"]}
+        assert ev["elements_refined"].sum() > 0 and np.all(np.diff(ev["elements"]) >= 0)
+        last = f["topologies"][str(len(ev["step"]))]
+        assert last["nodes"].shape[0] == last["fields/displacement"].shape[1]
+        assert np.any(last["origin"][()] < 0)  # nodes the refinements made
+        assert last["subdomain"].shape[0] == last["hexes"].shape[0] == ev["elements"][-1]
+    report = json.loads((full / "report.json").read_text())
+    vtus = report["outputs"]["vtu"]
+    final = meshio.read(full / "post" / vtus[-1])
+    assert final.cells_dict["hexahedron"].shape[0] == ev["elements"][-1]
+    assert final.cell_data_dict["subdomain"]["hexahedron"].shape[0] == ev["elements"][-1]
+    restore = interrupt_simulation_at(monkeypatch, 4)  # Ctrl-C after step 4: the checkpoint holds refined cuts
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    restore()
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
+        assert sorted(a["topologies"]) == sorted(b["topologies"])
+        for k in a["topologies"]:
+            for name in ("hexes", "nodes", "origin", "refined", "cut_faces", "fields/displacement", "fields/velocity"):
+                assert np.array_equal(a["topologies"][k][name][()], b["topologies"][k][name][()]), (k, name)
+        for name in ("step", "faces_cut", "nodes_cloned", "elements_refined", "elements"):
+            assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
+        for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
+            assert np.array_equal(a["series"][name][()], b["series"][name][()]), name

@@ -34,6 +34,8 @@ mesh:
   min_subdomain_voxels: 1            # smaller connected pieces of one material are ...
   small_subdomains: merge            # ... merged into their neighbour, or dropped
   refine: []                         # boxes kept at the finest level: [{box: [[x0, y0, z0], [x1, y1, z1]]}]
+  blade_refinement: ahead            # ahead (blades' scripted paths kept at level 0) | on_contact (the run
+                                     # refines the coarse elements a sweep meets)
   element: hex8                      # hex8 (full integration) | hex8-bbar (mean dilatation: no volumetric
                                      # locking; use it for nu >= 0.45, benchmarks/RESULTS.md bench_locking)
 boundary:                            # example (no default: nothing held)

@@ -1,0 +1,254 @@
+"""Refining an octree mesh where a blade passes, during a run (the cutting issue's "refine to level 0"), on the
+host (NumPy/SciPy).
+
+A blade cuts only faces between two level-0 elements (simulate.cutting). When its sweep crosses a coarser
+element, :func:`refine` splits that element to level 0, splits its neighbours as far as the 2:1 balance
+asks, and hands back the refined model with:
+
+- ``element_parent``: the element of the model before that each element lies in;
+- ``transfer``: the (N_new, N_old) matrix that carries nodal fields (displacement, velocity, rest positions)
+  over. A node's row is the trilinear interpolation, inside the old element its incident element lies in,
+  at the node's lattice point: a node that was there before keeps its value exactly (a unit row), and a new
+  one takes the old element's field there. The old fields satisfy the old hanging-node rows, so the carried
+  ones satisfy the new rows too.
+
+An earlier cut survives a refinement: its faces (pairs of level-0 elements that share a lattice quad but not
+its nodes) are found on the current model, the refined mesh is numbered as if uncut, and every cut face is
+separated again at once (simulate.cutting.clone_nodes). Level-0 elements stay as they are, so the cut faces
+are there in the refined mesh. Each node is cloned per group of its incident elements that the cut faces
+separate, which is what the cuts made one by one gave.
+
+Children inherit material, label and sub-domain, and their volumes sum to their parent's exactly (powers of
+two), so every label's mass is conserved. The result is a function of the model and the element list only,
+so a resumed run that refines the same elements gets the same model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from simulate import cutting
+from simulate.model import HexMesh, Model
+from simulate.octree import FACE_AND_EDGE_OFFSETS, _block_reduce, _levels_from, _shift_slices, hanging_constraints
+
+
+class RefinementError(ValueError):
+    """A mesh that is not on a lattice of aligned octree cubes (nothing to refine it by)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """A refined model and how its nodes and elements come from the model before."""
+
+    model: Model
+    element_parent: np.ndarray  #: (E_new,) int64 the old element each element lies in
+    transfer: sparse.csr_matrix  #: (N_new, N_old) nodal fields carried over: x_new = transfer @ x_old
+    node_source: np.ndarray  #: (N_new,) int64 the old node a node keeps (a unit row of transfer), -1 for new ones
+    refined: np.ndarray  #: (K,) int64 the old elements asked for (refined to level 0)
+    allowed_groups: np.ndarray  #: (N_new,) the element groups each node may join (cutting.check_topology)
+    cut_pairs: np.ndarray  #: (F, 2) int64 the cut faces as pairs of (level-0) elements of the refined model
+
+    @property
+    def elements_added(self) -> int:
+        return int(self.element_parent.size - np.unique(self.element_parent).size)
+
+
+@dataclass(frozen=True, eq=False)
+class _Lattice:
+    """A mesh's elements as aligned cubes on the cell lattice (cell = a level-0 element's edge)."""
+
+    unit: int  #: lattice units per cell (node_grid_index = unit * cell corner)
+    origin: np.ndarray  #: (E, 3) int64 each element's first cell
+    size: np.ndarray  #: (E,) int64 its edge in cells, 2**level
+    pattern: np.ndarray  #: (8, 3) int64 corner offsets (0/1) of the element node order
+
+
+def _lattice(mesh: HexMesh) -> _Lattice:
+    grid = np.asarray(mesh.node_grid_index, np.int64)
+    corners = grid[np.asarray(mesh.hexes, np.int64)]  # (E, 8, 3)
+    lo = corners.min(axis=1)
+    extent = corners.max(axis=1) - lo  # (E, 3)
+    size = np.left_shift(np.int64(1), np.asarray(mesh.level, np.int64))
+    unit = int(extent[0, 0] // size[0]) if mesh.n_elements else 1
+    pattern = (corners[0] - lo[0]) // max(extent[0, 0], 1)
+    ok = unit > 0 and np.all(extent == (unit * size)[:, None]) and np.all(lo % unit == 0) \
+        and np.all(corners == lo[:, None, :] + pattern[None] * extent[:, :1, None]) \
+        and np.all((lo // unit) % size[:, None] == 0)
+    if not ok:
+        raise RefinementError("the mesh's elements are not aligned lattice cubes of its levels (node_grid_index)")
+    return _Lattice(unit, lo // unit, size, pattern)
+
+
+def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
+    """Leaf levels no coarser than ``allowed``, 2:1 balanced across faces and edges (as octree.leaf_levels;
+    a block within ``allowed`` lies inside one leaf of the mesh before, so "solid" is its uniformity)."""
+    uniform = [solid]
+    s = solid
+    for _ in range(1, L + 1):
+        s = _block_reduce(s, np.logical_and)
+        uniform.append(s)
+    allowed = allowed.copy()
+    while True:
+        levels = _levels_from(allowed, uniform, L)
+        nb_min = np.full(allowed.shape, 127, dtype=np.int8)
+        masked = np.where(solid, levels, 127).astype(np.int8)
+        for off in FACE_AND_EDGE_OFFSETS:
+            here, there = _shift_slices(off)
+            np.minimum(nb_min[here], masked[there], out=nb_min[here])
+        cap = np.minimum(nb_min.astype(np.int16) + 1, 127).astype(np.int8)
+        too_coarse = solid & (levels > cap)
+        if not too_coarse.any():
+            return np.where(solid, levels, -1).astype(np.int8)
+        allowed[too_coarse] = np.minimum(allowed[too_coarse], cap[too_coarse])
+
+
+def _key(points: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    return (points[..., 0] * dims[1] + points[..., 1]) * dims[2] + points[..., 2]
+
+
+def cut_face_cells(mesh: HexMesh, lat: _Lattice | None = None) -> np.ndarray:
+    """(F, 2, 3) int64 the cut faces of ``mesh`` as the cells of their two level-0 elements: faces two elements
+    share on the lattice but not by their nodes."""
+    lat = _lattice(mesh) if lat is None else lat
+    grid = np.asarray(mesh.node_grid_index, np.int64)
+    dims = grid.max(axis=0) + 2
+    _, on_lattice = np.unique(_key(grid, dims), return_inverse=True)
+    uncut = on_lattice.reshape(-1)[np.asarray(mesh.hexes, np.int64)]
+    lattice_faces = cutting.shared_faces(uncut)
+    node_faces = cutting.shared_faces(mesh.hexes)
+
+    def pair_keys(elements):
+        e = np.sort(elements, axis=1)
+        return e[:, 0] * mesh.n_elements + e[:, 1]
+
+    kept = np.isin(pair_keys(lattice_faces.elements), pair_keys(node_faces.elements))
+    return lat.origin[lattice_faces.elements[~kept]].reshape(-1, 2, 3)
+
+
+def _cell_owner(lat: _Lattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray:
+    """Every cell's element (-1: none), on a grid padded to a multiple of ``pad_to``."""
+    span = (lat.origin + lat.size[:, None]).max(axis=0)
+    shape = tuple(int(-(-n // pad_to) * pad_to) for n in span)
+    owner = np.full(shape, -1, np.int64)
+    for lv in np.unique(level):
+        sel = np.flatnonzero(level == lv)
+        s = 1 << int(lv)
+        off = np.stack(np.meshgrid(*[np.arange(s)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+        cells = (lat.origin[sel][:, None, :] + off[None]).reshape(-1, 3)
+        owner[tuple(cells.T)] = np.repeat(sel, off.shape[0])
+    return owner
+
+
+def coarse_neighbour_pairs(mesh: HexMesh) -> np.ndarray:
+    """(P, 2) int64 the pairs of face-adjacent elements of which one at least is above level 0: the dual edges
+    a cut cannot separate until the coarse one is refined (simulate.cutting.find_cut tests them)."""
+    if not np.any(mesh.level > 0):
+        return np.zeros((0, 2), np.int64)
+    owner = _cell_owner(_lattice(mesh), np.asarray(mesh.level))
+    pairs = []
+    for axis in range(3):
+        a = np.moveaxis(owner, axis, 0)
+        x, y = a[:-1].reshape(-1), a[1:].reshape(-1)
+        pick = (x != y) & (x >= 0) & (y >= 0)
+        pairs.append(np.stack([x[pick], y[pick]], axis=1))
+    pairs = np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
+    coarse = np.asarray(mesh.level) > 0
+    return pairs[coarse[pairs[:, 0]] | coarse[pairs[:, 1]]]
+
+
+def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = None) -> Refinement:
+    """``model`` with ``elements`` (ids above level 0; others are ignored) split to level 0 and the octree
+    balanced again around them; an earlier cut kept (see the module's docstring). ``cut_pairs`` (F, 2): the
+    faces cut so far as pairs of level-0 elements (default: those the nodes show separated; a cut face whose
+    four nodes are all on its crack's front is cut too, though nothing shows it)."""
+    mesh = model.mesh
+    lat = _lattice(mesh)
+    elements = np.unique(np.asarray(elements, np.int64))
+    elements = elements[mesh.level[elements] > 0]
+    E = mesh.n_elements
+    L = int(mesh.level.max())
+    owner = _cell_owner(lat, np.asarray(mesh.level), 1 << L)
+    shape = owner.shape
+    solid = owner >= 0
+    allowed = np.where(solid, np.asarray(mesh.level, np.int8)[np.maximum(owner, 0)], 0).astype(np.int8)
+    allowed[np.isin(owner, elements)] = 0
+    levels = _balanced(allowed, solid, L)
+
+    # the new leaves, in the order of the old elements they lie in (an untouched element keeps its rank)
+    origins, level = [], []
+    for lv in range(L + 1):
+        s = 1 << lv
+        cand = np.argwhere(levels == lv)
+        origins.append(cand[np.all(cand % s == 0, axis=1)])
+        level.append(np.full(origins[-1].shape[0], lv, np.int8))
+    origins = np.concatenate(origins).astype(np.int64)
+    level = np.concatenate(level)
+    parent = owner[tuple(origins.T)]
+    order = np.lexsort((_key(origins, np.array(shape)), parent))
+    origins, level, parent = origins[order], level[order], parent[order]
+    size = np.left_shift(np.int64(1), level.astype(np.int64))
+
+    # nodes of the refined mesh as if uncut, by lattice point
+    corner_cells = origins[:, None, :] + lat.pattern[None] * size[:, None, None]  # (E', 8, 3)
+    dims = np.array(shape, np.int64) + 1
+    used, inverse = np.unique(_key(corner_cells.reshape(-1, 3), dims), return_inverse=True)
+    hexes_uncut = inverse.reshape(-1, 8).astype(np.int64)
+    node_cells = np.stack(np.unravel_index(used, tuple(dims)), axis=-1).astype(np.int64)
+    constraints = hanging_constraints(hexes_uncut, origins, level, used, dims)
+
+    # the cuts so far, separated again in one go
+    cut_cells = cut_face_cells(mesh, lat) if cut_pairs is None else \
+        lat.origin[np.unique(np.sort(np.asarray(cut_pairs, np.int64).reshape(-1, 2), axis=1), axis=0)]
+    faces = cutting.shared_faces(hexes_uncut)
+    ea, eb = faces.elements[:, 0], faces.elements[:, 1]
+    cdims = origins.max(axis=0) + 2
+    fine = (level[ea] == 0) & (level[eb] == 0)
+    pair = np.sort(np.stack([_key(origins[ea], cdims), _key(origins[eb], cdims)], axis=1), axis=1)
+    cut_pairs = np.sort(_key(cut_cells, cdims), axis=1)
+    width = int(np.prod(cdims))
+    is_cut = fine & np.isin(pair[:, 0] * width + pair[:, 1], cut_pairs[:, 0] * width + cut_pairs[:, 1])
+    if int(is_cut.sum()) != cut_pairs.shape[0]:
+        raise RefinementError(f"{cut_pairs.shape[0] - int(is_cut.sum())} cut faces of the mesh are not between "
+                              "level-0 elements of the refined one")
+    uncut_mesh = HexMesh(nodes=np.zeros((used.size, 3)), hexes=hexes_uncut.astype(np.int32),
+                         material=mesh.material[parent], label=mesh.label[parent], level=level,
+                         node_grid_index=(node_cells * lat.unit).astype(np.int32), reference_hex=mesh.reference_hex)
+    allowed_uncut = cutting.element_groups_per_node(Model(uncut_mesh, model.materials))
+    cloning = cutting.clone_nodes(hexes_uncut, used.size, cutting.CutFaces(faces, is_cut, np.zeros(0, np.int64)))
+    hexes = cloning.hexes.astype(np.int64)
+    n_new = cloning.node_parent.size
+    cells_of_node = node_cells[cloning.node_parent]
+
+    # each node's fields: trilinear in the old element one of its incident elements lies in
+    _, first = np.unique(hexes.reshape(-1), return_index=True)  # every node's first incident element
+    host = parent[first // 8]
+    t = (cells_of_node - lat.origin[host]) / lat.size[host][:, None]  # (N', 3) in [0, 1]
+    w = np.prod(np.where(lat.pattern[None, :, :] == 1, t[:, None, :], 1.0 - t[:, None, :]), axis=2)  # (N', 8)
+    cols = np.asarray(mesh.hexes, np.int64)[host]
+    rows = np.repeat(np.arange(n_new), 8)
+    keep = w.reshape(-1) != 0.0
+    transfer = sparse.csr_matrix((w.reshape(-1)[keep], (rows[keep], cols.reshape(-1)[keep])),
+                                 shape=(n_new, mesh.n_nodes))
+    unit_row = w.max(axis=1) == 1.0
+    node_source = np.where(unit_row, cols[np.arange(n_new), np.argmax(w, axis=1)], -1)
+
+    new_mesh = dataclasses.replace(
+        uncut_mesh, nodes=transfer @ mesh.nodes, hexes=hexes.astype(np.int32),
+        node_grid_index=(cells_of_node * lat.unit).astype(np.int32))
+    domains = dict(model.domains)
+    if "subdomain" in domains:
+        domains["subdomain"] = np.asarray(domains["subdomain"])[parent]
+    if "boundary_elements" in domains:  # level-0 elements: each is its own, single child
+        first_child = np.full(E, -1, np.int64)
+        kept, at = np.unique(parent, return_index=True)
+        first_child[kept] = at
+        domains["boundary_elements"] = first_child[np.asarray(domains["boundary_elements"], np.int64)] \
+            .astype(np.asarray(domains["boundary_elements"]).dtype)
+    refined = dataclasses.replace(model, mesh=new_mesh, constraints=constraints, domains=domains)
+    return Refinement(refined, parent, transfer, node_source, elements,
+                      cutting.allowed_groups_after(cloning, allowed_uncut),
+                      np.sort(faces.elements[is_cut], axis=1).astype(np.int64))

@@ -1,0 +1,212 @@
+"""Refining an octree during a run (simulate.refinement): the refined mesh is a valid balanced octree, fields
+carry over exactly where they can (linear fields, kept nodes, hanging-node rows), mass is conserved, earlier
+cuts survive, and a cut through a coarse interior refined on contact behaves as one meshed fine ahead."""
+
+import numpy as np
+import pytest
+
+from simulate import cutting as ct
+from simulate import refinement as rf
+from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
+from simulate.model import Material, Model
+from simulate.octree import octree_hex_mesh
+from simulate.settings import SolverSettings
+from simulate.simulation import Simulation
+
+H = 0.01
+MATERIALS = (Material("soft", 1, 1e5, 0.3, 1000.0), Material("stiff", 2, 1e7, 0.3, 2000.0))
+
+
+def _octree(shape=(16, 16, 16), split=8, max_level=2, direction=None) -> Model:
+    direction = np.eye(3) if direction is None else direction
+    lab = np.ones(shape, np.int32)
+    lab[:, :, split:] = 2
+    om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.array([0.1, -0.2, 0.3]), direction, max_level=max_level)
+    return Model(om.mesh, MATERIALS, constraints=om.constraints,
+                 domains={"subdomain": om.subdomain, "boundary_elements": om.boundary_elements})
+
+
+def _quad(*corners) -> np.ndarray:
+    a, b, c, d = (np.asarray(p, float) for p in corners)
+    return np.array([[a, b, c], [a, c, d]])
+
+
+def _levels_by_cell(model: Model) -> np.ndarray:
+    lat = rf._lattice(model.mesh)
+    span = (lat.origin + lat.size[:, None]).max(axis=0)
+    levels = np.full(span, -1, np.int64)
+    for e in range(model.mesh.n_elements):
+        o, s = lat.origin[e], lat.size[e]
+        levels[o[0]:o[0] + s, o[1]:o[1] + s, o[2]:o[2] + s] = model.mesh.level[e]
+    return levels
+
+
+def _balanced(levels: np.ndarray) -> bool:
+    """No two cells that share a face or an edge lie in leaves more than one level apart."""
+    for off in [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                if 1 <= abs(a) + abs(b) + abs(c) <= 2]:
+        sl_a = tuple(slice(max(o, 0), n + min(o, 0)) for o, n in zip(off, levels.shape, strict=True))
+        sl_b = tuple(slice(max(-o, 0), n + min(-o, 0)) for o, n in zip(off, levels.shape, strict=True))
+        a, b = levels[sl_a], levels[sl_b]
+        both = (a >= 0) & (b >= 0)
+        if np.any(np.abs(a - b)[both] > 1):
+            return False
+    return True
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_a_refined_octree_is_valid_balanced_and_carries_linear_fields_and_positions_exactly(mirrored):
+    # a left-handed index-to-world map (mirrored) flips the element node order: the refinement follows it
+    direction = np.diag([1.0, -1.0, 1.0]) if mirrored else np.eye(3)
+    model = _octree(shape=(24, 24, 24), split=12, direction=direction)
+    coarse = np.flatnonzero(model.mesh.level > 0)
+    assert model.mesh.level.max() == 2 and coarse.size > 10
+    asked = coarse[np.argsort(-model.mesh.level[coarse])[:5]]  # the five coarsest
+    r = rf.refine(model, asked)
+    new = r.model
+    assert np.all(new.mesh.level[np.isin(r.element_parent, asked)] == 0)
+    assert _balanced(_levels_by_cell(new))
+    assert ct.check_topology(new, r.allowed_groups, ct.label_masses(model), rtol=1e-12) == []
+    # the rest positions are the map from the lattice the old ones follow, at the new lattice points
+    lattice = new.mesh.node_grid_index.astype(float)
+    fit, *_ = np.linalg.lstsq(np.c_[model.mesh.node_grid_index, np.ones(model.mesh.n_nodes)], model.mesh.nodes,
+                              rcond=None)
+    old_error = np.abs(model.mesh.nodes - np.c_[model.mesh.node_grid_index, np.ones(model.mesh.n_nodes)] @ fit).max()
+    assert np.abs(new.mesh.nodes - np.c_[lattice, np.ones(new.mesh.n_nodes)] @ fit).max() <= 2 * old_error + 1e-16
+    # children take their parent's material, label and sub-domain; untouched elements keep their order
+    for key in ("material", "label"):
+        assert np.array_equal(getattr(new.mesh, key), getattr(model.mesh, key)[r.element_parent])
+    assert np.array_equal(new.domains["subdomain"], model.domains["subdomain"][r.element_parent])
+    assert np.all(np.diff(r.element_parent) >= 0)
+    assert np.all(new.mesh.level[new.domains["boundary_elements"]] == 0)
+    # a linear field: exactly the same field on the new nodes; kept nodes: their own values, bit for bit
+    rng = np.random.default_rng(3)
+    A, b = rng.normal(size=(3, 3)), rng.normal(size=3)
+    u = model.mesh.nodes @ A.T + b
+    assert np.abs(r.transfer @ u - (new.mesh.nodes @ A.T + b)).max() <= 1e-14
+    kept = r.node_source >= 0
+    w = rng.normal(size=(model.mesh.n_nodes, 3))
+    assert np.array_equal((r.transfer @ w)[kept], w[r.node_source[kept]])
+    assert np.all(np.isin(np.arange(model.mesh.n_nodes), r.node_source))  # no node of the old mesh is lost
+
+
+def test_a_field_that_meets_the_old_hanging_rows_meets_the_new_ones():
+    model = _octree()
+    c = model.constraints
+    rng = np.random.default_rng(5)
+    u = model.constraints.matrix(model.mesh.n_nodes) @ rng.normal(size=(model.mesh.n_nodes, 3))  # C u: conforming
+    r = rf.refine(model, np.flatnonzero(model.mesh.level > 0)[::3])
+    v = r.transfer @ u
+    cn = r.model.constraints
+    assert cn.count and c.count
+    assert np.abs(cn.matrix(r.model.mesh.n_nodes) @ v - v).max() <= 1e-14 * np.abs(v).max()
+
+
+def test_refining_everything_gives_the_uniform_grid_and_nothing_hangs():
+    model = _octree(shape=(8, 8, 8), split=4)
+    r = rf.refine(model, np.flatnonzero(model.mesh.level > 0))
+    assert r.model.mesh.n_elements == 8 ** 3 and r.model.mesh.n_nodes == 9 ** 3
+    assert r.model.constraints.count == 0 and np.all(r.model.mesh.level == 0)
+    assert rf.refine(model, np.flatnonzero(model.mesh.level == 0)).model.mesh.n_elements == model.mesh.n_elements
+
+
+def test_an_earlier_cut_survives_a_refinement_elsewhere_and_across_it():
+    model = _octree()
+    mass = ct.label_masses(model)
+    # a horizontal cut through the level-0 layer either side of the interface (z = 7.5 voxels), over half of x
+    found = ct.find_cut(model.mesh, _quad([0.09, -0.3, 0.3752], [0.1752, -0.3, 0.3752], [0.1752, 0.0, 0.3752],
+                                          [0.09, 0.0, 0.3752]))
+    cloning = ct.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
+    cut = ct.cut_model(model, cloning)
+    crack = ct.crack_faces_on_lattice(cut.mesh.hexes, cut.mesh.node_grid_index)
+    assert found.n_cut > 0 and crack.shape[0] == 2 * found.n_cut
+    assert np.array_equal(np.sort(crack, axis=0),
+                          np.sort(ct.crack_faces(model.mesh.hexes, cut.mesh.hexes, cloning.node_parent), axis=0))
+    pieces = _pieces(cut)
+    for asked in (np.flatnonzero(cut.mesh.level > 0)[:4], np.flatnonzero(cut.mesh.level > 0)):
+        r = rf.refine(cut, asked)
+        new = r.model
+        assert ct.check_topology(new, r.allowed_groups, mass) == []
+        assert ct.crack_faces_on_lattice(new.mesh.hexes, new.mesh.node_grid_index).shape[0] == crack.shape[0]
+        assert new.mesh.n_nodes - np.unique(new.mesh.node_grid_index, axis=0).shape[0] == cloning.n_clones
+        assert _pieces(new) == pieces
+        assert np.array_equal(rf.cut_face_cells(new.mesh).shape, rf.cut_face_cells(cut.mesh).shape)
+        # a field with a jump across the crack (a random one on the cut mesh, conforming at hanging nodes)
+        # carries over inside every element as its old element had it: each new element's nodal values are its
+        # parent's trilinear field at its corners (a node took them from an element on its own side)
+        rng = np.random.default_rng(11)
+        u = cut.constraints.matrix(cut.mesh.n_nodes) @ rng.normal(size=(cut.mesh.n_nodes, 3))
+        v = r.transfer @ u
+        old, lat_new = rf._lattice(cut.mesh), rf._lattice(new.mesh)
+        p = r.element_parent
+        corners = lat_new.origin[:, None, :] + lat_new.pattern[None] * lat_new.size[:, None, None]  # (E', 8, 3)
+        t = (corners - old.origin[p][:, None, :]) / old.size[p][:, None, None]
+        w = np.prod(np.where(old.pattern[None, None] == 1, t[:, :, None, :], 1.0 - t[:, :, None, :]), axis=3)
+        inside = np.einsum("eck,ekd->ecd", w, u[cut.mesh.hexes[p]])  # (E', 8, 3)
+        assert np.abs(v[new.mesh.hexes] - inside).max() <= 1e-14 * np.abs(u).max()
+
+
+def _pieces(model) -> int:
+    from simulate.pieces import find_pieces
+
+    return find_pieces(model.mesh, model.constraints).count
+
+
+def test_a_bar_cut_through_its_coarse_interior_during_the_run_drops_its_free_end():
+    # an octree bar (its interior at level 1) held at x-min, at rest; a plane through the middle crosses
+    # coarse elements: they are refined at the cut, the cut goes through, and the free end falls freely
+    from simulate.cut_stepper import CuttingStepper
+
+    lab = np.full((16, 8, 8), 2, np.int32)
+    om = octree_hex_mesh(lab - 2, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=1)
+    model = Model(om.mesh, (Material("stiff", 2, 1e7, 0.3, 2000.0),), constraints=om.constraints)
+    assert model.mesh.level.max() == 1
+    g, dt, n = -9.81, 1e-3, 30
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, g)))
+    settings = SolverSettings(analysis="dynamic", dt=dt, steps=n, tolerance=1e-10, precision="float64",
+                              preconditioner="multigrid")
+    x_cut = 0.0752  # between cell centres 7 and 8 (x = 0.07, 0.08), through level-1 elements of [6, 8) and [8, 10)
+    plane = _quad([x_cut, -1, -1], [x_cut, 1, -1], [x_cut, 1, 1], [x_cut, -1, 1])
+    assert ct.find_cut(model.mesh, plane).coarse_crossed.size > 0
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    assert run.step().converged
+    (event,) = run.events
+    assert event.elements_refined > 0 and event.faces_cut == 8 * 8
+    new = run.model
+    assert ct.check_topology(new, run.allowed_groups, ct.label_masses(model)) == [] and _pieces(new) == 2
+    c = ct.element_centres(new.mesh)
+    free_nodes, held_nodes = np.unique(new.mesh.hexes[c[:, 0] > x_cut]), np.unique(new.mesh.hexes[c[:, 0] < x_cut])
+    assert not np.intersect1d(free_nodes, held_nodes).size
+    for _ in range(n - 1):
+        assert run.step().converged
+    u = run.simulation.displacement()
+    mass = new.lumped_mass()
+    com = (mass[free_nodes, None] * u[free_nodes]).sum(axis=0) / mass[free_nodes].sum()
+    # backward Euler's free fall from rest (the cut at step 1): z_n = g dt^2 n (n + 1) / 2
+    z_be = g * dt * dt * n * (n + 1) / 2
+    assert abs(com[2] - z_be) <= 1e-3 * abs(z_be), (com, z_be)
+    assert np.ptp(u[free_nodes], axis=0).max() <= 1e-6 * abs(z_be)  # it fell as a rigid body
+    assert np.abs(u[held_nodes]).max() < 0.01 * abs(z_be)
+
+
+def test_a_continued_run_refuses_a_transfer_that_does_not_fit():
+    model = _octree(shape=(8, 8, 8), split=4)
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+    settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=1, precision="float64")
+    sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()), settings, device="cpu")
+    r = rf.refine(model, np.flatnonzero(model.mesh.level > 0))
+    with pytest.raises(ValueError, match="transfer"):
+        Simulation.continued_after_refinement(sim, r.model, resolve(r.model.mesh, bc, r.model.lumped_mass()),
+                                              r.transfer[:-1])
+
+
+def test_a_mesh_off_the_lattice_is_refused():
+    model = _octree(shape=(8, 8, 8), split=4)
+    import dataclasses
+
+    grid = model.mesh.node_grid_index.copy()
+    grid[model.mesh.hexes[0, 1]] += 1
+    bad = dataclasses.replace(model, mesh=dataclasses.replace(model.mesh, node_grid_index=grid))
+    with pytest.raises(rf.RefinementError, match="lattice"):
+        rf.refine(bad, [0])
