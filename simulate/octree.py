@@ -141,9 +141,17 @@ def leaf_levels(ids: np.ndarray, max_level: int, refine: np.ndarray | None = Non
     for _ in range(1, L + 1):
         lo, hi = _block_reduce(lo, np.minimum), _block_reduce(hi, np.maximum)
         uniform.append((lo == hi) & (lo >= 0))
+    out = balanced_levels(allowed, uniform, solid, L)
+    return out[: ids.shape[0], : ids.shape[1], : ids.shape[2]]
+
+
+def balanced_levels(allowed: np.ndarray, uniform: list[np.ndarray], solid: np.ndarray, L: int) -> np.ndarray:
+    """Each cell's leaf level (-1 for void): the largest block no coarser than ``allowed`` anywhere in it and
+    ``uniform`` at its level, capped until no face or edge neighbours are more than one level apart (the grid
+    a multiple of 2**L; ``allowed`` is lowered in place)."""
     while True:
         levels = _levels_from(allowed, uniform, L)
-        nb_min = np.full(padded_shape, 127, dtype=np.int8)
+        nb_min = np.full(allowed.shape, 127, dtype=np.int8)
         masked = np.where(solid, levels, 127).astype(np.int8)
         for off in FACE_AND_EDGE_OFFSETS:
             here, there = _shift_slices(off)
@@ -151,10 +159,8 @@ def leaf_levels(ids: np.ndarray, max_level: int, refine: np.ndarray | None = Non
         cap = np.minimum(nb_min.astype(np.int16) + 1, 127).astype(np.int8)
         too_coarse = solid & (levels > cap)
         if not too_coarse.any():
-            break
+            return np.where(solid, levels, -1).astype(np.int8)
         allowed[too_coarse] = np.minimum(allowed[too_coarse], cap[too_coarse])
-    out = np.where(solid, levels, -1).astype(np.int8)
-    return out[: ids.shape[0], : ids.shape[1], : ids.shape[2]]
 
 
 def _block_reduce(a: np.ndarray, op) -> np.ndarray:

@@ -33,7 +33,7 @@ from scipy import sparse
 
 from simulate import cutting
 from simulate.model import HexMesh, Model
-from simulate.octree import FACE_AND_EDGE_OFFSETS, _block_reduce, _levels_from, _shift_slices, hanging_constraints
+from simulate.octree import _block_reduce, balanced_levels, hanging_constraints
 
 
 class RefinementError(ValueError):
@@ -84,26 +84,12 @@ def _lattice(mesh: HexMesh) -> _Lattice:
 
 
 def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
-    """Leaf levels no coarser than ``allowed``, 2:1 balanced across faces and edges (as octree.leaf_levels;
-    a block within ``allowed`` lies inside one leaf of the mesh before, so "solid" is its uniformity)."""
+    """Leaf levels no coarser than ``allowed``, 2:1 balanced (octree.balanced_levels). A block within
+    ``allowed`` lies inside one leaf of the mesh before, so being solid is its uniformity."""
     uniform = [solid]
-    s = solid
     for _ in range(1, L + 1):
-        s = _block_reduce(s, np.logical_and)
-        uniform.append(s)
-    allowed = allowed.copy()
-    while True:
-        levels = _levels_from(allowed, uniform, L)
-        nb_min = np.full(allowed.shape, 127, dtype=np.int8)
-        masked = np.where(solid, levels, 127).astype(np.int8)
-        for off in FACE_AND_EDGE_OFFSETS:
-            here, there = _shift_slices(off)
-            np.minimum(nb_min[here], masked[there], out=nb_min[here])
-        cap = np.minimum(nb_min.astype(np.int16) + 1, 127).astype(np.int8)
-        too_coarse = solid & (levels > cap)
-        if not too_coarse.any():
-            return np.where(solid, levels, -1).astype(np.int8)
-        allowed[too_coarse] = np.minimum(allowed[too_coarse], cap[too_coarse])
+        uniform.append(_block_reduce(uniform[-1], np.logical_and))
+    return balanced_levels(allowed.copy(), uniform, solid, L)
 
 
 def _key(points: np.ndarray, dims: np.ndarray) -> np.ndarray:
