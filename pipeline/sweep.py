@@ -778,12 +778,14 @@ def _final_fields(results: Path, material_names: list) -> dict:
     import h5py
     import numpy as np
 
+    from simulate.results import topology_nodes
+
     with h5py.File(results, "r") as f:
-        groups = [(f["mesh/nodes"][()], f["mesh/hexes"][()], f["mesh/material_id"][()], f["fields"])]
+        mesh_nodes = f["mesh/nodes"][()]
+        groups = [(mesh_nodes, f["mesh/hexes"][()], f["mesh/material_id"][()], f["fields"])]
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
-            nodes = g["nodes"][()] if "nodes" in g else f["mesh/nodes"][()][g["origin"][()]]
-            groups.append((nodes, g["hexes"][()], g["material_id"][()], g["fields"]))
+            groups.append((topology_nodes(g, mesh_nodes), g["hexes"][()], g["material_id"][()], g["fields"]))
         nodes, hexes, material, fields = next(g for g in reversed(groups) if g[3]["step"].shape[0])
         u = fields["displacement"][-1].astype(np.float64)
         vm = fields["von_mises"][-1].astype(np.float64)

@@ -17,6 +17,7 @@ from postprocess.xdmf import write_xdmf
 from simulate.blades import swept_triangles
 from simulate.cutting import crack_faces, crack_faces_on_lattice
 from simulate.model import read_model
+from simulate.results import topology_nodes
 
 
 def _attr(f, k, default=None):
@@ -45,8 +46,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
             g = f["topologies"][name]
             origin = g["origin"][()]
-            nodes = g["nodes"][()] if "nodes" in g else mesh.nodes[origin]  # files before refinement: copies
-            topologies.append((nodes, g["hexes"][()], g["material_id"][()], g["label"][()],
+            topologies.append((topology_nodes(g, mesh.nodes), g["hexes"][()], g["material_id"][()], g["label"][()],
                                g["level"][()], g["fields"]))
             subdomains.append(g["subdomain"][()] if "subdomain" in g else subdomains[0])
             cracks.append(crack_faces_on_lattice(topologies[-1][1], g["node_grid_index"][()])

@@ -79,27 +79,17 @@ def replayed(simulation: Simulation, model: Model, conditions: BoundaryCondition
     origin = np.arange(model.mesh.n_nodes)
     cut_faces = np.zeros((0, 2), np.int64)
     for hexes, parent, refined, faces_after in chain:
-        if len(refined):
-            ref = refinement.refine(model, refined, cut_faces)
-            model = cutting.copied_model(ref.model, hexes, parent)
-            boundary = resolve(model.mesh, conditions, model.lumped_mass())
-            simulation = Simulation.continued_after_refinement(simulation, model, boundary, ref.transfer[parent])
-            origin = _kept(origin, ref.node_source)[parent]
-        else:
-            model = cutting.copied_model(model, hexes, parent)
-            boundary = resolve(model.mesh, conditions, model.lumped_mass())
+        ref = refinement.refine(model, refined, cut_faces) if len(refined) else None
+        model = cutting.copied_model(model if ref is None else ref.model, hexes, parent)
+        boundary = resolve(model.mesh, conditions, model.lumped_mass())
+        if ref is None:
             simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
             origin = origin[parent]
+        else:
+            simulation = Simulation.continued_after_refinement(simulation, model, boundary, ref.transfer[parent])
+            origin = _kept(origin, ref.node_source)[parent]
         cut_faces = faces_after
     return simulation, model, origin, cut_faces
-
-
-def _member(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """(P,) bool: each row of ``pairs`` (P, 2) is a row of ``table`` (T, 2)."""
-    if len(table) == 0 or len(pairs) == 0:
-        return np.zeros(len(pairs), bool)
-    width = int(max(pairs.max(), table.max())) + 1
-    return np.isin(pairs[:, 0] * width + pairs[:, 1], table[:, 0] * width + table[:, 1])
 
 
 def _kept(origin: np.ndarray, source: np.ndarray) -> np.ndarray:
@@ -169,8 +159,9 @@ class CuttingStepper:
             return None
         sim = self.simulation
         start = time.perf_counter()
-        model, faces, u = self.model, self._faces, sim.displacement()
-        found = cutting.find_cut(model.mesh, triangles, u, faces=faces, coarse_pairs=self._coarse_pairs)
+        u_now = sim.displacement()
+        model, coarse_pairs = self.model, self._coarse_pairs
+        found = cutting.find_cut(model.mesh, triangles, u_now, faces=self._faces, coarse_pairs=coarse_pairs)
         t_find = time.perf_counter()
         refined, rounds = None, 0  # the refinement of the model before, redone from it with each round's additions
         while found.coarse_crossed.size:
@@ -184,14 +175,12 @@ class CuttingStepper:
                 np.union1d(refined.refined, refined.element_parent[found.coarse_crossed])
             refined, rounds = refinement.refine(self.model, asked, self.cut_faces), rounds + 1
             model = refined.model
-            u = refined.transfer @ sim.displacement()
-            faces = cutting.shared_faces(model.mesh.hexes)
-            found = cutting.find_cut(model.mesh, triangles, u, faces=faces,
-                                     coarse_pairs=refinement.coarse_neighbour_pairs(model.mesh))
+            coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh)
+            found = cutting.find_cut(model.mesh, triangles, refined.transfer @ u_now, coarse_pairs=coarse_pairs)
         t_refine = time.perf_counter()
         # the faces cut before stay cut (where their nodes do not show it yet, too)
         before = self.cut_faces if refined is None else refined.cut_pairs
-        remembered = _member(np.sort(found.faces.elements, axis=1), before)
+        remembered = cutting.pairs_in(found.faces.elements, before)
         new_faces = found.cut & ~remembered
         if not new_faces.any() and refined is None:
             return None
@@ -204,26 +193,22 @@ class CuttingStepper:
         boundary = resolve(cut.mesh, self.conditions, cut.lumped_mass())
         if sim.settings.analysis == "static":
             _refuse_unheld_pieces(cut, boundary, sim.step_index + 1)
+        parent = cloning.node_parent
         if refined is None:
-            self.simulation = Simulation.continued_after_cut(sim, cut, boundary, cloning.node_parent,
-                                                             patch=self.patch)
+            self.simulation = Simulation.continued_after_cut(sim, cut, boundary, parent, patch=self.patch)
             self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
-            self.origin = self.origin[cloning.node_parent]
-            change = TopologyChange(cloning.node_parent, np.arange(cut.mesh.n_elements), np.zeros(0, np.int64),
-                                    cut_faces)
+            self.origin = self.origin[parent]
+            change = TopologyChange(parent, np.arange(cut.mesh.n_elements), np.zeros(0, np.int64), cut_faces)
         else:
-            r = refined
-            self.simulation = Simulation.continued_after_refinement(sim, cut, boundary,
-                                                                    r.transfer[cloning.node_parent])
-            self.allowed_groups = cutting.allowed_groups_after(cloning, r.allowed_groups)
-            self.origin = _kept(self.origin, r.node_source)[cloning.node_parent]
-            change = TopologyChange(cloning.node_parent, r.element_parent, r.refined, cut_faces)
+            self.simulation = Simulation.continued_after_refinement(sim, cut, boundary, refined.transfer[parent])
+            self.allowed_groups = cutting.allowed_groups_after(cloning, refined.allowed_groups)
+            self.origin = _kept(self.origin, refined.node_source)[parent]
+            change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces
         self._faces = cutting.shared_faces(cut.mesh.hexes)
-        if refined is not None:
-            self._coarse_pairs = refinement.coarse_neighbour_pairs(cut.mesh)
+        self._coarse_pairs = coarse_pairs  # a cut keeps the elements and their lattice cells
         setup = self.simulation.setup_ms
         event = TopologyEvent(sim.step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,
                               1e3 * (t_find - start), 1e3 * (t_clone - t_refine), 1e3 * (t_rebuild - t_clone),

@@ -231,6 +231,15 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     return Cloning(new_hexes.astype(np.int32), node_parent, cand.astype(np.int64), n_before, n_after)
 
 
+def pairs_in(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(P,) bool: each unordered pair of ``pairs`` (P, 2) of non-negative ints is one of ``table`` (T, 2)."""
+    pairs, table = np.sort(np.asarray(pairs, np.int64), axis=1), np.sort(np.asarray(table, np.int64), axis=1)
+    if len(table) == 0 or len(pairs) == 0:
+        return np.zeros(len(pairs), bool)
+    width = int(max(pairs.max(), table.max())) + 1
+    return np.isin(pairs[:, 0] * width + pairs[:, 1], table[:, 0] * width + table[:, 1])
+
+
 def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Index in ``table`` (sorted unique rows) of each row of ``rows`` (all present)."""
     if table.shape[0] == 0:

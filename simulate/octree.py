@@ -139,7 +139,7 @@ def leaf_levels(ids: np.ndarray, max_level: int, refine: np.ndarray | None = Non
     uniform = [solid]
     lo, hi = pid, pid
     for _ in range(1, L + 1):
-        lo, hi = _block_reduce(lo, np.minimum), _block_reduce(hi, np.maximum)
+        lo, hi = block_reduce(lo, np.minimum), block_reduce(hi, np.maximum)
         uniform.append((lo == hi) & (lo >= 0))
     out = balanced_levels(allowed, uniform, solid, L)
     return out[: ids.shape[0], : ids.shape[1], : ids.shape[2]]
@@ -163,7 +163,7 @@ def balanced_levels(allowed: np.ndarray, uniform: list[np.ndarray], solid: np.nd
         allowed[too_coarse] = np.minimum(allowed[too_coarse], cap[too_coarse])
 
 
-def _block_reduce(a: np.ndarray, op) -> np.ndarray:
+def block_reduce(a: np.ndarray, op) -> np.ndarray:
     n = [s // 2 for s in a.shape]
     return op.reduce(op.reduce(op.reduce(a.reshape(n[0], 2, n[1], 2, n[2], 2), axis=5), axis=3), axis=1)
 
@@ -172,7 +172,7 @@ def _levels_from(allowed: np.ndarray, uniform: list[np.ndarray], L: int) -> np.n
     levels = np.zeros(allowed.shape, dtype=np.int8)
     min_allowed = allowed
     for lev in range(1, L + 1):
-        min_allowed = _block_reduce(min_allowed, np.minimum)
+        min_allowed = block_reduce(min_allowed, np.minimum)
         admissible = uniform[lev] & (min_allowed >= lev)
         if not admissible.any():
             break
@@ -214,7 +214,7 @@ def hanging_constraints(hexes: np.ndarray, origins: np.ndarray, level: np.ndarra
     for group in (EDGES, FACES):
         idx = np.array(group)
         points = corners[:, idx, :].sum(axis=2) // idx.shape[1]  # (C, G, 3) midpoints / centres
-        key = _lattice_key(points.reshape(-1, 3), dims)
+        key = lattice_key(points.reshape(-1, 3), dims)
         pos = np.clip(np.searchsorted(node_key, key), 0, len(node_key) - 1)
         found = node_key[pos] == key
         if not found.any():
@@ -253,8 +253,9 @@ def hanging_constraints(hexes: np.ndarray, origins: np.ndarray, level: np.ndarra
                        master=sub.indices.astype(np.int32), weight=sub.data.astype(np.float64))
 
 
-def _lattice_key(points: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    return (points[:, 0] * dims[1] + points[:, 1]) * dims[2] + points[:, 2]
+def lattice_key(points: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """Row-major index of lattice points (..., 3) in a grid of ``dims`` points."""
+    return (points[..., 0] * dims[1] + points[..., 1]) * dims[2] + points[..., 2]
 
 
 @dataclass(frozen=True, eq=False)
@@ -282,7 +283,7 @@ def octree_hex_mesh(material_of_voxel: np.ndarray, labels: np.ndarray, spacing, 
     size = (np.int64(1) << level.astype(np.int64))[:, None, None]
     corner_lattice = origins[:, None, :] + CORNER_OFFSETS[None, :, :] * size  # (E, 8, 3)
     dims = np.array(ids.shape, dtype=np.int64) + 1
-    flat = _lattice_key(corner_lattice.reshape(-1, 3), dims)
+    flat = lattice_key(corner_lattice.reshape(-1, 3), dims)
     used, inverse = np.unique(flat, return_inverse=True)
     hexes = inverse.reshape(-1, 8).astype(np.int32)
     node_lattice = np.stack(np.unravel_index(used, tuple(dims)), axis=-1).astype(np.int64)

@@ -33,7 +33,7 @@ from scipy import sparse
 
 from simulate import cutting
 from simulate.model import HexMesh, Model
-from simulate.octree import _block_reduce, balanced_levels, hanging_constraints
+from simulate.octree import balanced_levels, block_reduce, hanging_constraints, lattice_key, leaves
 
 
 class RefinementError(ValueError):
@@ -51,10 +51,6 @@ class Refinement:
     refined: np.ndarray  #: (K,) int64 the old elements asked for (refined to level 0)
     allowed_groups: np.ndarray  #: (N_new,) the element groups each node may join (cutting.check_topology)
     cut_pairs: np.ndarray  #: (F, 2) int64 the cut faces as pairs of (level-0) elements of the refined model
-
-    @property
-    def elements_added(self) -> int:
-        return int(self.element_parent.size - np.unique(self.element_parent).size)
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,12 +84,8 @@ def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
     ``allowed`` lies inside one leaf of the mesh before, so being solid is its uniformity."""
     uniform = [solid]
     for _ in range(1, L + 1):
-        uniform.append(_block_reduce(uniform[-1], np.logical_and))
+        uniform.append(block_reduce(uniform[-1], np.logical_and))
     return balanced_levels(allowed.copy(), uniform, solid, L)
-
-
-def _key(points: np.ndarray, dims: np.ndarray) -> np.ndarray:
-    return (points[..., 0] * dims[1] + points[..., 1]) * dims[2] + points[..., 2]
 
 
 def cut_face_cells(mesh: HexMesh, lat: _Lattice | None = None) -> np.ndarray:
@@ -102,17 +94,11 @@ def cut_face_cells(mesh: HexMesh, lat: _Lattice | None = None) -> np.ndarray:
     lat = _lattice(mesh) if lat is None else lat
     grid = np.asarray(mesh.node_grid_index, np.int64)
     dims = grid.max(axis=0) + 2
-    _, on_lattice = np.unique(_key(grid, dims), return_inverse=True)
+    _, on_lattice = np.unique(lattice_key(grid, dims), return_inverse=True)
     uncut = on_lattice.reshape(-1)[np.asarray(mesh.hexes, np.int64)]
-    lattice_faces = cutting.shared_faces(uncut)
-    node_faces = cutting.shared_faces(mesh.hexes)
-
-    def pair_keys(elements):
-        e = np.sort(elements, axis=1)
-        return e[:, 0] * mesh.n_elements + e[:, 1]
-
-    kept = np.isin(pair_keys(lattice_faces.elements), pair_keys(node_faces.elements))
-    return lat.origin[lattice_faces.elements[~kept]].reshape(-1, 2, 3)
+    lattice_faces = cutting.shared_faces(uncut).elements
+    kept = cutting.pairs_in(lattice_faces, cutting.shared_faces(mesh.hexes).elements)
+    return lat.origin[lattice_faces[~kept]].reshape(-1, 2, 3)
 
 
 def _cell_owner(lat: _Lattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray:
@@ -165,23 +151,16 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     levels = _balanced(allowed, solid, L)
 
     # the new leaves, in the order of the old elements they lie in (an untouched element keeps its rank)
-    origins, level = [], []
-    for lv in range(L + 1):
-        s = 1 << lv
-        cand = np.argwhere(levels == lv)
-        origins.append(cand[np.all(cand % s == 0, axis=1)])
-        level.append(np.full(origins[-1].shape[0], lv, np.int8))
-    origins = np.concatenate(origins).astype(np.int64)
-    level = np.concatenate(level)
+    origins, level = leaves(levels)
     parent = owner[tuple(origins.T)]
-    order = np.lexsort((_key(origins, np.array(shape)), parent))
+    order = np.lexsort((lattice_key(origins, np.array(shape)), parent))
     origins, level, parent = origins[order], level[order], parent[order]
     size = np.left_shift(np.int64(1), level.astype(np.int64))
 
     # nodes of the refined mesh as if uncut, by lattice point
     corner_cells = origins[:, None, :] + lat.pattern[None] * size[:, None, None]  # (E', 8, 3)
     dims = np.array(shape, np.int64) + 1
-    used, inverse = np.unique(_key(corner_cells.reshape(-1, 3), dims), return_inverse=True)
+    used, inverse = np.unique(lattice_key(corner_cells.reshape(-1, 3), dims), return_inverse=True)
     hexes_uncut = inverse.reshape(-1, 8).astype(np.int64)
     node_cells = np.stack(np.unravel_index(used, tuple(dims)), axis=-1).astype(np.int64)
     constraints = hanging_constraints(hexes_uncut, origins, level, used, dims)
@@ -193,10 +172,9 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cdims = origins.max(axis=0) + 2
     fine = (level[ea] == 0) & (level[eb] == 0)
-    pair = np.sort(np.stack([_key(origins[ea], cdims), _key(origins[eb], cdims)], axis=1), axis=1)
-    cut_pairs = np.sort(_key(cut_cells, cdims), axis=1)
-    width = int(np.prod(cdims))
-    is_cut = fine & np.isin(pair[:, 0] * width + pair[:, 1], cut_pairs[:, 0] * width + cut_pairs[:, 1])
+    pair = np.stack([lattice_key(origins[ea], cdims), lattice_key(origins[eb], cdims)], axis=1)
+    cut_pairs = lattice_key(cut_cells, cdims)
+    is_cut = fine & cutting.pairs_in(pair, cut_pairs)
     if int(is_cut.sum()) != cut_pairs.shape[0]:
         raise RefinementError(f"{cut_pairs.shape[0] - int(is_cut.sum())} cut faces of the mesh are not between "
                               "level-0 elements of the refined one")

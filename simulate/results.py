@@ -69,6 +69,12 @@ EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms",
 _EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes", "elements_refined", "elements"}
 
 
+def topology_nodes(group, mesh_nodes: np.ndarray) -> np.ndarray:
+    """The rest positions of a /topologies/<k> group's nodes (a file written before they were kept: the copies
+    of /mesh's its ``origin`` names)."""
+    return group["nodes"][()] if "nodes" in group else mesh_nodes[group["origin"][()]]
+
+
 def _grow(group, name, shape, dtype, compress=True):
     """A dataset of ``shape`` rows that grows along its first axis."""
     opts = {"compression": "gzip", "compression_opts": 1} if compress else {}

@@ -346,15 +346,7 @@ class Simulation:
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
         sim = cls(model, boundary, previous.settings, device=str(previous.device),
                   cut_from=(previous, node_parent) if patch else None)
-        sim.notes.extend(previous.notes)
-        sim.restore(previous.step_index, previous.time, previous.external_work,
-                    previous.displacement()[node_parent], previous.velocity()[node_parent],
-                    guess=previous.solver_guess()[node_parent], prescribed_work=previous.prescribed_work,
-                    precision_rung=previous.precision_rung)
-        started = time.perf_counter()
-        sim._preconditioner(sim.precision_rung)  # part of the cut's update, not of the next step
-        sim.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
-        return sim
+        return sim._carried_over(previous, lambda a: a[node_parent])
 
     @classmethod
     def continued_after_refinement(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
@@ -369,15 +361,20 @@ class Simulation:
             raise ValueError(f"transfer: shape {transfer.shape}, not (new nodes, old nodes) = "
                              f"({model.mesh.n_nodes}, {n_old})")
         sim = cls(model, boundary, previous.settings, device=str(previous.device))
-        sim.notes.extend(previous.notes)
-        sim.restore(previous.step_index, previous.time, previous.external_work,
-                    transfer @ previous.displacement(), transfer @ previous.velocity(),
-                    guess=transfer @ previous.solver_guess(), prescribed_work=previous.prescribed_work,
-                    precision_rung=previous.precision_rung)
+        return sim._carried_over(previous, lambda a: transfer @ a)
+
+    def _carried_over(self, previous: Simulation, carry) -> Simulation:
+        """This simulation (of a changed topology) continuing ``previous``: notes, step, time and work as they
+        were, displacement, velocity and warm start by ``carry`` (old nodal array -> new); then its
+        preconditioner made, as part of the topology's update rather than of the next step."""
+        self.notes.extend(previous.notes)
+        self.restore(previous.step_index, previous.time, previous.external_work, carry(previous.displacement()),
+                     carry(previous.velocity()), guess=carry(previous.solver_guess()),
+                     prescribed_work=previous.prescribed_work, precision_rung=previous.precision_rung)
         started = time.perf_counter()
-        sim._preconditioner(sim.precision_rung)
-        sim.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
-        return sim
+        self._preconditioner(self.precision_rung)
+        self.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
+        return self
 
     # ----------------------------------------------------------------- helpers
     def _build_coupling(self):

@@ -503,24 +503,39 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
 
 
 def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
-    import h5py
 
-    from conftest import interrupt_simulation_at
     from pipeline.cli import main
 
     scene = _guillotine(tmp_path)
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
-    restore = interrupt_simulation_at(monkeypatch, 6)  # Ctrl-C after step 6: the last checkpoint holds the cuts
-    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    _interrupt_and_resume(scene, cut, monkeypatch, 6)  # Ctrl-C after step 6: the last checkpoint holds the cuts
+    _assert_same_cutting_run(full, cut, ("hexes", "origin", "fields/step", "fields/displacement", "fields/velocity"),
+                             ("step", "faces_cut", "nodes_cloned"))
+
+
+def _interrupt_and_resume(scene, out, monkeypatch, step):
+    """``hexcut run`` of ``scene`` into ``out`` stopped by Ctrl-C after ``step``, then resumed to the end."""
+    from conftest import interrupt_simulation_at
+    from pipeline.cli import main
+
+    restore = interrupt_simulation_at(monkeypatch, step)
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 130
     restore()
-    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    assert main(["run", str(scene), "--out", str(out), "--no-progress", "--resume"]) == 0
+
+
+def _assert_same_cutting_run(full, cut, topology_names, event_names):
+    """The two runs' results.h5 agree bit for bit: every topology's ``topology_names``, the events'
+    ``event_names`` and the per-step series."""
+    import h5py
+
     with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
         assert sorted(a["topologies"]) == sorted(b["topologies"])
         for k in a["topologies"]:
-            for name in ("hexes", "origin", "fields/step", "fields/displacement", "fields/velocity"):
+            for name in topology_names:
                 assert np.array_equal(a["topologies"][k][name][()], b["topologies"][k][name][()]), (k, name)
-        for name in ("step", "faces_cut", "nodes_cloned"):
+        for name in event_names:
             assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
         for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
             assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
@@ -717,7 +732,6 @@ def test_a_run_that_refines_on_contact_writes_each_topology_and_resumes_to_the_s
     import h5py
     import meshio
 
-    from conftest import interrupt_simulation_at
     from pipeline.cli import main
     from simulate.model import read_model
 
@@ -739,16 +753,7 @@ def test_a_run_that_refines_on_contact_writes_each_topology_and_resumes_to_the_s
     final = meshio.read(full / "post" / vtus[-1])
     assert final.cells_dict["hexahedron"].shape[0] == ev["elements"][-1]
     assert final.cell_data_dict["subdomain"]["hexahedron"].shape[0] == ev["elements"][-1]
-    restore = interrupt_simulation_at(monkeypatch, 4)  # Ctrl-C after step 4: the checkpoint holds refined cuts
-    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
-    restore()
-    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
-    with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
-        assert sorted(a["topologies"]) == sorted(b["topologies"])
-        for k in a["topologies"]:
-            for name in ("hexes", "nodes", "origin", "refined", "cut_faces", "fields/displacement", "fields/velocity"):
-                assert np.array_equal(a["topologies"][k][name][()], b["topologies"][k][name][()]), (k, name)
-        for name in ("step", "faces_cut", "nodes_cloned", "elements_refined", "elements"):
-            assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
-        for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
-            assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
+    _interrupt_and_resume(scene, cut, monkeypatch, 4)  # Ctrl-C after step 4: the checkpoint holds refined cuts
+    _assert_same_cutting_run(full, cut, ("hexes", "nodes", "origin", "refined", "cut_faces", "fields/displacement",
+                                         "fields/velocity"),
+                             ("step", "faces_cut", "nodes_cloned", "elements_refined", "elements"))
