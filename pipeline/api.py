@@ -164,8 +164,10 @@ def preprocess_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log 
 
 def mesh_digest(scene: Scene, volume_digest: str | None) -> str:
     # an octree refines where boundary conditions act and where blades pass, so it also depends on them
-    regions = scene.section_digest("boundary", "loads", "blades") if scene.mesh.max_level > 0 else ""
-    return digest("mesh", str(volume_digest), scene.section_digest("materials", "mesh"),
+    # (and refined below the voxel, along the blades)
+    below = scene.cutting.refine_below_voxel > 0
+    regions = scene.section_digest("boundary", "loads", "blades") if scene.mesh.max_level > 0 or below else ""
+    return digest("mesh", str(volume_digest), scene.section_digest("materials", "mesh", "cutting"),
                   str(sorted(scene.void_labels)), str(scene.materials), regions)
 
 
@@ -207,8 +209,12 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
             "coarsen": scene.mesh.coarsen, "volume_source": str(scene.volume.path or scene.volume.phantom),
             "volume_shape": np.array(vol.labels.shape)}
     extra = {"constraints": constraints} if constraints is not None else {}
-    write_hdf5(target, lambda f: write_model(f, Model(mesh=mesh, materials=scene.materials, metadata=meta,
-                                                      domains=domains, element=scene.mesh.element, **extra)))
+    model = Model(mesh=mesh, materials=scene.materials, metadata=meta, domains=domains, element=scene.mesh.element,
+                  **extra)
+    if scene.cutting.refine_below_voxel:
+        model = _below_voxel(scene, vol, model, log)
+        mesh = model.mesh
+    write_hdf5(target, lambda f: write_model(f, model))
     log(f"mesh: {mesh.n_elements} hexahedra, {mesh.n_nodes} nodes -> {target}")
     if scene.blades:
         from simulate.blades import misses
@@ -219,6 +225,36 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
                 log(f"mesh: warning: blade {blade.name!r} never meets the object (it spans "
                     f"{np.round(lo, 6).tolist()}..{np.round(hi, 6).tolist()} m): it will cut nothing")
     return target
+
+
+#: voxels on each side of a blade's path split below the voxel ahead (cutting.refine_below_voxel, with
+#: mesh.blade_refinement: ahead; the rest of the way is split on contact)
+BELOW_VOXEL_MARGIN_VOXELS = 1
+
+
+def _below_voxel(scene: Scene, vol: Volume, model, log: Log):
+    """``model`` on a lattice cutting.refine_below_voxel levels below the voxel (simulate.refinement.subdivided),
+    with the elements along the blades' scripted paths split to that level (mesh.blade_refinement: ahead)."""
+    from simulate.blades import swept_voxels
+    from simulate.refinement import elements_in_cells, refine, subdivided
+
+    k = scene.cutting.refine_below_voxel
+    along = np.zeros(0, np.int64)
+    if scene.mesh.blade_refinement == "ahead":
+        c = scene.mesh.coarsen  # the cells are the mesh's blocks of c^3 voxels
+        shape = tuple(-(-n // c) for n in vol.labels.shape)
+        origin = vol.origin + vol.direction @ (0.5 * (c - 1) * vol.spacing)
+        path = np.zeros(shape, bool)
+        for blade in scene.blades:
+            path |= swept_voxels(blade, shape, origin, vol.spacing * c, vol.direction,
+                                 margin=BELOW_VOXEL_MARGIN_VOXELS)
+        along = elements_in_cells(model.mesh, path)
+    fine = subdivided(model, k)
+    if along.size:
+        fine = refine(fine, along).model
+    log(f"mesh: {k} levels below the voxel along the blades: {along.size} elements split ahead, "
+        f"{fine.mesh.n_elements} elements")
+    return fine
 
 
 #: voxels kept at level 0 on each side of a blade's path (the body moves under the blade; a cut that still

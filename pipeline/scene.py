@@ -32,6 +32,7 @@ from simulate.boundary import (
 from preprocess import operations as ops
 from preprocess.volume import Segment, check_regular_file, segments_in
 from simulate.model import Material
+from simulate.refinement import MAX_BELOW_VOXEL
 from simulate.settings import (ANALYSES, COUPLINGS, DEFLATION, DEVICES, FAILURE_POLICIES, MULTIGRID_COARSE,
                                MULTIGRID_SMOOTHING, PRECISIONS, PRECONDITIONERS, SolverSettings)
 
@@ -78,6 +79,13 @@ BLADE_REFINEMENTS = ("ahead", "on_contact")
 
 
 @dataclass(frozen=True)
+class CuttingSpec:
+    #: cut on a lattice this many levels below the voxel (0: voxel faces; k: faces 2**-k a voxel, made where
+    #: the blades pass: their scripted paths by the mesh stage (blade_refinement: ahead), the rest on contact)
+    refine_below_voxel: int = 0
+
+
+@dataclass(frozen=True)
 class OutputSpec:
     every: int = 1  #: write fields every N steps (and the last step)
     checkpoint_every: int | None = None  #: also checkpoint every N steps between outputs (None: at outputs)
@@ -112,6 +120,7 @@ class Scene:
     initial: InitialSpec
     notes: tuple[str, ...] = ()  #: what the loader decided for the user (a rounded t_end), printed by the stages
     blades: tuple = ()  #: scripted cutting blades (simulate.blades.Blade), in the scene's order
+    cutting: CuttingSpec = CuttingSpec()
 
     def section_digest(self, *keys: str) -> str:
         """Canonical JSON of the named top-level sections (what a stage depends on)."""
@@ -119,7 +128,7 @@ class Scene:
 
 
 TOP_KEYS = {"name", "volume", "materials", "void_labels", "unknown_labels", "preprocess", "mesh", "boundary", "loads",
-            "solver", "output", "initial", "blades"}
+            "solver", "output", "initial", "blades", "cutting"}
 UNKNOWN_LABEL_POLICIES = ("error", "void")
 
 
@@ -338,13 +347,23 @@ def load_scene(path: Path | str) -> Scene:
         # one VTKHDF file holds one mesh for the series; a cut changes the mesh between outputs
         osec.fail("vtkhdf holds one topology for the whole series, and this scene's blades change it as "
                   "they cut: use vtu (a PVD follows each topology)", "format")
+    csec = top.sub("cutting")
+    csec.allow({"refine_below_voxel"})
+    cutting = CuttingSpec(refine_below_voxel=csec.integer("refine_below_voxel", 0, ge=0))
+    if cutting.refine_below_voxel > MAX_BELOW_VOXEL:
+        csec.fail(f"must be <= {MAX_BELOW_VOXEL} (each level is 8x the elements along the cut), got "
+                  f"{cutting.refine_below_voxel}", "refine_below_voxel")
+    if cutting.refine_below_voxel and not blades:
+        csec.fail("refines where blades cut, and this scene has no blades: (remove the key, or add blades:)",
+                  "refine_below_voxel")
     isec = top.sub("initial")
     isec.allow({"velocity"})
     initial = InitialSpec(velocity=isec.vec3("velocity", (0.0, 0.0, 0.0)))
     return Scene(name=name, path=path, text=text, raw=data, volume=volume, materials=materials,
                  void_labels=void_labels, unknown_labels=unknown_labels, preprocess=preprocess, segments=segments,
                  label_table=table, mesh=mesh, boundary=boundary, solver=solver, output=output,
-                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)), blades=blades)
+                 initial=initial, notes=tuple(_solver_notes(top.sub("solver"), solver)), blades=blades,
+                 cutting=cutting)
 
 
 def _solver_notes(sec: _Section, solver: SolverSettings) -> list[str]:

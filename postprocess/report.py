@@ -238,6 +238,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "final_nodes": int(last_nodes.shape[0]),
             "elements_refined": int(events["elements_refined"].sum()) if "elements_refined" in events else 0,
             "final_elements": int(last_hexes.shape[0]),
+            "levels_below_voxel": int(mesh.voxel_level),  # cutting.refine_below_voxel: level 0 is 2**-k a voxel
             "update_ms_total": float((events["find_ms"] + events.get("refine_ms", 0.0) + events["clone_ms"]
                                       + events["rebuild_ms"]).sum()),
             "events": [{k: events[k][i].item() for k in events} for i in range(len(events["step"]))],

@@ -52,8 +52,8 @@ class Selection:
     label: int | None = None
     box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     face: str | None = None
-    #: face: nodes within this many (smallest) element edges of the extreme plane; None: a quarter edge,
-    #: the plane itself. A band (2, 3) gives an organ's curved side a usable patch
+    #: face: nodes within this many voxel edges (the smallest) of the extreme plane; None: a quarter of an
+    #: element edge, the plane itself. A band (2, 3) gives an organ's curved side a usable patch
     within: float | None = None
 
     def node_mask(self, mesh: HexMesh) -> np.ndarray:
@@ -69,9 +69,10 @@ class Selection:
             b0, b1 = np.asarray(self.box[0]), np.asarray(self.box[1])
             return np.all((x >= b0 - tol) & (x <= b1 + tol), axis=1)
         axis = "xyz".index(self.face[0])
-        # within a quarter of the smallest element edge of the extreme plane
-        edges = mesh.reference_hex[[1, 3, 4]] - mesh.reference_hex[0]
-        h = (0.25 if self.within is None else max(self.within, 0.25)) * float(np.min(np.linalg.norm(edges, axis=1)))
+        # within a quarter of the smallest element edge of the extreme plane (only its nodes), or ``within``
+        # voxels (the source grid's cell: 2**voxel_level level-0 edges where elements were refined below it)
+        edge = float(np.min(np.linalg.norm(mesh.reference_hex[[1, 3, 4]] - mesh.reference_hex[0], axis=1)))
+        h = 0.25 * edge if self.within is None else max(self.within * edge * 2.0 ** mesh.voxel_level, 0.25 * edge)
         if self.face.endswith("min"):
             return x[:, axis] <= lo[axis] + h
         return x[:, axis] >= hi[axis] - h

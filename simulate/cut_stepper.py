@@ -10,7 +10,7 @@ A sweep that crosses elements above level 0 refines them first (simulate.refinem
 octree balanced again, earlier cuts kept, the state carried over by interpolation), then cuts; the
 simulation is then made anew for the refined mesh (Simulation.continued_after_refinement). A cut alone keeps
 the elements and appends clones: Simulation.continued_after_cut patches the multigrid hierarchy and makes the
-operators anew; a hybrid run's overlap and meshless distances are made anew on the cut model.
+operators anew; a hybrid run's overlap is updated locally (simulate.overlap.updated_after_cut).
 """
 
 from __future__ import annotations

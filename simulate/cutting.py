@@ -30,7 +30,7 @@ from scipy.sparse import csgraph
 
 from simulate import hex8
 from simulate.boundary import HEX_FACES
-from simulate.model import HexMesh, Model
+from simulate.model import Constraints, HexMesh, Model
 
 
 @dataclass(frozen=True, eq=False)
@@ -263,7 +263,31 @@ def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:
     origin = np.asarray(origin, np.int64)
     new_mesh = dataclasses.replace(mesh, nodes=mesh.nodes[origin], hexes=np.asarray(hexes, np.int32),
                                    node_grid_index=mesh.node_grid_index[origin])
-    return dataclasses.replace(model, mesh=new_mesh)
+    return dataclasses.replace(model, mesh=new_mesh, constraints=constraints_of_copies(model.constraints, origin))
+
+
+def constraints_of_copies(constraints: Constraints, origin: np.ndarray) -> Constraints:
+    """``constraints`` with a row for every copy of a hanging node (origin[i] != i, origin the identity over the
+    nodes copied): the copy takes its original's row, the same masters and weights. A cut separates level-0
+    elements only, so a hanging node's copies all lie on the coarse face or edge that constrains it, glued to it
+    as the original is; its masters, corners of that coarse element, stay one node (joined through it)."""
+    origin = np.asarray(origin, np.int64)
+    copies = np.flatnonzero(origin != np.arange(origin.size))
+    if constraints.count == 0 or copies.size == 0:
+        return constraints
+    row_of = np.full(int(max(origin.max(), constraints.node.max())) + 1, -1, np.int64)
+    row_of[constraints.node] = np.arange(constraints.count)
+    copies = copies[row_of[origin[copies]] >= 0]
+    if copies.size == 0:
+        return constraints
+    rows = row_of[origin[copies]]
+    start, count = constraints.row_ptr[rows].astype(np.int64), np.diff(constraints.row_ptr)[rows].astype(np.int64)
+    at = np.repeat(start, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+    return Constraints(node=np.concatenate([constraints.node, copies]).astype(np.int32),
+                       row_ptr=np.concatenate([constraints.row_ptr, constraints.row_ptr[-1] + np.cumsum(count)])
+                       .astype(np.int32),
+                       master=np.concatenate([constraints.master, constraints.master[at]]).astype(np.int32),
+                       weight=np.concatenate([constraints.weight, constraints.weight[at]]))
 
 
 def crack_faces(original_hexes: np.ndarray, hexes: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -308,7 +332,8 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
     - no face is shared by more than two elements;
     - each node's incident elements are face-connected across its shared faces, except that a node may keep
       ``allowed_groups[i]`` groups (the joints by an edge or corner its parent had; default 1 for all);
-    - hanging-node constraints name existing, independent nodes, rows summing to 1;
+    - hanging-node constraints name existing, independent nodes, rows summing to 1, and the copies of a hanging
+      node are hanging too;
     - ``mass_before`` ({label: mass}): each label's mass is unchanged to ``rtol``."""
     mesh = model.mesh
     problems = []
@@ -339,6 +364,18 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
         sums = np.add.reduceat(c.weight, c.row_ptr[:-1]) if c.weight.size else np.zeros(0)
         if sums.size and np.max(np.abs(sums - 1.0)) > 1e-12:
             problems.append("hanging-node rows do not sum to 1")
+        # the copies of one lattice point are all hanging or none (a copy left free would open the coarse face)
+        grid = np.asarray(mesh.node_grid_index, np.int64)
+        _, point = np.unique(grid, axis=0, return_inverse=True)
+        point = point.reshape(-1)
+        hanging = np.zeros(mesh.n_nodes, bool)
+        hanging[c.node[c.node < mesh.n_nodes]] = True
+        some = np.bincount(point, hanging, minlength=point.max() + 1)
+        every = np.bincount(point, minlength=point.max() + 1)
+        partly = np.flatnonzero((some > 0) & (some < every))
+        if partly.size:
+            problems.append(f"{partly.size} lattice points have hanging and free copies (first node "
+                            f"{np.flatnonzero(point == partly[0])[0]})")
     if mass_before is not None:
         now = label_masses(model)
         for label, m in mass_before.items():

@@ -225,11 +225,14 @@ def node_distances(indptr, indices, weights, radius: np.ndarray, min_chunk: int 
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
 
-def node_shape_functions(indptr, indices, dist, X, radius, h, min_chunk: int = 4096) -> np.ndarray:
+def node_shape_functions(indptr, indices, dist, X, radius, h, min_chunk: int = 4096,
+                         rows: np.ndarray | None = None) -> np.ndarray:
     """phi_I(x_J) at every node J from the distance CSR (row J: the sampling points I reaching J);
-    values aligned with ``indices``. Chunks of rows on all cores."""
+    values aligned with ``indices``. Chunks of rows on all cores. ``rows``: the CSR holds only these nodes'
+    rows, row r node rows[r] (a local update of some of them)."""
     out = np.empty(indices.size)
-    _in_chunks(lambda lo, hi: _node_shape_functions(indptr, indices, dist, X, radius, h, lo, hi, out),
+    x_at, h_at = (X, h) if rows is None else (np.ascontiguousarray(X[rows]), np.ascontiguousarray(h[rows]))
+    _in_chunks(lambda lo, hi: _node_shape_functions(indptr, indices, dist, x_at, X, radius, h_at, lo, hi, out),
                indptr.size - 1, min_chunk)
     return out
 
@@ -405,9 +408,9 @@ def _mls_one(x, pts, d, rad, dd, scale, with_grad, phi_out, dphi_out):  # pragma
 
 
 @njit(cache=True, nogil=True)
-def _node_shape_functions(indptr, indices, dist, X, radius, h, lo, hi, out):  # pragma: no cover - compiled
-    """phi_I(x_J) for the nodes J in [lo, hi) (rows of the distance CSR: the I reaching J), written to
-    out[indptr[lo]:indptr[hi]] (values aligned with ``indices``)."""
+def _node_shape_functions(indptr, indices, dist, x_at, X, radius, h, lo, hi, out):  # pragma: no cover - compiled
+    """phi_I(x_at[J]) for the rows J in [lo, hi) of the distance CSR (the I reaching the row's node, at
+    x_at[J] with element size h[J]), written to out[indptr[lo]:indptr[hi]] (values aligned with ``indices``)."""
     cap = 2
     for J in range(lo, hi):
         cap = max(cap, indptr[J + 1] - indptr[J])
@@ -416,7 +419,7 @@ def _node_shape_functions(indptr, indices, dist, X, radius, h, lo, hi, out):  # 
     dummy = np.empty((0, 3))
     for J in range(lo, hi):
         a = indptr[J]
-        _mls_into(X[J], X, indices, a, dist[a:], radius, dummy, indptr[J + 1] - a, h[J], False, out, dummy,
+        _mls_into(x_at[J], X, indices, a, dist[a:], radius, dummy, indptr[J + 1] - a, h[J], False, out, dummy,
                   wdp, P, AL, v4)
 
 
@@ -543,7 +546,8 @@ def _gauss_fill(hexes, X, m, radius, h_elem, indptr, indices, dist, N, gp_ptr, s
 
 
 # ------------------------------------------------------------------------- EFG stiffness and mass
-def efg_stiffness(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, n: int, min_chunk: int = 256):
+def efg_stiffness(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, n: int, min_chunk: int = 256,
+                  rows: np.ndarray | None = None):
     """The EFG stiffness sum_q B_q^T C_q B_q w_q of isotropic materials as (3 x 3) node blocks, and the
     row-sum lumped mass sum_q rho_q phi_I(x_q) w_q, straight into sparse form (no per-point matrices).
 
@@ -551,27 +555,31 @@ def efg_stiffness(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, n: int, min_chunk: i
     each Gauss point's weight (w det J) and material. Node rows in chunks on all cores.
     Returns (indptr (n + 1,), cols (nnzb,), blocks (nnzb, 3, 3), mass (n,)): the block-CSR of K.
     Block (I, J) is sum_q w_q (lam g_I g_J^T + mu g_J g_I^T + mu (g_I . g_J) 1), g = grad phi.
+    ``rows``: only these nodes' block rows and masses (R of them, in that order; a local update).
     """
+    rows = np.arange(n, dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
+    R = rows.size
     order = np.argsort(sup, kind="stable")
     node_ptr = np.concatenate([[0], np.cumsum(np.bincount(sup, minlength=n))]).astype(np.int64)
     gp_of = np.repeat(np.arange(gp_ptr.size - 1, dtype=np.int64), np.diff(gp_ptr))
-    counts = np.empty(n, np.int64)
-    _in_chunks(lambda lo, hi: _efg_row_counts(gp_ptr, sup, node_ptr, order, gp_of, lo, hi, counts), n,
+    counts = np.empty(R, np.int64)
+    _in_chunks(lambda lo, hi: _efg_row_counts(gp_ptr, sup, node_ptr, order, gp_of, rows, n, lo, hi, counts), R,
                min_chunk)
     indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     cols = np.empty(indptr[-1], np.int64)
     blocks = np.empty((indptr[-1], 3, 3))
-    mass = np.empty(n)
+    mass = np.empty(R)
     _in_chunks(lambda lo, hi: _efg_row_fill(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, node_ptr, order, gp_of,
-                                            indptr, lo, hi, cols, blocks, mass), n, min_chunk)
+                                            rows, n, indptr, lo, hi, cols, blocks, mass), R, min_chunk)
     return indptr, cols, blocks, mass
 
 
 @njit(cache=True, nogil=True)
-def _efg_row_counts(gp_ptr, sup, node_ptr, order, gp_of, lo, hi, counts):  # pragma: no cover - compiled
-    """counts[I]: how many nodes share a Gauss point's support with node I, for I in [lo, hi)."""
-    mark = np.full(counts.size, -1, np.int64)
-    for I in range(lo, hi):
+def _efg_row_counts(gp_ptr, sup, node_ptr, order, gp_of, rows, n, lo, hi, counts):  # pragma: no cover
+    """counts[r]: how many nodes share a Gauss point's support with node I = rows[r], for r in [lo, hi)."""
+    mark = np.full(n, -1, np.int64)
+    for r in range(lo, hi):
+        I = rows[r]
         c = 0
         for t in range(node_ptr[I], node_ptr[I + 1]):
             g = gp_of[order[t]]
@@ -580,16 +588,17 @@ def _efg_row_counts(gp_ptr, sup, node_ptr, order, gp_of, lo, hi, counts):  # pra
                 if mark[J] != I:
                     mark[J] = I
                     c += 1
-        counts[I] = c
+        counts[r] = c
 
 
 @njit(cache=True, nogil=True)
-def _efg_row_fill(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, node_ptr, order, gp_of, indptr, lo, hi, cols,
+def _efg_row_fill(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, node_ptr, order, gp_of, rows, n, indptr, lo, hi, cols,
                   blocks, mass):  # pragma: no cover - compiled
-    mark = np.full(mass.size, -1, np.int64)
-    slot = np.empty(mass.size, np.int64)
-    for I in range(lo, hi):
-        k = indptr[I]
+    mark = np.full(n, -1, np.int64)
+    slot = np.empty(n, np.int64)
+    for r in range(lo, hi):
+        I = rows[r]
+        k = indptr[r]
         m_I = 0.0
         for t in range(node_ptr[I], node_ptr[I + 1]):
             e_I = order[t]  # this node's entry at Gauss point g
@@ -616,4 +625,31 @@ def _efg_row_fill(gp_ptr, sup, phi, dphi, wq, lam, mu, rho, node_ptr, order, gp_
                     for b in range(3):
                         blocks[s, a, b] += w * (la * gi[a] * gj[b] + mu_g * gj[a] * gi[b])
                     blocks[s, a, a] += w * dot
-        mass[I] = m_I
+        mass[r] = m_I
+
+
+@njit(cache=True)
+def spliced_block_rows(old_ptr, old_idx, old_val, new_ptr, new_idx, new_val, parent_of, slot, new_of,
+                       indptr):  # pragma: no cover - compiled
+    """The values and columns of a (3n)-row CSR whose node I takes its 3 rows from the new rows (slot[I] >= 0:
+    rows 3 slot[I] + a of new_*) or from the old rows 3 parent_of[I] + a, old columns renumbered by node
+    (3 new_of[c // 3] + c % 3); ``indptr``: the result's row pointer (its lengths)."""
+    indices = np.empty(indptr[-1], np.int64)
+    data = np.empty(indptr[-1])
+    for I in range(parent_of.size):
+        for a in range(3):
+            k = indptr[3 * I + a]
+            if slot[I] >= 0:
+                r = 3 * slot[I] + a
+                for t in range(new_ptr[r], new_ptr[r + 1]):
+                    indices[k] = new_idx[t]
+                    data[k] = new_val[t]
+                    k += 1
+            else:
+                r = 3 * parent_of[I] + a
+                for t in range(old_ptr[r], old_ptr[r + 1]):
+                    c = old_idx[t]
+                    indices[k] = 3 * new_of[c // 3] + c % 3
+                    data[k] = old_val[t]
+                    k += 1
+    return indices, data

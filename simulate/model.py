@@ -9,6 +9,8 @@
     /mesh/level            (E,)   int8      size level: edge = 2**level * reference edge
     /mesh/node_grid_index  (N, 3) int32     integer lattice position of each node (finest level units)
     /mesh/reference_hex    (8, 3) float64   node offsets of a level-0 element (its shape, any orientation)
+    /mesh attrs voxel_level  int            the level of one cell of the source grid (0 unless elements were
+                                            refined below it: cutting.refine_below_voxel; 0 when absent)
     /materials             compound rows (name, label, E, nu, density)
     /constraints/{node, row_ptr, master, weight}   hanging-node rows u[node] = sum w u[master] (CSR)
     /domains/subdomain     (E,)   int32     sub-domain of each element (octree meshes)
@@ -51,6 +53,9 @@ class HexMesh:
     level: np.ndarray  #: (E,) int8 size level, edge = 2**level reference edges
     node_grid_index: np.ndarray  #: (N, 3) int32 lattice coordinates of nodes
     reference_hex: np.ndarray  #: (8, 3) float64 node offsets of one level-0 element
+    #: the level of one cell of the source grid (a voxel, or a block of mesh.coarsen^3): 0 unless elements were
+    #: refined below it (simulate.refinement.subdivided), so that "voxels" in a scene keep their size
+    voxel_level: int = 0
 
     @property
     def n_nodes(self) -> int:
@@ -160,6 +165,7 @@ def write_model(path: Path, model: Model) -> None:
         g.create_dataset("level", data=m.level.astype(np.int8))
         g.create_dataset("node_grid_index", data=m.node_grid_index.astype(np.int32))
         g.create_dataset("reference_hex", data=m.reference_hex.astype(np.float64))
+        g.attrs["voxel_level"] = int(m.voxel_level)
         rows = np.array([(x.name, x.label, x.E, x.nu, x.density) for x in model.materials], dtype=_MATERIAL_DTYPE)
         f.create_dataset("materials", data=rows)
         c = f.create_group("constraints")
@@ -184,6 +190,7 @@ def read_model(path: Path) -> Model:
             level=g["level"][()],
             node_grid_index=g["node_grid_index"][()],
             reference_hex=g["reference_hex"][()],
+            voxel_level=int(g.attrs.get("voxel_level", 0)),  # files written before the key: level 0 = voxel
         )
         mats = tuple(
             Material(

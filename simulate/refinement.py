@@ -79,6 +79,41 @@ def _lattice(mesh: HexMesh) -> _Lattice:
     return _Lattice(unit, lo // unit, size, pattern)
 
 
+#: the most levels below the voxel a mesh is subdivided by (each is 8x the cells of the refinement's lattice)
+MAX_BELOW_VOXEL = 3
+
+
+def subdivided(model: Model, k: int) -> Model:
+    """``model`` with its finest level ``k`` levels below its elements (scene key cutting.refine_below_voxel):
+    the same elements, nodes and fields, each element's level raised by k over a reference element 2**-k the
+    edge, the lattice 2**k as fine, and ``mesh.voxel_level`` raised by k. Every element's stiffness
+    (2**level K_ref, K_ref linear in the edge) and mass are unchanged, to rounding (1e-15 relative);
+    :func:`refine` can then split an element below the voxel size."""
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_BELOW_VOXEL:
+        raise ValueError(f"k: levels below the voxel, an integer 0..{MAX_BELOW_VOXEL}, got {k!r}")
+    mesh = model.mesh
+    if k == 0:
+        return model
+    grid = np.asarray(mesh.node_grid_index, np.int64) << k
+    if grid.size and int(grid.max()) > np.iinfo(np.int32).max:
+        raise RefinementError(f"the lattice {k} levels finer does not fit int32 node_grid_index")
+    level = np.asarray(mesh.level, np.int64) + k
+    new_mesh = dataclasses.replace(mesh, level=level.astype(np.int8), node_grid_index=grid.astype(np.int32),
+                                   reference_hex=np.ldexp(np.asarray(mesh.reference_hex, np.float64), -k),
+                                   voxel_level=int(mesh.voxel_level) + k)
+    return dataclasses.replace(model, mesh=new_mesh)
+
+
+def elements_in_cells(mesh: HexMesh, cells: np.ndarray) -> np.ndarray:
+    """(K,) int64 the elements covering at least one of ``cells`` (a bool grid over the mesh's cell lattice,
+    cell (i, j, k) the level-0 element at lattice cell (i, j, k); cells outside the mesh are ignored)."""
+    owner = _cell_owner(_lattice(mesh), np.asarray(mesh.level))
+    cells = np.asarray(cells, bool)
+    common = tuple(slice(0, min(a, b)) for a, b in zip(owner.shape, cells.shape, strict=True))
+    hit = owner[common][cells[common]]
+    return np.unique(hit[hit >= 0])
+
+
 def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
     """Leaf levels no coarser than ``allowed``, 2:1 balanced (octree.balanced_levels). A block within
     ``allowed`` lies inside one leaf of the mesh before, so being solid is its uniformity."""
@@ -180,7 +215,8 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
                               "level-0 elements of the refined one")
     uncut_mesh = HexMesh(nodes=np.zeros((used.size, 3)), hexes=hexes_uncut.astype(np.int32),
                          material=mesh.material[parent], label=mesh.label[parent], level=level,
-                         node_grid_index=(node_cells * lat.unit).astype(np.int32), reference_hex=mesh.reference_hex)
+                         node_grid_index=(node_cells * lat.unit).astype(np.int32), reference_hex=mesh.reference_hex,
+                         voxel_level=mesh.voxel_level)
     allowed_uncut = cutting.element_groups_per_node(Model(uncut_mesh, model.materials))
     cloning = cutting.clone_nodes(hexes_uncut, used.size, cutting.CutFaces(faces, is_cut, np.zeros(0, np.int64)))
     hexes = cloning.hexes.astype(np.int64)
@@ -212,7 +248,8 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
         first_child[kept] = at
         domains["boundary_elements"] = first_child[np.asarray(domains["boundary_elements"], np.int64)] \
             .astype(np.asarray(domains["boundary_elements"]).dtype)
-    refined = dataclasses.replace(model, mesh=new_mesh, constraints=constraints, domains=domains)
+    refined = dataclasses.replace(model, mesh=new_mesh, domains=domains,
+                                  constraints=cutting.constraints_of_copies(constraints, cloning.node_parent))
     return Refinement(refined, parent, transfer, node_source, elements,
                       cutting.allowed_groups_after(cloning, allowed_uncut),
                       np.sort(faces.elements[is_cut], axis=1).astype(np.int64))

@@ -18,7 +18,7 @@
                       copies, element_parent (E,) the element of topology k - 1 each element lies in (a cut
                       alone: the identity), cut_faces (F, 2) every face cut so far as its two elements,
                       material_id, label, level, subdomain (octree models), attrs step (the first step it holds),
-                      overlap_elements (a hybrid run's overlap, made anew on the cut model);
+                      overlap_elements (a hybrid run's overlap on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
                               find_ms, clone_ms, rebuild_ms, hierarchy_ms, preconditioner_ms

@@ -175,7 +175,8 @@ class Simulation:
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None,
                  *, cut_from: tuple[Simulation, np.ndarray] | None = None):
         """``cut_from``: (the simulation of the model before a cut, the cut's node parent map): the multigrid
-        hierarchy and the smoother's spectrum bound are patched from that one's (see :meth:`continued_after_cut`)."""
+        hierarchy, the smoother's spectrum bound and a hybrid run's meshless overlap are patched from that one's
+        (see :meth:`continued_after_cut`)."""
         self.settings = settings
         self.device = dev = wp.get_device(device or pick_device(settings.device))
         self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
@@ -313,7 +314,7 @@ class Simulation:
             if self._blocks64 is not None:
                 self.state.add("blocks32", "node", wp.mat33f)
             self.state.add("inv_diag32", "node", wp.vec3f)
-        self.coupling = self._build_coupling()
+        self.coupling = self._build_coupling(cut_from)
         if self.coupling is not None:  # the coupling's interface memory needs float64 responses
             self.precision_rung = len(PRECISION_RUNGS) - 1
         #: the state grew to other counts than the discretisation's (a cut's remap awaits its new operators)
@@ -377,18 +378,24 @@ class Simulation:
         return self
 
     # ----------------------------------------------------------------- helpers
-    def _build_coupling(self):
-        """The hybrid FEM/EFG coupling, when asked for and two sub-domains meet somewhere."""
+    def _build_coupling(self, cut_from=None):
+        """The hybrid FEM/EFG coupling, when asked for and two sub-domains meet somewhere; after a cut
+        (``cut_from``), its overlap updated locally from the one before where it can be (simulate.overlap)."""
         s = self.settings
+        self.overlap = None
         if s.coupling != "hybrid":
             return None
         from simulate.hybrid import HybridCoupling
-        from simulate.overlap import build_overlap, interface_nodes
+        from simulate.overlap import build_overlap, interface_nodes, updated_after_cut
 
         interface = interface_nodes(self.model)
         if not interface.any():
             return None  # homogeneous, or pieces that do not touch: no interface, no meshless layer
-        self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface)
+        before = cut_from[0].overlap if cut_from is not None else None
+        self.overlap = None if before is None else updated_after_cut(before, self.model, cut_from[1],
+                                                                     s.overlap_layers, interface)
+        if self.overlap is None:
+            self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface)
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
 

@@ -500,3 +500,40 @@ def test_a_blade_that_never_meets_the_object_is_named_in_a_warning(tmp_path):
     mesh_stage(scene, tmp_path / "out", log=lines.append)
     warnings = [ln for ln in lines if "warning" in ln]
     assert len(warnings) == 1 and "'far' never meets the object" in warnings[0], lines
+
+
+#: id: (the scene's cutting section, whether it has the scalpel, the key the error names, a piece of its message)
+BAD_CUTTING = {
+    "too many levels": ({"refine_below_voxel": 4}, True, "cutting.refine_below_voxel", "must be <= 3"),
+    "negative levels": ({"refine_below_voxel": -1}, True, "cutting.refine_below_voxel", "must be >= 0"),
+    "levels not an integer": ({"refine_below_voxel": 1.5}, True, "cutting.refine_below_voxel", "integer"),
+    "levels as text": ({"refine_below_voxel": "one"}, True, "cutting.refine_below_voxel", "integer"),
+    "no blades to refine for": ({"refine_below_voxel": 1}, False, "cutting.refine_below_voxel", "no blades"),
+    "unknown cutting key": ({"refine_below_voxels": 1}, True, "cutting.refine_below_voxels", "did you mean"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_CUTTING), ids=list(BAD_CUTTING))
+def test_a_bad_cutting_section_is_one_line_naming_the_key(case, tmp_path):
+    section, bladed, field, message = BAD_CUTTING[case]
+    data = copy.deepcopy(SCENE)
+    data["cutting"] = section
+    if bladed:
+        data["blades"] = [copy.deepcopy(SCALPEL)]
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    with pytest.raises(InputError) as info:
+        load_scene(path)
+    err = info.value
+    assert err.field == field and message in err.message, str(err)
+    assert "\n" not in str(err) and str(err).startswith(f"{path}: {field}: ")
+
+
+def test_the_scene_loads_the_cutting_section(tmp_path):
+    data = copy.deepcopy(SCENE)
+    data["cutting"] = {"refine_below_voxel": 2}
+    data["blades"] = [copy.deepcopy(SCALPEL)]
+    path = tmp_path / "scene.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    assert load_scene(path).cutting.refine_below_voxel == 2
+    assert load_scene(_write(tmp_path, [SCALPEL])).cutting.refine_below_voxel == 0

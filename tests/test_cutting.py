@@ -675,6 +675,16 @@ def test_a_static_cut_that_frees_a_piece_nothing_holds_is_refused_naming_it():
     assert run.model.mesh.n_nodes == model.mesh.n_nodes  # the cut was not taken
 
 
+#: the bar phantom's three materials, held at x-min under gravity (the pipeline cut scenes below)
+BAR_HELD_UNDER_GRAVITY = """materials:
+  1: {name: soft, E: 1.0e6, nu: 0.3, density: 1000.0}
+  2: {name: stiff, E: 3.0e7, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e6, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+"""
+
+
 def test_a_hybrid_cutting_run_marks_each_topologys_own_overlap(tmp_path):
     import h5py
     import meshio
@@ -685,13 +695,7 @@ def test_a_hybrid_cutting_run_marks_each_topologys_own_overlap(tmp_path):
     scene.write_text("""
 name: hybrid_cut
 volume: {phantom: bar, size: [20, 3, 3], spacing: [0.01, 0.01, 0.01]}
-materials:
-  1: {name: soft, E: 1.0e6, nu: 0.3, density: 1000.0}
-  2: {name: stiff, E: 3.0e7, nu: 0.3, density: 1000.0}
-  3: {name: medium, E: 5.0e6, nu: 0.3, density: 1000.0}
-boundary: {fixed: [{face: xmin}]}
-loads: {gravity: {acceleration: [0, 0, -9.81]}}
-blades:
+""" + BAR_HELD_UNDER_GRAVITY + """blades:
   - {name: cleaver, edge: [[0, -0.01, 0], [0, 0.03, 0]],
      keyframes: [{time: 0.0, position: [0.125, 0.0, 0.03]}, {time: 0.02, position: [0.125, 0.0, 0.005]}]}
 solver: {dt: 0.01, steps: 3, coupling: hybrid, corotational: false, precision: float64, device: cpu}
@@ -757,3 +761,96 @@ def test_a_run_that_refines_on_contact_writes_each_topology_and_resumes_to_the_s
     _assert_same_cutting_run(full, cut, ("hexes", "nodes", "origin", "refined", "cut_faces", "fields/displacement",
                                          "fields/velocity"),
                              ("step", "faces_cut", "nodes_cloned", "elements_refined", "elements"))
+
+
+BELOW_VOXEL_SCENE = """
+name: below_voxel
+volume: {phantom: bar, size: [16, 4, 4], spacing: [0.01, 0.01, 0.01]}
+""" + BAR_HELD_UNDER_GRAVITY + """cutting: {refine_below_voxel: 1}
+blades:
+  - {name: cleaver, edge: [[0, -0.01, 0], [0, 0.05, 0]],
+     keyframes: [{time: 0.0, position: [0.0608, 0.0, 0.05]}, {time: 0.02, position: [0.0608, 0.0, -0.02]}]}
+solver: {dt: 0.01, steps: 3, device: cpu, precision: float64}
+output: {every: 1, png: false}
+"""
+
+
+def test_a_run_below_the_voxel_cuts_on_the_finer_lattice_along_the_blade(tmp_path):
+    # cutting.refine_below_voxel: 1 splits the voxels along the cleaver's path in two each way when meshing;
+    # the cleaver 0.8 mm past a voxel centre then cuts the bar through on the half-voxel face nearest it
+    # (x = 6 cm; a voxel face would be 4.2 mm off), 8 x 8 faces, and the report says so
+    import json
+
+    import h5py
+
+    from pipeline.api import mesh_stage
+    from pipeline.cli import main
+    from pipeline.scene import load_scene
+    from simulate.model import read_model
+
+    scene = tmp_path / "below_voxel.yaml"
+    scene.write_text(BELOW_VOXEL_SCENE)
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 0
+    model = read_model(out / "model.h5")
+    fine = model.mesh.level == 0
+    assert model.mesh.voxel_level == 1 and fine.sum() == 3 * 16 * 8  # 3 voxel columns (the path, 1 each side)
+    assert np.all(model.mesh.level[~fine] == 1) and not ct.check_topology(model, ct.element_groups_per_node(model))
+    with h5py.File(out / "results.h5") as f:
+        last = f["topologies"][str(len(f["topologies"]))]
+        nodes, hexes, pairs = last["nodes"][()], last["hexes"][()], last["cut_faces"][()]
+        assert f["topology_events"]["elements_refined"][()].sum() == 0  # all of it refined ahead
+    x = nodes[hexes].mean(axis=1)[pairs].mean(axis=1)[:, 0]
+    assert pairs.shape[0] == 64 and np.allclose(x, 0.06, rtol=0, atol=1e-12)
+    report = json.loads((out / "report.json").read_text())
+    assert report["cutting"]["faces_cut"] == 64 and report["cutting"]["final_elements"] == model.mesh.n_elements
+    assert report["cutting"]["levels_below_voxel"] == 1
+    # the mesh stage depends on the key: at 0 the model is the voxel grid again
+    s = load_scene(scene)
+    mesh_stage(type(s)(**{**s.__dict__, "cutting": type(s.cutting)(0), "raw": {**s.raw, "cutting": {}}}), out)
+    assert read_model(out / "model.h5").mesh.voxel_level == 0
+
+
+@pytest.mark.parametrize("corner", [True, False])
+def test_a_cuts_local_meshless_update_is_the_overlap_built_anew(corner):
+    # a bar of two materials meeting at x = 7.5 cm; a slit y = 2.8 cm from x = 5 to 11 cm across the interface
+    # and its overlap, through the top 2 voxels of a 24 x 24 section (corner: the update redoes under half the
+    # overlap's rows and splices K) or the top 4 of an 8 x 8 one (most of it: K summed whole). Either way the
+    # locally updated overlap is the one built from scratch on the cut model: the same distances, shape
+    # functions, Gauss points, K and M
+    from simulate.overlap import build_overlap, updated_after_cut
+
+    n = 24 if corner else 8
+    labels = np.ones((16, n, n), np.int32)
+    labels[8:] = 2
+    model = _bar(labels=labels)
+    z0 = (n - 2.5) * H if corner else 3.5 * H
+    y0 = 0.028
+    tri = np.array([[[0.05, y0, z0], [0.11, y0, z0], [0.11, y0, 1.0]],
+                    [[0.05, y0, z0], [0.11, y0, 1.0], [0.05, y0, 1.0]]])
+    _, cloning, cut = _cut(model, tri)
+    before = build_overlap(model, 2)
+    local = updated_after_cut(before, cut, cloning.node_parent, 2)
+    anew = build_overlap(cut, 2)
+    assert local is not None and (local.seconds["rows_redone"] < local.n // 2) == corner
+    assert local.seconds["points_redone"] < anew.n
+    for name in ("elements", "nodes", "boundary", "interface", "m", "radius", "M", "hexes", "h"):
+        assert np.array_equal(getattr(local, name), getattr(anew, name)), name
+    for name in ("E", "K", "distances"):
+        a, b = getattr(local, name), getattr(anew, name)
+        assert a.shape == b.shape and a.nnz == b.nnz and abs(a - b).max() <= 1e-14 * abs(b).max(), name
+    for x, y in zip(local.gauss, anew.gauss, strict=True):
+        assert np.array_equal(x, y)
+
+
+def test_a_cut_that_changes_the_overlaps_elements_is_built_anew():
+    # a crack along the interface plane itself: the clones on one side are no interface nodes, so the overlap's
+    # rings (and its elements) change, and the local update declines
+    from simulate.overlap import build_overlap, updated_after_cut
+
+    labels = np.ones((8, 4, 4), np.int32)
+    labels[4:] = 2
+    model = _bar(labels=labels)
+    _, cloning, cut = _cut(model, _plane_x(0.035))
+    before = build_overlap(model, 2)
+    assert updated_after_cut(before, cut, cloning.node_parent, 2) is None

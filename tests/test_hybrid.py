@@ -64,7 +64,7 @@ def test_a_homogeneous_scene_builds_no_meshless_layer():
     bc = resolve(model.mesh, BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),)),
                  model.lumped_mass())
     sim = Simulation(model, bc, SolverSettings(**BASE, coupling="hybrid"), device="cpu")
-    assert sim.coupling is None and not hasattr(sim, "overlap")
+    assert sim.coupling is None and sim.overlap is None
 
 
 def test_sub_domains_that_do_not_touch_build_no_meshless_layer():
@@ -78,7 +78,7 @@ def test_sub_domains_that_do_not_touch_build_no_meshless_layer():
                                                              Constraint(Selection(face="xmax")))),
                  model.lumped_mass())
     sim = Simulation(model, bc, SolverSettings(**BASE, coupling="hybrid"), device="cpu")
-    assert sim.coupling is None and not hasattr(sim, "overlap")
+    assert sim.coupling is None and sim.overlap is None
 
 
 def _dynamic_bar(contrast: float, corotational: bool):

@@ -210,3 +210,126 @@ def test_a_mesh_off_the_lattice_is_refused():
     bad = dataclasses.replace(model, mesh=dataclasses.replace(model.mesh, node_grid_index=grid))
     with pytest.raises(rf.RefinementError, match="lattice"):
         rf.refine(bad, [0])
+
+
+# ------------------------------------------------------------------------- below the voxel (refine_below_voxel)
+def _voxel_bar(shape=(16, 4, 4)) -> Model:
+    from simulate.voxel_mesh import voxel_hex_mesh
+
+    lab = np.ones(shape, np.int32)
+    lab[shape[0] // 2:] = 2
+    return Model(voxel_hex_mesh(lab, np.full(3, H), np.zeros(3), np.eye(3), {1: 0, 2: 1}), MATERIALS)
+
+
+def _cut_at_the_first_step(model: Model, plane: np.ndarray, held: str, steps: int):
+    """A dynamic run (float64, multigrid) of ``model`` held at face ``held`` under gravity, ``plane`` swept at
+    its first step, after ``steps`` steps (each converged)."""
+    from simulate.cut_stepper import CuttingStepper
+
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face=held)),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=steps, tolerance=1e-10, precision="float64",
+                              preconditioner="multigrid")
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    for _ in range(steps):
+        assert run.step().converged
+    return run
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_a_subdivided_model_is_the_same_body_and_solves_the_same(k):
+    # levels + k over a reference element 2**-k the edge: K = 2**level K_ref (K_ref linear in the edge) and the
+    # masses are the same to rounding, a face band of `within` voxels selects the same nodes, and a static solve
+    # gives the same displacement
+    model = _octree(shape=(8, 8, 8), split=4, max_level=2)
+    fine = rf.subdivided(model, k)
+    assert np.array_equal(fine.mesh.level, model.mesh.level + k) and fine.mesh.voxel_level == k
+    assert np.array_equal(fine.mesh.node_grid_index, model.mesh.node_grid_index * 2**k)
+    assert np.allclose(fine.lumped_mass(), model.lumped_mass(), rtol=1e-14, atol=0)
+    stiffness = model.reference_stiffness()[:, None] * model.mesh.scale[None, :, None, None, None, None]
+    fine_stiffness = fine.reference_stiffness()[:, None] * fine.mesh.scale[None, :, None, None, None, None]
+    assert np.allclose(fine_stiffness, stiffness, rtol=0, atol=1e-14 * np.abs(stiffness).max())
+    band = Selection(face="xmax", within=1.5)
+    picked = band.node_mask(model.mesh)
+    assert np.array_equal(band.node_mask(fine.mesh), picked) and picked.sum() > 81  # more than the face's nodes
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="static", steps=1, tolerance=1e-12, precision="float64",
+                              preconditioner="multigrid")
+    u = []
+    for m in (model, fine):
+        sim = Simulation(m, resolve(m.mesh, bc, m.lumped_mass()), settings, device="cpu")
+        assert sim.step().converged
+        u.append(sim.displacement())
+    assert np.abs(u[1] - u[0]).max() <= 1e-9 * np.abs(u[0]).max()
+
+
+@pytest.mark.parametrize("k", [0, 1, 2])
+def test_a_cut_below_the_voxel_lies_within_half_its_finest_edge_of_the_blade(k):
+    # a voxel bar (16 x 4 x 4, held at x-min) cut through by a plane 0.8 mm past a voxel centre: the crack is
+    # the plane of element faces nearest the blade on the lattice 2**-k a voxel, so within half its edge
+    # (4.2 / 0.8 / 0.8 mm off for k = 0 / 1 / 2), the whole section cut, each node of it cloned once
+    model = _voxel_bar()
+    fine = rf.subdivided(model, k)
+    x_blade = 6 * H + 0.0008  # voxel centres at i * H, faces halfway
+    plane = _quad([x_blade, -1, -1], [x_blade, 1, -1], [x_blade, 1, 1], [x_blade, -1, 1])
+    run = _cut_at_the_first_step(fine, plane, "xmin", 3)
+    (event,) = run.events
+    n = 4 * 2**k  # elements across the section
+    assert event.faces_cut == n * n and event.nodes_cloned == (n + 1) ** 2
+    assert (event.elements_refined > 0) == (k > 0)
+    x_faces = ct.element_centres(run.model.mesh)[run.cut_faces].mean(axis=1)[:, 0]
+    h = H / 2**k
+    nearest = -H / 2 + h * np.rint((x_blade + H / 2) / h)  # the lattice's face planes lie at -H/2 + j h
+    assert np.ptp(x_faces) < 1e-12 and abs(x_faces[0] - nearest) < 1e-12 and abs(nearest - x_blade) <= h / 2
+    assert ct.check_topology(run.model, run.allowed_groups, ct.label_masses(model)) == [] and _pieces(run.model) == 2
+
+
+def test_subdividing_refuses_levels_it_does_not_make():
+    model = _voxel_bar()
+    for bad in (-1, rf.MAX_BELOW_VOXEL + 1, 1.5, True):
+        with pytest.raises(ValueError, match="levels below the voxel"):
+            rf.subdivided(model, bad)
+    assert rf.subdivided(model, 0) is model
+
+
+def test_elements_in_cells_are_those_covering_a_marked_cell():
+    model = _octree(shape=(8, 8, 8), split=4, max_level=2)
+    lat = rf._lattice(model.mesh)
+    cells = np.zeros((10, 10, 10), bool)  # larger than the mesh: the cells outside are ignored
+    cells[3, 3, 3] = cells[9, 9, 9] = True
+    hit = rf.elements_in_cells(model.mesh, cells)
+    inside = np.all((lat.origin <= 3) & (3 < lat.origin + lat.size[:, None]), axis=1)
+    assert np.array_equal(hit, np.flatnonzero(inside)) and hit.size == 1
+
+
+def test_the_copies_of_a_hanging_node_a_partial_cut_separates_stay_on_their_coarse_face():
+    # a cut into the upper half of a two-material octree, through its coarse interior: the crack's front meets
+    # the faces of coarse elements, and the nodes hanging on them are cloned. Both copies are glued to the same
+    # coarse face, so each takes its original's constraint row; the validator says so, and the displacement
+    # keeps every copy on its face. Without those rows the validator names the free copies.
+    import dataclasses
+
+    from simulate.model import Constraints
+
+    model = _octree((16, 16, 16), split=8, max_level=2)
+    lo, hi = model.mesh.nodes.min(axis=0), model.mesh.nodes.max(axis=0)
+    x, y, z = lo[0] + 7.52 * H, 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])
+    plane = _quad([x, lo[1] - 1, z], [x, y, z], [x, y, hi[2] + 1], [x, lo[1] - 1, hi[2] + 1])
+    run = _cut_at_the_first_step(model, plane, "zmin", 2)
+    cut = run.model
+    c = cut.constraints
+    _, point, copies = np.unique(cut.mesh.node_grid_index, axis=0, return_inverse=True, return_counts=True)
+    point = point.reshape(-1)
+    hanging_copies = np.flatnonzero((copies[point] > 1) & np.isin(np.arange(cut.mesh.n_nodes), c.node))
+    assert run.events[0].elements_refined > 0 and hanging_copies.size > 0
+    last = np.array([np.flatnonzero(point == point[i]).max() for i in hanging_copies])  # one copy of each
+    assert run.check() == []
+    u = run.simulation.displacement()
+    assert np.abs(c.matrix(cut.mesh.n_nodes) @ u - u).max() <= 1e-12 * np.abs(u).max()
+    keep = ~np.isin(c.node, last)
+    counts = np.diff(c.row_ptr)
+    rows = np.repeat(keep, counts)
+    stripped = Constraints(c.node[keep], np.concatenate([[0], np.cumsum(counts[keep])]).astype(np.int32),
+                           c.master[rows], c.weight[rows])
+    problems = ct.check_topology(dataclasses.replace(cut, constraints=stripped), run.allowed_groups)
+    assert any("hanging and free copies" in p for p in problems), problems

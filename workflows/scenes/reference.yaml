@@ -69,6 +69,9 @@ blades:                              # example (no default: no blade): scripted 
     depth: 0.015                     # only the first 0.015 m of the edge from the tip cuts (default: all of it)
     start: 0.0                       # active from (default: the first keyframe's time) ...
     end: 0.6                         # ... until (default: the last keyframe's time); the pose is held outside them
+cutting:
+  refine_below_voxel: 0              # 0-3: cut on faces 2^-k a voxel apart (elements along the blades split below
+                                     # the voxel; needs blades); 0 cuts voxel faces
 initial:
   velocity: [0.0, 0.0, 0.0]
 solver:
