@@ -92,7 +92,7 @@ def _cut_update(args, argv, mats) -> int:
         found = cutting.find_cut(model.mesh, np.array([[a, b, c], [a, c, d]]))
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
         cut = cutting.cut_model(model, cloning)
-        before = build_overlap(model, 2)
+        before = build_overlap(model, 2, for_cuts=True)
         local_s, anew_s = [], []
         for _ in range(3):
             t = time.perf_counter()

@@ -51,7 +51,7 @@ class Overlap:
     M: np.ndarray | None
     supports_per_point: float  #: mean number of sampling points supporting a Gauss point
     seconds: dict  #: build times: distances, shape functions, assembly
-    # what a cut's local update (updated_after_cut) starts from; None where the overlap was made without K
+    # what a cut's local update (updated_after_cut) starts from; None unless built for cuts (build_overlap)
     hexes: np.ndarray | None = None  #: (B, 8) its elements over the local node ids
     h: np.ndarray | None = None  #: (n,) each sampling point's element size (the largest of its elements)
     distances: sparse.csr_matrix | None = None  #: (n, n) D[J, I]: material distance from point I to node J
@@ -103,9 +103,10 @@ def overlap_elements(model: Model, layers: int, interface: np.ndarray | None = N
 
 
 def build_overlap(model: Model, layers: int = 2, assemble: bool = True,
-                  interface: np.ndarray | None = None) -> Overlap:
+                  interface: np.ndarray | None = None, for_cuts: bool = False) -> Overlap:
     """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large
-    overlaps); ``interface``: interface_nodes(model), when the caller has it."""
+    overlaps); ``interface``: interface_nodes(model), when the caller has it; ``for_cuts``: also keep what
+    :func:`updated_after_cut` starts from (the distances and Gauss-point data: as much memory again as K)."""
     t0 = time.perf_counter()
     interface_all = interface_nodes(model) if interface is None else interface
     elems = overlap_elements(model, layers, interface_all)
@@ -129,7 +130,8 @@ def build_overlap(model: Model, layers: int = 2, assemble: bool = True,
                    interface=lay.interface, m=lay.m, radius=lay.radius, E=Emat, K=K, M=Mv,
                    supports_per_point=int(gauss[0][-1]) / (8 * len(elems)),
                    seconds={"distances": t1 - t0, "shape_functions": t2 - t1, "assembly": t3 - t2},
-                   **({"hexes": hexes, "h": lay.h_node, "distances": D, "gauss": gauss} if assemble else {}))
+                   **({"hexes": hexes, "h": lay.h_node, "distances": D, "gauss": gauss} if assemble and for_cuts
+                      else {}))
 
 
 @dataclass(frozen=True, eq=False)
@@ -193,8 +195,9 @@ def updated_after_cut(previous: Overlap, model: Model, node_parent: np.ndarray, 
                       interface: np.ndarray | None = None) -> Overlap | None:
     """The overlap of the cut ``model`` from ``previous``, the overlap of the model before the cut, changed
     locally (see the module's docstring); ``node_parent`` (N_new,): the node each node copies (the identity over
-    the old ones). None where the cut changed which elements form the overlap (a crack along an interface can):
-    the caller builds it anew."""
+    the old ones). None where the cut changed which elements form the overlap (a crack along an interface, or one
+    that parts an outer ring's elements from the inner ring's nodes), or where ``previous`` was built without the
+    update's state (build_overlap(for_cuts=False)): the caller builds it anew."""
     t0 = time.perf_counter()
     if previous.distances is None or previous.gauss is None or previous.K is None:
         return None

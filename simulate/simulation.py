@@ -394,8 +394,9 @@ class Simulation:
         before = cut_from[0].overlap if cut_from is not None else None
         self.overlap = None if before is None else updated_after_cut(before, self.model, cut_from[1],
                                                                      s.overlap_layers, interface)
-        if self.overlap is None:
-            self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface)
+        if self.overlap is None:  # a run's first overlap keeps no update state: only a cutting run needs it
+            self.overlap = build_overlap(self.model, s.overlap_layers, interface=interface,
+                                         for_cuts=cut_from is not None)
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
 

@@ -829,9 +829,9 @@ def test_a_cuts_local_meshless_update_is_the_overlap_built_anew(corner):
     tri = np.array([[[0.05, y0, z0], [0.11, y0, z0], [0.11, y0, 1.0]],
                     [[0.05, y0, z0], [0.11, y0, 1.0], [0.05, y0, 1.0]]])
     _, cloning, cut = _cut(model, tri)
-    before = build_overlap(model, 2)
+    before = build_overlap(model, 2, for_cuts=True)
     local = updated_after_cut(before, cut, cloning.node_parent, 2)
-    anew = build_overlap(cut, 2)
+    anew = build_overlap(cut, 2, for_cuts=True)
     assert local is not None and (local.seconds["rows_redone"] < local.n // 2) == corner
     assert local.seconds["points_redone"] < anew.n
     for name in ("elements", "nodes", "boundary", "interface", "m", "radius", "M", "hexes", "h"):
@@ -852,5 +852,37 @@ def test_a_cut_that_changes_the_overlaps_elements_is_built_anew():
     labels[4:] = 2
     model = _bar(labels=labels)
     _, cloning, cut = _cut(model, _plane_x(0.035))
-    before = build_overlap(model, 2)
+    before = build_overlap(model, 2, for_cuts=True)
     assert updated_after_cut(before, cut, cloning.node_parent, 2) is None
+
+
+def test_a_hybrid_runs_later_cuts_update_its_overlap_locally():
+    # the first cut builds the overlap anew, keeping what the second one updates from; after the second, the
+    # run's overlap is the local update (it says how many points it redid) and equals the overlap built anew
+    from simulate.cut_stepper import CuttingStepper
+    from simulate.overlap import build_overlap
+
+    labels = np.ones((8, 6, 6), np.int32)
+    labels[4:] = 2
+    model = _bar(labels=labels)
+    def slit(y0):  # a slit y = y0 from x = 0.5 to 6.5 cm (across the interface at 3.5 cm), the top 2 voxels deep
+        a, b, c, d = [0.005, y0, 0.035], [0.065, y0, 0.035], [0.065, y0, 1.0], [0.005, y0, 1.0]
+        return np.array([[a, b, c], [a, c, d]])
+
+    first, second = slit(0.015), slit(0.035)
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", dt=0.01, steps=3, tolerance=1e-10, precision="float64",
+                              coupling="hybrid", corotational=False)
+    sweeps = {0: first, 1: second}
+    run = CuttingStepper(model, bc, settings,
+                         lambda t0, t1: sweeps.get(int(round(t0 / 0.01)), np.zeros((0, 3, 3))), device="cpu")
+    for _ in range(3):
+        assert run.step().converged
+        assert run.check() == []
+    assert len(run.events) == 2
+    local = run.simulation.overlap
+    assert "points_redone" in local.seconds
+    anew = build_overlap(run.model, 2)
+    assert np.array_equal(local.nodes, anew.nodes) and np.array_equal(local.M, anew.M)
+    assert abs(local.K - anew.K).max() <= 1e-14 * abs(anew.K).max()
+    assert abs(local.E - anew.E).max() <= 1e-14
