@@ -29,7 +29,7 @@ CHECKER = ROOT / "tests" / "paraview" / "check_outputs.py"
 PVPYTHON = shutil.which("pvpython")
 REQUIRED = os.environ.get("HEXCUT_REQUIRE_PARAVIEW") == "1"
 #: scene -> (steps, every): short, but the cut bar reaches its cuts (t = 0.1 .. 0.2 s)
-RUNS = {"steak": (10, 5), "steak_octree": (10, 5), "bar": (10, 5), "bar_cut": (25, 5)}
+RUNS = {"steak": (10, 5), "steak_octree": (10, 5), "bar": (10, 5), "bar_cut": (25, 5), "bar_cut_fine": (25, 5)}
 #: --source -> (the file in post/, the ParaView reader that opens it)
 SOURCES = {"pvd": ("results.pvd", "PVDReader"), "xdmf": ("results.xdmf", "Xdmf3ReaderS"),
            "xdmf2": ("results.xdmf2", "XDMFReader")}
@@ -129,10 +129,12 @@ def test_paraview_reads_every_time_step_as_results_h5_has_it(paraview_runs, name
 
 
 @needs_paraview
-def test_paraview_reads_the_cut_runs_topology_changes(paraview_runs):
-    """Not only the fields: the cut bar's node count grows at its cuts, in every reader."""
+@pytest.mark.parametrize("name", ["bar_cut", "bar_cut_fine"])
+def test_paraview_reads_the_cut_runs_topology_changes(paraview_runs, name):
+    """Not only the fields: a cut bar's node count grows at its cuts, in every reader (bar_cut_fine: on the
+    quarter-voxel lattice, refined below the voxel when meshing)."""
     base, runs, read = paraview_runs
-    counts = {s: [step["points"] for step in read[str(runs["bar_cut"] / "post" / f)]["steps"]]
+    counts = {s: [step["points"] for step in read[str(runs[name] / "post" / f)]["steps"]]
               for s, (f, _) in SOURCES.items()}
     assert len({tuple(c) for c in counts.values()}) == 1, counts
     assert counts["pvd"][-1] > counts["pvd"][0], counts
