@@ -227,6 +227,12 @@ def mesh_stage(scene: Scene, out_dir: Path, force: bool = False, log: Log = prin
     return target
 
 
+def _block_grid(vol: Volume, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(origin, spacing) of the grid of ``vol``'s blocks of k^3 voxels (mesh.coarsen): block (0, 0, 0)'s centre
+    and the block's edges."""
+    return vol.origin + vol.direction @ (0.5 * (k - 1) * vol.spacing), vol.spacing * k
+
+
 #: voxels on each side of a blade's path split below the voxel ahead (cutting.refine_below_voxel, with
 #: mesh.blade_refinement: ahead; the rest of the way is split on contact)
 BELOW_VOXEL_MARGIN_VOXELS = 1
@@ -241,13 +247,11 @@ def _below_voxel(scene: Scene, vol: Volume, model, log: Log):
     k = scene.cutting.refine_below_voxel
     along = np.zeros(0, np.int64)
     if scene.mesh.blade_refinement == "ahead":
-        c = scene.mesh.coarsen  # the cells are the mesh's blocks of c^3 voxels
-        shape = tuple(-(-n // c) for n in vol.labels.shape)
-        origin = vol.origin + vol.direction @ (0.5 * (c - 1) * vol.spacing)
+        shape = tuple(-(-n // scene.mesh.coarsen) for n in vol.labels.shape)  # the mesh's cells: blocks of voxels
+        origin, spacing = _block_grid(vol, scene.mesh.coarsen)
         path = np.zeros(shape, bool)
         for blade in scene.blades:
-            path |= swept_voxels(blade, shape, origin, vol.spacing * c, vol.direction,
-                                 margin=BELOW_VOXEL_MARGIN_VOXELS)
+            path |= swept_voxels(blade, shape, origin, spacing, vol.direction, margin=BELOW_VOXEL_MARGIN_VOXELS)
         along = elements_in_cells(model.mesh, path)
     fine = subdivided(model, k)
     if along.size:
@@ -272,8 +276,7 @@ def _octree_mesh(scene: Scene, vol: Volume, label_to_material: dict, log: Log):
     k = scene.mesh.coarsen
     void_fill = min(scene.void_labels) if scene.void_labels else -1
     labels = block_majority_labels(vol.labels, k, void_fill)
-    spacing = vol.spacing * k
-    origin = vol.origin + vol.direction @ (0.5 * (k - 1) * vol.spacing)  # centre of block (0, 0, 0)
+    origin, spacing = _block_grid(vol, k)
     if not np.any(~np.isin(labels, list(scene.void_labels))):  # a thin object coarsened away
         raise InputError(scene.path, "mesh.coarsen", f"no solid voxels: every voxel is void after coarsening "
                          f"{tuple(vol.labels.shape)} voxels by {k} (blocks take their majority label)")

@@ -30,6 +30,7 @@ from scipy.sparse import csgraph
 
 from simulate import hex8
 from simulate.boundary import HEX_FACES
+from simulate.index_ranges import concatenated_ranges
 from simulate.model import Constraints, HexMesh, Model
 
 
@@ -282,7 +283,7 @@ def constraints_of_copies(constraints: Constraints, origin: np.ndarray) -> Const
         return constraints
     rows = row_of[origin[copies]]
     start, count = constraints.row_ptr[rows].astype(np.int64), np.diff(constraints.row_ptr)[rows].astype(np.int64)
-    at = np.repeat(start, count) + (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count))
+    at = concatenated_ranges(start, count)
     return Constraints(node=np.concatenate([constraints.node, copies]).astype(np.int32),
                        row_ptr=np.concatenate([constraints.row_ptr, constraints.row_ptr[-1] + np.cumsum(count)])
                        .astype(np.int32),
@@ -366,8 +367,7 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
             problems.append("hanging-node rows do not sum to 1")
         # the copies of one lattice point are all hanging or none (a copy left free would open the coarse face)
         grid = np.asarray(mesh.node_grid_index, np.int64)
-        _, point = np.unique(grid, axis=0, return_inverse=True)
-        point = point.reshape(-1)
+        _, point = np.unique(np.ravel_multi_index(grid.T, grid.max(axis=0) + 1), return_inverse=True)
         hanging = np.zeros(mesh.n_nodes, bool)
         hanging[c.node[c.node < mesh.n_nodes]] = True
         some = np.bincount(point, hanging, minlength=point.max() + 1)

@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from simulate.index_ranges import concatenated_ranges
 from simulate.kernels.elastic import NodeIncidence, elastic_kernels, mixed_kernels
 from simulate.kernels.precision import rotations_to_single, scaled_to_single
 from simulate.model import Constraints
@@ -199,7 +200,7 @@ def constrained_diagonal_terms(hexes: np.ndarray, constraints: Constraints, n_no
     counts = np.diff(C.indptr)[nodes]
     starts = C.indptr[nodes]
     entry = np.repeat(np.arange(nodes.size), counts)  # one per (corner, master of its row)
-    pos = starts[entry] + (np.arange(entry.size) - np.repeat(np.cumsum(counts) - counts, counts))
+    pos = concatenated_ranges(starts, counts)
     e_of = elements[entry // 8]
     corner = entry % 8
     master = C.indices[pos].astype(np.int64)

@@ -31,6 +31,7 @@ from scipy import sparse
 
 from simulate import hex8, meshless
 from simulate.cutting import shared_faces
+from simulate.index_ranges import concatenated_ranges
 from simulate.model import Model
 
 #: Support radius in units of (material distance / local element size): 2.2 gives every point of a
@@ -293,7 +294,7 @@ def _gauss_of(gauss: tuple, elements: np.ndarray) -> tuple:
     gp_ptr, support, phi, dphi = gauss
     gps = (8 * elements[:, None] + np.arange(8)[None]).reshape(-1)
     counts = gp_ptr[gps + 1] - gp_ptr[gps]
-    at = np.repeat(gp_ptr[gps], counts) + (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts))
+    at = concatenated_ranges(gp_ptr[gps], counts)
     return np.concatenate([[0], np.cumsum(counts)]).astype(gp_ptr.dtype), support[at], phi[at], dphi[at]
 
 
@@ -314,7 +315,7 @@ def _spliced(old: tuple, fresh: tuple, changed: np.ndarray, new_of: np.ndarray, 
             (same, _gauss_of(old, same), True), (changed, fresh, False)):
         gps = (8 * ids[:, None] + np.arange(8)[None]).reshape(-1)
         cnt = np.diff(p)
-        at = np.repeat(ptr[gps], cnt) + (np.arange(cnt.sum()) - np.repeat(p[:-1], cnt))
+        at = concatenated_ranges(ptr[gps], cnt)
         out_support[at] = new_of[s] if renumber else s
         out_phi[at] = f
         out_dphi[at] = df
