@@ -5,7 +5,8 @@ import pytest
 import warp as wp
 
 from conftest import test_devices
-from simulate.kernels.pcg import JacobiPCG, inner_product
+from simulate.kernels import pcg as pcg_module
+from simulate.kernels.pcg import PCG, JacobiPCG, inner_product
 
 
 def _spd_system(rng, n):
@@ -59,3 +60,42 @@ def test_zero_rhs_returns_zero_without_iterating():
     res = pcg.solve(lambda p, out: out.assign(p), wp.array(np.ones((n, 3), np.float32), dtype=wp.vec3),
                     wp.zeros(n, dtype=wp.vec3), x, 1e-6, 100)
     assert res.iterations == 0 and np.all(x.numpy() == 0.0)
+
+
+def _mixed_solve(eps: float, rng):
+    """A float32 operator S A S off the float64 one A by eps (S = 1 +- eps), solved by solve_reliable to 1e-8."""
+    n = 300
+    m = 3 * n
+    B = rng.normal(size=(m, m)) * (rng.random((m, m)) < 0.05)
+    A = B @ B.T + np.diag(rng.uniform(0.01, 100.0, size=m))
+    S = np.diag(1.0 + eps * rng.uniform(-1.0, 1.0, m))
+    A32 = S @ A @ S
+    b = rng.normal(size=m)
+    vec64 = lambda a: wp.array(np.asarray(a, np.float64).reshape(n, 3), dtype=wp.vec3d, device="cpu")  # noqa: E731
+    vec32 = lambda a: wp.array(np.asarray(a, np.float32).reshape(n, 3), dtype=wp.vec3, device="cpu")  # noqa: E731
+
+    def apply32(x, out):
+        out.assign(vec32(A32 @ x.numpy().reshape(-1).astype(np.float64)))
+
+    def residual(y, out):
+        out.assign(vec64(b - A @ y.numpy().reshape(-1)))
+
+    y, r = vec64(np.zeros(m)), vec64(np.zeros(m))
+    res = PCG(n, wp.float32, "cpu").solve_reliable(apply32, vec32(1.0 / np.diag(A)), residual, y, r,
+                                                   float(np.linalg.norm(b)), 1e-8, 2000)
+    return res, np.linalg.norm(b - A @ y.numpy().reshape(-1)) / np.linalg.norm(b)
+
+
+def test_a_stalled_mixed_precision_update_restarts_the_directions(monkeypatch):
+    # each reliable update replaces the float32 residual by a true one that differs by more than rounding here,
+    # and the direction kept can stall CG. Measured (seed 123): at eps 0.03 kept directions break down after
+    # 195 iterations at 9.3e-4; with the stall restart the solve converges in 72 (2 restarts). At eps 0.01 no
+    # update stalls, and both are the same 34 iterations.
+    restarted, rel = _mixed_solve(0.03, np.random.default_rng(123))
+    assert restarted.converged and rel <= 1e-8 and restarted.restarts > 0
+    healthy, _ = _mixed_solve(0.01, np.random.default_rng(123))
+    monkeypatch.setattr(pcg_module, "_STALL_FACTOR", 1e9)  # never stalls: the directions always kept
+    kept, rel_kept = _mixed_solve(0.03, np.random.default_rng(123))
+    assert kept.restarts == 0 and not kept.converged and rel_kept > 1e3 * rel
+    kept_healthy, _ = _mixed_solve(0.01, np.random.default_rng(123))
+    assert healthy.restarts == 0 and healthy.iterations == kept_healthy.iterations and healthy.converged

@@ -29,6 +29,13 @@ from simulate.kernels.precision import add_scaled_single, scaled_to_single
 
 # slots of the scalar state array; _FLAG: 0 running, 1 breakdown (p.Ap <= 0 or not finite), 2 non-finite residual
 _RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB, _FLAG = 0, 1, 2, 3, 4, 5, 6
+#: mixed precision (solve_reliable): an update that takes more than _STALL_FACTOR times the most iterations an
+#: update of the solve took before (and at least _STALL_MIN) has stalled; it is taken where it got to and CG
+#: starts its directions anew from the true residual. Chosen on measurements (benchmarks/RESULTS.md): float32
+#: steak_cut with the crack-adapted transfer once took 7 iterations for its first update and 150-190 for each
+#: of the next (889 in the step); the hard cases' top-skin stiff layer 143 -> 31 iterations, nu 0.499
+#: 148 -> 135; (2, 8) cost the MNI152 octree 950 -> 1203, (2, 16) nothing.
+_STALL_FACTOR, _STALL_MIN = 2, 16
 _STATE_SIZE = 8
 
 #: why a solve stopped; only "converged" is a success
@@ -130,6 +137,7 @@ class PcgResult:
     iterations: int
     relative_residual: float  #: |r| / |b| of the recursively updated residual
     reason: str = CONVERGED  #: one of REASONS
+    restarts: int = 0  #: mixed precision: updates after which the search directions started anew (a stall)
 
     @property
     def converged(self) -> bool:
@@ -294,7 +302,11 @@ class PCG:
         recursive residual fell by ``delta`` since the last true one, the correction moves into ``y``, the
         residual is recomputed in float64 and replaces the float32 one, and the iteration goes on with its
         search direction, so it keeps its Krylov progress instead of restarting. Convergence is decided on
-        the float64 residual, |b - A y| <= tol * b_norm. Stops with STAGNATION when ``stall_updates``
+        the float64 residual, |b - A y| <= tol * b_norm. An update that stalls (far more iterations than the
+        solve's updates took so far: _STALL_FACTOR) is taken where it got to, and the search directions start
+        anew from the true residual: the float32 products of smooth corrections cancel to a few digits, the
+        replaced residual then differs from the recursive one, and the direction kept can leave CG converging
+        linearly (counted in ``restarts``). Stops with STAGNATION when ``stall_updates``
         updates in a row did not halve the true residual (float32 cannot resolve the operator there) or
         an update would raise it (then it is not taken), and with BREAKDOWN on p.Ap <= 0 or a float32
         residual 1e6x above the last true one; ``y`` then holds the best solution reached."""
@@ -324,13 +336,16 @@ class PCG:
         target_sq = (tol * b_norm / scale) ** 2  # the float32 residual below which an update is due anyway
         self.state[_FLAG : _FLAG + 1].zero_()
         self.counter.zero_()
-        it, stalls, reason = 0, 0, ITERATION_CAP
+        it, stalls, restarts, reason = 0, 0, 0, ITERATION_CAP
+        longest = 0  # the most iterations an update took so far
         true_sq = float(self.state.numpy()[_RR])  # the last true residual, squared, in the scaled units
         while it < maxiter:
             # iterate until the float32 residual fell by delta since the last true one (or reached the target)
             atol_sq = max(delta * delta * true_sq, target_sq)
             self.state[_ATOL_SQ : _ATOL_SQ + 1].fill_(atol_sq)
             self.prev_rr.assign(self.state[_RR : _RR + 1])
+            start, stalled = it, False
+            limit = max(_STALL_MIN, _STALL_FACTOR * longest) if longest else maxiter
             while it < maxiter:
                 count = min(self.check_every, maxiter - it)
                 self._advance(apply, precond, x, count, replay=it > 0)
@@ -338,6 +353,11 @@ class PCG:
                 state = self.state.numpy()
                 if state[_FLAG] != 0.0 or not state[_RR] <= _GROWTH * true_sq or state[_RR] <= atol_sq:
                     break
+                if it - start >= limit:
+                    stalled = True
+                    break
+            if not stalled:
+                longest = max(longest, it - start)
             state = self.state.numpy()
             flag = float(state[_FLAG])
             if flag != 0.0 or not state[_RR] <= _GROWTH * true_sq:
@@ -363,10 +383,13 @@ class PCG:
                 break
             scaled_to_single(r_high, 1.0 / scale, self.r)
             precond.apply(self.r, self.z)
+            if stalled:  # CG lost its way: start its directions anew from the true residual
+                wp.copy(self.p, self.z)
+                restarts += 1
             self._inner(self.r, self.z, _RZ)
             self._inner(self.r, self.r, _RR)
             true_sq = float(self.state.numpy()[_RR])
-        return PcgResult(int(self.counter.numpy()[0]), r_norm / b_norm, reason)
+        return PcgResult(int(self.counter.numpy()[0]), r_norm / b_norm, reason, restarts)
 
 
 @wp.kernel(module="unique", enable_backward=False)
