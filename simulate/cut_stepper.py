@@ -204,10 +204,12 @@ class CuttingStepper:
             self.allowed_groups = cutting.allowed_groups_after(cloning, refined.allowed_groups)
             self.origin = _kept(self.origin, refined.node_source)[parent]
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
+        # the next sweep's shared faces belong to the update: from the old ones where only clones changed them
+        self._faces = cutting.shared_faces(cut.mesh.hexes) if refined is not None else \
+            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes)
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces
-        self._faces = cutting.shared_faces(cut.mesh.hexes)
         self._coarse_pairs = coarse_pairs  # a cut keeps the elements and their lattice cells
         setup = self.simulation.setup_ms
         event = TopologyEvent(sim.step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,

@@ -29,7 +29,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simulate import hex8
-from simulate.boundary import HEX_FACES
+from simulate.boundary import HEX_FACES, sorted_quads
 from simulate.index_ranges import concatenated_ranges
 from simulate.model import Constraints, HexMesh, Model
 
@@ -48,24 +48,39 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     """Every face two elements share (identical node quads); faces of more than two elements are reported."""
     hexes = np.asarray(hexes, np.int64)
     quads = hexes[:, HEX_FACES].reshape(-1, 4)  # (6E, 4) element-major
-    key = np.sort(quads, axis=1)
-    order = np.lexsort(key.T[::-1])
-    k = key[order]
-    same = np.all(k[1:] == k[:-1], axis=1)
+    order, same = sorted_quads(quads)
     # runs of equal quads: length 2 is a shared face; 3 or more is a broken mesh
     starts = np.flatnonzero(np.concatenate([[True], ~same]))
-    lengths = np.diff(np.concatenate([starts, [k.shape[0]]]))
+    lengths = np.diff(np.concatenate([starts, [order.size]]))
     pairs = starts[lengths == 2]
     a, b = order[pairs], order[pairs + 1]
     ea, eb = a // 6, b // 6
-    fa = a % 6
-    nodes = hexes[ea][np.arange(a.size)[:, None], HEX_FACES[fa]]  # (F, 4) in element a's face order
-    # each face node's corner in element b
-    hb = hexes[eb]  # (F, 8)
-    cb = np.argmax(hb[:, None, :] == nodes[:, :, None], axis=2)
+    fa, fb = a % 6, b % 6
+    nodes = quads[a]  # (F, 4) in element a's face order
+    # each face node's corner in element b: its place in b's quad
+    place = np.argmax(quads[b][:, None, :] == nodes[:, :, None], axis=2)
+    cb = np.take_along_axis(HEX_FACES[fb], place, axis=1)
     ca = HEX_FACES[fa]
     corners = np.stack([ca, cb], axis=2)
     return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
+
+
+def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray) -> FacePairs:
+    """:func:`shared_faces` of the cut mesh ``hexes`` from ``faces``, the uncut one's (same elements, nodes cloned):
+    a cut only separates, so the shared faces are those of before whose two elements still name the same four
+    nodes, in the order a fresh :func:`shared_faces` gives (their quads sorted anew: clone numbering downstream
+    follows it, and a resumed run starts from a fresh one). ~3x cheaper than finding them anew."""
+    hexes = np.asarray(hexes, np.int64)
+    if faces.overshared.size:
+        return shared_faces(hexes)  # a broken mesh: report it as a fresh search would
+    ea, eb = faces.elements[:, 0], faces.elements[:, 1]
+    qa = hexes[ea[:, None], faces.corners[:, :, 0]]
+    qb = hexes[eb[:, None], faces.corners[:, :, 1]]
+    kept = np.flatnonzero(np.all(qa == qb, axis=1))
+    # a fresh search orders faces by sorted node ids, ties (none in a valid mesh) by element-major face index
+    order, _ = sorted_quads(qa[kept])
+    k = kept[order]
+    return FacePairs(faces.elements[k], faces.corners[k], qa[k], faces.overshared)
 
 
 def _segments_cross_triangles(p: np.ndarray, q: np.ndarray, triangles: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -320,9 +335,13 @@ def crack_faces_on_lattice(hexes: np.ndarray, node_grid_index: np.ndarray) -> np
     grid = np.asarray(node_grid_index, np.int64)
     dims = grid.max(axis=0) + 1
     point = np.ravel_multi_index(grid.T, dims)
-    quads = np.sort(point[surface], axis=1)
-    _, inverse, counts = np.unique(quads, axis=0, return_inverse=True, return_counts=True)
-    return surface[counts[inverse.reshape(-1)] == 2]
+    order, same = sorted_quads(point[surface])
+    # the length of each run of equal lattice quads, at every face of the run
+    starts = np.flatnonzero(np.concatenate([[True], ~same]))
+    lengths = np.diff(np.concatenate([starts, [order.size]]))
+    count = np.empty(order.size, np.int64)
+    count[order] = np.repeat(lengths, lengths)
+    return surface[count == 2]
 
 
 def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,
@@ -410,13 +429,16 @@ def _incidence_groups(hexes: np.ndarray, faces: FacePairs, keep: np.ndarray) -> 
     return csgraph.connected_components(g, directed=False)[1]
 
 
-def element_groups_per_node(model: Model) -> np.ndarray:
-    """(N,) how many groups of face-connected elements meet at each node (1 but at edge and corner joints)."""
+def element_groups_per_node(model: Model, faces: FacePairs | None = None) -> np.ndarray:
+    """(N,) how many groups of face-connected elements meet at each node (1 but at edge and corner joints);
+    ``faces``: the mesh's shared faces where the caller has them."""
     hexes = np.asarray(model.mesh.hexes, np.int64)
-    faces = shared_faces(hexes)
+    faces = shared_faces(hexes) if faces is None else faces
     groups = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
-    pairs = np.unique(np.stack([hexes.reshape(-1), groups], axis=1), axis=0)
-    return np.bincount(pairs[:, 0], minlength=model.mesh.n_nodes)
+    # distinct (node, group) pairs as one int64 key each (np.unique over rows is ~13x slower at 68k elements)
+    span = int(groups.max(initial=0)) + 1
+    pairs = np.unique(hexes.reshape(-1) * span + groups)
+    return np.bincount(pairs // span, minlength=model.mesh.n_nodes)
 
 
 def allowed_groups_after(cloning: Cloning, allowed_before: np.ndarray) -> np.ndarray:

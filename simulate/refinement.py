@@ -156,15 +156,19 @@ def coarse_neighbour_pairs(mesh: HexMesh) -> np.ndarray:
     if not np.any(mesh.level > 0):
         return np.zeros((0, 2), np.int64)
     owner = _cell_owner(_lattice(mesh), np.asarray(mesh.level))
-    pairs = []
+    coarse = np.asarray(mesh.level) > 0
+    keys = []
+    n = np.int64(mesh.n_elements)
     for axis in range(3):
         a = np.moveaxis(owner, axis, 0)
         x, y = a[:-1].reshape(-1), a[1:].reshape(-1)
         pick = (x != y) & (x >= 0) & (y >= 0)
-        pairs.append(np.stack([x[pick], y[pick]], axis=1))
-    pairs = np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
-    coarse = np.asarray(mesh.level) > 0
-    return pairs[coarse[pairs[:, 0]] | coarse[pairs[:, 1]]]
+        x, y = x[pick], y[pick]
+        pick = coarse[x] | coarse[y]  # before the unique: most cell faces lie between level-0 elements
+        x, y = x[pick].astype(np.int64), y[pick].astype(np.int64)
+        keys.append(np.minimum(x, y) * n + np.maximum(x, y))
+    keys = np.unique(np.concatenate(keys))  # sorted pairs, in the lexicographic order of the pairs
+    return np.stack([keys // n, keys % n], axis=1)
 
 
 def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = None) -> Refinement:
@@ -217,7 +221,7 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
                          material=mesh.material[parent], label=mesh.label[parent], level=level,
                          node_grid_index=(node_cells * lat.unit).astype(np.int32), reference_hex=mesh.reference_hex,
                          voxel_level=mesh.voxel_level)
-    allowed_uncut = cutting.element_groups_per_node(Model(uncut_mesh, model.materials))
+    allowed_uncut = cutting.element_groups_per_node(Model(uncut_mesh, model.materials), faces)
     cloning = cutting.clone_nodes(hexes_uncut, used.size, cutting.CutFaces(faces, is_cut, np.zeros(0, np.int64)))
     hexes = cloning.hexes.astype(np.int64)
     n_new = cloning.node_parent.size

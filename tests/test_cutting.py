@@ -132,6 +132,11 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
         # the clones, grouped locally, are the groups the whole mesh gained (counted over every node again)
         assert cloning.n_clones == new.mesh.n_nodes - model.mesh.n_nodes
         assert ct.element_groups_per_node(new).sum() == ct.element_groups_per_node(model).sum() + cloning.n_clones
+        # the shared faces after the cut, kept from those before, are the ones a fresh search finds, in its order
+        kept, fresh = ct.shared_faces_after_cut(cut.faces, new.mesh.hexes), ct.shared_faces(new.mesh.hexes)
+        for field in ("elements", "corners", "nodes", "overshared"):
+            assert np.array_equal(getattr(kept, field), getattr(fresh, field)), field
+        assert (kept.elements.shape[0] < cut.faces.elements.shape[0]) == (cloning.n_clones > 0)  # a clone parts faces
         model = new  # cut again, on the cut body
 
 
@@ -886,3 +891,21 @@ def test_a_hybrid_runs_later_cuts_update_its_overlap_locally():
     assert np.array_equal(local.nodes, anew.nodes) and np.array_equal(local.M, anew.M)
     assert abs(local.K - anew.K).max() <= 1e-14 * abs(anew.K).max()
     assert abs(local.E - anew.E).max() <= 1e-14
+
+
+def test_the_boundary_faces_close_the_surface_of_a_holed_block_outward(rng):
+    """Every exposed face once: with a hole of one voxel the count is the block's faces plus the hole's six, the
+    outward area vectors sum to zero (a closed surface) and the divergence theorem gives the volume."""
+    from simulate.boundary import boundary_faces
+
+    labels = np.ones((5, 4, 3), np.int32)
+    labels[2, 1, 1] = 0  # an inner void voxel
+    model = _bar(labels=labels)
+    faces = boundary_faces(model.mesh.hexes)
+    assert faces.shape[0] == 2 * (5 * 4 + 4 * 3 + 5 * 3) + 6
+    assert np.unique(np.sort(faces, axis=1), axis=0).shape[0] == faces.shape[0]
+    x = model.mesh.nodes[faces]  # (F, 4, 3)
+    area = 0.5 * np.cross(x[:, 2] - x[:, 0], x[:, 3] - x[:, 1])  # planar quads: the vector area
+    assert np.allclose(area.sum(axis=0), 0.0, atol=1e-15)
+    volume = np.sum(np.einsum("fi,fi->f", x.mean(axis=1), area)) / 3.0
+    assert volume == pytest.approx((5 * 4 * 3 - 1) * H ** 3, rel=1e-12)

@@ -333,3 +333,22 @@ def test_the_copies_of_a_hanging_node_a_partial_cut_separates_stay_on_their_coar
                            c.master[rows], c.weight[rows])
     problems = ct.check_topology(dataclasses.replace(cut, constraints=stripped), run.allowed_groups)
     assert any("hanging and free copies" in p for p in problems), problems
+
+
+def test_coarse_neighbour_pairs_are_the_face_adjacent_pairs_with_a_coarse_member():
+    """Brute force over the octree's elements as lattice boxes: two elements are face-adjacent when their boxes
+    touch over a face of positive area."""
+    model = _octree()
+    lat = rf._lattice(model.mesh)
+    lo, hi = lat.origin, lat.origin + lat.size[:, None]
+    coarse = model.mesh.level > 0
+    overlap = np.minimum(hi[:, None], hi[None]) - np.maximum(lo[:, None], lo[None])  # (E, E, 3)
+    touch = (hi[:, None] == lo[None]) | (hi[None] == lo[:, None])
+    adjacent = np.zeros(overlap.shape[:2], bool)
+    for k in range(3):
+        others = [i for i in range(3) if i != k]
+        adjacent |= touch[..., k] & np.all(overlap[..., others] > 0, axis=-1)
+    a, b = np.nonzero(np.triu(adjacent & (coarse[:, None] | coarse[None]), 1))
+    pairs = rf.coarse_neighbour_pairs(model.mesh)
+    assert coarse.any() and a.size > 0
+    assert np.array_equal(pairs, np.stack([a, b], axis=1))  # each pair once, ascending, in lexicographic order
