@@ -6,7 +6,7 @@ A cut run keeps its Chebyshev smoother's bound on lambda_max(D^-1 A) from the la
 the vector before the cut, never below the bound before (simulate.simulation, _CUT_POWER_ITERATIONS). The
 smoother covers [0.1, 1.1] x the bound (simulate.preconditioner.CHEBYSHEV_UPPER), so the bound may be up to
 about 9% below the top before modes above the interval are amplified instead of damped. On a layered n^3 block
-(the tests' hierarchy-patch body: one-voxel stiff layers, contrast 1e3, held at xmin) this cuts three squares in
+(benchmarks.bench_cut.layered_block: one-voxel stiff layers, contrast 1e3, held at xmin) this cuts three squares in
 turn: through, partial, and a second partial one a voxel from it, leaving a one-element lamella. It then prints,
 for each cut, the top (scipy eigsh on D^-1/2 A D^-1/2, point diagonal, the dynamic step's operator), the
 warm-started bound, and 30 power iterations from a random vector. A diagnostic, no record written.
@@ -21,22 +21,15 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import linalg as splinalg
 
+from benchmarks.bench_cut import layered_block
 from simulate import cutting
 from simulate.boundary import BoundaryConditions, Constraint, Selection, resolve
-from simulate.model import Material, Model
+from simulate.model import Model
 from simulate.multigrid import assembled_operator, point_inverse_diagonal
-from simulate.voxel_mesh import voxel_hex_mesh
 
 H = 0.01
 C_MASS, C_STIFF = 1.0, 1e-4  # a dynamic step's operator: c_mass M + c_stiff K
 HELD = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
-
-
-def layered(n: int) -> Model:
-    labels = np.ones((n, n, n), np.int32)
-    labels[:, :, ::4] = 2
-    mesh = voxel_hex_mesh(labels, np.full(3, H), np.zeros(3), np.eye(3), {1: 0, 2: 1})
-    return Model(mesh, (Material("soft", 1, 1e5, 0.4, 1000.0), Material("stiff", 2, 1e8, 0.3, 1500.0)))
 
 
 def square(axis: int, at: float, lo=(-1.0, -1.0), hi=(1.0, 1.0)) -> np.ndarray:
@@ -80,7 +73,7 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=6, help="power iterations after a cut")
     a = p.parse_args(argv)
     n = a.n
-    model = layered(n)
+    model = layered_block(n)
     top, bound, vector = spectrum(model, None, 30)
     print(f"uncut: top {top:.4f}, bound {bound:.4f} ({100 * (1 - bound / top):.1f}% under)")
     cuts = [square(0, (n // 2 + 0.5) * H), square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)),

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simulate.index_ranges import unique_rows
 from simulate.model import HexMesh
 
 FACES = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
@@ -170,23 +171,8 @@ def prescribed_on_hull(mesh: HexMesh, values: np.ndarray) -> ResolvedBoundary:
 def boundary_faces(hexes: np.ndarray) -> np.ndarray:
     """(F, 4) node ids of the faces that belong to exactly one hexahedron, outward ordered."""
     faces = np.asarray(hexes, np.int64)[:, HEX_FACES].reshape(-1, 4)
-    order, runs = sorted_quads(faces)
-    single = np.ones(order.size, bool)
-    single[1:] &= ~runs
-    single[:-1] &= ~runs
-    return faces[order[single]]
-
-
-def sorted_quads(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(order, same): the quads (Q, 4) sorted by their sorted node ids (lexicographically, ties in input order),
-    and whether each sorted quad equals the next. Two int64 keys of two ids each sort ~6x faster than
-    np.unique(axis=0) on the rows (97k elements: 0.06 s against 0.37 s)."""
-    key = np.sort(quads, axis=1)
-    n = int(key.max(initial=0)) + 1  # ids below 3e9: a * n + b stays in int64
-    high, low = key[:, 0] * n + key[:, 1], key[:, 2] * n + key[:, 3]
-    order = np.lexsort((low, high))
-    h, l = high[order], low[order]
-    return order, (h[1:] == h[:-1]) & (l[1:] == l[:-1])
+    first, inverse = unique_rows(np.sort(faces, axis=1))
+    return faces[first[np.bincount(inverse) == 1]]
 
 
 def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> ResolvedBoundary:

@@ -29,8 +29,8 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simulate import hex8
-from simulate.boundary import HEX_FACES, sorted_quads
-from simulate.index_ranges import concatenated_ranges
+from simulate.boundary import HEX_FACES
+from simulate.index_ranges import concatenated_ranges, sorted_rows, unique_rows
 from simulate.model import Constraints, HexMesh, Model
 
 
@@ -48,9 +48,9 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     """Every face two elements share (identical node quads); faces of more than two elements are reported."""
     hexes = np.asarray(hexes, np.int64)
     quads = hexes[:, HEX_FACES].reshape(-1, 4)  # (6E, 4) element-major
-    order, same = sorted_quads(quads)
+    order, new = sorted_rows(np.sort(quads, axis=1))
     # runs of equal quads: length 2 is a shared face; 3 or more is a broken mesh
-    starts = np.flatnonzero(np.concatenate([[True], ~same]))
+    starts = np.flatnonzero(new)
     lengths = np.diff(np.concatenate([starts, [order.size]]))
     pairs = starts[lengths == 2]
     a, b = order[pairs], order[pairs + 1]
@@ -78,7 +78,7 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray) -> FacePairs:
     qb = hexes[eb[:, None], faces.corners[:, :, 1]]
     kept = np.flatnonzero(np.all(qa == qb, axis=1))
     # a fresh search orders faces by sorted node ids, ties (none in a valid mesh) by element-major face index
-    order, _ = sorted_quads(qa[kept])
+    order, _ = sorted_rows(np.sort(qa[kept], axis=1))
     k = kept[order]
     return FacePairs(faces.elements[k], faces.corners[k], qa[k], faces.overshared)
 
@@ -335,13 +335,8 @@ def crack_faces_on_lattice(hexes: np.ndarray, node_grid_index: np.ndarray) -> np
     grid = np.asarray(node_grid_index, np.int64)
     dims = grid.max(axis=0) + 1
     point = np.ravel_multi_index(grid.T, dims)
-    order, same = sorted_quads(point[surface])
-    # the length of each run of equal lattice quads, at every face of the run
-    starts = np.flatnonzero(np.concatenate([[True], ~same]))
-    lengths = np.diff(np.concatenate([starts, [order.size]]))
-    count = np.empty(order.size, np.int64)
-    count[order] = np.repeat(lengths, lengths)
-    return surface[count == 2]
+    _, inverse = unique_rows(np.sort(point[surface], axis=1))
+    return surface[np.bincount(inverse)[inverse] == 2]
 
 
 def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,

@@ -30,6 +30,8 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from simulate.index_ranges import unique_rows
+
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
 COARSEST_NODES = 400
 #: a coarsening that keeps more than this fraction of the nodes is not worth a level: aggregate wider
@@ -170,19 +172,6 @@ def corner_groups(node: np.ndarray, point: np.ndarray, instance: np.ndarray,
     same = (n_s[1:] == n_s[:-1]) & np.all(pt_s[1:] == pt_s[:-1], axis=1)
     graph = sparse.coo_matrix((np.ones(int(same.sum())), (a[same], b[same])), shape=(n_instances, n_instances))
     return csgraph.connected_components(graph, directed=False)
-
-
-def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(first index of each distinct row, row -> distinct id) of a 2-D integer array (a fast
-    ``np.unique(axis=0)``: one lexsort)."""
-    order = np.lexsort(a.T[::-1])
-    s = a[order]
-    new = np.ones(len(a), bool)
-    new[1:] = np.any(s[1:] != s[:-1], axis=1)
-    ids = np.cumsum(new) - 1
-    inverse = np.empty(len(a), np.int64)
-    inverse[order] = ids
-    return order[new], inverse
 
 
 def _expand3(W: sparse.spmatrix, dof_mask: np.ndarray | None = None) -> sparse.csr_matrix:
