@@ -1,15 +1,17 @@
-"""How far below the spectrum's top the fine smoother's bound falls after cuts (CPU, host matrices).
+"""How far below the spectrum's top the fine smoother's bound falls after cuts (CPU).
 
     python -m benchmarks.smoother_bound_after_cuts --n 12
 
-A cut run keeps its Chebyshev smoother's bound on lambda_max(D^-1 A) from the last one: 6 power iterations from
-the vector before the cut, never below the bound before (simulate.simulation, _CUT_POWER_ITERATIONS). The
-smoother covers [0.1, 1.1] x the bound (simulate.preconditioner.CHEBYSHEV_UPPER), so the bound may be up to
-about 9% below the top before modes above the interval are amplified instead of damped. On a layered n^3 block
-(benchmarks.bench_cut.layered_block: one-voxel stiff layers, contrast 1e3, held at xmin) this cuts three squares in
-turn: through, partial, and a second partial one a voxel from it, leaving a one-element lamella. It then prints,
-for each cut, the top (scipy eigsh on D^-1/2 A D^-1/2, point diagonal, the dynamic step's operator), the
-warm-started bound, and 30 power iterations from a random vector. A diagnostic, no record written.
+The fine Chebyshev smoother covers [0.1, 1.1] x its bound on lambda_max(D^-1 A)
+(simulate.preconditioner.CHEBYSHEV_UPPER), so the bound may be up to about 9% below the top before modes above
+the interval are amplified instead of damped. A cut run keeps the bound from before a cut, raised by a Lanczos
+estimate started at the cut's nodes (simulate.simulation, simulate.preconditioner.lanczos_estimate). On a layered
+n^3 block (benchmarks.bench_cut.layered_block: one-voxel stiff layers, contrast 1e3, held at xmin, dynamic,
+float64 multigrid) this cuts three squares in turn: through, partial, and a second partial one a voxel from it,
+leaving a one-element lamella. For the uncut body and after each cut it prints the top (scipy eigsh of
+A x = lambda D x with the smoother's D, the step's rest operator on the free DoFs), the bound the simulation
+keeps, the bound a simulation made anew for the cut body would take (Lanczos from random), and the time of the
+cut run's estimate. A diagnostic, no record written.
 """
 
 from __future__ import annotations
@@ -25,11 +27,14 @@ from benchmarks.bench_cut import layered_block
 from simulate import cutting
 from simulate.boundary import BoundaryConditions, Constraint, Selection, resolve
 from simulate.model import Model
-from simulate.multigrid import assembled_operator, point_inverse_diagonal
+from simulate.multigrid import assembled_operator
+from simulate.settings import BLOCK_SMOOTHING_NU, SolverSettings
+from simulate.simulation import Simulation
 
 H = 0.01
-C_MASS, C_STIFF = 1.0, 1e-4  # a dynamic step's operator: c_mass M + c_stiff K
 HELD = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+SETTINGS = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=1, precision="float64",
+                          preconditioner="multigrid")
 
 
 def square(axis: int, at: float, lo=(-1.0, -1.0), hi=(1.0, 1.0)) -> np.ndarray:
@@ -44,50 +49,47 @@ def square(axis: int, at: float, lo=(-1.0, -1.0), hi=(1.0, 1.0)) -> np.ndarray:
     return np.array([[a, b, c], [a, c, d]])
 
 
-def spectrum(model: Model, start: np.ndarray | None, iterations: int, seed: int = 0):
-    """(top, power estimate, the vector it ended on (N, 3)) of D^-1 A on the free DoFs."""
+def spectrum_top(model: Model, sim: Simulation) -> float:
+    """lambda_max(D^-1 A) on the free DoFs, D the fine smoother's diagonal (3x3 node blocks where a material's
+    nu reaches BLOCK_SMOOTHING_NU, else the point diagonal), A = c_mass M + c_stiff K at rest."""
     mesh = model.mesh
     free = np.asarray(resolve(mesh, HELD, model.lumped_mass()).free_mask, np.float64)
     A = assembled_operator(mesh.hexes, mesh.material, mesh.scale, model.reference_stiffness(), model.lumped_mass(),
-                           free, None, C_MASS, C_STIFF)
+                           free, None, sim.c_mass, sim.c_stiff)
     keep = free.reshape(-1) > 0
-    A = A[keep][:, keep]
-    d = point_inverse_diagonal(A)
-    half = sparse.diags(np.sqrt(d))
-    top = float(splinalg.eigsh(half @ A @ half, k=1, which="LA", return_eigenvectors=False)[0])
-    x = np.random.default_rng(seed).standard_normal(A.shape[0]) if start is None else start.reshape(-1)[keep]
-    lam = 0.0
-    for _ in range(iterations):
-        x = x / np.linalg.norm(x)
-        y = d * (A @ x)
-        lam = float(np.linalg.norm(y))
-        x = y
-    out = np.zeros(keep.size)
-    out[keep] = x
-    return top, lam, out.reshape(-1, 3)
+    A = A[keep][:, keep].tocsr()
+    blocks = max(model.materials[i].nu for i in np.unique(mesh.material)) >= BLOCK_SMOOTHING_NU
+    node = np.arange(A.shape[0]) // 3
+    same = node[A.tocoo().row] == node[A.tocoo().col] if blocks else A.tocoo().row == A.tocoo().col
+    coo = A.tocoo()
+    D = sparse.csr_matrix((coo.data[same], (coo.row[same], coo.col[same])), shape=A.shape)
+    return float(splinalg.eigsh(A, k=1, M=D, which="LA", return_eigenvectors=False, tol=1e-8)[0])
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=12, help="block edge in voxels")
-    p.add_argument("--iterations", type=int, default=6, help="power iterations after a cut")
     a = p.parse_args(argv)
     n = a.n
     model = layered_block(n)
-    top, bound, vector = spectrum(model, None, 30)
-    print(f"uncut: top {top:.4f}, bound {bound:.4f} ({100 * (1 - bound / top):.1f}% under)")
+    sim = Simulation(model, resolve(model.mesh, HELD, model.lumped_mass()), SETTINGS, device="cpu")
+    top = spectrum_top(model, sim)
+    bound = sim.fine_smoother_bound
+    print(f"uncut: top {top:.4f}, bound {bound:.4f} ({100 * (1 - bound / top):.2f}% under), "
+          f"{sim.setup_ms['smoother_bound']:.0f} ms")
     cuts = [square(0, (n // 2 + 0.5) * H), square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)),
             square(1, (n // 3 + 1.5) * H, lo=((n // 4) * H, -1.0))]
     for k, triangles in enumerate(cuts, 1):
         found = cutting.find_cut(model.mesh, triangles)
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
         model = cutting.cut_model(model, cloning)
-        top, warm, vector = spectrum(model, vector[cloning.node_parent], a.iterations)
-        bound = max(bound, warm)
-        _, cold, _ = spectrum(model, None, 30)
-        under, cold_under = 100 * (1 - bound / top), 100 * (1 - cold / top)
-        print(f"cut {k} ({found.n_cut} faces): top {top:.4f}, bound {bound:.4f} ({under:.1f}% under), "
-              f"30 from random {cold:.4f} ({cold_under:.1f}% under)")
+        boundary = resolve(model.mesh, HELD, model.lumped_mass())
+        sim = Simulation.continued_after_cut(sim, model, boundary, cloning.node_parent)
+        fresh = Simulation(model, boundary, SETTINGS, device="cpu")
+        top, bound, anew = spectrum_top(model, sim), sim.fine_smoother_bound, fresh.fine_smoother_bound
+        print(f"cut {k} ({found.n_cut} faces): top {top:.4f}, kept bound {bound:.4f} "
+              f"({100 * (1 - bound / top):.2f}% under, {sim.setup_ms['smoother_bound']:.0f} ms), "
+              f"made anew {anew:.4f} ({100 * (1 - anew / top):.2f}% under)")
     return 0
 
 

@@ -20,17 +20,22 @@ import warp.sparse as wps
 from scipy import sparse
 
 from simulate.kernels import multigrid as mgk
-from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product
+from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
 from simulate.multigrid import Hierarchy, dense_spd_inverse
 
-__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "power_estimate", "run_as_graph",
-           "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
+__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "lanczos_estimate",
+           "host_lanczos_estimate", "ritz_top", "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner",
+           "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
 #: (PETSc's GAMG default: the smoother damps the upper 90% of the spectrum; 1.1 covers the estimate)
 CHEBYSHEV_LOWER, CHEBYSHEV_UPPER = 0.1, 1.1
 CHEBYSHEV_DEGREE = 2
-_POWER_ITERATIONS = 30
+#: CG steps of the Lanczos estimate of that largest eigenvalue. The Ritz value lies below the top and reaches
+#: it fastest where a mode stands apart, as the lamella a cut leaves does: within 0.7% of eigsh after 15-20 steps
+#: from random on the layered blocks of benchmarks.smoother_bound_after_cuts, where 30 power iterations were
+#: 1.1% under and 6 from the vector before the cut 7.0% under (PETSc's Chebyshev takes 10 CG steps)
+LANCZOS_STEPS = 20
 
 
 class BlockJacobi:
@@ -88,41 +93,92 @@ def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
 
 
 def estimate_lambda_max(operator, diagonal, n: int, vec3, device, seed: int = 0) -> float:
-    """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A), by power iteration
+    """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A): :func:`lanczos_estimate`
     from a seeded random vector."""
-    return power_estimate(operator, diagonal, n, vec3, device, seed=seed)[0]
+    return lanczos_estimate(operator, diagonal, n, vec3, device, seed=seed)
 
 
-def power_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, start: np.ndarray | None = None,
-                   iterations: int = _POWER_ITERATIONS) -> tuple[float, np.ndarray]:
-    """(largest eigenvalue of D^-1 A, the unit vector the power iteration ended on), from ``start`` (N, 3) or
-    a seeded random vector. A cut changes the operator near the crack only: from the vector before it, a few
-    iterations find the new top of the spectrum."""
+def ritz_top(alphas, betas) -> float:
+    """The largest eigenvalue of the Lanczos tridiagonal that k steps of preconditioned CG build from their step
+    lengths alpha_j and direction updates beta_j (Saad, Iterative Methods, 6.7.3): the top Ritz value of D^-1 A
+    on the Krylov space, never above the spectrum's top; 0.0 when no step was taken."""
+    alphas, betas = np.asarray(alphas, np.float64), np.asarray(betas, np.float64)
+    m = alphas.size
+    if m == 0:
+        return 0.0
+    diagonal = 1.0 / alphas
+    diagonal[1:] += betas[:m - 1] / alphas[:m - 1]
+    off = np.sqrt(betas[:m - 1]) / alphas[:m - 1]
+    T = np.diag(diagonal) + np.diag(off, 1) + np.diag(off, -1)
+    return float(np.linalg.eigvalsh(T)[-1])
+
+
+def cg_lanczos_coefficients(r, apply_a, apply_inverse, dot, axpby, zeros_like, steps: int) -> tuple[list, list]:
+    """(alphas, betas) of ``steps`` preconditioned CG steps for A x = r from x = 0 (``r`` is overwritten), on
+    either kind of vector: ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``dot(a, b)`` -> float,
+    ``axpby(x, y, a, b)``: y = a x + b y. Stops early where the Krylov space is exhausted (its Ritz values are
+    then exact) or the operator is not positive along a direction."""
+    z, p, q = zeros_like(r), zeros_like(r), zeros_like(r)
+    apply_inverse(r, z)
+    axpby(z, p, 1.0, 0.0)
+    rz = rz0 = dot(r, z)
+    alphas, betas = [], []
+    for _ in range(steps):
+        if not rz > 1e-28 * rz0:
+            break
+        apply_a(p, q)
+        pq = dot(p, q)
+        if not pq > 0.0:
+            break
+        alpha = rz / pq
+        axpby(q, r, -alpha, 1.0)
+        apply_inverse(r, z)
+        rz_new = dot(r, z)
+        alphas.append(alpha)
+        betas.append(rz_new / rz)
+        axpby(z, p, 1.0, rz_new / rz)
+        rz = rz_new
+    return alphas, betas
+
+
+def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
+                     steps: int = LANCZOS_STEPS) -> float:
+    """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A) from below, as the top Ritz
+    value of ``steps`` CG steps from a seeded random vector on the device (zero outside ``support``, an (N,)
+    node mask, where given). A cut changes the operator near the crack only: started there, the steps find the
+    modes it adds (a lamella's) before anything else."""
     np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
-    x0 = np.random.default_rng(seed).standard_normal((n, 3)) if start is None else np.asarray(start)
-    x = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
-    lam = _power_estimate(operator.apply, diagonal.apply, x, wp.zeros_like(x), wp.zeros_like(x), iterations)
-    return lam, x.numpy().astype(np.float64)
+    x0 = np.random.default_rng(seed).standard_normal((n, 3))
+    if support is not None:
+        x0[~np.asarray(support, bool)] = 0.0
+    scratch = wp.zeros(1, dtype=wp.float64, device=device)
+
+    def dot(a, b):
+        inner_product(a, b, scratch, 0)
+        return float(scratch.numpy()[0])
+
+    r = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
+    alphas, betas = cg_lanczos_coefficients(r, operator.apply, diagonal.apply, dot, scaled_add, wp.zeros_like, steps)
+    return ritz_top(alphas, betas)
 
 
-def _power_estimate(apply_a, apply_d, x: wp.array, y: wp.array, z: wp.array, iterations: int) -> float:
-    """Largest eigenvalue of D^-1 A by power iteration from x (overwritten by the unit vector it ends on)."""
-    scratch = wp.zeros(1, dtype=wp.float64, device=x.device)
-    lam = 0.0
-    for _ in range(iterations):
-        inner_product(x, x, scratch, 0)
-        norm = float(np.sqrt(scratch.numpy()[0]))
-        if not norm > 0.0:
-            return 1.0
-        apply_a(x, y)
-        apply_d(y, z)
-        inner_product(z, z, scratch, 0)
-        lam = float(np.sqrt(scratch.numpy()[0])) / norm
-        wp.copy(x, z)
-        # keep the vector at unit size (the next norm divides it out anyway; this avoids overflow)
-        x_np = x.numpy()
-        x.assign(x_np / max(np.linalg.norm(x_np), 1e-300))
-    return lam
+def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, steps: int = LANCZOS_STEPS) -> float:
+    """:func:`lanczos_estimate` on the host (its NumPy twin): A a sparse matrix, ``apply_inverse(r)`` -> D^-1 r on
+    flat vectors, from ``start`` (flat, not changed)."""
+
+    def axpby(x, y, a, b):
+        y *= b
+        y += a * x
+
+    def apply_a(x, out):
+        out[:] = A @ x
+
+    def apply_d(r, z):
+        z[:] = apply_inverse(r)
+
+    alphas, betas = cg_lanczos_coefficients(np.array(start, np.float64), apply_a, apply_d,
+                                            lambda a, b: float(a @ b), axpby, np.zeros_like, steps)
+    return ritz_top(alphas, betas)
 
 
 class ChebyshevSmoother:
@@ -301,7 +357,10 @@ class MultigridPreconditioner:
             self.levels[-1].block_jacobi = bj
         # smoothers of the coarse levels but the coarsest, which is factorised
         for level in self.levels[1:-1]:
-            lam = _host_power_estimate(level.matrix_np, level.block_jacobi.inverse_np, rng)
+            blocks = level.block_jacobi.inverse_np
+            lam = host_lanczos_estimate(level.matrix_np,
+                                        lambda r, B=blocks: np.einsum("nij,nj->ni", B, r.reshape(-1, 3)).reshape(-1),
+                                        rng.standard_normal(3 * level.n))
             level.smoother = ChebyshevSmoother(level.operator, level.block_jacobi.blocks, level.n, vec3, device, lam,
                                                degree)
         coarsest = self.levels[-1]
@@ -372,17 +431,3 @@ class MultigridPreconditioner:
         mgk.to_float64(level.b, b64)
         wps.bsr_mv(self._coarse_inverse, b64, x64, alpha=1.0, beta=0.0)
         mgk.from_float64(x64, level.x)
-
-
-def _host_power_estimate(A: sparse.csr_matrix, block_inverse: np.ndarray, rng, iterations: int = _POWER_ITERATIONS):
-    """Largest eigenvalue of B^-1 A (B the 3x3 block diagonal) by power iteration on the host."""
-    n = block_inverse.shape[0]
-    x = rng.standard_normal(3 * n)
-    lam = 1.0
-    for _ in range(iterations):
-        x /= np.linalg.norm(x)
-        y = A @ x
-        z = np.einsum("nij,nj->ni", block_inverse, y.reshape(n, 3)).reshape(-1)
-        lam = float(np.linalg.norm(z))
-        x = z
-    return lam

@@ -36,7 +36,7 @@ from simulate.model import Model
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
 from simulate.hierarchy_patch import patch_hierarchy
-from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, power_estimate
+from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, lanczos_estimate
 from simulate.state import DeviceState, StateArray
 from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
 
@@ -140,8 +140,6 @@ PRECISION_RUNGS = ("float32", "mixed", "float64")
 
 #: float64 PCG restarts from the true residual when its recursive one converged ahead of it
 _RESTARTS = 3
-#: power iterations for the smoother's bound after a cut, started from the vector before it (30 from random)
-_CUT_POWER_ITERATIONS = 6
 
 
 #: Simulation's per-node float64 vectors (simulate.state), by the state's names; those a clone inherits
@@ -273,7 +271,7 @@ class Simulation:
         self._turned = TurnedModes(self.deflation, self._apply_host, dev) if (
             self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
-        self._fine_vector = None  #: (N, 3) host: where the power iteration for the smoother's bound ended
+        self._fine_lambda = None
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
         if self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
@@ -287,16 +285,18 @@ class Simulation:
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
             started = time.perf_counter()
             before = cut_from[0] if cut_from is not None else None
-            if before is not None and before._fine_vector is not None:
-                # after a cut: from the spectrum's top before it (never below it: an upper bound too low would let
-                # the smoother amplify what it should damp)
-                lam, self._fine_vector = power_estimate(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev,
-                                                        start=before._fine_vector[cut_from[1]],
-                                                        iterations=_CUT_POWER_ITERATIONS)
-                self._fine_lambda = max(lam, before._fine_lambda)
+            if before is not None and before.hierarchy is not None:
+                # after a cut: the bound before it, raised by the modes the cut adds (Lanczos started at the cut's
+                # nodes finds them first); never lowered: a bound below the top would let the smoother amplify
+                # what it should damp
+                parent = cut_from[1]
+                near_cut = np.zeros(self.n_nodes, bool)
+                near_cut[before.n_nodes:] = True
+                near_cut[parent[before.n_nodes:]] = True
+                lam = lanczos_estimate(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev, support=near_cut)
+                self._fine_lambda = max(lam, before.fine_smoother_bound)
             else:
-                self._fine_lambda, self._fine_vector = power_estimate(self._A, smoother_diagonal, self.n_nodes,
-                                                                      self.k.vec3, dev)
+                self._fine_lambda = lanczos_estimate(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev)
             self.setup_ms["smoother_bound"] = 1e3 * (time.perf_counter() - started)
         # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
         check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
@@ -811,6 +811,11 @@ class Simulation:
         self._set_external(self.time, self.f_ext)
         self._refresh()
         self._reactions(self._reaction_old, None)
+
+    @property
+    def fine_smoother_bound(self) -> float | None:
+        """The fine Chebyshev smoother's estimate of lambda_max(D^-1 A) (rest state; None without multigrid)."""
+        return self._fine_lambda
 
     def displacement(self) -> np.ndarray:
         return self.u.numpy().astype(np.float64)

@@ -193,9 +193,9 @@ def test_the_run_after_a_cut_preconditions_as_well_as_one_built_anew():
     fresh.restore(sim.step_index, sim.time, sim.external_work, sim.displacement()[cloning.node_parent],
                   sim.velocity()[cloning.node_parent], guess=sim.solver_guess()[cloning.node_parent])
     assert after.hierarchy.fine_coarsening.coarse.n_nodes == fresh.hierarchy.fine_coarsening.coarse.n_nodes
-    # the smoother's bound: from the vector before the cut, never below the bound before it, near a fresh one
-    assert after._fine_lambda >= sim._fine_lambda
-    assert after._fine_lambda == pytest.approx(fresh._fine_lambda, rel=0.05)
+    # the smoother's bound: Lanczos from the cut's nodes, never below the bound before it, near a fresh one
+    assert after.fine_smoother_bound >= sim.fine_smoother_bound
+    assert after.fine_smoother_bound == pytest.approx(fresh.fine_smoother_bound, rel=0.05)
     a, b = after.step(), fresh.step()
     assert a.converged and b.converged
     assert abs(a.cg_iterations - b.cg_iterations) <= 2, (a.cg_iterations, b.cg_iterations)

@@ -127,9 +127,15 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         i = wp.tid()
         y[i] = y[i] + alpha * x[i]
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def axpby(x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), alpha: scalar, beta: scalar):
+        i = wp.tid()
+        y[i] = alpha * x[i] + beta * y[i]
+
     return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial,
                            precondition=precondition, update_x_r=update_x_r, update_p=update_p,
-                           check_curvature=check_curvature, count_and_shift=count_and_shift, axpy=axpy)
+                           check_curvature=check_curvature, count_and_shift=count_and_shift, axpy=axpy,
+                           axpby=axpby)
 
 
 @dataclass(frozen=True)
@@ -165,6 +171,14 @@ def diagonal_scale(inv_diag: wp.array, r: wp.array, z: wp.array) -> None:
         raise ValueError("diagonal_scale: inv_diag, r and z must match in shape and device")
     k = pcg_kernels(r.dtype._wp_scalar_type_)
     wp.launch(k.precondition, dim=r.shape[0], device=r.device, inputs=[r, inv_diag, z])
+
+
+def scaled_add(x: wp.array, y: wp.array, alpha: float, beta: float) -> None:
+    """y = alpha x + beta y (vec3 arrays of one precision and device)."""
+    if x.shape != y.shape or x.dtype != y.dtype or x.device != y.device:
+        raise ValueError("scaled_add: x and y must match in shape, dtype and device")
+    k = pcg_kernels(x.dtype._wp_scalar_type_)
+    wp.launch(k.axpby, dim=x.shape[0], device=x.device, inputs=[x, y, k.scalar(alpha), k.scalar(beta)])
 
 
 class PCG:

@@ -1,0 +1,76 @@
+"""A scene run's steps against its cuts, from its results.h5 (issue 14: steps/s of a scene while cutting against
+the same scene uncut).
+
+    python -m benchmarks.scene_summary runs/steak/results.h5 runs/steak_cut/results.h5 [--out results.jsonl]
+
+Per file one line: steps, steps/s (1 / the median step's wall time), CG iterations in all and per step, every
+step converged or not, and for a cutting run the cuts and their topology updates (find + refine + clone +
+rebuild per cut: median and total). With ``--out``, one ``scene_steps`` record per file (device and card from
+the file's metadata where it has them, else ``--device``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from benchmarks.records import append_records, command_line, record
+
+
+def summary(path: Path) -> dict:
+    with h5py.File(path, "r") as f:
+        series = f["series"]
+        wall = np.asarray(series["wall_s"], np.float64)
+        iterations = np.asarray(series["cg_iterations"], np.int64)
+        converged = np.asarray(series["converged"], bool)
+        out = {"results": str(path), "steps": int(wall.size),
+               "steps_per_s": 1.0 / statistics.median(wall.tolist()) if wall.size else None,
+               "median_step_s": statistics.median(wall.tolist()) if wall.size else None,
+               "cg_total": int(iterations.sum()), "cg_per_step": float(iterations.mean()) if wall.size else None,
+               "all_converged": bool(converged.all()), "cuts": 0, "update_ms_median": None, "update_s_total": None}
+        if "topology_events" in f:
+            ev = f["topology_events"]
+            parts = [np.asarray(ev[k], np.float64) for k in ("find_ms", "refine_ms", "clone_ms", "rebuild_ms")
+                     if k in ev]
+            update = np.sum(parts, axis=0) if parts else np.zeros(0)
+            out.update(cuts=int(update.size), faces_cut=int(np.asarray(ev["faces_cut"]).sum()),
+                       update_ms_median=float(np.median(update)) if update.size else None,
+                       update_s_total=float(update.sum() / 1e3))
+        out["elements"] = int(f["mesh/hexes"].shape[0]) if "mesh/hexes" in f else None
+        out["nodes"] = int(f["mesh/nodes"].shape[0]) if "mesh/nodes" in f else None
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("results", nargs="+", type=Path, help="results.h5 files")
+    p.add_argument("--label", nargs="*", help="a name per file (default: its folder's)")
+    p.add_argument("--device", default="cuda", choices=("cpu", "cuda"), help="the device that ran them")
+    p.add_argument("--out", type=Path, help="append scene_steps records to this results.jsonl")
+    a = p.parse_args(argv)
+    labels = a.label or [r.parent.name for r in a.results]
+    if len(labels) != len(a.results):
+        p.error("--label: one per results file")
+    records = []
+    for label, path in zip(labels, a.results, strict=True):
+        s = summary(path)
+        print(json.dumps({"scene": label, **s}))
+        records.append(record("scene_steps", device=a.device, elements=s["elements"],
+                              dofs=None if s["nodes"] is None else 3 * s["nodes"], steps_per_s=s["steps_per_s"],
+                              iterations=s["cg_per_step"], error=None, peak_memory_bytes=None,
+                              command=command_line("benchmarks.scene_summary", argv), scene=label, **{k: v for k, v in s.items()
+                                                                      if k not in ("elements", "nodes",
+                                                                                   "steps_per_s", "results")}))
+    if a.out is not None:
+        append_records(a.out, records)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
