@@ -255,9 +255,11 @@ class Simulation:
                                                  lame=model.lame(), K_lame=model.reference_lame_stiffness())
             self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
         elif settings.preconditioner == "amg":
+            started = time.perf_counter()
             self.hierarchy = build_amg_hierarchy(
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
                 c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
+            self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
         #: the rigid motions of small stiff clusters, deflated around the preconditioner (simulate.deflation)
         self.deflation = None
         if settings.deflation == "auto":

@@ -80,8 +80,9 @@ def _snakemake(sweep_file: Path, out: Path, *args, timeout=600) -> subprocess.Co
 
 
 def _displacement(case_dir: Path) -> np.ndarray:
+    """The stored displacements (float32) in float64, as the sweep report takes their norms."""
     with h5py.File(case_dir / "results.h5", "r") as f:
-        return f["fields/displacement"][()]
+        return f["fields/displacement"][()].astype(np.float64)
 
 
 def _mtimes(folder: Path) -> dict:
