@@ -53,6 +53,7 @@ def main(argv=None) -> int:
     p.add_argument("--label", nargs="*", help="a name per file (default: its folder's)")
     p.add_argument("--device", default="cuda", choices=("cpu", "cuda"), help="the device that ran them")
     p.add_argument("--out", type=Path, help="append scene_steps records to this results.jsonl")
+    p.add_argument("--commit", help="the commit that made the runs (default: this checkout's)")
     a = p.parse_args(argv)
     labels = a.label or [r.parent.name for r in a.results]
     if len(labels) != len(a.results):
@@ -61,12 +62,12 @@ def main(argv=None) -> int:
     for label, path in zip(labels, a.results, strict=True):
         s = summary(path)
         print(json.dumps({"scene": label, **s}))
+        own = {k: v for k, v in s.items() if k not in ("elements", "nodes", "steps_per_s", "results")}
         records.append(record("scene_steps", device=a.device, elements=s["elements"],
                               dofs=None if s["nodes"] is None else 3 * s["nodes"], steps_per_s=s["steps_per_s"],
                               iterations=s["cg_per_step"], error=None, peak_memory_bytes=None,
-                              command=command_line("benchmarks.scene_summary", argv), scene=label, **{k: v for k, v in s.items()
-                                                                      if k not in ("elements", "nodes",
-                                                                                   "steps_per_s", "results")}))
+                              command=command_line("benchmarks.scene_summary", argv), scene=label, **own,
+                              **({} if a.commit is None else {"commit": a.commit})))
     if a.out is not None:
         append_records(a.out, records)
     return 0
