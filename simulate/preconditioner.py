@@ -22,20 +22,15 @@ from scipy import sparse
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
 from simulate.multigrid import Hierarchy, dense_spd_inverse
+from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "lanczos_estimate",
-           "host_lanczos_estimate", "ritz_top", "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner",
-           "BlockJacobi", "SparseOperator"]
+           "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
 #: (PETSc's GAMG default: the smoother damps the upper 90% of the spectrum; 1.1 covers the estimate)
 CHEBYSHEV_LOWER, CHEBYSHEV_UPPER = 0.1, 1.1
 CHEBYSHEV_DEGREE = 2
-#: CG steps of the Lanczos estimate of that largest eigenvalue. The Ritz value lies below the top and reaches
-#: it fastest where a mode stands apart, as the lamella a cut leaves does: within 0.7% of eigsh after 15-20 steps
-#: from random on the layered blocks of benchmarks.smoother_bound_after_cuts, where 30 power iterations were
-#: 1.1% under and 6 from the vector before the cut 7.0% under (PETSc's Chebyshev takes 10 CG steps)
-LANCZOS_STEPS = 20
 
 
 class BlockJacobi:
@@ -98,49 +93,6 @@ def estimate_lambda_max(operator, diagonal, n: int, vec3, device, seed: int = 0)
     return lanczos_estimate(operator, diagonal, n, vec3, device, seed=seed)
 
 
-def ritz_top(alphas, betas) -> float:
-    """The largest eigenvalue of the Lanczos tridiagonal that k steps of preconditioned CG build from their step
-    lengths alpha_j and direction updates beta_j (Saad, Iterative Methods, 6.7.3): the top Ritz value of D^-1 A
-    on the Krylov space, never above the spectrum's top; 0.0 when no step was taken."""
-    alphas, betas = np.asarray(alphas, np.float64), np.asarray(betas, np.float64)
-    m = alphas.size
-    if m == 0:
-        return 0.0
-    diagonal = 1.0 / alphas
-    diagonal[1:] += betas[:m - 1] / alphas[:m - 1]
-    off = np.sqrt(betas[:m - 1]) / alphas[:m - 1]
-    T = np.diag(diagonal) + np.diag(off, 1) + np.diag(off, -1)
-    return float(np.linalg.eigvalsh(T)[-1])
-
-
-def cg_lanczos_coefficients(r, apply_a, apply_inverse, dot, axpby, zeros_like, steps: int) -> tuple[list, list]:
-    """(alphas, betas) of ``steps`` preconditioned CG steps for A x = r from x = 0 (``r`` is overwritten), on
-    either kind of vector: ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``dot(a, b)`` -> float,
-    ``axpby(x, y, a, b)``: y = a x + b y. Stops early where the Krylov space is exhausted (its Ritz values are
-    then exact) or the operator is not positive along a direction."""
-    z, p, q = zeros_like(r), zeros_like(r), zeros_like(r)
-    apply_inverse(r, z)
-    axpby(z, p, 1.0, 0.0)
-    rz = rz0 = dot(r, z)
-    alphas, betas = [], []
-    for _ in range(steps):
-        if not rz > 1e-28 * rz0:
-            break
-        apply_a(p, q)
-        pq = dot(p, q)
-        if not pq > 0.0:
-            break
-        alpha = rz / pq
-        axpby(q, r, -alpha, 1.0)
-        apply_inverse(r, z)
-        rz_new = dot(r, z)
-        alphas.append(alpha)
-        betas.append(rz_new / rz)
-        axpby(z, p, 1.0, rz_new / rz)
-        rz = rz_new
-    return alphas, betas
-
-
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
                      steps: int = LANCZOS_STEPS) -> float:
     """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A) from below, as the top Ritz
@@ -159,25 +111,6 @@ def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, su
 
     r = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
     alphas, betas = cg_lanczos_coefficients(r, operator.apply, diagonal.apply, dot, scaled_add, wp.zeros_like, steps)
-    return ritz_top(alphas, betas)
-
-
-def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, steps: int = LANCZOS_STEPS) -> float:
-    """:func:`lanczos_estimate` on the host (its NumPy twin): A a sparse matrix, ``apply_inverse(r)`` -> D^-1 r on
-    flat vectors, from ``start`` (flat, not changed)."""
-
-    def axpby(x, y, a, b):
-        y *= b
-        y += a * x
-
-    def apply_a(x, out):
-        out[:] = A @ x
-
-    def apply_d(r, z):
-        z[:] = apply_inverse(r)
-
-    alphas, betas = cg_lanczos_coefficients(np.array(start, np.float64), apply_a, apply_d,
-                                            lambda a, b: float(a @ b), axpby, np.zeros_like, steps)
     return ritz_top(alphas, betas)
 
 

@@ -13,7 +13,8 @@ from simulate import cutting
 from simulate.boundary import resolve
 from simulate.kernels.pcg import JacobiPreconditioner
 from simulate.multigrid import assembled_operator, point_inverse_diagonal
-from simulate.preconditioner import SparseOperator, host_lanczos_estimate, lanczos_estimate, ritz_top
+from simulate.preconditioner import SparseOperator, lanczos_estimate
+from simulate.spectrum import host_lanczos_estimate, ritz_top
 from simulate.simulation import Simulation
 
 

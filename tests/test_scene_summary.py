@@ -1,0 +1,55 @@
+"""benchmarks.scene_summary: a run's steps against its cuts, read from results.h5 (synthetic files here)."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from benchmarks import records
+from benchmarks.scene_summary import main, summary
+
+
+def _results(path, wall, cg, converged, events=None):
+    with h5py.File(path, "w") as f:
+        f["mesh/hexes"] = np.zeros((5, 8), np.int32)
+        f["mesh/nodes"] = np.zeros((12, 3))
+        f["series/wall_s"] = np.asarray(wall, np.float64)
+        f["series/cg_iterations"] = np.asarray(cg, np.int32)
+        f["series/converged"] = np.asarray(converged, bool)
+        for name, values in (events or {}).items():
+            f[f"topology_events/{name}"] = np.asarray(values)
+    return path
+
+
+def test_the_summary_takes_medians_sums_and_the_cuts_updates(tmp_path):
+    events = {"find_ms": [1.0, 2.0, 3.0], "refine_ms": [0.0, 0.0, 4.0], "clone_ms": [1.0, 1.0, 1.0],
+              "rebuild_ms": [10.0, 20.0, 30.0], "faces_cut": [5, 6, 7]}
+    s = summary(_results(tmp_path / "cut.h5", [0.4, 0.1, 0.2, 0.3], [10, 12, 14, 16], [1, 1, 1, 1], events))
+    assert s["steps"] == 4 and s["median_step_s"] == pytest.approx(0.25)
+    assert s["steps_per_s"] == pytest.approx(4.0)
+    assert s["cg_total"] == 52 and s["cg_per_step"] == pytest.approx(13.0) and s["all_converged"]
+    # per cut: 12, 23, 38 ms
+    assert s["cuts"] == 3 and s["faces_cut"] == 18
+    assert s["update_ms_median"] == pytest.approx(23.0) and s["update_s_total"] == pytest.approx(0.073)
+    assert (s["elements"], s["nodes"]) == (5, 12)
+
+
+def test_an_uncut_run_has_no_cuts_and_a_failed_step_shows(tmp_path):
+    s = summary(_results(tmp_path / "plain.h5", [0.2, 0.2], [3, 4], [1, 0]))
+    assert s["cuts"] == 0 and s["update_ms_median"] is None and not s["all_converged"]
+
+
+def test_the_records_it_appends_are_in_the_schema(tmp_path, capsys):
+    a = _results(tmp_path / "a.h5", [0.5], [7], [1])
+    b = _results(tmp_path / "b.h5", [0.25], [9], [1], {"find_ms": [1.0], "clone_ms": [2.0], "rebuild_ms": [3.0],
+                                                          "faces_cut": [4]})
+    out = tmp_path / "records.jsonl"
+    assert main([str(a), str(b), "--label", "uncut", "cut", "--device", "cpu", "--commit", "abc1234",
+                 "--out", str(out)]) == 0
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["scene"] for line in lines] == ["uncut", "cut"]
+    written = records.load_records(out)
+    assert [r["scene"] for r in written] == ["uncut", "cut"]
+    assert all(r["name"] == "scene_steps" and r["commit"] == "abc1234" and not records.problems(r) for r in written)
+    assert written[1]["update_ms_median"] == pytest.approx(6.0) and written[0]["steps_per_s"] == pytest.approx(2.0)
