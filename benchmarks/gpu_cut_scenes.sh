@@ -14,5 +14,5 @@ for scene in ${SCENES:-steak steak_cut}; do
     timeout ${SCENE_LIMIT_S:-150} python3 -m pipeline $stage "workflows/scenes/$scene.yaml" --out "$dir" $extra \
       > "$dir.$stage.log" 2>&1 || { echo "$scene $stage failed: $(tail -1 "$dir.$stage.log")"; break; }
   done
-  python3 -m benchmarks.scene_summary "$dir/results.h5" --label "$scene" | tee -a "$OUT/scenes.txt"
+  python3 -m benchmarks.scene_summary "$dir/results.h5" --label "$scene" --out "$OUT/results.jsonl" | tee -a "$OUT/scenes.txt"
 done
