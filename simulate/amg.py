@@ -41,7 +41,7 @@ from scipy.sparse import linalg as splinalg
 from simulate.kernels import smoothing as amgk
 from simulate.kernels import multigrid as mgk
 from simulate.multigrid import assemble_elements, dense_spd_inverse, symmetric_pinv
-from simulate.preconditioner import CHEBYSHEV_DEGREE, ChebyshevSmoother, estimate_lambda_max, run_as_graph
+from simulate.preconditioner import CHEBYSHEV_DEGREE, ChebyshevSmoother, lanczos_estimate, run_as_graph
 
 __all__ = ["AmgHierarchy", "AmgPreconditioner", "assemble_operator", "bsr_blocks", "build_amg_hierarchy",
            "rigid_body_modes"]
@@ -301,7 +301,7 @@ class AmgPreconditioner:
         vec = wp.types.vector(width, scalar)
         mat = wp.types.matrix((width, width), scalar)
         n_fine = hierarchy.prolongations[0].shape[0] // 3
-        lam = fine_lam_max if fine_lam_max is not None else estimate_lambda_max(
+        lam = fine_lam_max if fine_lam_max is not None else lanczos_estimate(
             fine_operator, fine_diagonal, n_fine, vec3, device, seed)
         fine = _Level(fine_operator, ChebyshevSmoother(fine_operator, fine_diagonal.inv_diag, n_fine, vec3, device,
                                                        lam, degree), n_fine, vec3, device)

@@ -24,7 +24,7 @@ from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_pro
 from simulate.multigrid import Hierarchy, dense_spd_inverse
 from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
 
-__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "estimate_lambda_max", "lanczos_estimate",
+__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
            "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
@@ -85,12 +85,6 @@ def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
                               wp.array(B.indices.astype(np.int32), dtype=wp.int32, device=device),
                               wp.array(B.data.astype(dtype), dtype=block, device=device))
     return M
-
-
-def estimate_lambda_max(operator, diagonal, n: int, vec3, device, seed: int = 0) -> float:
-    """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A): :func:`lanczos_estimate`
-    from a seeded random vector."""
-    return lanczos_estimate(operator, diagonal, n, vec3, device, seed=seed)
 
 
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
@@ -262,7 +256,7 @@ class MultigridPreconditioner:
         # fine_blocks: the 3x3 block-Jacobi inverse (rotation invariant) instead of the point one for the fine
         # smoother; fine_lam_max must then be the estimate with the blocks
         smoother_diagonal = fine_diagonal if fine_blocks is None else BlockDiagonalPreconditioner(fine_blocks)
-        lam = fine_lam_max if fine_lam_max is not None else estimate_lambda_max(
+        lam = fine_lam_max if fine_lam_max is not None else lanczos_estimate(
             fine_operator, smoother_diagonal, n_fine, vec3, device, seed)
         dinv = fine_diagonal.inv_diag if fine_blocks is None else fine_blocks
         fine = _Level(fine_operator, ChebyshevSmoother(fine_operator, dinv, n_fine, vec3, device, lam, degree),

@@ -88,7 +88,7 @@ def test_the_jacobi_scaled_spectrum_bound_of_the_octree_stays_that_of_its_elemen
     bound (at most 8 corners x lambda_max of one element's D_e^-1 K_e, about 2.5 for hex8): it was 87x that on
     the MNI152 octree."""
     from simulate.kernels.pcg import JacobiPreconditioner
-    from simulate.preconditioner import estimate_lambda_max
+    from simulate.preconditioner import lanczos_estimate
 
     model = _octree_with_random_materials(rng)
     mesh = model.mesh
@@ -101,7 +101,7 @@ def test_the_jacobi_scaled_spectrum_bound_of_the_octree_stays_that_of_its_elemen
     m = data.vec3(mask)
     inv = data.vec3(np.zeros((mesh.n_nodes, 3)))
     data.jacobi_inverse(m, inv)
-    lam = estimate_lambda_max(WarpedStiffnessOperator(data, m), JacobiPreconditioner(inv), mesh.n_nodes, data.k.vec3,
+    lam = lanczos_estimate(WarpedStiffnessOperator(data, m), JacobiPreconditioner(inv), mesh.n_nodes, data.k.vec3,
                               data.device)
     assert lam < 20.0
 
