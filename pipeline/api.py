@@ -356,6 +356,7 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
     from simulate.cut_stepper import CutError, CuttingStepper, blade_sweep, replayed
     from simulate.model import read_model
     from simulate.results import ResultsWriter, partial_digest
+    from simulate.overlap import whole_body_overlap_note
     from simulate.kernels.pcg import NON_FINITE
     from simulate.simulation import Simulation, pick_device
     from simulate.stress import element_stress, von_mises
@@ -387,6 +388,10 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         dev = pick_device(device or settings.device)
     except RuntimeError as exc:
         raise InputError(scene.path, "solver.device" if device is None else "--device", str(exc)) from None
+    if settings.coupling == "hybrid":  # said before the set-up, which such an overlap makes long
+        note = whole_body_overlap_note(model, settings.overlap_layers)
+        if note:
+            log(f"simulate: note: {note}")
     sim = Simulation(model, boundary, settings, device=dev)
     run = None  # a cutting run (scene.blades): simulate.cut_stepper.CuttingStepper owns the simulation
     topology = 0  # the index of the run's current topology (results.h5 /topologies)

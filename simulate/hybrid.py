@@ -99,7 +99,10 @@ class HybridCoupling:
         # the overlap's EFG system over its free parameters (the outer boundary's stay zero)
         free = np.flatnonzero(np.repeat(~overlap.boundary, 3))
         S = sim.c_stiff * overlap.K + sim.c_mass * diags(np.repeat(overlap.M, 3))
-        self.lu = splu(S.tocsr()[free][:, free].tocsc())
+        # S is symmetric: a symmetric fill-reducing ordering. On the Armadillo's whole-body overlap (33,300 DoFs,
+        # 33M nonzeros) it factorised in 233 s against 471 s with SuperLU's default COLAMD, with 4% less fill on
+        # the bar's (benchmarks/RESULTS.md, "The hybrid coupling on the Armadillo")
+        self.lu = splu(S.tocsr()[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A")
         E3 = kron(overlap.E, speye(3), format="csr")
         self.E3_free = E3[:, free].tocsr()  # FE values at the overlap nodes from its free parameters
         # interface DoF j <-> row of the overlap's (3n,) local layout

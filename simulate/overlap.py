@@ -103,6 +103,26 @@ def overlap_elements(model: Model, layers: int, interface: np.ndarray | None = N
     return np.flatnonzero(chosen).astype(np.int32)
 
 
+#: an overlap of more than this share of the elements is no layer: thin sub-domains (a one- or two-voxel skin) put
+#: most of the body into it, and its EFG system is then nearly dense (~1,000 nonzeros a row); below
+#: WHOLE_BODY_ELEMENTS elements such a system still factorises in seconds
+WHOLE_BODY_SHARE, WHOLE_BODY_ELEMENTS = 0.5, 1000
+
+
+def whole_body_overlap_note(model: Model, layers: int) -> str | None:
+    """A note for the user where the overlap of ``layers`` rings would hold most of the body (None where not):
+    the Armadillo's 1-2-voxel skin put 8,096 of its 8,231 elements into it, a 33,300-DoF EFG system with 33M
+    nonzeros whose factorisation took 233 s (benchmarks/RESULTS.md, "The hybrid coupling on the Armadillo")."""
+    n = model.mesh.n_elements
+    held = overlap_elements(model, layers).size
+    share = held / max(n, 1)
+    if share <= WHOLE_BODY_SHARE or held < WHOLE_BODY_ELEMENTS:
+        return None
+    return (f"the hybrid overlap ({layers} rings around the sub-domain interfaces) holds {100 * share:.0f}% of the "
+            f"{n} elements: thin sub-domains make the meshless layer most of the body, and its nearly dense EFG "
+            "system can take minutes to factorise (again at every cut); coupling: monolithic solves this body directly")
+
+
 def build_overlap(model: Model, layers: int = 2, assemble: bool = True,
                   interface: np.ndarray | None = None, for_cuts: bool = False) -> Overlap:
     """The overlap of ``model``'s sub-domain interfaces; ``assemble=False`` skips K and M (timing, large

@@ -81,6 +81,29 @@ def test_sub_domains_that_do_not_touch_build_no_meshless_layer():
     assert sim.coupling is None and sim.overlap is None
 
 
+def test_an_overlap_that_holds_most_of_the_body_is_named_before_the_set_up():
+    """A one-voxel skin around a core: two rings around the interface hold every element, so the meshless layer
+    is the whole body (the Armadillo's skin made its EFG factorisation take minutes). The thick sub-domains of
+    the bar leave the overlap a layer, and nothing is said."""
+    from simulate.overlap import WHOLE_BODY_ELEMENTS, WHOLE_BODY_SHARE, overlap_elements, whole_body_overlap_note
+
+    labels = np.ones((12, 12, 12), np.int32)
+    labels[1:-1, 1:-1, 1:-1] = 2
+    skin = Model(voxel_hex_mesh(labels, np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1}),
+                 (Material("skin", 1, 1e6, 0.3, 1000.0), Material("core", 2, 3e7, 0.3, 1000.0)))
+    share = overlap_elements(skin, 2).size / skin.mesh.n_elements
+    assert share > WHOLE_BODY_SHARE and overlap_elements(skin, 2).size >= WHOLE_BODY_ELEMENTS
+    note = whole_body_overlap_note(skin, 2)
+    assert note is not None and f"{100 * share:.0f}% of the {skin.mesh.n_elements} elements" in note
+    assert "coupling: monolithic" in note
+    bar = _bar(10.0, shape=(30, 3, 3))
+    assert overlap_elements(bar, 2).size / bar.mesh.n_elements <= WHOLE_BODY_SHARE
+    assert whole_body_overlap_note(bar, 2) is None
+    small = Model(voxel_hex_mesh(labels[:6, :6, :6], np.full(3, 0.01), np.zeros(3), np.eye(3), {1: 0, 2: 1}),
+                  skin.materials)  # all overlap, but 216 elements: a system that factorises in moments
+    assert whole_body_overlap_note(small, 2) is None
+
+
 def _dynamic_bar(contrast: float, corotational: bool):
     model = _bar(contrast, shape=(12, 3, 3))
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
