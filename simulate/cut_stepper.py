@@ -206,7 +206,7 @@ class CuttingStepper:
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
         # the next sweep's shared faces belong to the update: from the old ones where only clones changed them
         self._faces = cutting.shared_faces(cut.mesh.hexes) if refined is not None else \
-            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes)
+            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes, parent[cloning.n_old:])
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces

@@ -65,22 +65,61 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
 
 
-def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray) -> FacePairs:
+def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarray | None = None) -> FacePairs:
     """:func:`shared_faces` of the cut mesh ``hexes`` from ``faces``, the uncut one's (same elements, nodes cloned):
     a cut only separates, so the shared faces are those of before whose two elements still name the same four
     nodes, in the order a fresh :func:`shared_faces` gives (their quads sorted anew: clone numbering downstream
-    follows it, and a resumed run starts from a fresh one). ~3x cheaper than finding them anew."""
+    follows it, and a resumed run starts from a fresh one).
+
+    ``cloned``: the nodes the cut cloned (Cloning.node_parent past the old nodes). Only faces with one of them can
+    have changed; the others keep their place, and the changed ones that stay shared are merged in by binary
+    search: the work follows the cut (at 1M elements 0.2 s against 1.9 s for re-sorting every face, RESULTS.md).
+    Without it every face is looked at and sorted again."""
     hexes = np.asarray(hexes, np.int64)
     if faces.overshared.size:
         return shared_faces(hexes)  # a broken mesh: report it as a fresh search would
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
-    qa = hexes[ea[:, None], faces.corners[:, :, 0]]
-    qb = hexes[eb[:, None], faces.corners[:, :, 1]]
-    kept = np.flatnonzero(np.all(qa == qb, axis=1))
-    # a fresh search orders faces by sorted node ids, ties (none in a valid mesh) by element-major face index
-    order, _ = sorted_rows(np.sort(qa[kept], axis=1))
-    k = kept[order]
-    return FacePairs(faces.elements[k], faces.corners[k], qa[k], faces.overshared)
+    if cloned is None:
+        qa = hexes[ea[:, None], faces.corners[:, :, 0]]
+        qb = hexes[eb[:, None], faces.corners[:, :, 1]]
+        kept = np.flatnonzero(np.all(qa == qb, axis=1))
+        # a fresh search orders faces by sorted node ids, ties (none in a valid mesh) by element-major face index
+        order, _ = sorted_rows(np.sort(qa[kept], axis=1))
+        k = kept[order]
+        return FacePairs(faces.elements[k], faces.corners[k], qa[k], faces.overshared)
+    is_cloned = np.zeros(int(max(faces.nodes.max(initial=-1), np.max(cloned, initial=-1))) + 1, bool)
+    is_cloned[np.asarray(cloned, np.int64)] = True
+    touched = np.flatnonzero(is_cloned[faces.nodes].any(axis=1))
+    qa = hexes[ea[touched, None], faces.corners[touched, :, 0]]
+    qb = hexes[eb[touched, None], faces.corners[touched, :, 1]]
+    shared = np.all(qa == qb, axis=1)
+    moved = shared & np.any(qa != faces.nodes[touched], axis=1)  # still shared, with a clone's id: re-sorted
+    leaves = np.zeros(faces.nodes.shape[0], bool)
+    leaves[touched[~shared | moved]] = True
+    stay = np.flatnonzero(~leaves)  # in sorted order already: their quads did not change
+    m_faces, m_quads = touched[moved], qa[moved]
+    m_sorted = np.sort(m_quads, axis=1)
+    by_quad = np.lexsort(m_sorted.T[::-1])
+    m_faces, m_quads, m_sorted = m_faces[by_quad], m_quads[by_quad], m_sorted[by_quad]
+    # where each moved face goes among the staying ones: the first staying face whose sorted quad is not smaller
+    lo, hi = np.zeros(m_faces.size, np.int64), np.full(m_faces.size, stay.size, np.int64)
+    while np.any(lo < hi):
+        mid = (lo + hi) // 2
+        probe = np.sort(faces.nodes[stay[np.minimum(mid, stay.size - 1)]], axis=1)
+        smaller = _rows_less(probe, m_sorted) & (lo < hi)
+        lo, hi = np.where(smaller, mid + 1, lo), np.where(smaller | (lo >= hi), hi, mid)
+    k = np.insert(stay, lo, m_faces)
+    nodes = faces.nodes.copy()
+    nodes[m_faces] = m_quads  # in element a's face order, as a fresh search has them
+    return FacePairs(faces.elements[k], faces.corners[k], nodes[k], faces.overshared)
+
+
+def _rows_less(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K,) bool: row a[i] comes before row b[i] lexicographically."""
+    differ = a != b
+    first = np.argmax(differ, axis=1)
+    pick = np.arange(a.shape[0])
+    return differ.any(axis=1) & (a[pick, first] < b[pick, first])
 
 
 def _segments_cross_triangles(p: np.ndarray, q: np.ndarray, triangles: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -131,7 +170,12 @@ class CutFaces:
 def element_centres(mesh: HexMesh, u: np.ndarray | None = None) -> np.ndarray:
     """(E, 3) centres of the elements, displaced by ``u`` (N, 3) when given."""
     x = mesh.nodes if u is None else mesh.nodes + u
-    return x[mesh.hexes].mean(axis=1)
+    # corner by corner, in mean()'s order (the same bits): 0.15 s at 1M elements, 0.33-0.43 s gathering (E, 8, 3)
+    corners = np.ascontiguousarray(np.asarray(mesh.hexes).T)
+    c = x[corners[0]].copy()
+    for k in range(1, corners.shape[0]):
+        c += x[corners[k]]
+    return c / corners.shape[0]
 
 
 def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
@@ -145,7 +189,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     faces = shared_faces(mesh.hexes) if faces is None else faces
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
     x = mesh.nodes if u is None else mesh.nodes + u
-    c = x[mesh.hexes].mean(axis=1)
+    c = element_centres(mesh, u)
     level = np.asarray(mesh.level)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cut = np.zeros(ea.shape[0], bool)
@@ -153,8 +197,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
         return CutFaces(faces, cut, np.zeros(0, np.int64))
     # only the dual edges inside the sweep's bounds are tested against its triangles, one by one
     t_lo, t_hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
-    near = np.all(np.maximum(c[ea], c[eb]) >= t_lo, axis=1) & np.all(np.minimum(c[ea], c[eb]) <= t_hi, axis=1)
-    idx = np.flatnonzero(near & (level[ea] == 0) & (level[eb] == 0))
+    idx = np.flatnonzero(_boxes_meet(_side_bits(c, t_lo, t_hi), ea, eb) & (level[ea] == 0) & (level[eb] == 0))
     cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
@@ -169,12 +212,26 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     found = [coarse[crossed]]
     if coarse_pairs is not None and len(coarse_pairs):
         pa, pb = np.asarray(coarse_pairs)[:, 0], np.asarray(coarse_pairs)[:, 1]
-        near = np.flatnonzero(np.all(np.maximum(c[pa], c[pb]) >= t_lo, axis=1)
-                              & np.all(np.minimum(c[pa], c[pb]) <= t_hi, axis=1))
+        near = np.flatnonzero(_boxes_meet(_side_bits(c, t_lo, t_hi), pa, pb))
         hit = near[_segments_cross_triangles(c[pa[near]], c[pb[near]], tri)]
         both = np.concatenate([pa[hit], pb[hit]])
         found.append(both[level[both] > 0])
     return CutFaces(faces, cut, np.unique(np.concatenate(found)).astype(np.int64))
+
+
+def _side_bits(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(P,) uint8: bit d set where points[:, d] >= lo[d], bit 3 + d where points[:, d] <= hi[d]."""
+    bits = np.zeros(points.shape[0], np.uint8)
+    for d in range(3):
+        bits |= (points[:, d] >= lo[d]).astype(np.uint8) << d
+        bits |= (points[:, d] <= hi[d]).astype(np.uint8) << (3 + d)
+    return bits
+
+
+def _boxes_meet(bits: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The box of the segment from point a to point b meets the box [lo, hi] of :func:`_side_bits`: in every axis
+    one end is above lo and one below hi. Two byte gathers per segment, not two of its coordinates."""
+    return (bits[a] | bits[b]) == 63
 
 
 @dataclass(frozen=True, eq=False)
@@ -249,11 +306,18 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
 
 def pairs_in(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:
     """(P,) bool: each unordered pair of ``pairs`` (P, 2) of non-negative ints is one of ``table`` (T, 2)."""
-    pairs, table = np.sort(np.asarray(pairs, np.int64), axis=1), np.sort(np.asarray(table, np.int64), axis=1)
+    pairs, table = np.asarray(pairs, np.int64), np.asarray(table, np.int64)
+    found = np.zeros(len(pairs), bool)
     if len(table) == 0 or len(pairs) == 0:
-        return np.zeros(len(pairs), bool)
+        return found
+    # only pairs with a member in the table can be in it: a byte lookup first, the sort for those alone
     width = int(max(pairs.max(), table.max())) + 1
-    return np.isin(pairs[:, 0] * width + pairs[:, 1], table[:, 0] * width + table[:, 1])
+    listed = np.zeros(width, bool)
+    listed[table.reshape(-1)] = True
+    maybe = np.flatnonzero(listed[pairs[:, 0]] & listed[pairs[:, 1]])
+    p, t = np.sort(pairs[maybe], axis=1), np.sort(table, axis=1)
+    found[maybe] = np.isin(p[:, 0] * width + p[:, 1], t[:, 0] * width + t[:, 1])
+    return found
 
 
 def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -133,9 +133,12 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
         assert cloning.n_clones == new.mesh.n_nodes - model.mesh.n_nodes
         assert ct.element_groups_per_node(new).sum() == ct.element_groups_per_node(model).sum() + cloning.n_clones
         # the shared faces after the cut, kept from those before, are the ones a fresh search finds, in its order
-        kept, fresh = ct.shared_faces_after_cut(cut.faces, new.mesh.hexes), ct.shared_faces(new.mesh.hexes)
-        for field in ("elements", "corners", "nodes", "overshared"):
-            assert np.array_equal(getattr(kept, field), getattr(fresh, field)), field
+        fresh = ct.shared_faces(new.mesh.hexes)
+        cloned = cloning.node_parent[cloning.n_old:]
+        for kept in (ct.shared_faces_after_cut(cut.faces, new.mesh.hexes),  # every face looked at again
+                     ct.shared_faces_after_cut(cut.faces, new.mesh.hexes, cloned)):  # those with a cloned node
+            for field in ("elements", "corners", "nodes", "overshared"):
+                assert np.array_equal(getattr(kept, field), getattr(fresh, field)), field
         assert (kept.elements.shape[0] < cut.faces.elements.shape[0]) == (cloning.n_clones > 0)  # a clone parts faces
         model = new  # cut again, on the cut body
 
@@ -909,3 +912,15 @@ def test_the_boundary_faces_close_the_surface_of_a_holed_block_outward(rng):
     assert np.allclose(area.sum(axis=0), 0.0, atol=1e-15)
     volume = np.sum(np.einsum("fi,fi->f", x.mean(axis=1), area)) / 3.0
     assert volume == pytest.approx((5 * 4 * 3 - 1) * H ** 3, rel=1e-12)
+
+
+def test_pairs_in_finds_the_unordered_pairs_of_a_table(rng):
+    """pairs_in against a set of frozensets: either order, pairs with one member listed but not the pair, none."""
+    table = rng.integers(0, 40, size=(30, 2))
+    pairs = np.vstack([table[:10, ::-1], table[10:15], rng.integers(0, 60, size=(200, 2))])
+    known = {frozenset(map(int, p)) for p in table}
+    expected = np.array([frozenset(map(int, p)) in known for p in pairs])
+    assert expected[:15].all() and not expected.all()
+    assert np.array_equal(ct.pairs_in(pairs, table), expected)
+    assert not ct.pairs_in(pairs, np.zeros((0, 2), np.int64)).any()
+    assert ct.pairs_in(np.zeros((0, 2), np.int64), table).shape == (0,)
