@@ -58,6 +58,8 @@ bench: $(STAMP)
 	$(PY) -m benchmarks.bench_step --device cpu --sweep-n 16
 	$(PY) -m benchmarks.bench_preprocess --n 512
 	$(PY) -m benchmarks.bench_octree --device cpu
+	$(PY) -m benchmarks.bench_cut --sizes 22 46 --faces 100 1000
+	$(PY) -m benchmarks.bench_cut_parts --sizes 46 100 --faces 100 1000
 	$(PY) -m benchmarks.plot
 
 workflows/data/mni152_tissues.nii.gz: workflows/mni152.py $(STAMP)
@@ -84,6 +86,7 @@ bench-coupling: $(STAMP)
 
 bench-gpu:
 	$(PYTHON) -m benchmarks.bench_step --device cuda --sweep-n 64
+	$(PYTHON) -m benchmarks.bench_cut --device cuda --sizes 46 100 --faces 100 1000
 
 SCENES  := $(wildcard workflows/scenes/*.yaml)
 runs/mni152/report.json: workflows/data/mni152_tissues.nii.gz

@@ -73,7 +73,8 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarr
 
     ``cloned``: the nodes the cut cloned (Cloning.node_parent past the old nodes). Only faces with one of them can
     have changed; the others keep their place, and the changed ones that stay shared are merged in by binary
-    search: the work follows the cut (at 1M elements 0.2 s against 1.9 s for re-sorting every face, RESULTS.md).
+    search: the work follows the cut (at 1M elements 0.3-0.6 s against 1.2-1.6 s for re-sorting every face,
+    benchmarks/RESULTS.md, "The cut update's host parts follow the cut").
     Without it every face is looked at and sorted again."""
     hexes = np.asarray(hexes, np.int64)
     if faces.overshared.size:

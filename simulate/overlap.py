@@ -111,8 +111,9 @@ WHOLE_BODY_SHARE, WHOLE_BODY_ELEMENTS = 0.5, 1000
 
 def whole_body_overlap_note(model: Model, layers: int) -> str | None:
     """A note for the user where the overlap of ``layers`` rings would hold most of the body (None where not):
-    the Armadillo's 1-2-voxel skin put 8,096 of its 8,231 elements into it, a 33,300-DoF EFG system with 33M
-    nonzeros whose factorisation took 233 s (benchmarks/RESULTS.md, "The hybrid coupling on the Armadillo")."""
+    the Armadillo's 1-2-voxel skin puts 8,210 of its 8,378 elements into it, a 33,327-DoF EFG system with 32M
+    nonzeros whose factorisation takes 194 s with a symmetric ordering (benchmarks/RESULTS.md, "The hybrid
+    coupling on the Armadillo")."""
     n = model.mesh.n_elements
     held = overlap_elements(model, layers).size
     share = held / max(n, 1)
