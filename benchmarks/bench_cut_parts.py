@@ -8,11 +8,13 @@ cutting about ``faces`` faces); the body is displaced by a small random field, a
 Each part is timed alone, the median of ``--repeats`` runs, on the same inputs:
 - find: simulate.cutting.find_cut (the faces the sweep separates, from the current shared faces);
 - clone: clone_nodes and cut_model (the clones and the cut model);
-- faces: shared_faces_after_cut (the next sweep's shared faces), given the cloned nodes where it takes them.
+- faces: shared_faces_after_cut (the next sweep's shared faces), given the cloned nodes where it takes them;
+- incidence: the products' node incidence of the cut mesh (NodeIncidence.after_cut from the uncut one's, or made
+  anew where the code has no after_cut, as before it).
 These parts run on the host whatever the device; bench_cut measures them inside a whole update with the steps
 around it, where at 1M elements the 20 products of the smoother's bound and the steps take the CPU minutes.
 
-Records: name ``cut_parts``, with find_ms, clone_ms, faces_ms, faces_cut and nodes_cloned.
+Records: name ``cut_parts``, with find_ms, clone_ms, faces_ms, incidence_ms, faces_cut and nodes_cloned.
 """
 
 from __future__ import annotations
@@ -25,10 +27,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 from benchmarks.bench_cut import layered_block, square_blade
 from benchmarks.records import append_records, command_line, record
 from simulate import cutting
+from simulate.kernels.elastic import NodeIncidence
 
 HERE = Path(__file__).resolve().parent
 
@@ -59,7 +63,11 @@ def measure(n: int, faces: int, repeats: int):
     local = "cloned" in inspect.signature(cutting.shared_faces_after_cut).parameters  # a worktree of before has not
     faces_ms, _ = _median_ms(lambda: cutting.shared_faces_after_cut(shared, cut.mesh.hexes, cloned) if local else
                              cutting.shared_faces_after_cut(shared, cut.mesh.hexes), repeats)
-    return mesh, found.n_cut, cloning.n_clones, find_ms, clone_ms, faces_ms
+    before = NodeIncidence(mesh.hexes, mesh.n_nodes, "cpu")
+    incidence_ms, _ = _median_ms(
+        lambda: NodeIncidence.after_cut(before, cut.mesh.hexes, cloning.node_parent)
+        if hasattr(NodeIncidence, "after_cut") else NodeIncidence(cut.mesh.hexes, cut.mesh.n_nodes, "cpu"), repeats)
+    return mesh, found.n_cut, cloning.n_clones, find_ms, clone_ms, faces_ms, incidence_ms
 
 
 def main(argv=None) -> int:
@@ -69,18 +77,20 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
+    wp.config.quiet = True
     command = command_line("benchmarks.bench_cut_parts", argv)
-    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'find ms':>8} {'clone ms':>9} {'faces ms':>9}")
+    print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'find ms':>8} {'clone ms':>9} {'faces ms':>9} "
+          f"{'incidence ms':>12}")
     for n in args.sizes:
         for faces in args.faces:
-            mesh, n_cut, clones, find_ms, clone_ms, faces_ms = measure(n, faces, args.repeats)
+            mesh, n_cut, clones, find_ms, clone_ms, faces_ms, incidence_ms = measure(n, faces, args.repeats)
             append_records(args.out, [record(
                 "cut_parts", device="cpu", elements=mesh.n_elements, dofs=3 * mesh.n_nodes, steps_per_s=None,
                 iterations=None, error=None, error_measure=None, peak_memory_bytes=None, command=command, n=n,
                 faces_cut=n_cut, nodes_cloned=clones, find_ms=find_ms, clone_ms=clone_ms, faces_ms=faces_ms,
-                repeats=args.repeats)])
+                incidence_ms=incidence_ms, repeats=args.repeats)])
             print(f"{n:>4} {mesh.n_elements:>9} {n_cut:>6} {clones:>7} {find_ms:>8.1f} {clone_ms:>9.1f} "
-                  f"{faces_ms:>9.1f}", flush=True)
+                  f"{faces_ms:>9.1f} {incidence_ms:>12.1f}", flush=True)
     return 0
 
 

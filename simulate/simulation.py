@@ -28,7 +28,7 @@ from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
 from simulate.deflation import DeflatedPreconditioner, TurnedModes, build_deflation
 from simulate.anderson import AndersonMixing
 from simulate.boundary import ResolvedBoundary
-from simulate.kernels.elastic import elastic_kernels, element_forces, element_rotations
+from simulate.kernels.elastic import NodeIncidence, elastic_kernels, element_forces, element_rotations
 from simulate.kernels.precision import rotations_to_single
 from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
                                   inner_product)
@@ -210,8 +210,11 @@ class Simulation:
         independent[c.node] = 0.0
         self.c_mass, self.c_stiff = self._coefficients()
         K_ref = model.reference_stiffness()
+        # after a cut (same elements, clones appended) the node incidence moves the clones' corners, no sort anew
+        incidence = None if cut_from is None or cut_from[0].n_elements != self.n_elements else \
+            NodeIncidence.after_cut(cut_from[0].ops.incidence, mesh.hexes, cut_from[1])
         self.ops = ElementData(wp.float64, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
-                               self.c_mass, self.c_stiff, deterministic=settings.reproducible)
+                               self.c_mass, self.c_stiff, incidence=incidence, deterministic=settings.reproducible)
         self.R = self.ops.R  #: element rotations (float64), shared with the float64 operator
         self.scale, self.K_table, self.mass = self.ops.scale, self.ops.K_table, self.ops.mass
         self.free = vec(free_mask)  #: 0 on prescribed DoFs

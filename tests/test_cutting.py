@@ -8,6 +8,7 @@ from scipy.sparse import csgraph
 
 from simulate import cutting as ct
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
+from simulate.kernels.elastic import NodeIncidence
 from simulate.model import Material, Model
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
@@ -118,6 +119,7 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
     labels = rng.integers(1, 3, size=(5, 4, 4)).astype(np.int32)
     labels[rng.random(labels.shape) < 0.15] = 0  # holes: edge and corner joints appear
     model = _bar(labels=labels)
+    incidence = NodeIncidence(model.mesh.hexes, model.mesh.n_nodes, "cpu")
     for _ in range(20):
         normal = rng.standard_normal(3)
         normal /= np.linalg.norm(normal)
@@ -140,6 +142,12 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
             for field in ("elements", "corners", "nodes", "overshared"):
                 assert np.array_equal(getattr(kept, field), getattr(fresh, field)), field
         assert (kept.elements.shape[0] < cut.faces.elements.shape[0]) == (cloning.n_clones > 0)  # a clone parts faces
+        # the node incidence of the products, moved from the one before, is the one made anew (the same sums)
+        moved = NodeIncidence.after_cut(incidence, new.mesh.hexes, cloning.node_parent)
+        incidence = NodeIncidence(new.mesh.hexes, new.mesh.n_nodes, "cpu")
+        assert np.array_equal(moved.offsets_np, incidence.offsets_np)
+        assert np.array_equal(moved.corners_np, incidence.corners_np)
+        assert np.array_equal(moved.corners.numpy(), incidence.corners.numpy())
         model = new  # cut again, on the cut body
 
 
@@ -912,6 +920,23 @@ def test_the_boundary_faces_close_the_surface_of_a_holed_block_outward(rng):
     assert np.allclose(area.sum(axis=0), 0.0, atol=1e-15)
     volume = np.sum(np.einsum("fi,fi->f", x.mean(axis=1), area)) / 3.0
     assert volume == pytest.approx((5 * 4 * 3 - 1) * H ** 3, rel=1e-12)
+
+
+def test_a_node_incidence_is_moved_only_for_a_cut_of_its_mesh():
+    model = _bar(labels=np.full((4, 2, 2), 1, np.int32))
+    incidence = NodeIncidence(model.mesh.hexes, model.mesh.n_nodes, "cpu")
+    n = model.mesh.n_nodes
+    with pytest.raises(ValueError, match="no cut of a mesh"):
+        NodeIncidence.after_cut(incidence, model.mesh.hexes[:-1], np.arange(n))
+    hexes = model.mesh.hexes.copy()
+    hexes[0, 0] = n  # a new node in an element, but the parent map says it copies a node the element never had
+    other = int(np.setdiff1d(np.arange(n), model.mesh.hexes[0])[0])
+    with pytest.raises(ValueError, match="parent map does not explain"):
+        NodeIncidence.after_cut(incidence, hexes, np.append(np.arange(n), other))
+    swapped = model.mesh.hexes.copy()
+    swapped[0, 0] = swapped[1, 7] = n  # two elements' corners on a clone of one of them only: the second is wrong
+    with pytest.raises(ValueError, match="not its node's clone|parent map does not explain"):
+        NodeIncidence.after_cut(incidence, swapped, np.append(np.arange(n), model.mesh.hexes[0, 0]))
 
 
 def test_pairs_in_finds_the_unordered_pairs_of_a_table(rng):

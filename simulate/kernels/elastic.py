@@ -708,10 +708,57 @@ class NodeIncidence:
         self.n_elements, self.n_nodes = int(hexes.shape[0]), int(n_nodes)
         offsets = np.zeros(self.n_nodes + 1, np.int64)
         np.cumsum(np.bincount(flat, minlength=self.n_nodes), out=offsets[1:])
-        self.offsets = wp.array(offsets.astype(np.int32), dtype=wp.int32, device=self.device)
-        self.corners = wp.array(np.argsort(flat, kind="stable").astype(np.int32), dtype=wp.int32, device=self.device)
+        self._set(offsets, np.argsort(flat, kind="stable"))
+
+    def _set(self, offsets: np.ndarray, corners: np.ndarray) -> None:
+        # host copies too: a cut's incidence is made from them (after_cut) without reading the device back
+        self.offsets_np, self.corners_np = offsets.astype(np.int32), corners.astype(np.int32)
+        self.offsets = wp.array(self.offsets_np, dtype=wp.int32, device=self.device)
+        self.corners = wp.array(self.corners_np, dtype=wp.int32, device=self.device)
         self._parts64: wp.array | None = None
         self._parts: dict = {}
+
+    @classmethod
+    def after_cut(cls, previous: "NodeIncidence", hexes: np.ndarray, node_parent: np.ndarray) -> "NodeIncidence":
+        """The incidence of the cut mesh ``hexes`` (the same elements; clones appended to the nodes, each naming its
+        parent in ``node_parent``) from ``previous``, the uncut mesh's: the arrays a fresh one has, made by moving
+        the corners that went to a clone out of its parent's row into the clone's, appended (the clones have the
+        last ids). Copies and one check of every corner instead of a sort of them: at 1M elements 137 ms against
+        228 ms made anew (benchmarks.bench_cut_parts; RESULTS.md, "The cut update's host parts follow the cut")."""
+        hexes = np.asarray(hexes)
+        node_parent = np.asarray(node_parent, np.int64)
+        n_old, n_new = previous.n_nodes, int(node_parent.size)
+        if hexes.shape != (previous.n_elements, 8) or n_new < n_old:
+            raise ValueError(f"NodeIncidence.after_cut: hexes {hexes.shape} and {n_new} nodes are no cut of a mesh "
+                             f"of {previous.n_elements} elements and {n_old} nodes")
+        flat = hexes.reshape(-1).astype(np.int64)
+        offsets, corners = previous.offsets_np.astype(np.int64), previous.corners_np.astype(np.int64)
+        parents = np.unique(node_parent[n_old:])
+        counts = np.diff(offsets)
+        starts = offsets[parents]
+        at = np.repeat(starts - np.cumsum(counts[parents]) + counts[parents], counts[parents]) + \
+            np.arange(int(counts[parents].sum()))  # the entries of the parents' rows
+        row = np.repeat(parents, counts[parents])
+        left = flat[corners[at]] != row
+        moved, moved_from = at[left], row[left]
+        keep = np.ones(corners.size, bool)
+        keep[moved] = False
+        to = flat[corners[moved]]  # the clone each moved corner now names
+        if to.size and (to.min() < n_old or np.any(node_parent[to] != moved_from)):
+            raise ValueError("NodeIncidence.after_cut: a corner moved to a node that is not its node's clone")
+        order = np.lexsort((corners[moved], to))
+        new_counts = np.concatenate([counts - np.bincount(moved_from, minlength=n_old),
+                                     np.bincount(to - n_old, minlength=n_new - n_old)])
+        new_offsets = np.zeros(n_new + 1, np.int64)
+        np.cumsum(new_counts, out=new_offsets[1:])
+        new_corners = np.concatenate([corners[keep], corners[moved][order]])
+        # every corner in its node's row: a node changed elsewhere than at a parent would not be (8 E gathers)
+        if not np.array_equal(flat[new_corners], np.repeat(np.arange(n_new), new_counts)):
+            raise ValueError("NodeIncidence.after_cut: the cut mesh changes corners the parent map does not explain")
+        out = cls.__new__(cls)
+        out.device, out.n_elements, out.n_nodes = previous.device, previous.n_elements, n_new
+        out._set(new_offsets, new_corners)
+        return out
 
     def parts(self, scalar) -> wp.array:
         """The (8 E,) corner buffer as vec3 of ``scalar`` (wp.float32 or wp.float64)."""
