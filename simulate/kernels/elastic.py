@@ -723,8 +723,8 @@ class NodeIncidence:
         """The incidence of the cut mesh ``hexes`` (the same elements; clones appended to the nodes, each naming its
         parent in ``node_parent``) from ``previous``, the uncut mesh's: the arrays a fresh one has, made by moving
         the corners that went to a clone out of its parent's row into the clone's, appended (the clones have the
-        last ids). Copies and one check of every corner instead of a sort of them: at 1M elements 137 ms against
-        228 ms made anew (benchmarks.bench_cut_parts; RESULTS.md, "The cut update's host parts follow the cut")."""
+        last ids). Copies and one check of every corner instead of a sort of them: at 1M elements 124-172 ms against
+        212-320 ms made anew (benchmarks.bench_cut_parts; RESULTS.md, "The cut update's host parts follow the cut")."""
         hexes = np.asarray(hexes)
         node_parent = np.asarray(node_parent, np.int64)
         n_old, n_new = previous.n_nodes, int(node_parent.size)
