@@ -65,7 +65,7 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
 
 
-def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarray | None = None) -> FacePairs:
+def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarray) -> FacePairs:
     """:func:`shared_faces` of the cut mesh ``hexes`` from ``faces``, the uncut one's (same elements, nodes cloned):
     a cut only separates, so the shared faces are those of before whose two elements still name the same four
     nodes, in the order a fresh :func:`shared_faces` gives (their quads sorted anew: clone numbering downstream
@@ -74,20 +74,11 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarr
     ``cloned``: the nodes the cut cloned (Cloning.node_parent past the old nodes). Only faces with one of them can
     have changed; the others keep their place, and the changed ones that stay shared are merged in by binary
     search: the work follows the cut (at 1M elements 0.3-0.6 s against 1.2-1.6 s for re-sorting every face,
-    benchmarks/RESULTS.md, "The cut update's host parts follow the cut").
-    Without it every face is looked at and sorted again."""
+    benchmarks/RESULTS.md, "The cut update's host parts follow the cut")."""
     hexes = np.asarray(hexes, np.int64)
     if faces.overshared.size:
         return shared_faces(hexes)  # a broken mesh: report it as a fresh search would
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
-    if cloned is None:
-        qa = hexes[ea[:, None], faces.corners[:, :, 0]]
-        qb = hexes[eb[:, None], faces.corners[:, :, 1]]
-        kept = np.flatnonzero(np.all(qa == qb, axis=1))
-        # a fresh search orders faces by sorted node ids, ties (none in a valid mesh) by element-major face index
-        order, _ = sorted_rows(np.sort(qa[kept], axis=1))
-        k = kept[order]
-        return FacePairs(faces.elements[k], faces.corners[k], qa[k], faces.overshared)
     is_cloned = np.zeros(int(max(faces.nodes.max(initial=-1), np.max(cloned, initial=-1))) + 1, bool)
     is_cloned[np.asarray(cloned, np.int64)] = True
     touched = np.flatnonzero(is_cloned[faces.nodes].any(axis=1))
@@ -170,9 +161,13 @@ class CutFaces:
 
 def element_centres(mesh: HexMesh, u: np.ndarray | None = None) -> np.ndarray:
     """(E, 3) centres of the elements, displaced by ``u`` (N, 3) when given."""
-    x = mesh.nodes if u is None else mesh.nodes + u
+    return _centres(mesh.nodes if u is None else mesh.nodes + u, mesh.hexes)
+
+
+def _centres(x: np.ndarray, hexes: np.ndarray) -> np.ndarray:
+    """(E, 3) mean of each element's corner positions ``x`` (N, 3)."""
     # corner by corner, in mean()'s order (the same bits): 0.15 s at 1M elements, 0.33-0.43 s gathering (E, 8, 3)
-    corners = np.ascontiguousarray(np.asarray(mesh.hexes).T)
+    corners = np.ascontiguousarray(np.asarray(hexes).T)
     c = x[corners[0]].copy()
     for k in range(1, corners.shape[0]):
         c += x[corners[k]]
@@ -190,7 +185,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     faces = shared_faces(mesh.hexes) if faces is None else faces
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
     x = mesh.nodes if u is None else mesh.nodes + u
-    c = element_centres(mesh, u)
+    c = _centres(x, mesh.hexes)
     level = np.asarray(mesh.level)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cut = np.zeros(ea.shape[0], bool)
@@ -198,7 +193,8 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
         return CutFaces(faces, cut, np.zeros(0, np.int64))
     # only the dual edges inside the sweep's bounds are tested against its triangles, one by one
     t_lo, t_hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
-    idx = np.flatnonzero(_boxes_meet(_side_bits(c, t_lo, t_hi), ea, eb) & (level[ea] == 0) & (level[eb] == 0))
+    bits = _side_bits(c, t_lo, t_hi)
+    idx = np.flatnonzero(_boxes_meet(bits, ea, eb) & (level[ea] == 0) & (level[eb] == 0))
     cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
@@ -213,7 +209,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     found = [coarse[crossed]]
     if coarse_pairs is not None and len(coarse_pairs):
         pa, pb = np.asarray(coarse_pairs)[:, 0], np.asarray(coarse_pairs)[:, 1]
-        near = np.flatnonzero(_boxes_meet(_side_bits(c, t_lo, t_hi), pa, pb))
+        near = np.flatnonzero(_boxes_meet(bits, pa, pb))
         hit = near[_segments_cross_triangles(c[pa[near]], c[pb[near]], tri)]
         both = np.concatenate([pa[hit], pb[hit]])
         found.append(both[level[both] > 0])

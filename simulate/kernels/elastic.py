@@ -33,6 +33,7 @@ import numpy as np
 import warp as wp
 
 from simulate.corotation import POLAR_MAX_ITERATIONS  # the NumPy twin's cap: one number for both
+from simulate.index_ranges import concatenated_ranges
 
 
 @functools.cache
@@ -735,9 +736,7 @@ class NodeIncidence:
         offsets, corners = previous.offsets_np.astype(np.int64), previous.corners_np.astype(np.int64)
         parents = np.unique(node_parent[n_old:])
         counts = np.diff(offsets)
-        starts = offsets[parents]
-        at = np.repeat(starts - np.cumsum(counts[parents]) + counts[parents], counts[parents]) + \
-            np.arange(int(counts[parents].sum()))  # the entries of the parents' rows
+        at = concatenated_ranges(offsets[parents], counts[parents])  # the entries of the parents' rows
         row = np.repeat(parents, counts[parents])
         left = flat[corners[at]] != row
         moved, moved_from = at[left], row[left]
