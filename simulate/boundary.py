@@ -6,6 +6,11 @@ turns them into per-node arrays the solver uses:
 * a DoF mask (N, 3): 1 where the DoF is free, 0 where it is prescribed;
 * target patterns (Q, N, 3) with load curves: prescribed displacement u(t) = sum_q c_q(t) U_q;
 * force patterns (P, N, 3) with load curves: external force f(t) = sum_p c_p(t) F_p.
+
+A traction loads the body's outer surface (:func:`outer_surface`): the faces a cut opens carry none, so a press
+whose selection box reaches into the body does not push on the walls of a cut made there. The surface is kept as
+(element, side) pairs, which a cut (the same elements, nodes cloned) leaves as they are: ``resolve(...,
+surface=before.surface)`` after a cut sorts no face of the body again.
 """
 
 from __future__ import annotations
@@ -46,6 +51,13 @@ class LoadCurve:
         return LoadCurve((0.0, float(duration)), (0.0, 1.0))
 
 
+def extent(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lowest, highest) coordinate of the points ``x`` (N, 3), column by column (a strided reduction over the
+    rows of an (N, 3) array is 8x slower: 40 ms at 1M nodes, and a cut's resolve makes several)."""
+    columns = [np.ascontiguousarray(x[:, i]) for i in range(x.shape[1])]
+    return np.array([c.min() for c in columns]), np.array([c.max() for c in columns])
+
+
 @dataclass(frozen=True)
 class Selection:
     """Exactly one of: elements of a label, nodes in a world box, nodes on a bounding-box face."""
@@ -64,7 +76,7 @@ class Selection:
             mask = np.zeros(mesh.n_nodes, dtype=bool)
             mask[mesh.hexes[mesh.label == self.label].reshape(-1)] = True
             return mask
-        lo, hi = x.min(axis=0), x.max(axis=0)
+        lo, hi = extent(x)
         tol = 1e-9 * float(np.max(hi - lo)) + 1e-300
         if self.box is not None:
             b0, b1 = np.asarray(self.box[0]), np.asarray(self.box[1])
@@ -143,6 +155,18 @@ class Selected:
 
 
 @dataclass(frozen=True, eq=False)
+class SurfaceFaces:
+    """Faces of a mesh's surface as (element, side) pairs: the face ``HEX_FACES[side]`` of ``element``."""
+
+    element: np.ndarray  #: (F,) int64
+    side: np.ndarray  #: (F,) int64, 0..5
+
+    def nodes(self, hexes: np.ndarray) -> np.ndarray:
+        """(F, 4) the faces' node ids in ``hexes`` (outward ordered): after a cut, the clones where it gave them."""
+        return np.asarray(hexes, np.int64)[self.element[:, None], HEX_FACES[self.side]]
+
+
+@dataclass(frozen=True, eq=False)
 class ResolvedBoundary:
     free_mask: np.ndarray  #: (N, 3) float64, 1 free / 0 prescribed
     target_patterns: np.ndarray  #: (Q, N, 3) float64 prescribed displacement patterns [m]
@@ -150,6 +174,8 @@ class ResolvedBoundary:
     force_patterns: np.ndarray  #: (P, N, 3) float64 force patterns [N]
     force_curves: tuple[LoadCurve, ...]
     selected: tuple[Selected, ...] = ()  #: per entry, what it selected
+    #: the outer surface the tractions were resolved on (None: no traction), for the resolve after a cut
+    surface: SurfaceFaces | None = None
 
     def forces_at(self, t: float) -> np.ndarray:
         w = np.array([c(t) for c in self.force_curves])
@@ -168,19 +194,68 @@ def prescribed_on_hull(mesh: HexMesh, values: np.ndarray) -> ResolvedBoundary:
                             force_curves=())
 
 
-def boundary_faces(hexes: np.ndarray) -> np.ndarray:
-    """(F, 4) node ids of the faces that belong to exactly one hexahedron, outward ordered."""
+def _boundary_face_index(hexes: np.ndarray) -> np.ndarray:
+    """(F,) flat indices 6 * element + side of the faces that belong to exactly one hexahedron."""
     faces = np.asarray(hexes, np.int64)[:, HEX_FACES].reshape(-1, 4)
     first, inverse = unique_rows(np.sort(faces, axis=1))
-    return faces[first[np.bincount(inverse) == 1]]
+    return first[np.bincount(inverse) == 1]
 
 
-def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> ResolvedBoundary:
+def boundary_faces(hexes: np.ndarray) -> np.ndarray:
+    """(F, 4) node ids of the faces that belong to exactly one hexahedron, outward ordered."""
+    return np.asarray(hexes, np.int64)[:, HEX_FACES].reshape(-1, 4)[_boundary_face_index(hexes)]
+
+
+def outer_surface(mesh: HexMesh) -> SurfaceFaces:
+    """The faces of the body's outer surface: its boundary faces but those with an element on their other side.
+    Two kinds of faces belong to one element only and are inside the body all the same: a coarse element's face
+    on a finer neighbour's four (an octree's 2:1 interface, whose nodes hang), and the walls of a cut (twins on
+    one lattice quad: a clone keeps its parent's lattice point). Each is found by the faces facing it on its
+    plane: the same square, its four quarters, or the square twice its size it is a quarter of."""
+    index = _boundary_face_index(mesh.hexes)
+    element, side = index // 6, index % 6
+    if index.size == 0:
+        return SurfaceFaces(element, side)
+    hexes = np.asarray(mesh.hexes, np.int64)
+    grid = np.asarray(mesh.node_grid_index, np.int64)
+    corners = grid[hexes[element[:, None], HEX_FACES[side]]]  # (F, 4, 3) lattice points
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    axis = np.argmin(hi - lo, axis=1)  # the face's normal axis: its corners share that coordinate
+    f = np.arange(index.size)
+    plane = lo[f, axis]
+    inside = grid[hexes[element]].sum(axis=1)[f, axis] > 8 * plane  # the element lies on the plane's + side
+    u, v = (axis + 1) % 3, (axis + 2) % 3
+    size = hi[f, u] - lo[f, u]
+    cu, cv = lo[f, u] + hi[f, u], lo[f, v] + hi[f, v]  # doubled centre: integer for any lattice square
+    span = 4 * (int(grid.max()) + int(size.max()) + 1)
+    dims = (3, 2, span, span, span, span)
+
+    def key(sign, s, a, b):
+        shifted = (axis, sign.astype(np.int64), plane + span // 4, s, a + span // 4, b + span // 4)
+        return np.ravel_multi_index(shifted, dims)
+
+    faces = np.sort(key(inside, size, cu, cv))
+    facing = (~inside).astype(np.int64)
+    covered = np.isin(key(facing, size, cu, cv), faces)  # a cut's wall
+    half = size // 2
+    for du in (-1, 1):
+        for dv in (-1, 1):
+            big = key(facing, 2 * size, cu + du * size, cv + dv * size)  # a quarter of a coarse face
+            covered |= np.isin(big, faces)
+            small = key(facing, half, cu + du * half, cv + dv * half)  # a coarse face on fine ones
+            covered |= (half > 0) & (size % 2 == 0) & np.isin(small, faces)
+    return SurfaceFaces(element[~covered], side[~covered])
+
+
+def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray,
+            surface: SurfaceFaces | None = None) -> ResolvedBoundary:
+    """The per-node arrays of ``bc`` on ``mesh``. ``surface``: the outer surface the tractions act on, where the
+    caller has it (a cut keeps the elements and so the resolve before it's ``surface``); else found from the mesh."""
     n = mesh.n_nodes
     free = np.ones((n, 3))
     targets, target_curves = [], []
     selected = []
-    lo, hi = mesh.nodes.min(axis=0), mesh.nodes.max(axis=0)
+    lo, hi = extent(mesh.nodes)
     bounds = f"the mesh spans {np.round(lo, 6).tolist()}..{np.round(hi, 6).tolist()} m"
     for c in bc.constraints:
         sel = c.selection.node_mask(mesh)
@@ -201,12 +276,13 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
         force_curves.append(bc.gravity.curve)
         selected.append(Selected(bc.gravity.source, "every node", n))
     if bc.tractions:
-        faces = boundary_faces(mesh.hexes)
+        surface = outer_surface(mesh) if surface is None else surface
+        faces = surface.nodes(mesh.hexes)
         for tr in bc.tractions:
             sel = tr.selection.node_mask(mesh)
             on = faces[np.all(sel[faces], axis=1)]
             if len(on) == 0:
-                raise SelectionError(tr.source, f"{tr.selection.describe()} covers no boundary face of the mesh "
+                raise SelectionError(tr.source, f"{tr.selection.describe()} covers no face of the outer surface "
                                      f"({bounds})")
             selected.append(Selected(tr.source, tr.selection.describe(), int(np.unique(on).size), int(len(on))))
             p = mesh.nodes[on]
@@ -230,4 +306,5 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray) -> Re
         force_patterns=np.array(forces).reshape(len(forces), n, 3),
         force_curves=tuple(force_curves),
         selected=tuple(selected),
+        surface=surface if bc.tractions else None,
     )

@@ -81,7 +81,8 @@ def replayed(simulation: Simulation, model: Model, conditions: BoundaryCondition
     for hexes, parent, refined, faces_after in chain:
         ref = refinement.refine(model, refined, cut_faces) if len(refined) else None
         model = cutting.copied_model(model if ref is None else ref.model, hexes, parent)
-        boundary = resolve(model.mesh, conditions, model.lumped_mass())
+        boundary = resolve(model.mesh, conditions, model.lumped_mass(),
+                           surface=simulation.boundary.surface if ref is None else None)
         if ref is None:
             simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
             origin = origin[parent]
@@ -190,7 +191,9 @@ class CuttingStepper:
         t_clone = time.perf_counter()
         cut_faces = np.unique(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)]),
                               axis=0).astype(np.int64)
-        boundary = resolve(cut.mesh, self.conditions, cut.lumped_mass())
+        # a cut alone keeps the elements, so the outer surface the loads act on (its walls are not part of it)
+        boundary = resolve(cut.mesh, self.conditions, cut.lumped_mass(),
+                           surface=sim.boundary.surface if refined is None else None)
         if sim.settings.analysis == "static":
             _refuse_unheld_pieces(cut, boundary, sim.step_index + 1)
         parent = cloning.node_parent

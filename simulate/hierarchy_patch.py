@@ -92,7 +92,8 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
         previous, new_step.coarse, A1, Qd, coarse_parent, copy_parent, coarsest_nodes, max_levels)
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
                      (new_step.weights, *weights), dof_mask, (smoothing[0], *lower),
-                     fine_coarsening=new_step, fine_lattice=fine, coarsenings=coarsenings)
+                     fine_coarsening=new_step, fine_lattice=fine, coarsenings=coarsenings,
+                     coarsest_before=(previous.operators[-1], *previous.coarsest))
 
 
 def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, changed_dofs: np.ndarray,

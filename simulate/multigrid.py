@@ -25,9 +25,10 @@ through a sparse product of their own.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
-from scipy import sparse
+from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
 from simulate.index_ranges import unique_rows
@@ -232,6 +233,30 @@ class Hierarchy:
     fine_lattice: Lattice | None = None  #: the fine level's element boxes (a cut keeps them)
     #: the coarsening of level l into level l + 1 for l = 1, 2, ... (Galerkin hierarchies): what a cut patches below
     coarsenings: tuple[Coarsening, ...] = ()
+    #: the hierarchy a cut patched this one from: its coarsest operator, inverse and reference residual
+    #: (:attr:`coarsest`). The coarsest inverse is then updated where rows changed instead of made anew
+    coarsest_before: tuple[sparse.csr_matrix, np.ndarray, float] | None = None
+
+    @cached_property
+    def coarsest(self) -> tuple[np.ndarray, float]:
+        """(the dense inverse of the coarsest operator, the probe residual of the last inverse made anew in its chain
+        of cuts), made once per hierarchy: after a cut, the inverse before is updated (:func:`updated_spd_inverse`,
+        within UPDATE_GROWTH of that residual) where it can be, else made anew (:func:`dense_spd_inverse`). A pure
+        function of the chain of hierarchies: a resumed run that replays its cuts makes the run's inverse bit for
+        bit."""
+        S = self.operators[-1]
+        if self.coarsest_before is not None:
+            S_old, inverse_old, reference = self.coarsest_before
+            if reference <= UPDATE_CEILING:
+                updated = updated_spd_inverse(S_old, inverse_old, S, max(UPDATE_RESIDUAL, UPDATE_GROWTH * reference))
+                if updated is not None:
+                    return updated, reference
+        inverse = dense_spd_inverse(S.toarray())
+        return inverse, probe_residual(S, inverse)
+
+    @property
+    def coarsest_inverse(self) -> np.ndarray:
+        return self.coarsest[0]
 
     @property
     def n_levels(self) -> int:
@@ -533,6 +558,97 @@ def dense_spd_inverse(S: np.ndarray) -> np.ndarray:
     out = np.zeros_like(S)
     out[np.ix_(live, live)] = 0.5 * (inv + inv.T)
     return out
+
+
+#: an update of the coarsest inverse is taken where its probe residual |S (S^-1 v) - v| / |v| stays within
+#: UPDATE_GROWTH times that of the last inverse made anew in its chain of cuts (or below UPDATE_RESIDUAL); the
+#: residual of a factorisation anew is ~1e-14 on bench_cut's blocks and 2.9e-7 on the Armadillo's (condition
+#: number 1.3e10), so a fixed bar would refuse every update of the one or let the other drift
+UPDATE_RESIDUAL = 1e-10
+UPDATE_GROWTH = 10.0
+#: an inverse made anew with a probe residual above this (a pseudo-inverse: the operator is singular) is not updated
+UPDATE_CEILING = 1e-4
+#: and where at most this fraction of the coarsest DoFs changed (the update costs about 4 n^2 k against n^3 / 2)
+UPDATE_SHARE = 0.25
+
+
+def changed_rows(S_old: sparse.spmatrix, S: sparse.spmatrix) -> np.ndarray:
+    """(n,) bool: rows C of ``S`` whose rows and columns hold every entry that differs from ``S_old`` (the first
+    rows): the appended ones, those whose diagonal changed, and for any entry left, the one of its row and column
+    with more entries changed. Outside C x C, S and S_old agree bit for bit."""
+    S_old, S = sparse.csr_matrix(S_old), sparse.csr_matrix(S)
+    n_old, n = S_old.shape[0], S.shape[0]
+    differ = sparse.coo_matrix(S[:n_old, :n_old] - S_old)
+    differ.eliminate_zeros()
+    r, c = differ.row, differ.col
+    changed = np.zeros(n, bool)
+    changed[n_old:] = True
+    changed[r[r == c]] = True
+    count = np.bincount(r, minlength=n_old)
+    left = ~changed[r] & ~changed[c]
+    changed[np.where(count[r] >= count[c], r, c)[left]] = True
+    return changed
+
+
+def probe_residual(S: sparse.spmatrix, inverse: np.ndarray, seed: int = 0) -> float:
+    """|S (inverse v) - v| / |v| for a random v on S's live DoFs (nonzero diagonal): how well ``inverse`` inverts."""
+    live = np.flatnonzero(S.diagonal() > 0.0)
+    v = np.zeros(S.shape[0])
+    v[live] = np.random.default_rng(seed).standard_normal(live.size)
+    return float(np.linalg.norm(S @ (inverse @ v) - v) / max(np.linalg.norm(v), 1e-300))
+
+
+def updated_spd_inverse(S_old: sparse.spmatrix, inverse_old: np.ndarray, S: sparse.spmatrix,
+                        tolerance: float = UPDATE_RESIDUAL, seed: int = 0) -> np.ndarray | None:
+    """:func:`dense_spd_inverse` of ``S`` from that of ``S_old``, where ``S`` is ``S_old`` with some rows and
+    columns changed and others appended (a cut's patched coarsest level), in O(n^2 k) for k changed rows; None
+    where it cannot be (another size, a singular one before or after, too many rows changed, an update whose
+    probe residual (:func:`probe_residual`) is above ``tolerance``): the caller inverts anew.
+
+    The rows kept, R (:func:`changed_rows`: the others), have the same entries among themselves in S and S_old, bit
+    for bit. Their block's inverse comes from the old inverse B as B_RR - B_RO B_OO^-1 B_OR (O: the old rows that
+    changed), and S^-1 from it by the Schur complement of the changed rows C: T = S_CC - S_CR X S_RC with
+    X = S_RR^-1, S^-1 = [[X + Y T^-1 Y^T, -Y T^-1], [.., T^-1]] for Y = X S_RC. That downdate cancels digits where
+    S is ill-conditioned (a spectrum spread evenly over 1e8 can lose five); the probe residual is what guards it."""
+    S_old, S = sparse.csr_matrix(S_old), sparse.csr_matrix(S)
+    n_old, n = S_old.shape[0], S.shape[0]
+    if n < n_old or inverse_old.shape != (n_old, n_old) or S.shape != (n, n):
+        return None
+    changed = changed_rows(S_old, S)
+    diag_old, diag = S_old.diagonal(), S.diagonal()
+    live_old, live = diag_old > 0.0, diag > 0.0
+    k = int(changed.sum())
+    if k == 0:
+        return inverse_old.copy()
+    if k > UPDATE_SHARE * n:
+        return None
+    keep = ~changed & live
+    old_changed = np.flatnonzero(changed[:n_old] & live_old)
+    new_changed = np.flatnonzero(changed & live)
+    # in full n x n indexing, rows and columns outside ``keep`` zero where X acts: no n^2 gathers, only products
+    B = np.zeros((n, n))
+    B[:n_old, :n_old] = inverse_old
+    try:  # X = S_RR^-1 = B_RR - W^T W, W = L^-1 B_OR with L L^T = B_OO (B's live block inverts S_old's)
+        B_or = B[old_changed] * keep
+        L = np.linalg.cholesky(B[np.ix_(old_changed, old_changed)])
+        W = linalg.solve_triangular(L, B_or, lower=True) if old_changed.size else np.zeros((0, n))
+        S_rc = S[:, new_changed].toarray() * keep[:, None]
+        Y = (B @ S_rc) * keep[:, None] - W.T @ (W @ S_rc)  # X S_RC
+        T = S[new_changed][:, new_changed].toarray() - S_rc.T @ Y
+        L_T_inv = np.linalg.inv(np.linalg.cholesky(0.5 * (T + T.T)))
+    except np.linalg.LinAlgError:
+        return None
+    T_inv = L_T_inv.T @ L_T_inv
+    YT = Y @ T_inv
+    B[changed] = 0.0
+    B[:, changed] = 0.0
+    out = B - W.T @ W + YT @ Y.T
+    rows = -YT.T
+    rows[:, new_changed] = T_inv
+    out[new_changed] = rows
+    out[:, new_changed] = rows.T
+    out = 0.5 * (out + out.T)
+    return out if probe_residual(S, out, seed) <= tolerance else None
 
 
 def point_inverse_diagonal(A: sparse.csr_matrix) -> np.ndarray:

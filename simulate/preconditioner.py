@@ -21,7 +21,7 @@ from scipy import sparse
 
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
-from simulate.multigrid import Hierarchy, dense_spd_inverse
+from simulate.multigrid import Hierarchy
 from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
@@ -85,6 +85,22 @@ def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
                               wp.array(B.indices.astype(np.int32), dtype=wp.int32, device=device),
                               wp.array(B.data.astype(dtype), dtype=block, device=device))
     return M
+
+
+def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
+    """A dense (3n, 3m) array as a warp.sparse BSR matrix of its nonzero 3x3 blocks: what :func:`bsr_from_scipy`
+    makes of ``sparse.csr_matrix(M)``, without the scalar sparse matrix in between."""
+    nrow, ncol = M.shape[0] // 3, M.shape[1] // 3
+    blocks = np.ascontiguousarray(np.asarray(M).reshape(nrow, 3, ncol, 3).transpose(0, 2, 1, 3))
+    present = np.any(blocks != 0.0, axis=(2, 3))
+    rows, cols = np.nonzero(present)  # row-major: sorted as bsr_from_scipy's
+    scalar = wp.dtype_from_numpy(np.dtype(dtype))
+    block = wp.types.matrix((3, 3), scalar)
+    out = wps.bsr_zeros(nrow, ncol, block_type=block, device=device)
+    wps.bsr_set_from_triplets(out, wp.array(rows.astype(np.int32), dtype=wp.int32, device=device),
+                              wp.array(cols.astype(np.int32), dtype=wp.int32, device=device),
+                              wp.array(blocks[rows, cols].astype(dtype), dtype=block, device=device))
+    return out
 
 
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
@@ -293,10 +309,11 @@ class MultigridPreconditioner:
         coarsest = self.levels[-1]
         # Cholesky, or the pseudo-inverse where the coarsest operator is only semi-definite: a cut can leave a
         # fine node that two coarse nodes alone interpolate to (dependent columns of P); the cycle stays SPD
-        inverse = dense_spd_inverse(coarsest.matrix_np.toarray())
+        # (the hierarchy's: made once for it, and after a cut updated from the one before where rows changed)
+        inverse = hierarchy.coarsest_inverse
         nc = coarsest.n
         # applied as a dense BSR matrix: warp.sparse's tiled product spreads each row over a thread block
-        self._coarse_inverse = bsr_from_scipy(sparse.csr_matrix(inverse), np.float64, device)
+        self._coarse_inverse = bsr_from_dense(inverse, np.float64, device)
         self._coarse64 = (wp.zeros(nc, dtype=wp.vec3d, device=device), wp.zeros(nc, dtype=wp.vec3d, device=device))
         # co-rotation: one rotation per level-1 node, from the fine elements around it
         n1 = self.levels[1].n

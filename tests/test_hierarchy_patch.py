@@ -201,3 +201,89 @@ def test_the_run_after_a_cut_preconditions_as_well_as_one_built_anew():
     assert abs(a.cg_iterations - b.cg_iterations) <= 2, (a.cg_iterations, b.cg_iterations)
     du = np.abs(after.displacement() - fresh.displacement()).max()
     assert du <= 1e-6 * np.abs(fresh.displacement()).max()
+
+
+def _dominant(rng, n: int) -> np.ndarray:
+    """Symmetric and strictly diagonally dominant (so definite, whatever rows and columns another replaces)."""
+    A = rng.uniform(-1.0, 1.0, (n, n))
+    return 0.5 * (A + A.T) + 2.0 * n * np.eye(n)
+
+
+def test_the_coarsest_inverse_updated_in_the_rows_a_cut_changed_is_the_inverse(rng):
+    """S is S_old with rows and columns changed, others appended, and a DoF no fine DoF reaches (zero row) in both:
+    the update is dense_spd_inverse(S) to rounding. Changing nothing gives the old inverse; a smaller S, one with
+    most rows changed, or an indefinite one is refused (None: the caller inverts anew)."""
+    from simulate.multigrid import dense_spd_inverse, updated_spd_inverse
+
+    n_old, n = 60, 66
+    S = _dominant(rng, n)
+    S_old = S[:n_old, :n_old].copy()
+    other = _dominant(rng, n_old)
+    moved = np.array([3, 11, 12, 40])  # rows and columns the cut summed anew
+    S_old[moved, :] = other[moved, :]
+    S_old[:, moved] = other[:, moved]
+    for A in (S, S_old):
+        A[:, 7] = A[7, :] = 0.0  # dead in both
+    inv_old = dense_spd_inverse(S_old)
+    updated = updated_spd_inverse(sparse.csr_matrix(S_old), inv_old, sparse.csr_matrix(S))
+    expected = dense_spd_inverse(S)
+    assert updated is not None and np.array_equal(updated, updated.T)
+    assert abs(updated - expected).max() <= 1e-12 * abs(expected).max()
+    assert np.all(updated[7] == 0.0) and np.all(updated[:, 7] == 0.0)
+    same = updated_spd_inverse(sparse.csr_matrix(S_old), inv_old, sparse.csr_matrix(S_old))
+    assert np.array_equal(same, inv_old)
+    assert updated_spd_inverse(sparse.csr_matrix(S), expected, sparse.csr_matrix(S_old)) is None  # smaller
+    most = S_old + np.diag(np.where(np.arange(n_old) == 7, 0.0, 1.0))  # every live row changed
+    assert updated_spd_inverse(sparse.csr_matrix(S_old), inv_old, sparse.csr_matrix(most)) is None
+    indefinite = S.copy()
+    indefinite[n - 1, n - 1] = -1.0
+    assert updated_spd_inverse(sparse.csr_matrix(S_old), inv_old, sparse.csr_matrix(indefinite)) is None
+
+
+def test_an_update_of_an_ill_conditioned_coarsest_inverse_is_never_worse_than_the_bar(rng):
+    """Condition number 1e8, the spectrum spread evenly: the update's downdate (B_RR - B_RO B_OO^-1 B_OR) cancels
+    digits, and its probe residual can be many times that of an inverse made anew. The hierarchy's bar (UPDATE_GROWTH
+    times the residual of the inverse before) must refuse such an update (None: made anew), never return it."""
+    from simulate import multigrid
+    from simulate.multigrid import dense_spd_inverse, probe_residual, updated_spd_inverse
+
+    n_old, n = 80, 83
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    S = (Q * np.logspace(-8, 0, n)) @ Q.T
+    S = 0.5 * (S + S.T)
+    S_old = S[:n_old, :n_old].copy()
+    S_old[5, 5] *= 1.5  # one row of it changed by the cut, three appended
+    inv_old = dense_spd_inverse(S_old)
+    bar = max(multigrid.UPDATE_RESIDUAL, multigrid.UPDATE_GROWTH * probe_residual(sparse.csr_matrix(S_old), inv_old))
+    updated = updated_spd_inverse(sparse.csr_matrix(S_old), inv_old, sparse.csr_matrix(S), bar)
+    assert updated is None or probe_residual(sparse.csr_matrix(S), updated) <= bar
+
+
+def test_a_patched_hierarchy_updates_the_coarsest_inverse_of_the_one_before(monkeypatch):
+    """Cut after cut, the patched hierarchy's coarsest inverse is the inverse of its coarsest operator, taken by the
+    update from the one before (not made anew: updated_spd_inverse accepts the pair) while the coarsest level stays
+the same one, made anew when the cut adds a level. The block's coarsest level is
+    level 1, where these cuts change a third of the rows: the share allowed is raised to let the update run."""
+    from simulate import multigrid
+    from simulate.multigrid import dense_spd_inverse, updated_spd_inverse
+
+    monkeypatch.setattr(multigrid, "UPDATE_SHARE", 0.6)
+
+    n = 12
+    model = _layered(n)
+    h = build_hierarchy(*_arguments(model))
+    for triangles in (_square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)),
+                      _square(1, (n // 3 + 1.5) * H, lo=((n // 4) * H, -1.0)),
+                      _square(0, (n // 2 + 0.5) * H)):
+        cut, cloning, _ = _cut(model, triangles)
+        patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut))
+        S_old, inverse_old, reference = patched.coarsest_before
+        assert S_old is h.operators[-1] and inverse_old is h.coarsest_inverse and reference == h.coarsest[1]
+        if len(patched.operators) == len(h.operators):  # the same coarsest level, grown: the update takes it
+            assert updated_spd_inverse(S_old, inverse_old, patched.operators[-1]) is not None
+        else:  # the full cut makes the level too large to stop at: a new coarsest level, inverted anew
+            assert updated_spd_inverse(S_old, inverse_old, patched.operators[-1]) is None
+        S = patched.operators[-1].toarray()
+        expected = dense_spd_inverse(S)
+        assert abs(patched.coarsest_inverse - expected).max() <= 1e-10 * abs(expected).max()
+        model, h = cut, patched

@@ -46,7 +46,7 @@ boundary:                            # example (no default: nothing held)
     - {face: xmax, value: [0.0, 0.0, -0.01], components: [z], curve: {ramp: 0.2}}
 loads:                               # example (no default: no load)
   gravity: {acceleration: [0, 0, -9.81]}          # curve: optional (every load's curve defaults to constant)
-  traction:                          # [Pa] on boundary faces whose 4 nodes lie in the selection: label: / box: /
+  traction:                          # [Pa] on outer-surface faces whose 4 nodes lie in the selection: label: / box: /
                                      # face: (within: N), as for boundary
     - {box: [[0.0, -1, 0.0249], [0.06, 1, 1]], value: [0, 0, -200.0], curve: [[0, 0], [0.1, 1], [0.3, 1]]}
   point:                             # [N] on the nearest node
