@@ -138,7 +138,7 @@ def build_problem(n: int) -> Problem:
     nu = np.array([m.nu for m in MATERIALS])[mesh.material]
     lame = np.stack([E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))], axis=1)
     free = np.asarray(rb.free_mask, dtype=np.float64)
-    if np.any(rb.target_patterns):
+    if np.any(rb.target_patterns.values):
         raise RuntimeError("prescribed non-zero displacements: not this benchmark's problem")
     if not np.all((free == 0).all(axis=1) | (free == 1).all(axis=1)):
         raise RuntimeError("expected whole nodes clamped (all three components)")

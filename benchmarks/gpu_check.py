@@ -96,7 +96,7 @@ def check_static_solve(device, preconditioner: str = "multigrid") -> float:
                     (np.repeat(dofs, 24, axis=1).reshape(-1), np.tile(dofs, (1, 24)).reshape(-1))),
                    shape=(3 * m.n_nodes,) * 2).tocsr()
     free = np.flatnonzero(rb.free_mask.reshape(-1) > 0)
-    f = rb.force_patterns.sum(axis=0).reshape(-1)
+    f = rb.force_patterns.combined(np.ones(len(rb.force_patterns))).reshape(-1)
     ref = np.zeros(3 * m.n_nodes)
     ref[free] = spsolve(K[free][:, free].tocsc(), f[free])
     ref = ref.reshape(-1, 3)

@@ -4,8 +4,11 @@ A scene's ``boundary`` and ``loads`` sections load into these frozen dataclasses
 turns them into per-node arrays the solver uses:
 
 * a DoF mask (N, 3): 1 where the DoF is free, 0 where it is prescribed;
-* target patterns (Q, N, 3) with load curves: prescribed displacement u(t) = sum_q c_q(t) U_q;
-* force patterns (P, N, 3) with load curves: external force f(t) = sum_p c_p(t) F_p.
+* target patterns (Q of them) with load curves: prescribed displacement u(t) = sum_q c_q(t) U_q;
+* force patterns (P of them) with load curves: external force f(t) = sum_p c_p(t) F_p.
+
+Patterns are :class:`NodalPatterns`, stored on the nodes any of them loads: a face's traction or a held face
+touches a few thousand nodes of a million, and a run's patterns are remade at every cut.
 
 A traction loads the body's outer surface (:func:`outer_surface`): the faces a cut opens carry none, so a press
 whose selection box reaches into the body does not push on the walls of a cut made there. The surface is kept as
@@ -167,19 +170,81 @@ class SurfaceFaces:
 
 
 @dataclass(frozen=True, eq=False)
+class NodalPatterns:
+    """P vector fields over ``n_nodes`` nodes, kept on the nodes where any of them is nonzero: pattern p is
+    ``values[p]`` at ``nodes`` and zero elsewhere."""
+
+    n_nodes: int
+    nodes: np.ndarray  #: (K,) int64, sorted, unique
+    values: np.ndarray  #: (P, K, 3) float64
+
+    def __post_init__(self):
+        nodes = np.asarray(self.nodes, np.int64)
+        values = np.asarray(self.values, np.float64)
+        if values.ndim != 3 or values.shape[1:] != (nodes.size, 3) or nodes.ndim != 1:
+            raise ValueError(f"NodalPatterns: values of shape {values.shape} for {nodes.size} nodes, "
+                             "not (P, K, 3)")
+        if nodes.size and (nodes[0] < 0 or nodes[-1] >= self.n_nodes or np.any(np.diff(nodes) <= 0)):
+            raise ValueError(f"NodalPatterns: nodes must be sorted, unique and below {self.n_nodes}")
+        object.__setattr__(self, "nodes", nodes)
+        object.__setattr__(self, "values", values)
+
+    @classmethod
+    def none(cls, n_nodes: int) -> NodalPatterns:
+        return cls(n_nodes, np.zeros(0, np.int64), np.zeros((0, 0, 3)))
+
+    @classmethod
+    def from_dense(cls, patterns: np.ndarray) -> NodalPatterns:
+        """From a (P, N, 3) array: kept on the nodes where any pattern is nonzero."""
+        patterns = np.asarray(patterns, np.float64)
+        nodes = np.flatnonzero(np.any(patterns != 0.0, axis=(0, 2)))
+        return cls(patterns.shape[1], nodes, patterns[:, nodes])
+
+    @classmethod
+    def stacked(cls, n_nodes: int, parts: list[tuple[np.ndarray, np.ndarray]]) -> NodalPatterns:
+        """One pattern per (nodes (k,), values (k, 3)) of ``parts``; a node listed twice in a part sums."""
+        if not parts:
+            return cls.none(n_nodes)
+        nodes = np.unique(np.concatenate([np.asarray(i, np.int64) for i, _ in parts]))
+        values = np.zeros((len(parts), nodes.size, 3))
+        for p, (i, v) in enumerate(parts):
+            np.add.at(values[p], np.searchsorted(nodes, i), v)
+        return cls(n_nodes, nodes, values)
+
+    def __len__(self) -> int:
+        return self.values.shape[0]
+
+    def dense(self) -> np.ndarray:
+        """(P, N, 3) the patterns on every node."""
+        out = np.zeros((len(self), self.n_nodes, 3))
+        out[:, self.nodes] = self.values
+        return out
+
+    def combined(self, weights) -> np.ndarray:
+        """(N, 3) sum_p weights[p] * pattern p."""
+        out = np.zeros((self.n_nodes, 3))
+        if len(self):
+            out[self.nodes] = np.einsum("p,pki->ki", np.asarray(weights, np.float64), self.values)
+        return out
+
+    def totals(self) -> np.ndarray:
+        """(P, 3) each pattern summed over the nodes (a force pattern's resultant)."""
+        return self.values.sum(axis=1)
+
+
+@dataclass(frozen=True, eq=False)
 class ResolvedBoundary:
     free_mask: np.ndarray  #: (N, 3) float64, 1 free / 0 prescribed
-    target_patterns: np.ndarray  #: (Q, N, 3) float64 prescribed displacement patterns [m]
+    target_patterns: NodalPatterns  #: Q prescribed displacement patterns [m]
     target_curves: tuple[LoadCurve, ...]
-    force_patterns: np.ndarray  #: (P, N, 3) float64 force patterns [N]
+    force_patterns: NodalPatterns  #: P force patterns [N]
     force_curves: tuple[LoadCurve, ...]
     selected: tuple[Selected, ...] = ()  #: per entry, what it selected
     #: the outer surface the tractions were resolved on (None: no traction), for the resolve after a cut
     surface: SurfaceFaces | None = None
 
     def forces_at(self, t: float) -> np.ndarray:
-        w = np.array([c(t) for c in self.force_curves])
-        return np.einsum("p,pni->ni", w, self.force_patterns) if len(w) else np.zeros(self.free_mask.shape)
+        return self.force_patterns.combined([c(t) for c in self.force_curves])
 
 
 def prescribed_on_hull(mesh: HexMesh, values: np.ndarray) -> ResolvedBoundary:
@@ -189,8 +254,10 @@ def prescribed_on_hull(mesh: HexMesh, values: np.ndarray) -> ResolvedBoundary:
     on = np.any((g == g.min(0)) | (g == g.max(0)), axis=1)
     free = np.ones((mesh.n_nodes, 3))
     free[on] = 0.0
-    return ResolvedBoundary(free_mask=free, target_patterns=np.where(on[:, None], values, 0.0)[None],
-                            target_curves=(LoadCurve(),), force_patterns=np.zeros((0, mesh.n_nodes, 3)),
+    hull = np.flatnonzero(on)
+    return ResolvedBoundary(free_mask=free,
+                            target_patterns=NodalPatterns.stacked(mesh.n_nodes, [(hull, np.asarray(values)[hull])]),
+                            target_curves=(LoadCurve(),), force_patterns=NodalPatterns.none(mesh.n_nodes),
                             force_curves=())
 
 
@@ -265,14 +332,14 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray,
         comp = np.array(c.components, dtype=bool)
         free[np.ix_(sel, comp)] = 0.0
         if any(c.value):
-            pattern = np.zeros((n, 3))
-            pattern[np.ix_(sel, comp)] = np.asarray(c.value)[comp]
-            targets.append(pattern)
+            held = np.flatnonzero(sel)
+            targets.append((held, np.broadcast_to(np.where(comp, np.asarray(c.value, np.float64), 0.0),
+                                                  (held.size, 3))))
             target_curves.append(c.curve)
 
     forces, force_curves = [], []
     if bc.gravity is not None:
-        forces.append(nodal_mass[:, None] * np.asarray(bc.gravity.acceleration)[None, :])
+        forces.append((np.arange(n), nodal_mass[:, None] * np.asarray(bc.gravity.acceleration)[None, :]))
         force_curves.append(bc.gravity.curve)
         selected.append(Selected(bc.gravity.source, "every node", n))
     if bc.tractions:
@@ -287,23 +354,19 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray,
             selected.append(Selected(tr.source, tr.selection.describe(), int(np.unique(on).size), int(len(on))))
             p = mesh.nodes[on]
             area = 0.5 * np.linalg.norm(np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 1]), axis=1)
-            pattern = np.zeros((n, 3))
-            np.add.at(pattern, on.reshape(-1), np.repeat(area / 4.0, 4)[:, None] * np.asarray(tr.value)[None, :])
-            forces.append(pattern)
+            forces.append((on.reshape(-1), np.repeat(area / 4.0, 4)[:, None] * np.asarray(tr.value)[None, :]))
             force_curves.append(tr.curve)
     for pl in bc.point_loads:
         node = int(np.argmin(np.linalg.norm(mesh.nodes - np.asarray(pl.point), axis=1)))
         selected.append(Selected(pl.source, f"the node nearest {list(pl.point)}", 1))
-        pattern = np.zeros((n, 3))
-        pattern[node] = pl.force
-        forces.append(pattern)
+        forces.append((np.array([node]), np.asarray(pl.force, np.float64)[None, :]))
         force_curves.append(pl.curve)
 
     return ResolvedBoundary(
         free_mask=free,
-        target_patterns=np.array(targets).reshape(len(targets), n, 3),
+        target_patterns=NodalPatterns.stacked(n, targets),
         target_curves=tuple(target_curves),
-        force_patterns=np.array(forces).reshape(len(forces), n, 3),
+        force_patterns=NodalPatterns.stacked(n, forces),
         force_curves=tuple(force_curves),
         selected=tuple(selected),
         surface=surface if bc.tractions else None,

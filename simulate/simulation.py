@@ -27,8 +27,9 @@ import warp as wp
 from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
 from simulate.deflation import DeflatedPreconditioner, TurnedModes, build_deflation
 from simulate.anderson import AndersonMixing
-from simulate.boundary import ResolvedBoundary
-from simulate.kernels.elastic import NodeIncidence, elastic_kernels, element_forces, element_rotations
+from simulate.boundary import NodalPatterns, ResolvedBoundary
+from simulate.kernels.elastic import (NodeIncidence, combine_patterns, elastic_kernels, element_forces,
+                                     element_rotations)
 from simulate.kernels.precision import rotations_to_single
 from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
                                   inner_product)
@@ -437,9 +438,11 @@ class Simulation:
         """An (N, 3) host array as a float64 vec3 array on this simulation's device (the state's type)."""
         return wp.array(np.ascontiguousarray(a, dtype=np.float64), dtype=self.k.vec3, device=self.device)
 
-    def _patterns(self, patterns: np.ndarray, count: int) -> wp.array:
-        p = patterns if len(patterns) else np.zeros((1, self.n_nodes, 3))
-        return wp.array(np.ascontiguousarray(p[:count], dtype=np.float64), dtype=self.k.vec3, device=self.device)
+    def _patterns(self, patterns: NodalPatterns, count: int) -> tuple[wp.array, wp.array]:
+        """The first ``count`` patterns on the device: (nodes, values (count, K))."""
+        nodes = wp.array(patterns.nodes.astype(np.int32), dtype=wp.int32, device=self.device)
+        values = np.ascontiguousarray(patterns.values[:count], dtype=np.float64)  # (P, K, 3): P x K vec3
+        return nodes, wp.array(values, dtype=self.k.vec3, device=self.device)
 
     def _coefficients(self) -> tuple[float, float]:
         s = self.settings
@@ -451,12 +454,11 @@ class Simulation:
         inner_product(a, a, self._scalars, 0)
         return float(np.sqrt(self._scalars.numpy()[0]))
 
-    def _combine(self, patterns: wp.array, w: wp.array, curves, t: float, out: wp.array) -> None:
-        """out = sum_p curve_p(t) * patterns[p] (one small host-to-device copy of the weights w)."""
+    def _combine(self, patterns: tuple[wp.array, wp.array], w: wp.array, curves, t: float, out: wp.array) -> None:
+        """out = sum_p curve_p(t) * pattern p (one small host-to-device copy of the weights w)."""
         weights = np.array([c(t) for c in curves] or [0.0], dtype=np.float64)
         w.assign(weights)
-        wp.launch(self.k.combine_patterns, dim=self.n_nodes, device=self.device,
-                  inputs=[patterns, w, len(weights), out])
+        combine_patterns(*patterns, w, out)
 
     def _set_external(self, t: float, out: wp.array) -> None:
         self._combine(self._force_patterns, self._force_weights, self.boundary.force_curves, t, out)

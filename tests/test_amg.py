@@ -12,7 +12,7 @@ from scipy import sparse
 
 from simulate import multigrid as mg
 from simulate.amg import AmgPreconditioner, assemble_operator, build_amg_hierarchy, rigid_body_modes
-from simulate.boundary import LoadCurve, ResolvedBoundary
+from simulate.boundary import LoadCurve, NodalPatterns, ResolvedBoundary
 from simulate.kernels import smoothing as amgk
 from simulate.kernels.pcg import PCG, JacobiPreconditioner
 from simulate.operator import ElementData, WarpedStiffnessOperator
@@ -235,8 +235,9 @@ def test_a_simulation_with_amg_gives_jacobis_answer(analysis, precision):
     nodes = model.mesh.nodes
     load = np.zeros((1, model.mesh.n_nodes, 3))
     load[0, nodes[:, 0] > nodes[:, 0].max() - 1e-9, 2] = -1e-4  # small: the co-rotational fixed point settles
-    rb = ResolvedBoundary(free_mask=mask, force_patterns=load, force_curves=(LoadCurve(),),
-                          target_patterns=np.zeros((0, model.mesh.n_nodes, 3)), target_curves=())
+    rb = ResolvedBoundary(free_mask=mask, force_patterns=NodalPatterns.from_dense(load),
+                          force_curves=(LoadCurve(),),
+                          target_patterns=NodalPatterns.none(model.mesh.n_nodes), target_curves=())
     out = {}
     for pre in ("jacobi", "amg"):
         s = SolverSettings(analysis=analysis, dt=0.01 if analysis == "dynamic" else 1.0, steps=2, tolerance=1e-10,

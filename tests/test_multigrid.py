@@ -8,7 +8,7 @@ import warp as wp
 from scipy import sparse
 
 from simulate import multigrid as mg
-from simulate.boundary import LoadCurve, ResolvedBoundary
+from simulate.boundary import LoadCurve, NodalPatterns, ResolvedBoundary
 from simulate.kernels.pcg import PCG, JacobiPreconditioner
 from simulate.model import Material, Model
 from simulate.octree import octree_hex_mesh
@@ -246,8 +246,9 @@ def test_a_simulation_with_multigrid_gives_jacobis_answer(analysis, precision):
     nodes = model.mesh.nodes
     load = np.zeros((1, model.mesh.n_nodes, 3))
     load[0, nodes[:, 0] > nodes[:, 0].max() - 1e-9, 2] = -1e-4  # small: the co-rotational fixed point settles
-    rb = ResolvedBoundary(free_mask=mask, force_patterns=load, force_curves=(LoadCurve(),),
-                          target_patterns=np.zeros((0, model.mesh.n_nodes, 3)), target_curves=())
+    rb = ResolvedBoundary(free_mask=mask, force_patterns=NodalPatterns.from_dense(load),
+                          force_curves=(LoadCurve(),),
+                          target_patterns=NodalPatterns.none(model.mesh.n_nodes), target_curves=())
     out = {}
     for pre in ("jacobi", "multigrid"):
         s = SolverSettings(analysis=analysis, dt=0.01 if analysis == "dynamic" else 1.0, steps=2, tolerance=1e-10,

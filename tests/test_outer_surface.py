@@ -68,7 +68,7 @@ def test_a_traction_box_reaching_into_an_octree_loads_only_the_surface_in_it():
     bc = BoundaryConditions(tractions=(Traction(Selection(box=((-1, -1, mid), (1, 1, 1))), (0.0, 0.0, -1e3)),))
     loaded = resolve(mesh, bc, model.lumped_mass())
     side = hi[0] - lo[0]
-    assert loaded.force_patterns[0].sum(axis=0)[2] == pytest.approx(-1e3 * side ** 2 * (1 + 4 * 0.5), rel=1e-12)
+    assert loaded.force_patterns.totals()[0, 2] == pytest.approx(-1e3 * side ** 2 * (1 + 4 * 0.5), rel=1e-12)
 
 
 def _cut_from_the_top(model: Model, bc: BoundaryConditions):
@@ -106,8 +106,8 @@ def test_a_cut_inside_a_traction_box_puts_no_load_on_its_walls(body):
                             tractions=(Traction(Selection(box=((-1, -1, mid), (1, 1, 1))), (0.0, 0.0, -1e3)),))
     run, before = _cut_from_the_top(model, bc)
     after = run.simulation.boundary
-    total = before.force_patterns[0].sum(axis=0)
-    assert after.force_patterns[0].sum(axis=0) == pytest.approx(total, rel=1e-12, abs=1e-12)
+    total = before.force_patterns.totals()[0]
+    assert after.force_patterns.totals()[0] == pytest.approx(total, rel=1e-12, abs=1e-12)
     mesh = run.model.mesh
     fresh = outer_surface(mesh)
     kept = after.surface
@@ -115,5 +115,5 @@ def test_a_cut_inside_a_traction_box_puts_no_load_on_its_walls(body):
     assert np.array_equal(key(kept), key(fresh))
     walls = boundary_faces(mesh.hexes).shape[0] - len(fresh.element)
     assert walls > 0  # the cut opened faces in the box, and none of them is loaded
-    assert np.allclose(resolve(mesh, bc, run.model.lumped_mass()).force_patterns, after.force_patterns,
+    assert np.allclose(resolve(mesh, bc, run.model.lumped_mass()).force_patterns.dense(), after.force_patterns.dense(),
                        rtol=0, atol=1e-12)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from simulate.boundary import LoadCurve, ResolvedBoundary
+from simulate.boundary import LoadCurve, NodalPatterns, ResolvedBoundary
 from simulate.model import Material, Model
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
@@ -78,8 +78,9 @@ def _beam():
     mask[nodes[:, 0] < 1e-9] = 0.0
     load = np.zeros((1, mesh.n_nodes, 3))
     load[0, nodes[:, 0] > nodes[:, 0].max() - 1e-9, 2] = -0.05
-    rb = ResolvedBoundary(free_mask=mask, force_patterns=load, force_curves=(LoadCurve(),),
-                          target_patterns=np.zeros((0, mesh.n_nodes, 3)), target_curves=())
+    rb = ResolvedBoundary(free_mask=mask, force_patterns=NodalPatterns.from_dense(load),
+                          force_curves=(LoadCurve(),),
+                          target_patterns=NodalPatterns.none(mesh.n_nodes), target_curves=())
     return model, rb
 
 

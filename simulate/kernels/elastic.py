@@ -440,17 +440,19 @@ def elastic_kernels(scalar) -> SimpleNamespace:
 
     @wp.kernel(module="unique", enable_backward=False)
     def combine_patterns(
-        patterns: wp.array2d(dtype=vec3),
+        nodes: wp.array(dtype=wp.int32),
+        values: wp.array2d(dtype=vec3),
         weights: wp.array(dtype=scalar),
         count: int,
         out: wp.array(dtype=vec3),
     ):
-        # out = sum_p weights[p] * patterns[p]: external forces or prescribed targets at time t
-        i = wp.tid()
+        # out[nodes[k]] = sum_p weights[p] * values[p, k]: external forces or prescribed targets at time t on the
+        # nodes the patterns load (simulate.boundary.NodalPatterns; the wrapper zeroes the others)
+        k = wp.tid()
         acc = vec3()
         for p in range(count):
-            acc += weights[p] * patterns[p, i]
-        out[i] = acc
+            acc += weights[p] * values[p, k]
+        out[nodes[k]] = acc
 
     @wp.kernel(module="unique", enable_backward=False)
     def dynamic_rhs(
@@ -793,6 +795,21 @@ def _check_same_device(*arrays: wp.array) -> wp.Device:
         if a.device != device:
             raise ValueError(f"arrays live on different devices: {device} and {a.device}")
     return device
+
+
+def combine_patterns(nodes, values, weights, out) -> None:
+    """out = sum_p weights[p] * pattern p, pattern p being ``values[p]`` (P, K) at ``nodes`` (K,) and zero
+    elsewhere (simulate.boundary.NodalPatterns on the device)."""
+    k = elastic_kernels(weights.dtype)
+    if values.ndim != 2 or values.shape[1] != nodes.shape[0]:
+        raise ValueError(f"values must be (P, K) for K = {nodes.shape[0]} nodes, got {values.shape}")
+    if weights.shape[0] < values.shape[0]:
+        raise ValueError(f"{weights.shape[0]} weights for {values.shape[0]} patterns")
+    device = _check_same_device(nodes, values, weights, out)
+    out.zero_()
+    if values.shape[0] and nodes.shape[0]:
+        wp.launch(k.combine_patterns, dim=nodes.shape[0], device=device,
+                  inputs=[nodes, values, weights, values.shape[0], out])
 
 
 def element_rotations(X, u, hexes, scale, G_ref, R, tol: float, iterations: int = POLAR_MAX_ITERATIONS) -> None:
