@@ -172,10 +172,12 @@ class Simulation:
     _inv_diag32, _blocks64, _blocks32 = (StateArray(n, optional=True) for n in ("inv_diag32", "blocks64", "blocks32"))
 
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None,
-                 *, cut_from: tuple[Simulation, np.ndarray] | None = None):
+                 *, cut_from: tuple[Simulation, np.ndarray] | None = None, state: DeviceState | None = None):
         """``cut_from``: (the simulation of the model before a cut, the cut's node parent map): the multigrid
         hierarchy, the smoother's spectrum bound and a hybrid run's meshless overlap are patched from that one's
-        (see :meth:`continued_after_cut`)."""
+        (see :meth:`continued_after_cut`). ``state``: the device state of a run before, grown to this model's
+        counts (DeviceState.grown), taken over as it stands: the caller then sets the time and refreshes the
+        forces (:meth:`_continued`)."""
         self.settings = settings
         self.device = dev = wp.get_device(device or pick_device(settings.device))
         self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
@@ -192,8 +194,13 @@ class Simulation:
         vec = self.vec3_array
         self._jacobis: dict = {}  #: Jacobi preconditioners over the state's diagonals (dropped when it grows)
         #: the per-node and per-element arrays that outlive a step (simulate.state; read as attributes below)
-        self.state = DeviceState(dev, self.n_nodes, self.n_elements)
-        self.state.add("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
+        if state is not None and (state.device != dev or (state.n_nodes, state.n_elements) != (
+                self.n_nodes, self.n_elements)):
+            raise ValueError(f"state: {state.n_nodes} nodes and {state.n_elements} elements on {state.device}, for "
+                             f"a model of {self.n_nodes} and {self.n_elements} on {dev}")
+        self._took_state = state is not None
+        self.state = state if state is not None else DeviceState(dev, self.n_nodes, self.n_elements)
+        self.state.ensure("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
         self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
         self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
         self.G_ref = vec(model.reference_center_gradients())
@@ -229,11 +236,11 @@ class Simulation:
 
         # state and work arrays (element-centric: everything is per node or per element), owned by the state
         for name in _NODE_ARRAYS:
-            self.state.add(name, "node", self.k.vec3, on_growth="inherit" if name in _INHERITED else "zero")
-        self.state.add("inv_diag", "node", self.k.vec3, np.ones((self.n_nodes, 3)), on_growth="inherit")
-        self.state.add("node_kinetic", "node", wp.float64)
-        self.state.add("node_work", "node", wp.float64)
-        self.state.add("elem_energy", "element", wp.float64)
+            self.state.ensure(name, "node", self.k.vec3, on_growth="inherit" if name in _INHERITED else "zero")
+        self.state.ensure("inv_diag", "node", self.k.vec3, np.ones((self.n_nodes, 3)), on_growth="inherit")
+        self.state.ensure("node_kinetic", "node", wp.float64)
+        self.state.ensure("node_work", "node", wp.float64)
+        self.state.ensure("elem_energy", "element", wp.float64)
         self._snap = None  #: (step, time, external work, prescribed work) before the last step
         self._scalars = wp.zeros(4, dtype=wp.float64, device=dev)
 
@@ -286,7 +293,7 @@ class Simulation:
             smoother_diagonal = self._jacobi64
             nu_max = max((model.materials[i].nu for i in np.unique(mesh.material)), default=0.0)
             if isinstance(self.hierarchy, Hierarchy) and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
-                self.state.add("blocks64", "node", wp.mat33d)
+                self.state.ensure("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
             started = time.perf_counter()
@@ -318,8 +325,8 @@ class Simulation:
         if self.float32_iterations:
             self._pcg32 = PCG(self.n_nodes, wp.float32, dev, check_every=check_every)
             if self._blocks64 is not None:
-                self.state.add("blocks32", "node", wp.mat33f)
-            self.state.add("inv_diag32", "node", wp.vec3f)
+                self.state.ensure("blocks32", "node", wp.mat33f)
+            self.state.ensure("inv_diag32", "node", wp.vec3f)
         self.coupling = self._build_coupling(cut_from)
         if self.coupling is not None:  # the coupling's interface memory needs float64 responses
             self.precision_rung = len(PRECISION_RUNGS) - 1
@@ -332,8 +339,9 @@ class Simulation:
         self.prescribed_work = 0.0
         self._force_weights = wp.zeros(n_p, dtype=wp.float64, device=dev)
         self._target_weights = wp.zeros(n_q, dtype=wp.float64, device=dev)
-        self._set_external(0.0, self.f_ext)
-        self._refresh()
+        if state is None:  # a state taken over is refreshed at its own time by the caller
+            self._set_external(0.0, self.f_ext)
+            self._refresh()
 
     @classmethod
     def continued_after_cut(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
@@ -351,9 +359,10 @@ class Simulation:
         n_old = previous.n_nodes
         if node_parent.size != model.mesh.n_nodes or np.any(node_parent[:n_old] != np.arange(n_old)):
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
+        state = previous.state.grown(node_parent, np.arange(previous.n_elements))
         sim = cls(model, boundary, previous.settings, device=str(previous.device),
-                  cut_from=(previous, node_parent) if patch else None)
-        return sim._carried_over(previous, lambda a: a[node_parent])
+                  cut_from=(previous, node_parent) if patch else None, state=state)
+        return sim._continued(previous)
 
     @classmethod
     def continued_after_refinement(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
@@ -369,6 +378,25 @@ class Simulation:
                              f"({model.mesh.n_nodes}, {n_old})")
         sim = cls(model, boundary, previous.settings, device=str(previous.device))
         return sim._carried_over(previous, lambda a: transfer @ a)
+
+    def _continued(self, previous: Simulation) -> Simulation:
+        """This simulation, over a state grown from ``previous``'s (displacement, velocity and warm start in it
+        already), continuing ``previous``: notes, step, time, work and precision rung as they were, the external
+        forces at that time, hanging nodes on their masters and the forces refreshed; then its preconditioner
+        made, as part of the topology's update rather than of the next step."""
+        if not self._took_state:
+            raise RuntimeError("_continued: this simulation made its own state; carry the old one over instead")
+        self.notes.extend(previous.notes)
+        self.step_index, self.time = previous.step_index, previous.time
+        self.external_work, self.prescribed_work = previous.external_work, previous.prescribed_work
+        if self.float32_iterations:
+            self.precision_rung = previous.precision_rung
+        self._set_external(self.time, self.f_ext)
+        self.set_state()
+        started = time.perf_counter()
+        self._preconditioner(self.precision_rung)
+        self.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
+        return self
 
     def _carried_over(self, previous: Simulation, carry) -> Simulation:
         """This simulation (of a changed topology) continuing ``previous``: notes, step, time and work as they

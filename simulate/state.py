@@ -13,6 +13,10 @@ growths, and the callbacks of :meth:`DeviceState.on_growth` run after each one. 
 topology (element tables, node incidence, constraints, the multigrid hierarchy) is not state: its owners make
 it again from the new discretisation.
 
+A cut grows a run's state this way: :meth:`DeviceState.grown` makes the grown state as a new object, on the
+device (each array gathered by its parent map, nothing through the host), and the simulation of the cut model
+takes it over (Simulation.continued_after_cut); the state before stays as it was.
+
 Simulation reads its arrays through :class:`StateArray` descriptors, so ``sim.u`` is always the state's
 current array, also after a growth.
 """
@@ -24,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+
+from simulate.kernels.remap import gather_parents
 
 KINDS = ("node", "element")
 GROWTH = ("inherit", "zero")
@@ -77,6 +83,18 @@ class DeviceState:
         self._arrays[name] = array
         return array
 
+    def ensure(self, name: str, kind: str, dtype, values: np.ndarray | None = None,
+               on_growth: str = "zero") -> wp.array:
+        """:meth:`add`, unless ``name`` is declared so already (a state grown from a run before): then its array,
+        as it stands (``values`` are only the start of a new array)."""
+        field = self._fields.get(name)
+        if field is None:
+            return self.add(name, kind, dtype, values, on_growth)
+        if (field.kind, field.dtype, field.on_growth) != (kind, dtype, on_growth):
+            raise ValueError(f"state array {name!r} is declared as {field.kind} {field.dtype} {field.on_growth}, "
+                             f"asked for as {kind} {dtype} {on_growth}")
+        return self._arrays[name]
+
     def __getitem__(self, name: str) -> wp.array:
         return self._arrays[name]
 
@@ -90,31 +108,35 @@ class DeviceState:
         """Call ``callback(state)`` after every growth (to rebuild what held the old arrays)."""
         self._listeners.append(callback)
 
-    def grow(self, node_parent: np.ndarray, element_parent: np.ndarray) -> None:
-        """Make every array the length of its parent map: entry i is the old entry ``parent[i]`` (or zero).
+    def grown(self, node_parent: np.ndarray, element_parent: np.ndarray) -> DeviceState:
+        """A new state with every array the length of its parent map: entry i is the old entry ``parent[i]``, or
+        zero for an appended entry of a "zero" array; this state is left as it was (and no callback runs).
 
         A parent map starts with the identity over the current entries (they keep their ids) and names an
-        existing entry for each appended one; anything else is a ValueError and changes nothing."""
+        existing entry for each appended one; anything else is a ValueError."""
         maps = {"node": _checked_parents(node_parent, self.n_nodes, "node_parent"),
                 "element": _checked_parents(element_parent, self.n_elements, "element_parent")}
-        grown = {}
+        out = DeviceState(self.device, maps["node"].size, maps["element"].size)
+        out.generation = self.generation + 1
+        parents = {kind: wp.array(parent.astype(np.int32), dtype=wp.int32, device=self.device)
+                   for kind, parent in maps.items()}
         for name, field in self._fields.items():
-            parent = maps[field.kind]
             old = self._arrays[name]
-            new = wp.zeros(parent.size, dtype=field.dtype, device=self.device)
             if field.on_growth == "inherit":
-                # the few appended entries come from the host; the kept ones are copied on the device
+                new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
+                gather_parents(old, parents[field.kind], new)
+            else:  # the kept entries copied, the appended ones zero
+                new = wp.zeros(maps[field.kind].size, dtype=field.dtype, device=self.device)
                 wp.copy(new, old, count=old.shape[0])
-                added = parent[old.shape[0]:]
-                if added.size:
-                    tail = wp.array(old.numpy()[added], dtype=field.dtype, device=self.device)
-                    wp.copy(new, tail, dest_offset=old.shape[0])
-            else:
-                wp.copy(new, old, count=old.shape[0])
-            grown[name] = new
-        self._arrays.update(grown)
-        self.n_nodes, self.n_elements = maps["node"].size, maps["element"].size
-        self.generation += 1
+            out._fields[name] = field
+            out._arrays[name] = new
+        return out
+
+    def grow(self, node_parent: np.ndarray, element_parent: np.ndarray) -> None:
+        """:meth:`grown` in place: this state takes the grown arrays and counts, then the callbacks run."""
+        grown = self.grown(node_parent, element_parent)
+        self._arrays = grown._arrays
+        self.n_nodes, self.n_elements, self.generation = grown.n_nodes, grown.n_elements, grown.generation
         for callback in self._listeners:
             callback(self)
 

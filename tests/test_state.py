@@ -119,3 +119,52 @@ def test_a_simulation_whose_state_grew_past_its_discretisation_refuses_to_step()
     assert sim.u.shape[0] == n + 1 and np.array_equal(sim.u.numpy()[n], sim.u.numpy()[n - 1])
     with pytest.raises(RuntimeError, match="must be made for the new topology"):
         sim.step()
+
+
+def test_grown_makes_a_new_state_and_leaves_this_one_and_its_callbacks_alone(rng):
+    s, u, e = _state(rng)
+    seen = []
+    s.on_growth(lambda state: seen.append(state.generation))
+    node_parent = np.array([0, 1, 2, 3, 4, 3])
+    g = s.grown(node_parent, np.array([0, 1, 2, 0]))
+    assert (g.n_nodes, g.n_elements, g.generation) == (6, 4, 1) and seen == []
+    assert (s.n_nodes, s.n_elements, s.generation) == (5, 3, 0) and np.array_equal(s["u"].numpy(), u)
+    assert np.array_equal(g["u"].numpy(), u[node_parent]) and np.all(g["f"].numpy()[5] == 0.0)
+    assert np.array_equal(g["energy"].numpy()[:3], e) and [f.name for f in g.fields()] == [f.name for f in s.fields()]
+    assert g.ensure("u", "node", wp.vec3d, on_growth="inherit") is g["u"]  # declared so: kept as it stands
+    with pytest.raises(ValueError, match="declared as node"):
+        g.ensure("u", "node", wp.vec3d)  # the same name asked for as a "zero" array
+
+
+def test_a_cut_continues_on_the_state_grown_from_the_run_before():
+    """Simulation.continued_after_cut takes the run's state grown on the device: the clones start with their
+    parents' displacement, velocity and warm start, the old nodes with their own, and the run before keeps its
+    state untouched (a cut made on it could be undone)."""
+    from simulate.boundary import BoundaryConditions, Constraint, Selection, resolve
+    from simulate.cut_stepper import CuttingStepper
+
+    model, _ = _beam()
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+    settings = SolverSettings(analysis="dynamic", dt=0.01, steps=4, precision="float64")
+    x0 = 0.045  # between voxel columns 4 and 5
+    blade = np.array([[[x0, -1, -1], [x0, 1, -1], [x0, 1, 1]], [[x0, -1, -1], [x0, 1, 1], [x0, -1, 1]]])
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: blade if t0 > 0.015 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    run.simulation.set_state(v=np.tile([0.0, 0.0, -0.1], (model.mesh.n_nodes, 1)))
+    for _ in range(2):
+        run.step()
+    before = run.simulation
+    u, v, y = before.displacement(), before.velocity(), before.solver_guess()
+    event = run.cut(2 * settings.dt, 3 * settings.dt)
+    after = run.simulation
+    parent = run.changes[-1].node_parent
+    assert event.nodes_cloned > 0 and after is not before
+    assert after.state.generation == before.state.generation + 1 and after.state is not before.state
+    assert np.array_equal(after.displacement(), u[parent]) and np.array_equal(after.velocity(), v[parent])
+    assert np.array_equal(after.solver_guess(), y[parent])
+    assert np.array_equal(before.displacement(), u) and before.state.n_nodes == before.n_nodes
+    assert (after.step_index, after.time) == (before.step_index, before.time)
+    assert after.step().converged
+    with pytest.raises(ValueError, match="for a model of"):
+        Simulation(run.model, resolve(run.model.mesh, bc, run.model.lumped_mass()), settings, device="cpu",
+                   state=before.state)
