@@ -38,9 +38,10 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
+from simulate.index_ranges import concatenated_ranges
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, _expand3, _trilinear,
                                 assembled_operator, cell_pieces, corner_groups,
-                                _identity_rows, _with_unit_diagonal_on_empty, fine_galerkin, galerkin_levels,
+                                _identity_rows, fine_galerkin, galerkin_levels,
                                 point_inverse_diagonal, rotation_map)
 
 
@@ -65,7 +66,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     patched = patch_coarsening(step, fine, changed)
     if patched is None:
         return None
-    new_step, Q, coarse_parent, copy_parent = patched
+    new_step, Q, coarse_parent, copy_parent, reweighted = patched
     dof_mask = np.asarray(dof_mask, np.float64)
     old_mask = previous.fine_mask
     if old_mask is not None:  # a node whose support changed: its coarse nodes' rows change too
@@ -75,9 +76,13 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     C = constraints_matrix
     if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
         C = None
-    mask_flat = dof_mask.reshape(-1)
-    P0 = (sparse.diags(mask_flat) @ _expand3(new_step.weights)).tocsr()
-    P0.eliminate_zeros()
+    # P0 = diag(mask) kron(W, I3) made anew in the rows of the fine nodes reweighted or whose mask changed
+    remade = reweighted if old_mask is None else np.union1d(reweighted, moved)
+    remade = _dofs(np.union1d(remade, np.arange(n_old, fine.n_nodes)))
+    n1 = new_step.weights.shape[1]
+    P0_rows = (sparse.diags(dof_mask.reshape(-1)[remade]) @ _expand3(new_step.weights[remade[::3] // 3])).tocsr()
+    P0_rows.eliminate_zeros()
+    P0 = _rows_spliced(previous.prolongations[0], remade, P0_rows, shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
     if smoothing[0]:
         seeds = changed if old_mask is None else np.union1d(changed, moved)
@@ -116,7 +121,7 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
         patched = patch_coarsening(old_step, level, changed, element_parent)
         if patched is None:
             break
-        step, _, coarse_parent, copy_parent = patched
+        step, _, coarse_parent, copy_parent, _ = patched
         omega = old_smoothing[l] if l < len(old_smoothing) else 0.0
         P, A_next, changed_dofs = _patched_galerkin(previous.operators[l], A, changed_dofs,
                                                     _expand3(old_step.weights), _expand3(step.weights),
@@ -178,10 +183,11 @@ def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_do
 
 
 def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, element_parent: np.ndarray | None = None):
-    """(coarsening, Q, node_parent, copy_parent): ``step`` made for ``fine`` (the cut lattice: the element boxes of
-    before, new connectivity, elements appended that copy ``element_parent``'s boxes) where the nodes ``changed``
-    (split ones and their new copies) were cut; Q the coarse nodes whose operator rows change; the parents of the
-    coarse nodes and copies (the identity over the old ones), which the level below is patched with.
+    """(coarsening, Q, node_parent, copy_parent, reweighted): ``step`` made for ``fine`` (the cut lattice: the
+    element boxes of before, new connectivity, elements appended that copy ``element_parent``'s boxes) where the
+    nodes ``changed`` (split ones and their new copies) were cut; Q the coarse nodes whose operator rows change;
+    the parents of the coarse nodes and copies (the identity over the old ones), which the level below is patched
+    with; the fine nodes whose weights were made anew (sorted; the other rows of the weights are kept).
     None: a cut element is as large as a coarse cell (not a small element of one)."""
     old = step.coarse
     cell = step.cell
@@ -196,7 +202,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     touched[n_elements_old:] = True
     if not touched.any():
         return (dataclasses.replace(step, weights=_resized(step.weights, fine.n_nodes, n1_old)),
-                np.zeros(0, np.int64), np.arange(n1_old), np.arange(n_copies_old))
+                np.zeros(0, np.int64), np.arange(n1_old), np.arange(n_copies_old), np.zeros(0, np.int64))
     small = fine.size < cell
     if not small[touched].all() or cell <= 0:
         return None
@@ -286,16 +292,15 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     keep_w = w[first_pair] > 1e-12
     rows = np.repeat(p_node[first_pair], 8).reshape(-1, 8)[keep_w]
     cols = elements[p_copy[first_pair]][keep_w]
-    W_old = step.weights.tocoo()
-    stays = ~np.isin(W_old.row, p_node[first_pair])
-    W = sparse.csr_matrix((np.concatenate([W_old.data[stays], w[first_pair][keep_w]]),
-                           (np.concatenate([W_old.row[stays], rows]), np.concatenate([W_old.col[stays], cols]))),
-                          shape=(fine.n_nodes, n1))
+    reweighted = p_node[first_pair]  # sorted: the fine nodes whose weights are made anew, the others kept
+    new_rows = sparse.csr_matrix((w[first_pair][keep_w], (np.searchsorted(reweighted, rows), cols)),
+                                 shape=(reweighted.size, n1))
+    W = _rows_spliced(step.weights, reweighted, new_rows, shape=(fine.n_nodes, n1))
     Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])
     copy_parent = np.concatenate([np.arange(n_copies_old), piece_parent[extra]])
-    return Coarsening(coarse, element_copy, W, cell), Q, node_parent, copy_parent
+    return Coarsening(coarse, element_copy, W, cell), Q, node_parent, copy_parent, reweighted
 
 
 def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,
@@ -318,7 +323,7 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
     if c_mass:
         masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
         R = R + c_mass * (P_Q.T @ sparse.diags(masked_mass) @ P0)
-    return _with_unit_diagonal_on_empty(_with_rows_replaced(A_old, Qd, R))
+    return _with_rows_replaced(A_old, Qd, R)
 
 
 def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matrix, P0: sparse.csr_matrix,
@@ -377,30 +382,81 @@ def _galerkin_rows_replaced(G_old: sparse.csr_matrix, A: sparse.csr_matrix, Ps: 
                             changed: np.ndarray) -> sparse.csr_matrix:
     """G_old with the rows and columns ``changed`` of P_s^T A P_s summed anew (A P_s[:, changed] first: thin)."""
     Y = A @ Ps[:, changed]
-    return _with_unit_diagonal_on_empty(_with_rows_replaced(G_old, changed, Y.T @ Ps))
+    return _with_rows_replaced(G_old, changed, Y.T @ Ps)
 
 
 def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr_matrix:
-    """The symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose.
-    (A mask on the data in place of diagonal products, which were most of a patch at 97k elements, and one
-    full-size array made besides the result: fresh memory is what costs here.)"""
+    """The symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose,
+    and a unit diagonal where a replaced row is left without one (a coarse DoF nothing interpolates from).
+
+    Only the replaced rows and their neighbours (the rows with an entry in a replaced column, before or after)
+    change: they are made as a small matrix, and the result is A's index and value arrays with those rows
+    spliced in, run by run. The rest is copied, not summed: at 1M elements this took a tenth of the sum of A and
+    the update (and the zero removal after it) over the whole matrix, which it replaces (benchmarks/RESULTS.md,
+    "Grown on the device; the level operators spliced")."""
     n = A.shape[0]
+    A = sparse.csr_matrix(A)
+    if not A.has_canonical_format:
+        A = A.copy()
+        A.sum_duplicates()
     rows = np.asarray(rows, np.int64)
-    keep = np.ones(n, bool)
-    keep[rows] = False
-    data = A.data * keep[A.indices]  # the columns
-    start, count = A.indptr[rows].astype(np.int64), np.diff(A.indptr)[rows].astype(np.int64)
-    data[np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())] = 0.0  # and the rows
-    canonical = A.has_canonical_format  # then A's index arrays can be shared: SciPy sorts none in place
-    kept = sparse.csr_matrix((data, A.indices if canonical else A.indices.copy(), A.indptr.copy()), shape=A.shape)
-    kept.has_canonical_format = canonical
+    replaced = np.zeros(n, bool)
+    replaced[rows] = True
     R = sparse.coo_matrix(R)
     r, c = rows[R.row], R.col.astype(np.int64)
-    off = keep[c]  # R's entries outside the replaced block appear twice: in the row and, mirrored, the column
-    new = sparse.csr_matrix((np.concatenate([R.data, R.data[off]]), (np.concatenate([r, c[off]]),
-                                                                       np.concatenate([c, r[off]]))), shape=(n, n))
-    out = (kept + new).tocsr()
-    out.eliminate_zeros()
+    old_entries = concatenated_ranges(A.indptr[rows], np.diff(A.indptr)[rows])
+    affected = np.zeros(n, bool)
+    affected[rows] = True
+    affected[A.indices[old_entries]] = True  # symmetric: the rows with an entry in a replaced column
+    affected[c] = True
+    touched = np.flatnonzero(affected)
+    # the touched rows anew: their entries outside the replaced columns (none for a replaced row), R, R mirrored
+    t_entries = concatenated_ranges(A.indptr[touched], np.diff(A.indptr)[touched])
+    t_rows = np.repeat(touched, np.diff(A.indptr)[touched])
+    t_cols = A.indices[t_entries].astype(np.int64)
+    stays = ~replaced[t_rows] & ~replaced[t_cols]
+    off = ~replaced[c]  # R's entries outside the replaced block appear twice: in the row and, mirrored, the column
+    has_diagonal = np.zeros(n, bool)
+    has_diagonal[r[(r == c) & (R.data != 0.0)]] = True
+    empty = rows[~has_diagonal[rows]]  # a unit diagonal there: a coarse DoF nothing interpolates from
+    local = np.searchsorted(touched, np.concatenate([t_rows[stays], r, c[off], empty]))
+    B = sparse.csr_matrix((np.concatenate([A.data[t_entries][stays], R.data, R.data[off], np.ones(empty.size)]),
+                           (local, np.concatenate([t_cols[stays], c, r[off], empty]))), shape=(touched.size, n))
+    B.sum_duplicates()
+    B.eliminate_zeros()
+    return _rows_spliced(A, touched, B)
+
+
+def _rows_spliced(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
+                  shape: tuple[int, int] | None = None) -> sparse.csr_matrix:
+    """``A`` (grown to ``shape`` with empty rows and columns appended) with its rows ``rows`` (sorted, unique)
+    replaced by the rows of ``B`` (len(rows), shape[1]) in order: A's index and value arrays copied run by run
+    around them, nothing summed (canonical where A and B are)."""
+    A = _resized(A, *(shape or A.shape))
+    n = A.shape[0]
+    rows = np.asarray(rows, np.int64)
+    if B.shape != (rows.size, A.shape[1]):
+        raise ValueError(f"B: shape {B.shape} for {rows.size} rows of a {A.shape} matrix")
+    lengths = np.diff(A.indptr).astype(np.int64)
+    lengths[rows] = np.diff(B.indptr)
+    indptr = np.concatenate([[0], np.cumsum(lengths)])
+    index_type = np.int32 if max(indptr[-1], A.shape[1]) < np.iinfo(np.int32).max else np.int64
+    indices = np.empty(indptr[-1], index_type)
+    data = np.empty(indptr[-1], np.result_type(A.data, B.data))
+    marked = np.zeros(n + 2, np.int8)
+    marked[rows + 1] = 1
+    bounds = np.flatnonzero(np.diff(marked))
+    run_starts, run_ends = bounds[0::2], bounds[1::2]  # the runs of replaced rows [start, end)
+    for a, b in zip(np.concatenate([[0], run_ends]), np.concatenate([run_starts, [n]]), strict=True):
+        if b > a:  # a run of kept rows
+            indices[indptr[a]:indptr[b]] = A.indices[A.indptr[a]:A.indptr[b]]
+            data[indptr[a]:indptr[b]] = A.data[A.indptr[a]:A.indptr[b]]
+    first = np.searchsorted(rows, run_starts)
+    for a, b, i, j in zip(run_starts, run_ends, first, first + (run_ends - run_starts), strict=True):
+        indices[indptr[a]:indptr[b]] = B.indices[B.indptr[i]:B.indptr[j]]
+        data[indptr[a]:indptr[b]] = B.data[B.indptr[i]:B.indptr[j]]
+    out = sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=A.shape)
+    out.has_canonical_format = A.has_canonical_format and B.has_canonical_format
     return out
 
 

@@ -287,3 +287,30 @@ the same one, made anew when the cut adds a level. The block's coarsest level is
         expected = dense_spd_inverse(S)
         assert abs(patched.coarsest_inverse - expected).max() <= 1e-10 * abs(expected).max()
         model, h = cut, patched
+
+
+def test_rows_and_columns_replaced_by_splicing_are_the_dense_replacement(rng):
+    """_with_rows_replaced splices the changed rows into the kept ones: against the dense operation (rows and
+    columns ``rows`` of A set from R and its transpose, a unit diagonal where a replaced row is left without one),
+    with the replaced rows in runs and alone, the first and the last row among them, and new rows appended."""
+    n = 40
+    dense = rng.standard_normal((n, n)) * (rng.random((n, n)) < 0.2)
+    dense = dense + dense.T + 10.0 * np.eye(n)
+    dense[25:, 25:] = 0.0  # rows 30.. are the appended ones: empty in A
+    dense[:, 30:] = dense[30:, :] = 0.0
+    rows = np.array([0, 1, 2, 9, 17, 18, 31, 32, 39])
+    fresh = rng.standard_normal((n, n)) * (rng.random((n, n)) < 0.3)
+    fresh = fresh + fresh.T + 5.0 * np.eye(n)
+    fresh[9, :] = fresh[:, 9] = 0.0  # a replaced row that nothing reaches any more
+    expected = dense.copy()
+    expected[rows, :] = fresh[rows, :]
+    expected[:, rows] = fresh[:, rows]
+    expected[9, 9] = 1.0
+    A = sparse.csr_matrix(dense[:30, :30])
+    out = hierarchy_patch._with_rows_replaced(hierarchy_patch._resized(A, n, n), rows, sparse.csr_matrix(fresh[rows]))
+    assert out.has_canonical_format and np.all(out.data != 0.0)
+    assert np.array_equal(out.toarray(), expected)
+    kept = np.setdiff1d(np.arange(n), rows)
+    spliced = hierarchy_patch._rows_spliced(A, kept[:5], sparse.csr_matrix(fresh[kept[:5]]), shape=(n, n))
+    assert np.array_equal(spliced.toarray()[kept[:5]], fresh[kept[:5]])
+    assert np.array_equal(np.delete(spliced.toarray(), kept[:5], axis=0), np.delete(dense, kept[:5], axis=0))
