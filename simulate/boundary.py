@@ -205,10 +205,19 @@ class NodalPatterns:
         """One pattern per (nodes (k,), values (k, 3)) of ``parts``; a node listed twice in a part sums."""
         if not parts:
             return cls.none(n_nodes)
-        nodes = np.unique(np.concatenate([np.asarray(i, np.int64) for i, _ in parts]))
+        parts = [(np.asarray(i, np.int64), np.asarray(v, np.float64)) for i, v in parts]
+        loaded = np.zeros(n_nodes, bool)  # a mask, not a sort: gravity's part is every node
+        for i, _ in parts:
+            loaded[i] = True
+        nodes = np.flatnonzero(loaded)
+        place = np.cumsum(loaded) - 1  # node -> its row among ``nodes``
         values = np.zeros((len(parts), nodes.size, 3))
         for p, (i, v) in enumerate(parts):
-            np.add.at(values[p], np.searchsorted(nodes, i), v)
+            at = place[i]
+            if np.all(i[1:] > i[:-1]):  # each node once (a face's nodes, every node): no sums to make
+                values[p, at] = v
+            else:
+                np.add.at(values[p], at, v)
         return cls(n_nodes, nodes, values)
 
     def __len__(self) -> int:
