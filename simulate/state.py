@@ -126,8 +126,10 @@ class DeviceState:
                 new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
                 gather_parents(old, parents[field.kind], new)
             else:  # the kept entries copied, the appended ones zero
-                new = wp.zeros(maps[field.kind].size, dtype=field.dtype, device=self.device)
+                new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
                 wp.copy(new, old, count=old.shape[0])
+                if new.shape[0] > old.shape[0]:
+                    new[old.shape[0]:].zero_()
             out._fields[name] = field
             out._arrays[name] = new
         return out
