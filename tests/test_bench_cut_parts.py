@@ -17,4 +17,5 @@ def test_the_records_hold_the_cut_the_parts_were_timed_on(tmp_path):
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
         assert (rec["elements"], rec["faces_cut"], rec["nodes_cloned"]) == (216, found.n_cut, cloning.n_clones)
         assert rec["faces_cut"] == faces and rec["nodes_cloned"] > 0
-        assert all(rec[k] > 0 for k in ("find_ms", "clone_ms", "faces_ms", "incidence_ms"))
+        parts = ("find_ms", "clone_ms", "faces_ms", "incidence_ms", "resolve_ms", "hierarchy_ms")
+        assert all(rec[k] > 0 for k in parts)
