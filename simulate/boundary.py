@@ -210,14 +210,19 @@ class NodalPatterns:
         for i, _ in parts:
             loaded[i] = True
         nodes = np.flatnonzero(loaded)
-        place = np.cumsum(loaded) - 1  # node -> its row among ``nodes``
+        place = None  # node -> its row among ``nodes``, where a part needs it
         values = np.zeros((len(parts), nodes.size, 3))
         for p, (i, v) in enumerate(parts):
-            at = place[i]
-            if np.all(i[1:] > i[:-1]):  # each node once (a face's nodes, every node): no sums to make
-                values[p, at] = v
+            once = bool(np.all(i[1:] > i[:-1]))  # each node once, in order (a face's nodes, every node)
+            if once and i.size == nodes.size:  # then these are ``nodes`` themselves (gravity: every node)
+                values[p] = v
+                continue
+            if place is None:
+                place = np.cumsum(loaded) - 1
+            if once:
+                values[p, place[i]] = v
             else:
-                np.add.at(values[p], at, v)
+                np.add.at(values[p], place[i], v)
         return cls(n_nodes, nodes, values)
 
     def __len__(self) -> int:
