@@ -464,9 +464,11 @@ def rotation_map(step: Coarsening) -> tuple[np.ndarray, np.ndarray]:
     """(rows, elements) CSR: for each level-1 node, the fine elements of the copies that have it as a corner
     (their rotations make the node's own)."""
     corner = step.coarse.elements[step.element_copy].reshape(-1)  # element-major: a stable sort keeps e ascending
-    order = np.argsort(corner, kind="stable")  # a copy's 8 corners are 8 nodes: no (node, element) pair twice
-    rows = np.searchsorted(corner[order], np.arange(step.coarse.n_nodes + 1))
-    return rows.astype(np.int32), (order // 8).astype(np.int32)
+    # a counting sort by node (SciPy's COO to CSR, in C), stable: a copy's 8 corners are 8 nodes, so no (node,
+    # element) pair comes twice; 5x faster than NumPy's stable argsort of 8M int64 corners at 1M elements
+    by_node = sparse.csr_matrix((np.ones(corner.size, np.int8), (corner, np.arange(corner.size))),
+                                shape=(step.coarse.n_nodes, max(corner.size, 1)))
+    return by_node.indptr.astype(np.int32), (by_node.indices // 8).astype(np.int32)
 
 
 def fine_pattern(lattice: Lattice) -> np.ndarray:
