@@ -311,9 +311,9 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
     columns Qd), element by element as simulate.multigrid.fine_galerkin sums them all."""
     n1d = P0.shape[1]
     A_old = _resized(A_old, n1d, n1d)
-    P_Q = P0.tocsc()[:, Qd]
+    P_Q = P0[:, Qd]  # the columns Qd: a pass over P's rows, not P converted to CSC whole
     near = np.zeros(fine.n_nodes, bool)
-    near[np.unique(P_Q.indices // 3)] = True
+    near[np.flatnonzero(np.diff(P_Q.indptr)) // 3] = True
     if C is not None:  # an element sees a hanging node through its masters: the hanging nodes of F count too
         reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
         near[reach] = True
@@ -322,7 +322,7 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
     R = c_stiff * K[Qd]
     if c_mass:
         masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
-        R = R + c_mass * (P_Q.T @ sparse.diags(masked_mass) @ P0)
+        R = R + c_mass * (P_Q.T.tocsr() @ sparse.diags(masked_mass) @ P0)
     return _with_rows_replaced(A_old, Qd, R)
 
 
