@@ -104,13 +104,14 @@ def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
 
 
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
-                     steps: int = LANCZOS_STEPS) -> float:
+                     steps: int = LANCZOS_STEPS, start: np.ndarray | None = None) -> float:
     """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A) from below, as the top Ritz
     value of ``steps`` CG steps from a seeded random vector on the device (zero outside ``support``, an (N,)
-    node mask, where given). A cut changes the operator near the crack only: started there, the steps find the
-    modes it adds (a lamella's) before anything else."""
+    node mask, where given; ``start``: that vector, where the caller draws it). A cut changes the operator near
+    the crack only: started there, the steps find the modes it adds (a lamella's) before anything else."""
     np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
-    x0 = np.random.default_rng(seed).standard_normal((n, 3))
+    x0 = np.random.default_rng(seed).standard_normal((n, 3)) if start is None else \
+        np.array(start, np.float64).reshape(n, 3)
     if support is not None:
         x0[~np.asarray(support, bool)] = 0.0
     scratch = wp.zeros(1, dtype=wp.float64, device=device)
@@ -301,9 +302,14 @@ class MultigridPreconditioner:
         # smoothers of the coarse levels but the coarsest, which is factorised
         for level in self.levels[1:-1]:
             blocks = level.block_jacobi.inverse_np
-            lam = host_lanczos_estimate(level.matrix_np,
-                                        lambda r, B=blocks: np.einsum("nij,nj->ni", B, r.reshape(-1, 3)).reshape(-1),
-                                        rng.standard_normal(3 * level.n))
+            start = rng.standard_normal(3 * level.n)
+            if device.is_cuda:  # the same steps from the same start with the device's products (the host's sparse
+                # products took 1.6 s of a cut's update at 1M elements on the H100 machine, profile_cut)
+                lam = lanczos_estimate(level.operator, level.block_jacobi, level.n, vec3, device, start=start)
+            else:
+                lam = host_lanczos_estimate(
+                    level.matrix_np, lambda r, B=blocks: np.einsum("nij,nj->ni", B, r.reshape(-1, 3)).reshape(-1),
+                    start)
             level.smoother = ChebyshevSmoother(level.operator, level.block_jacobi.blocks, level.n, vec3, device, lam,
                                                degree)
         coarsest = self.levels[-1]

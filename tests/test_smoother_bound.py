@@ -99,3 +99,21 @@ def test_after_a_cut_that_leaves_a_lamella_the_kept_bound_stays_within_a_percent
     assert bounds == sorted(bounds)  # never lowered
     assert bounds[-1] / bounds[-2] > 1.03  # the lamella's mode was found
 
+
+
+@pytest.mark.parametrize("scalar", [wp.float64, wp.float32])
+def test_a_coarse_level_bound_from_the_device_products_is_the_host_one(scalar):
+    """A coarse level's bound on a GPU: the preconditioner draws the start on the host as before and runs the same
+    steps with the level's device operator and block-Jacobi inverse (SparseOperator, BlockJacobi). Run here on the
+    CPU device: the host estimate from that start, to float64 rounding (float32 vectors: to their rounding)."""
+    from simulate.preconditioner import BlockJacobi
+
+    A, _ = _block_operator(6)
+    n = A.shape[0] // 3
+    np_dtype = np.float64 if scalar == wp.float64 else np.float32
+    operator, blocks = SparseOperator(A, np_dtype, "cpu"), BlockJacobi(A, np_dtype, "cpu")
+    start = np.random.default_rng(5).standard_normal(3 * n)
+    device = lanczos_estimate(operator, blocks, n, wp.types.vector(3, scalar), "cpu", start=start)
+    B = blocks.inverse_np
+    host = host_lanczos_estimate(A, lambda r: np.einsum("nij,nj->ni", B, r.reshape(-1, 3)).reshape(-1), start)
+    assert device == pytest.approx(host, rel=1e-10 if scalar == wp.float64 else 1e-4)
