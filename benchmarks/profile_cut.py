@@ -29,7 +29,7 @@ from simulate.cut_stepper import CuttingStepper
 from simulate.settings import SolverSettings
 
 HERE = Path(__file__).resolve().parent
-CALLEES = "continued_after_cut|simulation.py:.*__init__|_continued|patch_hierarchy|preconditioner.py:.*__init__"
+CALLEES = "continued_after_cut|simulation.py:.*__init__|_carried_over|patch_hierarchy|preconditioner.py:.*__init__"
 
 
 def main(argv=None) -> int:

@@ -77,12 +77,12 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
         C = None
     # P0 = diag(mask) kron(W, I3) made anew in the rows of the fine nodes reweighted or whose mask changed
-    remade = reweighted if old_mask is None else np.union1d(reweighted, moved)
-    remade = _dofs(np.union1d(remade, np.arange(n_old, fine.n_nodes)))
+    remade = np.union1d(reweighted if old_mask is None else np.union1d(reweighted, moved),
+                        np.arange(n_old, fine.n_nodes))  # the fine nodes
     n1 = new_step.weights.shape[1]
-    P0_rows = (sparse.diags(dof_mask.reshape(-1)[remade]) @ _expand3(new_step.weights[remade[::3] // 3])).tocsr()
+    P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(new_step.weights[remade])).tocsr()
     P0_rows.eliminate_zeros()
-    P0 = _rows_spliced(previous.prolongations[0], remade, P0_rows, shape=(3 * fine.n_nodes, 3 * n1))
+    P0 = _rows_spliced(previous.prolongations[0], _dofs(remade), P0_rows, shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
     if smoothing[0]:
         seeds = changed if old_mask is None else np.union1d(changed, moved)
@@ -422,8 +422,7 @@ def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr
     local = np.searchsorted(touched, np.concatenate([t_rows[stays], r, c[off], empty]))
     B = sparse.csr_matrix((np.concatenate([A.data[t_entries][stays], R.data, R.data[off], np.ones(empty.size)]),
                            (local, np.concatenate([t_cols[stays], c, r[off], empty]))), shape=(touched.size, n))
-    B.sum_duplicates()
-    B.eliminate_zeros()
+    B.eliminate_zeros()  # canonical already (made from triplets), with R's exact zeros dropped as before
     return _rows_spliced(A, touched, B)
 
 

@@ -177,7 +177,7 @@ class Simulation:
         hierarchy, the smoother's spectrum bound and a hybrid run's meshless overlap are patched from that one's
         (see :meth:`continued_after_cut`). ``state``: the device state of a run before, grown to this model's
         counts (DeviceState.grown), taken over as it stands: the caller then sets the time and refreshes the
-        forces (:meth:`_continued`)."""
+        forces (:meth:`_carried_over`)."""
         self.settings = settings
         self.device = dev = wp.get_device(device or pick_device(settings.device))
         self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
@@ -198,7 +198,6 @@ class Simulation:
                 self.n_nodes, self.n_elements)):
             raise ValueError(f"state: {state.n_nodes} nodes and {state.n_elements} elements on {state.device}, for "
                              f"a model of {self.n_nodes} and {self.n_elements} on {dev}")
-        self._took_state = state is not None
         self.state = state if state is not None else DeviceState(dev, self.n_nodes, self.n_elements)
         self.state.ensure("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
         self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
@@ -362,7 +361,7 @@ class Simulation:
         state = previous.state.grown(node_parent, np.arange(previous.n_elements))
         sim = cls(model, boundary, previous.settings, device=str(previous.device),
                   cut_from=(previous, node_parent) if patch else None, state=state)
-        return sim._continued(previous)
+        return sim._carried_over(previous)
 
     @classmethod
     def continued_after_refinement(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
@@ -379,32 +378,15 @@ class Simulation:
         sim = cls(model, boundary, previous.settings, device=str(previous.device))
         return sim._carried_over(previous, lambda a: transfer @ a)
 
-    def _continued(self, previous: Simulation) -> Simulation:
-        """This simulation, over a state grown from ``previous``'s (displacement, velocity and warm start in it
-        already), continuing ``previous``: notes, step, time, work and precision rung as they were, the external
-        forces at that time, hanging nodes on their masters and the forces refreshed; then its preconditioner
-        made, as part of the topology's update rather than of the next step."""
-        if not self._took_state:
-            raise RuntimeError("_continued: this simulation made its own state; carry the old one over instead")
-        self.notes.extend(previous.notes)
-        self.step_index, self.time = previous.step_index, previous.time
-        self.external_work, self.prescribed_work = previous.external_work, previous.prescribed_work
-        if self.float32_iterations:
-            self.precision_rung = previous.precision_rung
-        self._set_external(self.time, self.f_ext)
-        self.set_state()
-        started = time.perf_counter()
-        self._preconditioner(self.precision_rung)
-        self.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
-        return self
-
-    def _carried_over(self, previous: Simulation, carry) -> Simulation:
+    def _carried_over(self, previous: Simulation, carry=None) -> Simulation:
         """This simulation (of a changed topology) continuing ``previous``: notes, step, time and work as they
-        were, displacement, velocity and warm start by ``carry`` (old nodal array -> new); then its
-        preconditioner made, as part of the topology's update rather than of the next step."""
+        were, displacement, velocity and warm start by ``carry`` (old nodal array -> new; None: they are in this
+        simulation's state already, grown from ``previous``'s); then its preconditioner made, as part of the
+        topology's update rather than of the next step."""
         self.notes.extend(previous.notes)
-        self.restore(previous.step_index, previous.time, previous.external_work, carry(previous.displacement()),
-                     carry(previous.velocity()), guess=carry(previous.solver_guess()),
+        u, v, guess = (None, None, None) if carry is None else (
+            carry(previous.displacement()), carry(previous.velocity()), carry(previous.solver_guess()))
+        self.restore(previous.step_index, previous.time, previous.external_work, u, v, guess=guess,
                      prescribed_work=previous.prescribed_work, precision_rung=previous.precision_rung)
         started = time.perf_counter()
         self._preconditioner(self.precision_rung)
@@ -865,7 +847,7 @@ class Simulation:
     def rotations(self) -> np.ndarray:
         return self.R.numpy().astype(np.float64)
 
-    def restore(self, step: int, time: float, external_work: float, u: np.ndarray, v: np.ndarray,
+    def restore(self, step: int, time: float, external_work: float, u: np.ndarray | None, v: np.ndarray | None,
                 guess: np.ndarray | None = None, prescribed_work: float = 0.0,
                 precision_rung: int | None = None) -> None:
         """Continue from a checkpoint taken after ``step`` steps (``guess``: the PCG warm start;

@@ -29,8 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from simulate.kernels.remap import gather_parents
-
 KINDS = ("node", "element")
 GROWTH = ("inherit", "zero")
 
@@ -122,11 +120,10 @@ class DeviceState:
                    for kind, parent in maps.items()}
         for name, field in self._fields.items():
             old = self._arrays[name]
+            new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
             if field.on_growth == "inherit":
-                new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
-                gather_parents(old, parents[field.kind], new)
+                wp.copy(new, old[parents[field.kind]])  # Warp's indexed view: a gather on the device
             else:  # the kept entries copied, the appended ones zero
-                new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
                 wp.copy(new, old, count=old.shape[0])
                 if new.shape[0] > old.shape[0]:
                     new[old.shape[0]:].zero_()

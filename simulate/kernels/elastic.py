@@ -806,7 +806,8 @@ def combine_patterns(nodes, values, weights, out) -> None:
     if weights.shape[0] < values.shape[0]:
         raise ValueError(f"{weights.shape[0]} weights for {values.shape[0]} patterns")
     device = _check_same_device(nodes, values, weights, out)
-    out.zero_()
+    if nodes.shape[0] < out.shape[0] or not values.shape[0]:  # nodes no pattern loads (all: gravity's)
+        out.zero_()
     if values.shape[0] and nodes.shape[0]:
         wp.launch(k.combine_patterns, dim=nodes.shape[0], device=device,
                   inputs=[nodes, values, weights, values.shape[0], out])
