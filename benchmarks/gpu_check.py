@@ -5,7 +5,9 @@
 1. element forces and rotations on cuda vs the NumPy reference (float32 and float64, random large motion);
 2. the tiled float64 inner product vs NumPy on a size that is not a multiple of the block;
 3. a static cantilever solved on cuda vs a SciPy sparse direct solve of the assembled system (float64);
-4. the constant-strain patch test on an octree mesh with hanging nodes, on cuda (float64).
+4. the constant-strain patch test on an octree mesh with hanging nodes, on cuda (float64);
+5. a cut's state grown, its cycle spliced and its node incidence moved on the device, entry for entry against NumPy
+   and the ones made anew; the displaced element centres against NumPy.
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -142,6 +144,106 @@ def check_repeatable(device) -> float:
     return diff
 
 
+def check_state_grown(device, rng) -> float:
+    """DeviceState.grown on the device (Warp's indexed copy): every grown entry is its parent's, exactly (the
+    count of entries that differ from NumPy's gather)."""
+    from simulate.state import DeviceState
+
+    n, e = 5000, 3000
+    state = DeviceState(device, n, e)
+    u, w = rng.standard_normal((n, 3)), rng.standard_normal(e)
+    state.add("u", "node", wp.vec3d, u, on_growth="inherit")
+    state.add("w", "element", wp.float64, w, on_growth="inherit")
+    node_parent = np.concatenate([np.arange(n), rng.integers(0, n, 700)])
+    element_parent = np.concatenate([np.arange(e), rng.integers(0, e, 50)])
+    grown = state.grown(node_parent, element_parent)
+    return float(np.sum(grown["u"].numpy() != u[node_parent]) + np.sum(grown["w"].numpy() != w[element_parent]))
+
+
+def check_centres(device, rng) -> float:
+    """The displaced element centres of a cut's search made on the device (kernels.elastic.element_centres)
+    against simulate.cutting.element_centres on the host: the count of entries that differ (0: bit for bit)."""
+    from simulate.cutting import element_centres as host_centres
+    from simulate.kernels.elastic import element_centres
+
+    model = block((20, 12, 9))
+    mesh = model.mesh
+    u = rng.standard_normal((mesh.n_nodes, 3)) * 1e-3
+    out = wp.empty(mesh.n_elements, dtype=wp.vec3d, device=device)
+    element_centres(wp.array(mesh.nodes, dtype=wp.vec3d, device=device), wp.array(u, dtype=wp.vec3d, device=device),
+                    wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=device), out)
+    return float(np.sum(out.numpy() != host_centres(mesh, u)))
+
+
+def check_incidence_after_cut(device) -> float:
+    """NodeIncidence.after_cut (its rows spliced on the device) against the incidence made anew of the cut mesh: the
+    count of entries that differ."""
+    from benchmarks.bench_cut import layered_block, square_blade
+    from simulate import cutting
+    from simulate.kernels.elastic import NodeIncidence
+
+    n = 16
+    model = layered_block(n)
+    found = cutting.find_cut(model.mesh, square_blade(n, 60))
+    cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
+    cut = cutting.cut_model(model, cloning)
+    moved = NodeIncidence.after_cut(NodeIncidence(model.mesh.hexes, model.mesh.n_nodes, device), cut.mesh.hexes,
+                                    cloning.node_parent)
+    fresh = NodeIncidence(cut.mesh.hexes, cut.mesh.n_nodes, device)
+    return float(np.sum(moved.offsets_np != fresh.offsets_np) + np.sum(moved.corners_np != fresh.corners_np))
+
+
+def check_cycle_splice(device) -> float:
+    """A cut's cycle spliced from the cycle before on the device (simulate.preconditioner, simulate.kernels.
+    sparse_rows) against the cycle made anew from the same patched hierarchy: the count of differing array entries
+    over every coarse level's BSR operator, block-Jacobi inverse and transfer, and of the V-cycles' outputs."""
+    from benchmarks.bench_cut import layered_block, square_blade
+    from simulate import cutting
+    from simulate.hierarchy_patch import patch_hierarchy
+    from simulate.multigrid import build_hierarchy
+    from simulate.preconditioner import MultigridPreconditioner
+
+    class Identity:  # the fine level stands aside: the comparison is of the coarse levels
+        def __init__(self, n):
+            self.inv_diag = wp.full(n, wp.vec3f(1.0, 1.0, 1.0), dtype=wp.vec3f, device=device)
+
+        def apply(self, x, out):
+            wp.copy(out, x)
+
+    def arguments(m):
+        mask = np.ones((m.mesh.n_nodes, 3))
+        mask[m.mesh.nodes[:, 0] < 1e-9] = 0.0
+        return (m.mesh.node_grid_index, m.mesh.hexes, m.mesh.material, m.mesh.scale, m.reference_stiffness(),
+                m.lumped_mass(), mask, None, 1.0, 1e-6)
+
+    def cycle(h, previous=None):
+        ident = Identity(h.prolongations[0].shape[0] // 3)
+        return MultigridPreconditioner(h, ident, ident, wp.float32, device, fine_lam_max=1.0, previous=previous)
+
+    n = 16
+    model = layered_block(n)
+    h = build_hierarchy(*arguments(model), coarsest_nodes=60)
+    found = cutting.find_cut(model.mesh, square_blade(n, 60))
+    cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
+    cut = cutting.cut_model(model, cloning)
+    patched = patch_hierarchy(h, cloning.node_parent, *arguments(cut), coarsest_nodes=60)
+    spliced, fresh = cycle(patched, previous=cycle(h)), cycle(patched)
+    if not any(spliced.spliced_levels):
+        raise RuntimeError("no level was spliced")
+    differ = 0
+    for a, b in zip(spliced.levels[1:], fresh.levels[1:], strict=True):
+        A, B = a.operator.matrix, b.operator.matrix
+        for x, y in ((A.offsets, B.offsets), (A.columns[:A.nnz], B.columns[:B.nnz]),
+                     (A.values[:A.nnz], B.values[:B.nnz]), (a.block_jacobi.blocks, b.block_jacobi.blocks)):
+            x, y = x.numpy(), y.numpy()
+            differ += x.size if x.shape != y.shape else int(np.sum(x != y))
+    r = wp.array(np.random.default_rng(1).standard_normal((cut.mesh.n_nodes, 3)), dtype=wp.vec3f, device=device)
+    z1, z2 = wp.zeros_like(r), wp.zeros_like(r)
+    spliced.apply(r, z1)
+    fresh.apply(r, z2)
+    return float(differ + np.sum(z1.numpy() != z2.numpy()))
+
+
 def main() -> int:
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -158,6 +260,10 @@ def main() -> int:
         "static cantilever cuda vs scipy (fp64, Jac)": (lambda: check_static_solve(device, "jacobi"), 1e-8),
         "two multigrid runs agree (fp32, 1e-6)": (lambda: check_repeatable(device), 1e-5),
         "octree patch test, hanging nodes (fp64)": (lambda: check_octree_patch(device, rng), 1e-10),
+        "state grown on the device (entries differ)": (lambda: check_state_grown(device, rng), 0.0),
+        "cycle spliced at a cut (entries differ)": (lambda: check_cycle_splice(device), 0.0),
+        "displaced centres on the device (differ)": (lambda: check_centres(device, rng), 0.0),
+        "node incidence moved at a cut (differ)": (lambda: check_incidence_after_cut(device), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():
@@ -169,7 +275,8 @@ def main() -> int:
             continue
         good = np.isfinite(err) and err <= tol
         ok &= good
-        print(f"gpu_check: {name:42s} rel err {err:.2e} (tol {tol:.0e}) {'ok' if good else 'FAIL'}")
+        print(f"gpu_check: {name:42s} {'rel err' if tol else 'count'} {err:.2e} (tol {tol:.0e}) "
+              f"{'ok' if good else 'FAIL'}")
     return 0 if ok else 1
 
 

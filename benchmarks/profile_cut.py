@@ -3,10 +3,11 @@
     python -m benchmarks.profile_cut --n 100 --faces 1000            # 1M elements, CPU
     python -m benchmarks.profile_cut --n 46 --faces 1000 --device cuda
 
-The simulation of the uncut block is made first (not profiled), then one cut is made with no step before it and
-profiled: find, clone, the boundary resolved again, the state grown, the simulation of the cut model with its
-hierarchy patched and its cycle made. Prints the update's parts (TopologyEvent), the functions by cumulative time
-and the callees of the rebuild's main functions. Writes one ``cut_profile`` record with the parts.
+The simulation of the uncut block is made first, with its cycle as its first step makes it (not profiled), then
+one cut is made and profiled: find, clone, the boundary resolved again, the state grown, the simulation of the cut
+model with its hierarchy patched and its cycle spliced from the one before. Prints the update's parts
+(TopologyEvent), the functions by cumulative time and the callees of the rebuild's main functions. Writes one
+``cut_profile`` record with the parts.
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ def main(argv=None) -> int:
     p.add_argument("--faces", type=int, default=1000, help="faces the blade cuts (about)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     p.add_argument("--top", type=int, default=40, help="functions listed by cumulative time")
+    p.add_argument("--no-cycle-before", action="store_true",
+                   help="cut before the run's first cycle is made (as a cut before the first step: nothing to "
+                        "splice the cycle after the cut from)")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -48,6 +52,8 @@ def main(argv=None) -> int:
                               preconditioner="multigrid")
     blade = square_blade(args.n, args.faces)
     run = CuttingStepper(model, held, settings, lambda t0, t1: blade, device=device)
+    if not args.no_cycle_before:
+        run.simulation.preconditioner()  # made as the first step makes it: the cut's cycle splices from it
     profile = cProfile.Profile()
     start = time.perf_counter()
     profile.enable()
@@ -70,7 +76,7 @@ def main(argv=None) -> int:
         command=command_line("benchmarks.profile_cut", argv), n=args.n, faces_cut=event.faces_cut,
         nodes_cloned=event.nodes_cloned, update_ms=total_ms, find_ms=event.find_ms, clone_ms=event.clone_ms,
         rebuild_ms=event.rebuild_ms, hierarchy_ms=event.hierarchy_ms, preconditioner_ms=event.preconditioner_ms,
-        profiled=True, nodes_before=int(np.asarray(model.mesh.n_nodes)))])
+        profiled=True, nodes_before=int(np.asarray(model.mesh.n_nodes)), cycle_before=not args.no_cycle_before)])
     return 0
 
 

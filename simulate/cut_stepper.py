@@ -162,7 +162,8 @@ class CuttingStepper:
         start = time.perf_counter()
         u_now = sim.displacement()
         model, coarse_pairs = self.model, self._coarse_pairs
-        found = cutting.find_cut(model.mesh, triangles, u_now, faces=self._faces, coarse_pairs=coarse_pairs)
+        found = cutting.find_cut(model.mesh, triangles, u_now, faces=self._faces, coarse_pairs=coarse_pairs,
+                                 centres=sim.element_centres())
         t_find = time.perf_counter()
         refined, rounds = None, 0  # the refinement of the model before, redone from it with each round's additions
         while found.coarse_crossed.size:

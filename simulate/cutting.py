@@ -39,7 +39,7 @@ class FacePairs:
     """The faces two elements share, found by their four node ids."""
 
     elements: np.ndarray  #: (F, 2) int64 the two elements of each shared face
-    corners: np.ndarray  #: (F, 4, 2) int64 local corner of each of the face's nodes in either element
+    corners: np.ndarray  #: (F, 4, 2) int8 local corner of each of the face's nodes in either element
     nodes: np.ndarray  #: (F, 4) int64 the face's node ids
     overshared: np.ndarray  #: (K,) int64 ids of faces (as sorted node quads) shared by more than two elements
 
@@ -61,7 +61,7 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     place = np.argmax(quads[b][:, None, :] == nodes[:, :, None], axis=2)
     cb = np.take_along_axis(HEX_FACES[fb], place, axis=1)
     ca = HEX_FACES[fa]
-    corners = np.stack([ca, cb], axis=2)
+    corners = np.stack([ca, cb], axis=2).astype(np.int8)  # 0..7: an eighth of the bytes a cut's update moves
     return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
 
 
@@ -175,17 +175,19 @@ def _centres(x: np.ndarray, hexes: np.ndarray) -> np.ndarray:
 
 
 def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
-             faces: FacePairs | None = None, coarse_pairs: np.ndarray | None = None) -> CutFaces:
+             faces: FacePairs | None = None, coarse_pairs: np.ndarray | None = None,
+             centres: np.ndarray | None = None) -> CutFaces:
     """The faces of ``mesh`` that the surface ``triangles`` (T, 3, 3), world coordinates, separates, with the body
     displaced by ``u``: a face is cut when the segment joining its two elements' centres crosses the surface.
 
     A coarse element is crossed (to be refined first) when the surface passes between its centre and a corner,
     or crosses the segment to a face neighbour's centre (``coarse_pairs``: the face-adjacent pairs with a coarse
-    member, simulate.refinement.coarse_neighbour_pairs), where a cut is due that its size does not allow."""
+    member, simulate.refinement.coarse_neighbour_pairs), where a cut is due that its size does not allow.
+    ``centres``: the elements' centres displaced by ``u`` (:func:`element_centres`), where the caller has them (a
+    simulation makes them on the device)."""
     faces = shared_faces(mesh.hexes) if faces is None else faces
     tri = np.asarray(triangles, np.float64).reshape(-1, 3, 3)
-    x = mesh.nodes if u is None else mesh.nodes + u
-    c = _centres(x, mesh.hexes)
+    c = _centres(mesh.nodes if u is None else mesh.nodes + u, mesh.hexes) if centres is None else centres
     level = np.asarray(mesh.level)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cut = np.zeros(ea.shape[0], bool)
@@ -198,6 +200,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
+    x = mesh.nodes if u is None or not coarse.size else mesh.nodes + u  # (the corners of coarse elements only)
     if coarse.size:  # a coarse element whose box (its centre to its corners) reaches into the sweep's bounds
         corners = x[mesh.hexes[coarse]]
         reach = np.all(corners.max(axis=1) >= t_lo, axis=1) & np.all(corners.min(axis=1) <= t_hi, axis=1)
@@ -255,7 +258,8 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
 
     Only the nodes of cut faces can be separated, so only their incidences, in the elements around them, are
     grouped (the work follows the cut, not the body)."""
-    hexes = np.asarray(hexes, np.int64)
+    given = np.asarray(hexes)
+    hexes = given.astype(np.int64, copy=False)
     faces = cut.faces
     cand = np.unique(faces.nodes[cut.cut])
     is_cand = np.zeros(n_nodes, bool)
@@ -291,14 +295,14 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     clone_rows = np.flatnonzero(~first_of_pair)
     new_id = triples[:, 0].copy()
     new_id[clone_rows] = n_nodes + np.arange(clone_rows.size)
-    new_hexes = hexes.copy()
+    new_hexes = given.astype(np.int32)  # a copy, made once in the dtype it is returned in
     new_hexes[inc_elem, corner] = new_id[_row_lookup(triples, np.stack([node_of, before, after], axis=1))]
     node_parent = np.concatenate([np.arange(n_nodes), triples[clone_rows, 0]]).astype(np.int64)
     pairs = np.unique(np.stack([node_of, before], axis=1), axis=0)
     where = np.searchsorted(cand, pairs[:, 0])
     n_before = np.bincount(where, minlength=cand.size)
     n_after = np.bincount(np.searchsorted(cand, triples[:, 0]), minlength=cand.size)
-    return Cloning(new_hexes.astype(np.int32), node_parent, cand.astype(np.int64), n_before, n_after)
+    return Cloning(new_hexes, node_parent, cand.astype(np.int64), n_before, n_after)
 
 
 def pairs_in(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:

@@ -59,7 +59,7 @@ from simulate.kernels import smoothing as vk
 from simulate.preconditioner import run_as_graph
 
 __all__ = ["DEFLATION_RATIO", "FRAGMENT_ELEMENTS", "DeflatedPreconditioner", "DeflationSpace", "TurnedModes",
-           "build_deflation", "stiff_clusters"]
+           "StiffComponents", "build_deflation", "stiff_clusters", "stiff_components"]
 
 #: a cluster is deflated when it touches an element this many times softer (the MNI152 case: WM 1e9 in GM 5e4,
 #: contrast 2e4; GM in CSF, contrast 50, is left to the smoother)
@@ -83,29 +83,114 @@ def _components(hexes: np.ndarray, n_nodes: int, shared: int) -> np.ndarray:
     return connected_components(G, directed=False)[1]
 
 
+@dataclass(frozen=True, eq=False)
+class StiffComponents:
+    """What :func:`stiff_clusters` reads of a mesh, kept so that a cut updates it where it cut
+    (:meth:`after_cut`): each node's softest modulus around it (``softest``) and, for the elements of the
+    materials that touch an element ``ratio`` times softer somewhere, their face-connected component of their
+    material (``label``, ids unique over materials; -1 for the other materials' elements, which a cut never makes
+    stiff: it only separates, so a node's softest neighbour never gets softer)."""
+
+    hexes: np.ndarray  #: (E, 8) int64
+    material: np.ndarray  #: (E,)
+    moduli: np.ndarray  #: Young's modulus per material index
+    ratio: float
+    softest: np.ndarray  #: (N,)
+    label: np.ndarray  #: (E,) int64
+
+    def _touches_soft(self, elements: np.ndarray, mi: int) -> np.ndarray:
+        return self.softest[self.hexes[elements]].min(axis=1) * self.ratio <= self.moduli[mi]
+
+    def _wanted(self):
+        """Per material that has clusters: (its elements, their labels, the clusters' labels in order)."""
+        for mi in np.unique(self.material):
+            elements = np.flatnonzero(self.material == mi)
+            if elements.size == 0 or self.label[elements[0]] < 0:
+                continue
+            touches = self._touches_soft(elements, mi)
+            if not touches.any():
+                continue
+            label = self.label[elements]
+            wanted = np.unique(label[touches])
+            first = np.full(int(label.max()) + 1, elements.size, np.int64)
+            np.minimum.at(first, label, np.arange(elements.size))
+            yield elements, label, wanted[np.argsort(first[wanted])]  # by smallest element: connected_components'
+
+    def _sizes(self) -> np.ndarray:
+        return np.bincount(self.label[self.label >= 0]) if (self.label >= 0).any() else np.zeros(0, np.int64)
+
+    def smallest(self) -> int | None:
+        """The element count of the smallest cluster (None: no cluster), without listing them."""
+        sizes = self._sizes()
+        counts = [int(sizes[wanted].min()) for _, _, wanted in self._wanted() if wanted.size]
+        return min(counts) if counts else None
+
+    def clusters(self, max_elements: int | None = None) -> list[np.ndarray]:
+        """Element ids of every face-connected cluster of one material that touches an element at least ``ratio``
+        times softer (and has at most ``max_elements`` elements, when given), in a fixed order (material, then
+        smallest element id)."""
+        sizes = self._sizes()
+        return [elements[label == c] for elements, label, wanted in self._wanted() for c in wanted
+                if max_elements is None or sizes[c] <= max_elements]
+
+    def after_cut(self, hexes: np.ndarray, node_parent: np.ndarray) -> StiffComponents:
+        """These components for the cut mesh ``hexes`` (the same elements, nodes cloned and appended,
+        ``node_parent`` naming where each came from): the softest modulus anew at the cloned nodes and their
+        clones, and the components that hold an element on one of them split anew; the rest kept. Equal to
+        :func:`stiff_components` of the cut mesh but for the labels' numbering (clusters() gives the same)."""
+        hexes = np.asarray(hexes, np.int64)
+        node_parent = np.asarray(node_parent, np.int64)
+        n_old, n = self.softest.size, node_parent.size
+        changed = np.zeros(n, bool)
+        changed[n_old:] = True
+        changed[node_parent[n_old:]] = True
+        touched = np.flatnonzero(changed[hexes].any(axis=1))
+        softest = np.concatenate([self.softest, np.empty(n - n_old)])
+        softest[changed] = np.inf  # every element around a changed node is among the touched ones
+        np.minimum.at(softest, hexes[touched].reshape(-1),
+                      np.repeat(np.asarray(self.moduli, np.float64)[self.material[touched]], 8))
+        label = self.label.copy()
+        affected = np.unique(label[touched])
+        affected = affected[affected >= 0]
+        if affected.size:
+            redo = np.flatnonzero(np.isin(label, affected))
+            next_id = int(label.max()) + 1
+            for mi in np.unique(self.material[redo]):
+                e = redo[self.material[redo] == mi]
+                sub = _components(hexes[e], n, shared=4)
+                label[e] = next_id + sub
+                next_id += int(sub.max()) + 1
+        return StiffComponents(hexes, self.material, self.moduli, self.ratio, softest, label)
+
+
+def stiff_components(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray, n_nodes: int,
+                     ratio: float = DEFLATION_RATIO) -> StiffComponents:
+    """The StiffComponents of a mesh (``moduli``: Young's modulus per material index)."""
+    hexes = np.asarray(hexes, np.int64)
+    material = np.asarray(material)
+    moduli = np.asarray(moduli, np.float64)
+    # the softest modulus each node touches
+    softest = np.full(n_nodes, np.inf)
+    np.minimum.at(softest, hexes.reshape(-1), np.repeat(moduli[material], 8))
+    label = np.full(material.shape[0], -1, np.int64)
+    components = StiffComponents(hexes, material, moduli, float(ratio), softest, label)
+    next_id = 0
+    for mi in np.unique(material):
+        elements = np.flatnonzero(material == mi)
+        if not components._touches_soft(elements, mi).any():
+            continue
+        sub = _components(hexes[elements], n_nodes, shared=4)
+        label[elements] = next_id + sub
+        next_id += int(sub.max()) + 1
+    return components
+
+
 def stiff_clusters(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray, n_nodes: int,
                    ratio: float = DEFLATION_RATIO, max_elements: int | None = None) -> list[np.ndarray]:
     """Element ids of every face-connected cluster of one material that touches an element at least ``ratio``
     times softer (and has at most ``max_elements`` elements, when given), in a fixed order (material, then
     smallest element id). ``moduli``: Young's modulus per material index."""
-    hexes = np.asarray(hexes, np.int64)
-    material = np.asarray(material)
-    E_elem = np.asarray(moduli, np.float64)[material]
-    # the softest modulus each node touches
-    softest = np.full(n_nodes, np.inf)
-    np.minimum.at(softest, hexes.reshape(-1), np.repeat(E_elem, 8))
-    out = []
-    for mi in np.unique(material):
-        elements = np.flatnonzero(material == mi)
-        touches_soft = (softest[hexes[elements]].min(axis=1) * ratio <= moduli[mi])
-        if not touches_soft.any():
-            continue
-        label = _components(hexes[elements], n_nodes, shared=4)
-        sizes = np.bincount(label)
-        for c in np.unique(label[touches_soft]):
-            if max_elements is None or sizes[c] <= max_elements:
-                out.append(elements[label == c])
-    return out
+    return stiff_components(hexes, material, moduli, n_nodes, ratio).clusters(max_elements)
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,18 +284,23 @@ def probe_products(Z: sparse.csr_matrix, supports, colours, apply, n: int) -> tu
 
 def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray,
                     dof_mask: np.ndarray, constraints_matrix, apply, ratio: float = DEFLATION_RATIO,
-                    max_vectors: int = DEFLATION_MAX_VECTORS) -> DeflationSpace | None:
+                    max_vectors: int = DEFLATION_MAX_VECTORS,
+                    components: StiffComponents | None = None) -> DeflationSpace | None:
     """The deflation space of the operator A_0 (``apply``: x (N, 3) -> A_0 x, the rest state's product on the DoFs
     of ``dof_mask``, (N, 3), 1 where the solve solves for it), or None when the mesh has no stiff cluster of at
     most FRAGMENT_ELEMENTS elements.
     ``moduli``: E per material; ``constraints_matrix``: the (N, N) hanging-node interpolation or None. Raises
-    ValueError when the clusters would need more than ``max_vectors`` vectors."""
+    ValueError when the clusters would need more than ``max_vectors`` vectors. ``components``: the mesh's
+    StiffComponents where the caller has them (after a cut: updated from those before), else found here."""
     t0 = time.perf_counter()
     hexes = np.asarray(hexes, np.int64)
     n = int(np.asarray(nodes).shape[0])
-    clusters = stiff_clusters(hexes, material, moduli, n, ratio)
-    if not any(e.size <= FRAGMENT_ELEMENTS for e in clusters):
-        return None
+    if components is None:
+        components = stiff_components(hexes, material, moduli, n, ratio)
+    smallest = components.smallest()
+    if smallest is None or smallest > FRAGMENT_ELEMENTS:
+        return None  # (known from the sizes: the clusters are listed only where some are deflated)
+    clusters = components.clusters()
     if WIDTH * len(clusters) > max_vectors:
         raise ValueError(f"solver.deflation: {len(clusters)} stiff clusters need {WIDTH * len(clusters)} vectors, "
                          f"more than {max_vectors} (set solver.deflation: off)")

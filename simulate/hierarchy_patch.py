@@ -28,7 +28,9 @@ they are the smallest. Each level keeps its cell edge (a level built anew picks 
 which a cut changes a little; the tests compare the two where both pick the same). A patch is a pure function
 of the hierarchy before and the cut model, so a resumed run that replays the cuts gets the same hierarchy bit
 for bit. Rediscretised hierarchies, and a cut through an element as large as a coarse cell, are not patched
-(None: the caller builds anew).
+(None: the caller builds anew). A patched hierarchy names the rows it made anew in each level operator and each
+weights matrix (Hierarchy.changes, multigrid.RowChanges): the device cycle converts only those and copies the
+rest (simulate.preconditioner).
 """
 
 from __future__ import annotations
@@ -38,11 +40,12 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import concatenated_ranges
-from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, _expand3, _trilinear,
+from simulate.index_ranges import concatenated_ranges, replaced_row_offsets
+from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
+                                _trilinear,
                                 assembled_operator, cell_pieces, corner_groups,
                                 _identity_rows, fine_galerkin, galerkin_levels,
-                                point_inverse_diagonal, rotation_map)
+                                point_inverse_diagonal)
 
 
 def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_index: np.ndarray, hexes: np.ndarray,
@@ -77,8 +80,8 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
         C = None
     # P0 = diag(mask) kron(W, I3) made anew in the rows of the fine nodes reweighted or whose mask changed
-    remade = np.union1d(reweighted if old_mask is None else np.union1d(reweighted, moved),
-                        np.arange(n_old, fine.n_nodes))  # the fine nodes
+    reweighted = np.union1d(reweighted, np.arange(n_old, fine.n_nodes))  # the appended fine nodes among them
+    remade = reweighted if old_mask is None else np.union1d(reweighted, moved)  # the fine nodes
     n1 = new_step.weights.shape[1]
     P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(new_step.weights[remade])).tocsr()
     P0_rows.eliminate_zeros()
@@ -86,19 +89,48 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     smoothing = previous.smoothing or (0.0,)
     if smoothing[0]:
         seeds = changed if old_mask is None else np.union1d(changed, moved)
-        A1, Qd = _patched_smoothed_operator(previous.operators[0], previous.prolongations[0], P0, smoothing[0],
+        A1, Qd, A1_rows = _patched_smoothed_operator(previous.operators[0], previous.prolongations[0], P0, smoothing[0],
                                             seeds, fine, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
     else:
         Qd = _dofs(Q)
-        A1 = _patched_operator(previous.operators[0], P0, Qd, fine, new_step, material, scale, K_elem, mass,
-                               dof_mask, C, c_mass, c_stiff)
-    rot_rows, rot_elems = rotation_map(new_step)
-    prolongations, operators, weights, lower, coarsenings = _patched_levels(
+        A1, A1_rows = _patched_operator(previous.operators[0], P0, Qd, fine, new_step, material, scale, K_elem,
+                                        mass, dof_mask, C, c_mass, c_stiff)
+    rot_rows, rot_elems = _rotation_map_spliced(previous.rotation_rows, previous.rotation_elements, new_step, Q)
+    prolongations, operators, weights, lower, coarsenings, operator_rows, weight_rows = _patched_levels(
         previous, new_step.coarse, A1, Qd, coarse_parent, copy_parent, coarsest_nodes, max_levels)
+    rows = [_nodes_of(A1_rows), *operator_rows]
+    for l, A_old in enumerate(previous.operators[:len(rows)]):  # appended rows are made anew, whatever the patch
+        if rows[l] is not None:
+            rows[l] = np.union1d(rows[l], np.arange(A_old.shape[0] // 3, ((A1, *operators)[l]).shape[0] // 3))
+    changes = RowChanges(previous.token, tuple(rows), (reweighted, *weight_rows))
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
                      (new_step.weights, *weights), dof_mask, (smoothing[0], *lower),
                      fine_coarsening=new_step, fine_lattice=fine, coarsenings=coarsenings,
-                     coarsest_before=(previous.operators[-1], *previous.coarsest))
+                     coarsest_before=(previous.operators[-1], *previous.coarsest), changes=changes)
+
+
+def _rotation_map_spliced(rows: np.ndarray, elements: np.ndarray, step: Coarsening, Q: np.ndarray):
+    """simulate.multigrid.rotation_map of ``step`` from that of the coarsening before (``rows``, ``elements``):
+    a level-1 node's list of fine elements changes only where a copy with it as a corner changed, and every
+    corner of a changed copy is among the coarse nodes ``Q`` (patch_coarsening's); those rows are listed anew
+    (elements ascending, as rotation_map lists them), the others copied."""
+    n1 = step.coarse.n_nodes
+    is_q = np.zeros(n1, bool)
+    is_q[Q] = True
+    copy_at_q = is_q[step.coarse.elements].any(axis=1)
+    elems = np.flatnonzero(copy_at_q[step.element_copy])  # ascending
+    corner = step.coarse.elements[step.element_copy[elems]]
+    at_q = is_q[corner]
+    node, elem = corner[at_q], np.repeat(elems, 8).reshape(-1, 8)[at_q]
+    order = np.argsort(node, kind="stable")  # by node, each node's elements ascending
+    local = np.searchsorted(Q, node[order])
+    indptr = np.searchsorted(local, np.arange(Q.size + 1))
+    fresh = sparse.csr_matrix((np.ones(local.size, np.int8), elem[order], indptr),
+                              shape=(Q.size, step.element_copy.size))
+    before = sparse.csr_matrix((np.ones(elements.size, np.int8), elements, rows),
+                               shape=(rows.size - 1, step.element_copy.size))
+    spliced = _rows_spliced(before, Q, fresh, shape=(n1, step.element_copy.size))
+    return spliced.indptr.astype(np.int32), spliced.indices.astype(np.int32)
 
 
 def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, changed_dofs: np.ndarray,
@@ -107,8 +139,10 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
     ``changed_dofs``) as simulate.multigrid.galerkin_levels returns them, each patched from ``previous``'s as
     level 1 is: its coarsening (patch_coarsening, with the nodes and copies split at the level above and their
     parents), its transfer (smoothed ones in the rows that change), its Galerkin operator in the rows and columns
-    that change. Where a level cannot be patched, or ``previous`` stopped above it, the rest is built anew."""
+    that change. Where a level cannot be patched, or ``previous`` stopped above it, the rest is built anew. Also
+    returns, per level, the operator's node rows and the weights' rows made anew (RowChanges; None: built anew)."""
     prolongations, operators, weights, smoothing, coarsenings = [], [], [], [], []
+    operator_rows, weight_rows = [], []
     old_smoothing = previous.smoothing[1:]
     l = 0  # the transfer from level l + 1 to l + 2
     while level.n_nodes > coarsest_nodes and len(operators) < max_levels - 2:
@@ -121,9 +155,9 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
         patched = patch_coarsening(old_step, level, changed, element_parent)
         if patched is None:
             break
-        step, _, coarse_parent, copy_parent, _ = patched
+        step, _, coarse_parent, copy_parent, reweighted = patched
         omega = old_smoothing[l] if l < len(old_smoothing) else 0.0
-        P, A_next, changed_dofs = _patched_galerkin(previous.operators[l], A, changed_dofs,
+        P, A_next, changed_dofs, spliced = _patched_galerkin(previous.operators[l], A, changed_dofs,
                                                     _expand3(old_step.weights), _expand3(step.weights),
                                                     previous.prolongations[l + 1], omega, previous.operators[l + 1],
                                                     3 * n_old)
@@ -132,25 +166,31 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
         weights.append(step.weights)
         smoothing.append(omega)
         coarsenings.append(step)
+        operator_rows.append(_nodes_of(spliced))
+        weight_rows.append(np.union1d(reweighted, np.arange(n_old, level.n_nodes)))
         level, A, node_parent, element_parent = step.coarse, A_next, coarse_parent, copy_parent
         l += 1
     else:
-        return tuple(prolongations), tuple(operators), tuple(weights), tuple(smoothing), tuple(coarsenings)
+        return (tuple(prolongations), tuple(operators), tuple(weights), tuple(smoothing), tuple(coarsenings),
+                tuple(operator_rows), tuple(weight_rows))
     # built anew from here (with the old smoothing weights where there were any)
     smooth = bool(previous.smoothing and previous.smoothing[0])
     rest = galerkin_levels(level, A, coarsest_nodes, max_levels - len(operators),
                            old_smoothing[l:] if smooth else None)
+    anew = (None,) * len(rest[1])
     return (tuple(prolongations) + rest[0], tuple(operators) + rest[1], tuple(weights) + rest[2],
-            tuple(smoothing) + rest[3], tuple(coarsenings) + rest[4])
+            tuple(smoothing) + rest[3], tuple(coarsenings) + rest[4], tuple(operator_rows) + anew,
+            tuple(weight_rows) + anew)
 
 
 def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_dofs: np.ndarray,
                       P_old: sparse.csr_matrix, P: sparse.csr_matrix, Ps_old: sparse.csr_matrix, omega: float,
                       G_old: sparse.csr_matrix, n_old: int):
-    """(P_s, G, changed) for a coarse level: the transfer P_s = (I - omega D^-1 A) P (P where omega is 0) and the
-    next level's G = P_s^T A P_s after a patch, from their values before (``Ps_old``, ``G_old``), with ``A``
-    changed from ``A_old`` in the rows and columns ``changed_dofs`` and the trilinear ``P`` from ``P_old`` (the
-    first ``n_old`` rows) in some rows; ``changed``: G's rows and columns made anew.
+    """(P_s, G, changed, spliced) for a coarse level: the transfer P_s = (I - omega D^-1 A) P (P where omega is 0)
+    and the next level's G = P_s^T A P_s after a patch, from their values before (``Ps_old``, ``G_old``), with
+    ``A`` changed from ``A_old`` in the rows and columns ``changed_dofs`` and the trilinear ``P`` from ``P_old``
+    (the first ``n_old`` rows) in some rows; ``changed``: G's rows and columns made anew; ``spliced``: G's DoF rows
+    that differ from ``G_old``'s (``changed`` and the rows with an entry in them).
 
     Rows of P_s change where A's do or (smoothed) where a neighbour's row of P does; an entry (q, r) of G changes
     only where a changed row of P_s, before or after, reaches q or r (every changed entry of A lies in a changed
@@ -178,8 +218,8 @@ def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_do
     r = np.flatnonzero(rows)
     Qc = np.union1d(np.unique(Ps[r].indices), np.unique(Ps_before[r].indices))
     Qc = np.union1d(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
-    G = _galerkin_rows_replaced(_resized(G_old, nc, nc), A, Ps, Qc)
-    return Ps, G, Qc
+    G, spliced = _galerkin_rows_replaced(_resized(G_old, nc, nc), A, Ps, Qc)
+    return Ps, G, Qc, spliced
 
 
 def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, element_parent: np.ndarray | None = None):
@@ -305,10 +345,11 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
 
 def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,
                       step: Coarsening, material, scale, K_elem, mass, dof_mask, C, c_mass: float,
-                      c_stiff: float) -> sparse.csr_matrix:
-    """A_1 with its rows and columns ``Qd`` (DoFs) made anew from the elements around them, the rest as in
-    ``A_old``. Row q of P^T A P sums the elements with a node that interpolates from q (the fine nodes F of P's
-    columns Qd), element by element as simulate.multigrid.fine_galerkin sums them all."""
+                      c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """(A_1, spliced): A_1 with its rows and columns ``Qd`` (DoFs) made anew from the elements around them, the
+    rest as in ``A_old``; spliced: its DoF rows that differ from A_old's. Row q of P^T A P sums the elements with a
+    node that interpolates from q (the fine nodes F of P's columns Qd), element by element as
+    simulate.multigrid.fine_galerkin sums them all."""
     n1d = P0.shape[1]
     A_old = _resized(A_old, n1d, n1d)
     P_Q = P0[:, Qd]  # the columns Qd: a pass over P's rows, not P converted to CSC whole
@@ -328,9 +369,11 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
 
 def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matrix, P0: sparse.csr_matrix,
                                omega: float, seeds: np.ndarray, fine: Lattice, material, scale, K_elem, mass,
-                               dof_mask, C, c_mass: float, c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray]:
-    """A_1 = P_s^T A P_s of the smoothed prolongation P_s = (I - omega D^-1 A) P0 after a cut, with the old omega,
-    made anew in the rows and columns where it changed and kept elsewhere.
+                               dof_mask, C, c_mass: float,
+                               c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray]:
+    """(A_1, Q_s, spliced): A_1 = P_s^T A P_s of the smoothed prolongation P_s = (I - omega D^-1 A) P0 after a
+    cut, with the old omega, made anew in the rows and columns where it changed and kept elsewhere; spliced: its
+    DoF rows that differ from A_old's.
 
     The fine operator A changes only in the rows one ring around ``seeds`` (cloned nodes, their clones, nodes
     whose mask changed): Ra. A row of P_s changes where A's row or a neighbour's row of P0 changed: Rs. An entry
@@ -375,19 +418,22 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
     A_rows = (rows @ A).tocsr()  # exact on S2, dropped elsewhere
     Ps = (rows @ P0 - omega * (sparse.diags(point_inverse_diagonal(A)) @ (A_rows @ P0))).tocsr()  # exact on S2
     # P_s's columns Qd lie in F, and A P_s[:, Qd] in S2, where A_rows is exact
-    return _galerkin_rows_replaced(A_old, A_rows, Ps, Qd), Qd
+    A1, spliced = _galerkin_rows_replaced(A_old, A_rows, Ps, Qd)
+    return A1, Qd, spliced
 
 
 def _galerkin_rows_replaced(G_old: sparse.csr_matrix, A: sparse.csr_matrix, Ps: sparse.csr_matrix,
-                            changed: np.ndarray) -> sparse.csr_matrix:
-    """G_old with the rows and columns ``changed`` of P_s^T A P_s summed anew (A P_s[:, changed] first: thin)."""
+                            changed: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """(G, spliced): G_old with the rows and columns ``changed`` of P_s^T A P_s summed anew (A P_s[:, changed]
+    first: thin); spliced: G's DoF rows that differ from G_old's."""
     Y = A @ Ps[:, changed]
     return _with_rows_replaced(G_old, changed, Y.T @ Ps)
 
 
-def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr_matrix:
-    """The symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose,
-    and a unit diagonal where a replaced row is left without one (a coarse DoF nothing interpolates from).
+def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> tuple[sparse.csr_matrix, np.ndarray]:
+    """(the symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose,
+    and a unit diagonal where a replaced row is left without one (a coarse DoF nothing interpolates from); the rows
+    that differ from A's, sorted).
 
     Only the replaced rows and their neighbours (the rows with an entry in a replaced column, before or after)
     change: they are made as a small matrix, and the result is A's index and value arrays with those rows
@@ -395,7 +441,7 @@ def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr
     the update (and the zero removal after it) over the whole matrix, which it replaces (benchmarks/RESULTS.md,
     "Grown on the device; the level operators spliced")."""
     n = A.shape[0]
-    A = sparse.csr_matrix(A)
+    A = _csr(A)
     if not A.has_canonical_format:
         A = A.copy()
         A.sum_duplicates()
@@ -423,7 +469,7 @@ def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> sparse.csr
     B = sparse.csr_matrix((np.concatenate([A.data[t_entries][stays], R.data, R.data[off], np.ones(empty.size)]),
                            (local, np.concatenate([t_cols[stays], c, r[off], empty]))), shape=(touched.size, n))
     B.eliminate_zeros()  # canonical already (made from triplets), with R's exact zeros dropped as before
-    return _rows_spliced(A, touched, B)
+    return _rows_spliced(A, touched, B), touched
 
 
 def _rows_spliced(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
@@ -436,9 +482,7 @@ def _rows_spliced(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
     rows = np.asarray(rows, np.int64)
     if B.shape != (rows.size, A.shape[1]):
         raise ValueError(f"B: shape {B.shape} for {rows.size} rows of a {A.shape} matrix")
-    lengths = np.diff(A.indptr).astype(np.int64)
-    lengths[rows] = np.diff(B.indptr)
-    indptr = np.concatenate([[0], np.cumsum(lengths)])
+    indptr = replaced_row_offsets(A.indptr, n, rows, B.indptr)
     index_type = np.int32 if max(indptr[-1], A.shape[1]) < np.iinfo(np.int32).max else np.int64
     indices = np.empty(indptr[-1], index_type)
     data = np.empty(indptr[-1], np.result_type(A.data, B.data))
@@ -459,13 +503,24 @@ def _rows_spliced(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
     return out
 
 
+def _nodes_of(dofs: np.ndarray) -> np.ndarray:
+    """The nodes (sorted) of DoF rows."""
+    return np.unique(np.asarray(dofs, np.int64) // 3)
+
+
 def _dofs(nodes: np.ndarray) -> np.ndarray:
     return (3 * np.asarray(nodes, np.int64)[:, None] + np.arange(3)).reshape(-1)
 
 
+def _csr(A: sparse.spmatrix) -> sparse.csr_matrix:
+    """``A`` as CSR: itself where it is, so that its known canonical format stays known (a CSR copy forgets it,
+    and SciPy then checks every row again: 82 checks, 0.17 s of a 1M-element cut's update on the H100 machine)."""
+    return A if isinstance(A, sparse.csr_matrix) else sparse.csr_matrix(A)
+
+
 def _resized(A: sparse.spmatrix, rows: int, cols: int) -> sparse.csr_matrix:
     """``A`` grown to (rows, cols) with empty rows and columns appended."""
-    A = sparse.csr_matrix(A)
+    A = _csr(A)
     if A.shape == (rows, cols):
         return A
     indptr = np.concatenate([A.indptr, np.full(rows - A.shape[0], A.indptr[-1], A.indptr.dtype)])

@@ -13,6 +13,20 @@ def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.repeat(starts - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()), dtype=np.int64)
 
 
+def replaced_row_offsets(offsets: np.ndarray, n_rows: int, rows: np.ndarray,
+                         fresh_offsets: np.ndarray) -> np.ndarray:
+    """(n_rows + 1,) int64 the offsets of a compressed matrix whose rows ``rows`` take the lengths of the rows
+    ``fresh_offsets`` describe (in order) and whose other rows keep those ``offsets`` gives (rows past its end,
+    appended, empty unless among ``rows``): the layout of a row splice, on the host or the device."""
+    lengths = np.zeros(n_rows, np.int64)
+    n_old = min(len(offsets) - 1, n_rows)
+    lengths[:n_old] = np.diff(np.asarray(offsets, np.int64)[:n_old + 1])
+    lengths[np.asarray(rows, np.int64)] = np.diff(np.asarray(fresh_offsets, np.int64))
+    out = np.zeros(n_rows + 1, np.int64)
+    np.cumsum(lengths, out=out[1:])
+    return out
+
+
 def sorted_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(order, new): the rows of a 2-D integer array in lexicographic order (stable: equal rows in input order),
     and whether each sorted row differs from the one before it (True for the first). One lexsort, ~5x faster

@@ -140,12 +140,18 @@ class Model:
         return hex8.element_volume(self.mesh.reference_hex)
 
     def lumped_mass(self) -> np.ndarray:
-        """(N,) lumped (row-sum) nodal masses: each element gives rho * V / 8 to each of its nodes."""
-        rho = np.array([m.density for m in self.materials])[self.mesh.material]
-        elem_mass = rho * self.reference_volume() * self.mesh.scale**3
-        mass = np.zeros(self.mesh.n_nodes)
-        np.add.at(mass, self.mesh.hexes.reshape(-1), np.repeat(elem_mass / 8.0, 8))
-        return mass
+        """(N,) lumped (row-sum) nodal masses: each element gives rho * V / 8 to each of its nodes. Made once per
+        model (a model does not change) and read-only: a cut's update asks for it twice (its boundary and its
+        simulation), 0.06-0.1 s each at 1M elements."""
+        cached = self.__dict__.get("_lumped_mass")
+        if cached is None:
+            rho = np.array([m.density for m in self.materials])[self.mesh.material]
+            elem_mass = rho * self.reference_volume() * self.mesh.scale**3
+            cached = np.zeros(self.mesh.n_nodes)
+            np.add.at(cached, self.mesh.hexes.reshape(-1), np.repeat(elem_mass / 8.0, 8))
+            cached.setflags(write=False)
+            object.__setattr__(self, "_lumped_mass", cached)  # a cache, not a field: dataclasses.replace drops it
+        return cached
 
 
 _MATERIAL_DTYPE = np.dtype(

@@ -24,7 +24,8 @@ through a sparse product of their own.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import itertools
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
@@ -203,6 +204,23 @@ def assemble_elements(hexes: np.ndarray, blocks: np.ndarray, n_nodes: int) -> sp
     return sparse.bsr_matrix((data, block_col, indptr), shape=(3 * n_nodes, 3 * n_nodes)).tocsr()
 
 
+#: each hierarchy's own number (Hierarchy.token): what a patched one names its source by, without keeping it alive
+_TOKENS = itertools.count()
+
+
+@dataclass(frozen=True, eq=False)
+class RowChanges:
+    """Which rows of a patched hierarchy's matrices may differ from those of the hierarchy it was patched from
+    (``source``: that one's token). Per operator (``operator_rows``, node rows) and per weights (``weight_rows``,
+    fine-node rows): the rows made anew, sorted, every appended row among them; None where the level was built
+    anew. Every other row equals the row of the same index before, entry for entry, so that a consumer holding
+    the matrices before (the device cycle, simulate.preconditioner) copies those and converts only these."""
+
+    source: int
+    operator_rows: tuple[np.ndarray | None, ...]
+    weight_rows: tuple[np.ndarray | None, ...]
+
+
 @dataclass(frozen=True, eq=False)
 class Hierarchy:
     """Prolongations and Galerkin operators of the levels below the (matrix-free) fine one.
@@ -236,6 +254,10 @@ class Hierarchy:
     #: the hierarchy a cut patched this one from: its coarsest operator, inverse and reference residual
     #: (:attr:`coarsest`). The coarsest inverse is then updated where rows changed instead of made anew
     coarsest_before: tuple[sparse.csr_matrix, np.ndarray, float] | None = None
+    #: after a cut's patch: the rows that differ from the hierarchy before (None: built anew)
+    changes: RowChanges | None = None
+    #: this hierarchy's number (unique in the process; a replaced copy gets its own)
+    token: int = field(init=False, default_factory=lambda: next(_TOKENS))
 
     @cached_property
     def coarsest(self) -> tuple[np.ndarray, float]:

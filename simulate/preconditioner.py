@@ -9,7 +9,10 @@
   post-smoothing are the same Chebyshev polynomial, so the cycle is symmetric positive definite and CG
   stays valid with it (tests/test_multigrid.py checks it on random vectors).
 
-Every object owns its work vectors and matrices; ``rebuild`` hooks are for a changed discretisation.
+Every object owns its work vectors and matrices. After a cut, a cycle is made from the one before
+(``MultigridPreconditioner(previous=...)``): each level's BSR operator, block-Jacobi inverse and transfer is
+that one's with the rows the hierarchy patch made anew (multigrid.RowChanges) spliced in on the device
+(simulate.kernels.sparse_rows), the same arrays as made anew.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from scipy import sparse
 
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
+from simulate.kernels.sparse_rows import spliced_matrix
 from simulate.multigrid import Hierarchy
 from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
 
@@ -33,18 +37,51 @@ CHEBYSHEV_LOWER, CHEBYSHEV_UPPER = 0.1, 1.1
 CHEBYSHEV_DEGREE = 2
 
 
-class BlockJacobi:
-    """``apply(r, z)``: z_i = B_i^-1 r_i with B_i the 3x3 diagonal blocks of a sparse matrix."""
+class BlockRows:
+    """Node rows of a sparse matrix of 3x3 blocks (all of them where ``rows`` is None), as a sorted SciPy BSR
+    matrix (float64): what a level's operator and block-Jacobi inverse are both made from, converted once; after a
+    cut only the rows it changed, the rest copied on the device (:meth:`SparseOperator.spliced`,
+    :meth:`BlockJacobi.spliced`)."""
 
-    def __init__(self, A: sparse.csr_matrix, dtype, device):
-        n = A.shape[0] // 3
-        blocks = np.zeros((n, 3, 3))
-        coo = A.tocoo()
-        same = (coo.row // 3) == (coo.col // 3)
-        np.add.at(blocks, (coo.row[same] // 3, coo.row[same] % 3, coo.col[same] % 3), coo.data[same])
-        self.inverse_np = np.linalg.inv(blocks)
+    def __init__(self, A: sparse.spmatrix, rows: np.ndarray | None = None):
+        self.shape = A.shape
+        self.rows = np.arange(A.shape[0] // 3) if rows is None else np.asarray(rows, np.int64)
+        if rows is not None:
+            A = sparse.csr_matrix(A)[(3 * self.rows[:, None] + np.arange(3)).reshape(-1)]
+        self.matrix = sparse.bsr_matrix(A, blocksize=(3, 3))
+        self.matrix.sort_indices()
+
+    def diagonal_blocks(self) -> np.ndarray:
+        """(len(rows), 3, 3): each row's diagonal block (zero where it has none)."""
+        B = self.matrix
+        row = np.repeat(np.arange(self.rows.size), np.diff(B.indptr))
+        on = B.indices == self.rows[row]
+        blocks = np.zeros((self.rows.size, 3, 3))
+        blocks[row[on]] = B.data[on]
+        return blocks
+
+
+class BlockJacobi:
+    """``apply(r, z)``: z_i = B_i^-1 r_i with B_i the 3x3 diagonal blocks of a sparse matrix (``A``: the matrix or
+    its BlockRows; or ``inverse``, the blocks' inverses already made)."""
+
+    def __init__(self, A: sparse.spmatrix | BlockRows | None, dtype, device, inverse: np.ndarray | None = None):
+        if inverse is None:
+            inverse = np.linalg.inv((A if isinstance(A, BlockRows) else BlockRows(A)).diagonal_blocks())
+        self.inverse_np = inverse
+        self.dtype = dtype
         self.blocks = wp.array(self.inverse_np.astype(dtype), dtype=wp.types.matrix((3, 3), wp.dtype_from_numpy(dtype)),
                                device=device)
+
+    def spliced(self, fresh: BlockRows) -> BlockJacobi:
+        """The block-Jacobi of a matrix equal to this one's but in the rows of ``fresh`` (appended ones among
+        them): the other rows' inverse blocks kept, ``fresh``'s inverted (each block alone, as here)."""
+        n = fresh.shape[0] // 3
+        inverse = np.empty((n, 3, 3))
+        n_old = min(self.inverse_np.shape[0], n)
+        inverse[:n_old] = self.inverse_np[:n_old]
+        inverse[fresh.rows] = np.linalg.inv(fresh.diagonal_blocks())
+        return BlockJacobi(None, self.dtype, self.blocks.device, inverse=inverse)
 
     def apply(self, r: wp.array, z: wp.array) -> None:
         mgk.block_apply(self.blocks, r, z)
@@ -62,29 +99,59 @@ class BlockDiagonalPreconditioner:
 
 
 class SparseOperator:
-    """``apply(x, out)``: out = A x with A a warp.sparse BSR matrix of 3x3 blocks."""
+    """``apply(x, out)``: out = A x with A a warp.sparse BSR matrix of 3x3 blocks (``A``: a SciPy matrix or its
+    BlockRows; or ``matrix``, the BSR matrix made already)."""
 
-    def __init__(self, A: sparse.csr_matrix, dtype, device):
-        self.matrix = bsr_from_scipy(A, dtype, device)
-        self.n = A.shape[0] // 3
+    def __init__(self, A: sparse.spmatrix | BlockRows | None, dtype, device, matrix: wps.BsrMatrix | None = None):
+        self.matrix = bsr_from_scipy(A, dtype, device) if matrix is None else matrix
+        self.dtype = dtype
+        self.n = self.matrix.nrow
+
+    def spliced(self, fresh: BlockRows) -> SparseOperator:
+        """The operator of a matrix equal to this one's but in the rows of ``fresh`` (appended ones among them):
+        the other rows copied on the device, only ``fresh`` converted and sent; the same BSR matrix, block for
+        block, as :func:`bsr_from_scipy` makes of the whole."""
+        old = self.matrix
+        n, ncol = fresh.shape[0] // 3, fresh.shape[1] // 3
+        offsets, columns, values = spliced_matrix((old.offsets, old.columns, old.values), n, fresh.rows,
+                                                  _without_zero_blocks(fresh.matrix, self.dtype))
+        return SparseOperator(None, self.dtype, old.device, matrix=_bsr_of_arrays(n, ncol, offsets, columns, values))
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         wps.bsr_mv(self.matrix, x, out, alpha=1.0, beta=0.0)
 
 
-def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
-    """A scipy matrix with 3x3 blocks (rows and columns multiples of 3) as a warp.sparse BSR matrix."""
-    B = sparse.bsr_matrix(A, blocksize=(3, 3))
-    B.sort_indices()
-    scalar = wp.dtype_from_numpy(np.dtype(dtype))
-    block = wp.types.matrix((3, 3), scalar)
-    nrow, ncol = B.shape[0] // 3, B.shape[1] // 3
-    M = wps.bsr_zeros(nrow, ncol, block_type=block, device=device)
-    rows = np.repeat(np.arange(nrow, dtype=np.int32), np.diff(B.indptr))
-    wps.bsr_set_from_triplets(M, wp.array(rows, dtype=wp.int32, device=device),
-                              wp.array(B.indices.astype(np.int32), dtype=wp.int32, device=device),
-                              wp.array(B.data.astype(dtype), dtype=block, device=device))
+def _without_zero_blocks(B: sparse.bsr_matrix, dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(indptr, indices, values in ``dtype``) of the sorted BSR matrix ``B`` without the blocks that are zero in
+    ``dtype``: the blocks warp.sparse's triplets keep (they drop the zero ones), so that a matrix made either way
+    is the same."""
+    data = B.data.astype(dtype)
+    zero = ~np.any(data != 0.0, axis=(1, 2))
+    if not zero.any():
+        return B.indptr, B.indices, data
+    row = np.repeat(np.arange(B.shape[0] // 3), np.diff(B.indptr))[~zero]
+    return np.searchsorted(row, np.arange(B.shape[0] // 3 + 1)), B.indices[~zero], data[~zero]
+
+
+def _bsr_of_arrays(nrow: int, ncol: int, offsets: wp.array, columns: wp.array, values: wp.array) -> wps.BsrMatrix:
+    """A compact warp.sparse BSR matrix of the given (sorted, duplicate-free) device arrays, taken as they are."""
+    M = wps.bsr_zeros(nrow, ncol, block_type=values.dtype, device=offsets.device)
+    M.offsets = offsets
+    M.columns, M.values = columns, values
+    M.notify_nnz_changed(nnz=columns.shape[0])  # warp.sparse's way for storage set from outside
     return M
+
+
+def bsr_from_scipy(A: sparse.spmatrix, dtype, device) -> wps.BsrMatrix:
+    """A scipy matrix with 3x3 blocks (rows and columns multiples of 3) as a warp.sparse BSR matrix (its all-zero
+    blocks dropped, as warp.sparse's triplets drop them). ``A`` may be its BlockRows, converted already."""
+    B = (A if isinstance(A, BlockRows) else BlockRows(A)).matrix
+    indptr, indices, data = _without_zero_blocks(B, dtype)
+    block = wp.types.matrix((3, 3), wp.dtype_from_numpy(np.dtype(dtype)))
+    return _bsr_of_arrays(B.shape[0] // 3, B.shape[1] // 3,
+                          wp.array(np.asarray(indptr, np.int32), dtype=wp.int32, device=device),
+                          wp.array(indices.astype(np.int32), dtype=wp.int32, device=device),
+                          wp.array(data, dtype=block, device=device))
 
 
 def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
@@ -94,13 +161,11 @@ def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
     blocks = np.ascontiguousarray(np.asarray(M).reshape(nrow, 3, ncol, 3).transpose(0, 2, 1, 3))
     present = np.any(blocks != 0.0, axis=(2, 3))
     rows, cols = np.nonzero(present)  # row-major: sorted as bsr_from_scipy's
-    scalar = wp.dtype_from_numpy(np.dtype(dtype))
-    block = wp.types.matrix((3, 3), scalar)
-    out = wps.bsr_zeros(nrow, ncol, block_type=block, device=device)
-    wps.bsr_set_from_triplets(out, wp.array(rows.astype(np.int32), dtype=wp.int32, device=device),
-                              wp.array(cols.astype(np.int32), dtype=wp.int32, device=device),
-                              wp.array(blocks[rows, cols].astype(dtype), dtype=block, device=device))
-    return out
+    block = wp.types.matrix((3, 3), wp.dtype_from_numpy(np.dtype(dtype)))
+    offsets = np.searchsorted(rows, np.arange(nrow + 1)).astype(np.int32)
+    return _bsr_of_arrays(nrow, ncol, wp.array(offsets, dtype=wp.int32, device=device),
+                          wp.array(cols.astype(np.int32), dtype=wp.int32, device=device),
+                          wp.array(blocks[rows, cols].astype(dtype), dtype=block, device=device))
 
 
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
@@ -179,9 +244,11 @@ class Transfer:
     row gathers (one thread per output node), so they are deterministic; 8 bytes per weight instead of a
     3x3 block."""
 
-    def __init__(self, W: sparse.csr_matrix, mask: np.ndarray | None, dtype, device):
+    def __init__(self, W: sparse.csr_matrix | None, mask: np.ndarray | None, dtype, device,
+                 arrays: tuple[tuple, tuple] | None = None):
         scalar = wp.dtype_from_numpy(np.dtype(dtype))
         vec3 = wp.types.vector(3, scalar)
+        self.dtype, self.device = dtype, device
 
         def csr(M):
             M = sparse.csr_matrix(M)
@@ -190,9 +257,29 @@ class Transfer:
                     wp.array(M.indices.astype(np.int32), dtype=wp.int32, device=device),
                     wp.array(M.data.astype(dtype), dtype=scalar, device=device))
 
-        self.prolong_csr, self.restrict_csr = csr(W), csr(W.T)
+        self.prolong_csr, self.restrict_csr = (csr(W), csr(W.T)) if arrays is None else arrays
         self.mask = None if mask is None else wp.array(np.ascontiguousarray(mask, dtype=dtype), dtype=vec3,
                                                        device=device)
+
+    def spliced(self, W: sparse.csr_matrix, W_before: sparse.csr_matrix, rows: np.ndarray,
+                mask: np.ndarray | None) -> Transfer:
+        """The transfer of weights ``W`` that equal ``W_before`` (this one's) but in the fine rows ``rows`` (sorted;
+        appended ones among them), with ``mask``: the rows of W and of W^T that a changed row reaches (before or
+        after) are sent anew, the others copied on the device; the same arrays as made from W whole."""
+        rows = np.asarray(rows, np.int64)
+        W = sparse.csr_matrix(W)
+        fresh = W[rows]
+        fresh.sort_indices()
+        prolong = spliced_matrix(self.prolong_csr, W.shape[0], rows,
+                                 (fresh.indptr, fresh.indices, fresh.data.astype(self.dtype)))
+        nc_before = W_before.shape[1]
+        before = sparse.csr_matrix(W_before)[rows[rows < W_before.shape[0]]]
+        coarse = np.union1d(np.union1d(before.indices, fresh.indices), np.arange(nc_before, W.shape[1]))
+        columns = sparse.csr_matrix(W[:, coarse].T)
+        columns.sort_indices()
+        restrict = spliced_matrix(self.restrict_csr, W.shape[1], coarse,
+                                  (columns.indptr, columns.indices, columns.data.astype(self.dtype)))
+        return Transfer(None, mask, self.dtype, self.device, arrays=(prolong, restrict))
 
     def prolong_add(self, coarse: wp.array, fine: wp.array, accumulate: bool = True) -> None:
         """fine += P coarse (fine = P coarse without ``accumulate``)."""
@@ -248,6 +335,7 @@ class _Level:
     def __init__(self, operator, smoother, n: int, vec3, device):
         self.operator, self.smoother, self.n = operator, smoother, n
         self.b, self.x, self.r = (wp.zeros(n, dtype=vec3, device=device) for _ in range(3))
+        self.block_jacobi: BlockJacobi | None = None  #: a coarse level's smoother inverse (made by the cycle)
 
 
 class MultigridPreconditioner:
@@ -255,11 +343,16 @@ class MultigridPreconditioner:
 
     ``fine_diagonal``: a preconditioner object giving the fine level's Jacobi inverse (its array is
     refreshed by the owner of the rotations); call :meth:`update_rotations` with the element
-    rotations whenever they change."""
+    rotations whenever they change.
+
+    ``previous``: the cycle, of the same precision and device, over the hierarchy that ``hierarchy`` was patched
+    from at a cut (Hierarchy.changes names it): each level's operator, block-Jacobi inverse and transfer is then
+    that one's with the rows the cut changed spliced in on the device (the same arrays as made anew, bit for bit),
+    where a level was patched; the rest is made anew."""
 
     def __init__(self, hierarchy: Hierarchy, fine_operator, fine_diagonal, scalar, device,
                  degree: int = CHEBYSHEV_DEGREE, seed: int = 0, fine_lam_max: float | None = None,
-                 fine_blocks: wp.array | None = None):
+                 fine_blocks: wp.array | None = None, previous: MultigridPreconditioner | None = None):
         self.device = device = wp.get_device(device)
         self.scalar = scalar
         self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
@@ -281,21 +374,45 @@ class MultigridPreconditioner:
         self.levels = [fine]
         self.transfers = []
         smoothing = hierarchy.smoothing or (0.0,) * len(hierarchy.operators)
+        changes = hierarchy.changes
+        if previous is not None and (changes is None or changes.source != previous.hierarchy.token
+                                     or previous.np_dtype != self.np_dtype or previous.device != device):
+            previous = None  # not the cycle this hierarchy was patched from: everything made anew
+        #: per level below the fine one, whether its operator and smoother's inverse were spliced from ``previous``
+        self.spliced_levels: list[bool] = []
         for i, A in enumerate(hierarchy.operators):
+            W_rows = changes.weight_rows[i] if previous is not None and i < len(changes.weight_rows) else None
+            before = previous.transfers[i] if previous is not None and i < len(previous.transfers) else None
+            base_before = before.base if isinstance(before, SmoothedTransfer) else before
             if hierarchy.masked_transfers:
                 t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
             elif i == 0:
-                t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
+                if W_rows is not None and isinstance(base_before, Transfer):
+                    t = base_before.spliced(hierarchy.weights[0], previous.hierarchy.weights[0], W_rows,
+                                            hierarchy.fine_mask)
+                else:
+                    t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
                 if smoothing[0]:
                     t = SmoothedTransfer(t, fine_operator, fine_diagonal.inv_diag, smoothing[0], n_fine, vec3, device)
             elif smoothing[i]:
                 t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
+            elif W_rows is not None and isinstance(before, Transfer):
+                t = before.spliced(hierarchy.weights[i], previous.hierarchy.weights[i], W_rows, None)
             else:
                 t = Transfer(hierarchy.weights[i], None, self.np_dtype, device)
             self.transfers.append(t)
             n = A.shape[0] // 3
-            op = SparseOperator(A, self.np_dtype, device)
-            bj = BlockJacobi(A, self.np_dtype, device)
+            rows = changes.operator_rows[i] if previous is not None and i < len(changes.operator_rows) else None
+            spliced = rows is not None and i + 1 < len(previous.levels)
+            if spliced:
+                fresh = BlockRows(A, rows)
+                op = previous.levels[i + 1].operator.spliced(fresh)
+                bj = previous.levels[i + 1].block_jacobi.spliced(fresh)
+            else:  # converted once for both
+                whole = BlockRows(A)
+                op = SparseOperator(whole, self.np_dtype, device)
+                bj = BlockJacobi(whole, self.np_dtype, device)
+            self.spliced_levels.append(spliced)
             self.levels.append(_Level(op, None, n, vec3, device))
             self.levels[-1].matrix_np = A
             self.levels[-1].block_jacobi = bj

@@ -25,11 +25,12 @@ import numpy as np
 import warp as wp
 
 from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
-from simulate.deflation import DeflatedPreconditioner, TurnedModes, build_deflation
+from simulate.deflation import (DeflatedPreconditioner, StiffComponents, TurnedModes, build_deflation,
+                                stiff_components)
 from simulate.anderson import AndersonMixing
 from simulate.boundary import NodalPatterns, ResolvedBoundary
-from simulate.kernels.elastic import (NodeIncidence, combine_patterns, elastic_kernels, element_forces,
-                                     element_rotations)
+from simulate.kernels.elastic import (NodeIncidence, combine_patterns, elastic_kernels, element_centres,
+                                     element_forces, element_rotations)
 from simulate.kernels.precision import rotations_to_single
 from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
                                   inner_product)
@@ -219,7 +220,7 @@ class Simulation:
         K_ref = model.reference_stiffness()
         # after a cut (same elements, clones appended) the node incidence moves the clones' corners, no sort anew
         incidence = None if cut_from is None or cut_from[0].n_elements != self.n_elements else \
-            NodeIncidence.after_cut(cut_from[0].ops.incidence, mesh.hexes, cut_from[1])
+            NodeIncidence.after_cut(cut_from[0].ops.incidence, mesh.hexes, cut_from[1], device_hexes=self.hexes)
         self.ops = ElementData(wp.float64, dev, self.hexes, self.material, mesh.scale, K_ref, nodal_mass, c,
                                self.c_mass, self.c_stiff, incidence=incidence, deterministic=settings.reproducible)
         self.R = self.ops.R  #: element rotations (float64), shared with the float64 operator
@@ -272,11 +273,19 @@ class Simulation:
             self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
         #: the rigid motions of small stiff clusters, deflated around the preconditioner (simulate.deflation)
         self.deflation = None
+        #: the stiff materials' components the deflation's clusters come from (a cut updates them where it cut)
+        self.stiff_components: StiffComponents | None = None
         if settings.deflation == "auto":
+            moduli = np.array([m.E for m in model.materials])
+            before = cut_from[0].stiff_components if cut_from is not None and cut_from[0].n_elements == \
+                self.n_elements else None
+            self.stiff_components = before.after_cut(mesh.hexes, cut_from[1]) if before is not None else \
+                stiff_components(mesh.hexes, mesh.material, moduli, self.n_nodes)
             try:
                 self.deflation = build_deflation(
-                    mesh.nodes, mesh.hexes, mesh.material, np.array([m.E for m in model.materials]), independent,
-                    c.matrix(self.n_nodes) if self.n_hanging else None, self._apply_host)
+                    mesh.nodes, mesh.hexes, mesh.material, moduli, independent,
+                    c.matrix(self.n_nodes) if self.n_hanging else None, self._apply_host,
+                    components=self.stiff_components)
             except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
                 self.notes.append(str(e))
         #: the deflation's modes as the rotations leave them, probed once per state for every precision's cycle
@@ -389,7 +398,7 @@ class Simulation:
         self.restore(previous.step_index, previous.time, previous.external_work, u, v, guess=guess,
                      prescribed_work=previous.prescribed_work, precision_rung=previous.precision_rung)
         started = time.perf_counter()
-        self._preconditioner(self.precision_rung)
+        self._preconditioner(self.precision_rung, previous=previous)
         self.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)
         return self
 
@@ -487,9 +496,10 @@ class Simulation:
                 if hasattr(cycle, "update_rotations"):
                     cycle.update_rotations(self.R)
 
-    def _preconditioner(self, rung: int):
+    def _preconditioner(self, rung: int, previous: Simulation | None = None):
         """The preconditioner of the PCG on ``rung`` (PRECISION_RUNGS index): Jacobi, or the multigrid cycle
-        over that rung's operator (made when first used, after the step has set the Jacobi diagonal)."""
+        over that rung's operator (made when first used, after the step has set the Jacobi diagonal). ``previous``:
+        the run before a cut, whose cycle of that rung the new one splices its levels from where it can."""
         float64 = rung >= len(PRECISION_RUNGS) - 1
         jacobi = self._jacobi64 if float64 else self._jacobi32
         if self.hierarchy is None and self.deflation is None:
@@ -504,9 +514,13 @@ class Simulation:
                     cycle = AmgPreconditioner(self.hierarchy, operator, jacobi, scalar, self.device,
                                               fine_lam_max=self._fine_lambda)
                 else:
+                    before = previous._cycles.get(rung) if previous is not None else None
+                    before = before.inner if isinstance(before, DeflatedPreconditioner) else before
                     cycle = MultigridPreconditioner(self.hierarchy, operator, jacobi, scalar, self.device,
                                                     fine_lam_max=self._fine_lambda,
-                                                    fine_blocks=self._blocks64 if float64 else self._blocks32)
+                                                    fine_blocks=self._blocks64 if float64 else self._blocks32,
+                                                    previous=before if isinstance(before, MultigridPreconditioner)
+                                                    else None)
             if self.deflation is not None:
                 cycle = DeflatedPreconditioner(cycle, self.deflation, self.n_nodes, scalar, self.device,
                                                modes=self._turned)
@@ -836,6 +850,14 @@ class Simulation:
 
     def displacement(self) -> np.ndarray:
         return self.u.numpy().astype(np.float64)
+
+    def element_centres(self) -> np.ndarray:
+        """(E, 3) the elements' centres in the body as it is displaced now, made on the device: what
+        simulate.cutting.element_centres gives of the mesh and :meth:`displacement`, bit for bit (a cut's search
+        needs them; on the host they took 0.17 s of a 1M-element cut's update on the H200 machine)."""
+        out = wp.empty(self.n_elements, dtype=self.k.vec3, device=self.device)
+        element_centres(self.X, self.u, self.hexes, out)
+        return out.numpy()
 
     def velocity(self) -> np.ndarray:
         return self.v.numpy().astype(np.float64)

@@ -91,6 +91,25 @@ def test_the_cut_is_made_where_the_body_is_now_not_where_it_was():
     assert left(at_rest).tolist() == [0.02] and left(moved).tolist() == [0.01]
 
 
+def test_the_displaced_centres_made_on_the_device_are_the_hosts_bit_for_bit():
+    """Simulation.element_centres (a Warp kernel) against simulate.cutting.element_centres of the mesh and the
+    run's displacement after a few dynamic steps, and the cut found from either is the same."""
+    model = _bar(8, 4, 4)
+    held = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-2, steps=3, precision="float64")
+    sim = Simulation(model, resolve(model.mesh, held, model.lumped_mass()), settings, device="cpu")
+    for _ in range(3):
+        assert sim.step().converged
+    u = sim.displacement()
+    assert np.abs(u).max() > 1e-6  # it moved
+    host = ct.element_centres(model.mesh, u)
+    device = sim.element_centres()
+    assert device.dtype == host.dtype and np.array_equal(device.view(np.uint64), host.view(np.uint64))
+    plane = _plane_x(0.045)
+    a, b = ct.find_cut(model.mesh, plane, u), ct.find_cut(model.mesh, plane, u, centres=device)
+    assert a.n_cut > 0 and np.array_equal(a.cut, b.cut)
+
+
 def test_the_validator_finds_what_is_broken():
     model = _bar()
     _, cloning, new = _cut(model, _plane_x(0.025))

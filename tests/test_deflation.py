@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from simulate import multigrid as mg
-from simulate.deflation import DeflatedPreconditioner, build_deflation, stiff_clusters
+from simulate.deflation import DeflatedPreconditioner, build_deflation, stiff_clusters, stiff_components
 from simulate.kernels.pcg import PCG, JacobiPreconditioner
 from simulate.model import Material, Model
 from simulate.operator import ElementData, WarpedStiffnessOperator
@@ -61,6 +61,43 @@ def test_the_clusters_are_the_face_connected_stiff_pieces_next_to_soft_tissue():
     assert stiff_clusters(mesh.hexes, mesh.material, np.array([m.E for m in mats]), mesh.n_nodes) == []
     assert sorted(len(c) for c in stiff_clusters(mesh.hexes, mesh.material, _moduli(model), mesh.n_nodes,
                                                  max_elements=1)) == [1, 1]
+
+
+def test_the_components_updated_after_cuts_give_the_clusters_found_anew():
+    """StiffComponents.after_cut (a cut's local update: the softest moduli at the cloned nodes, the components
+    holding a cut element split anew) against stiff_components of each cut mesh: the same clusters in the same
+    order and the same softest moduli, for cuts that split the stiff slab into fragments, cut between a chain's
+    hinged voxels, and miss every stiff element."""
+    from simulate import cutting as ct
+    from tests.test_hierarchy_patch import _square
+
+    n = 12
+    lab = _hinged_labels(n)
+    lab[2:10, 2:10, 2] = 2  # a stiff plate on the slab, one voxel thick, face-connected to it
+    model = _model(lab)
+    mesh = model.mesh
+    components = stiff_components(mesh.hexes, mesh.material, _moduli(model), mesh.n_nodes)
+    h = SPACING[0]
+    cuts = [_square(0, 4.0 * h, hi=(1.0, 0.1)),  # through the slab and the plate, on a lattice plane: fragments
+            _square(1, 6.0 * h, lo=(-1.0, -1.0), hi=(4.0 * h, 0.1)),  # across the first, down to the slab's base
+            _square(2, 10.5 * h, lo=(0.0, 0.0), hi=(0.05, 0.05)),  # through the top chains' layer only
+            _square(2, 11.5 * h, lo=(0.0, 0.0), hi=(0.02, 0.02))]  # soft material only
+    sizes_seen = []
+    for triangles in cuts:
+        found = ct.find_cut(mesh, triangles)
+        cloning = ct.clone_nodes(mesh.hexes, mesh.n_nodes, found)
+        model = ct.cut_model(model, cloning)
+        mesh = model.mesh
+        components = components.after_cut(mesh.hexes, cloning.node_parent)
+        fresh = stiff_components(mesh.hexes, mesh.material, _moduli(model), mesh.n_nodes)
+        assert np.array_equal(components.softest, fresh.softest)
+        assert components.smallest() == fresh.smallest() == min(len(c) for c in fresh.clusters())
+        for limit in (None, 64):
+            got, expected = components.clusters(limit), fresh.clusters(limit)
+            assert len(got) == len(expected)
+            assert all(np.array_equal(a, b) for a, b in zip(got, expected, strict=True))
+        sizes_seen.append(sorted(len(c) for c in fresh.clusters()))
+    assert sizes_seen[0] != sizes_seen[1]  # the cuts did split stiff clusters
 
 
 class _Problem:

@@ -12,7 +12,7 @@ from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection
 from simulate import hierarchy_patch
 from simulate.hierarchy_patch import patch_hierarchy
 from simulate.model import Material, Model
-from simulate.multigrid import assembled_operator, build_hierarchy
+from simulate.multigrid import assembled_operator, build_hierarchy, rotation_map
 from simulate.octree import octree_hex_mesh
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
@@ -73,6 +73,9 @@ def _rebuilt(model, patched, smooth: bool, **kw):
 
 def _assert_same_hierarchy(patched, rebuilt, model):
     assert patched is not None
+    # the rotation map, spliced in the rows of the coarse nodes the cut touched, is the one listed whole
+    rows, elements = rotation_map(patched.fine_coarsening)
+    assert np.array_equal(patched.rotation_rows, rows) and np.array_equal(patched.rotation_elements, elements)
     assert patched.level_nodes() == rebuilt.level_nodes()
     assert patched.smoothing == rebuilt.smoothing
     for levels in range(1, rebuilt.n_levels):
@@ -307,9 +310,15 @@ def test_rows_and_columns_replaced_by_splicing_are_the_dense_replacement(rng):
     expected[:, rows] = fresh[:, rows]
     expected[9, 9] = 1.0
     A = sparse.csr_matrix(dense[:30, :30])
-    out = hierarchy_patch._with_rows_replaced(hierarchy_patch._resized(A, n, n), rows, sparse.csr_matrix(fresh[rows]))
+    grown = hierarchy_patch._resized(A, n, n)
+    out, differ = hierarchy_patch._with_rows_replaced(grown, rows, sparse.csr_matrix(fresh[rows]))
     assert out.has_canonical_format and np.all(out.data != 0.0)
     assert np.array_equal(out.toarray(), expected)
+    # the rows it names as changed hold every difference (the consumer copies the others as they were)
+    same = np.setdiff1d(np.arange(n), differ)
+    assert np.all(np.isin(rows, differ))
+    assert all(np.array_equal(out[i].indices, grown[i].indices) and np.array_equal(out[i].data, grown[i].data)
+               for i in same)
     kept = np.setdiff1d(np.arange(n), rows)
     spliced = hierarchy_patch._rows_spliced(A, kept[:5], sparse.csr_matrix(fresh[kept[:5]]), shape=(n, n))
     assert np.array_equal(spliced.toarray()[kept[:5]], fresh[kept[:5]])

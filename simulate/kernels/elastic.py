@@ -34,6 +34,7 @@ import warp as wp
 
 from simulate.corotation import POLAR_MAX_ITERATIONS  # the NumPy twin's cap: one number for both
 from simulate.index_ranges import concatenated_ranges
+from simulate.kernels.sparse_rows import spliced_matrix
 
 
 @functools.cache
@@ -643,10 +644,22 @@ def elastic_kernels(scalar) -> SimpleNamespace:
         i = wp.tid()
         y[i] = y[i] + a * x[i]
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def centres(X: wp.array(dtype=vec3), u: wp.array(dtype=vec3), hexes: wp.array2d(dtype=wp.int32),
+                out: wp.array(dtype=vec3)):
+        # the mean of the displaced corners, corner by corner in the order of simulate.cutting's NumPy twin (the
+        # same bits: sums and one division, nothing to fuse)
+        e = wp.tid()
+        c = X[hexes[e, 0]] + u[hexes[e, 0]]
+        for k in range(1, 8):
+            c = c + (X[hexes[e, k]] + u[hexes[e, k]])
+        out[e] = c / scalar(8.0)
+
     return SimpleNamespace(
         scalar=scalar,
         residual_of=residual_of,
         axpy_vec3=axpy_vec3,
+        centres=centres,
         masked_copy=masked_copy,
         constraint_expand=constraint_expand,
         constraint_gather=constraint_gather,
@@ -685,6 +698,16 @@ def elastic_kernels(scalar) -> SimpleNamespace:
     )
 
 
+@wp.kernel(module="unique", enable_backward=False)
+def _incidence_mismatches(offsets: wp.array(dtype=wp.int32), corners: wp.array(dtype=wp.int32),
+                          hexes: wp.array2d(dtype=wp.int32), count: wp.array(dtype=wp.int32)):
+    # how many corners of node i's row name another node (an integer count: the order of the adds is no matter)
+    i = wp.tid()
+    for k in range(offsets[i], offsets[i + 1]):
+        if hexes[corners[k] // 8, corners[k] % 8] != i:
+            wp.atomic_add(count, 0, 1)
+
+
 class NodeIncidence:
     """Node -> incident (element, corner) CSR of a hex mesh, and the corner buffer of its two-pass products.
 
@@ -714,51 +737,77 @@ class NodeIncidence:
         self._set(offsets, np.argsort(flat, kind="stable"))
 
     def _set(self, offsets: np.ndarray, corners: np.ndarray) -> None:
-        # host copies too: a cut's incidence is made from them (after_cut) without reading the device back
-        self.offsets_np, self.corners_np = offsets.astype(np.int32), corners.astype(np.int32)
-        self.offsets = wp.array(self.offsets_np, dtype=wp.int32, device=self.device)
-        self.corners = wp.array(self.corners_np, dtype=wp.int32, device=self.device)
+        self._set_device(wp.array(offsets.astype(np.int32), dtype=wp.int32, device=self.device),
+                         wp.array(corners.astype(np.int32), dtype=wp.int32, device=self.device))
+
+    def _set_device(self, offsets: wp.array, corners: wp.array) -> None:
+        self.offsets, self.corners = offsets, corners
         self._parts64: wp.array | None = None
         self._parts: dict = {}
 
+    @property
+    def offsets_np(self) -> np.ndarray:
+        """(N + 1,) int32 the row offsets, read from the device."""
+        return self.offsets.numpy()
+
+    @property
+    def corners_np(self) -> np.ndarray:
+        """(8 E,) int32 the flat corners of each node's row, read from the device."""
+        return self.corners.numpy()
+
     @classmethod
-    def after_cut(cls, previous: "NodeIncidence", hexes: np.ndarray, node_parent: np.ndarray) -> "NodeIncidence":
+    def after_cut(cls, previous: "NodeIncidence", hexes: np.ndarray, node_parent: np.ndarray,
+                  device_hexes: wp.array | None = None) -> "NodeIncidence":
         """The incidence of the cut mesh ``hexes`` (the same elements; clones appended to the nodes, each naming its
-        parent in ``node_parent``) from ``previous``, the uncut mesh's: the arrays a fresh one has, made by moving
-        the corners that went to a clone out of its parent's row into the clone's, appended (the clones have the
-        last ids). Copies and one check of every corner instead of a sort of them: at 1M elements 124-172 ms against
-        212-320 ms made anew (benchmarks.bench_cut_parts; RESULTS.md, "The cut update's host parts follow the cut")."""
+        parent in ``node_parent``) from ``previous``, the uncut mesh's: the arrays a fresh one has. The parents' rows
+        lose the corners that went to a clone, the clones' rows (appended: the clones have the last ids) take them,
+        and every other row is copied on the device (simulate.kernels.sparse_rows). The host reads and sends only
+        the parents' and clones' rows, and the offsets; one pass on the device checks that every corner lies in its
+        node's row (over ``device_hexes``, the cut hexes on the device where the caller has them: else sent)."""
         hexes = np.asarray(hexes)
         node_parent = np.asarray(node_parent, np.int64)
         n_old, n_new = previous.n_nodes, int(node_parent.size)
         if hexes.shape != (previous.n_elements, 8) or n_new < n_old:
             raise ValueError(f"NodeIncidence.after_cut: hexes {hexes.shape} and {n_new} nodes are no cut of a mesh "
                              f"of {previous.n_elements} elements and {n_old} nodes")
-        flat = hexes.reshape(-1).astype(np.int64)
-        offsets, corners = previous.offsets_np.astype(np.int64), previous.corners_np.astype(np.int64)
+        device = previous.device
+        flat = hexes.reshape(-1)
+        offsets = previous.offsets.numpy().astype(np.int64)
         parents = np.unique(node_parent[n_old:])
         counts = np.diff(offsets)
         at = concatenated_ranges(offsets[parents], counts[parents])  # the entries of the parents' rows
+        entries = wp.empty(at.size, dtype=wp.int32, device=device)
+        if at.size:  # read from the device: these entries, not the whole array
+            wp.copy(entries, previous.corners[wp.array(at.astype(np.int32), dtype=wp.int32, device=device)])
+        corner = entries.numpy().astype(np.int64)
         row = np.repeat(parents, counts[parents])
-        left = flat[corners[at]] != row
-        moved, moved_from = at[left], row[left]
-        keep = np.ones(corners.size, bool)
-        keep[moved] = False
-        to = flat[corners[moved]]  # the clone each moved corner now names
+        left = flat[corner] != row
+        moved, moved_from, kept, kept_row = corner[left], row[left], corner[~left], row[~left]
+        to = flat[moved].astype(np.int64)  # the clone each moved corner now names
         if to.size and (to.min() < n_old or np.any(node_parent[to] != moved_from)):
             raise ValueError("NodeIncidence.after_cut: a corner moved to a node that is not its node's clone")
-        order = np.lexsort((corners[moved], to))
-        new_counts = np.concatenate([counts - np.bincount(moved_from, minlength=n_old),
-                                     np.bincount(to - n_old, minlength=n_new - n_old)])
-        new_offsets = np.zeros(n_new + 1, np.int64)
-        np.cumsum(new_counts, out=new_offsets[1:])
-        new_corners = np.concatenate([corners[keep], corners[moved][order]])
-        # every corner in its node's row: a node changed elsewhere than at a parent would not be (8 E gathers)
-        if not np.array_equal(flat[new_corners], np.repeat(np.arange(n_new), new_counts)):
+        # the rows made anew: each parent's kept corners (in their order), then each clone's, by corner
+        lengths = np.concatenate([np.bincount(np.searchsorted(parents, kept_row), minlength=parents.size),
+                                  np.bincount(to - n_old, minlength=n_new - n_old)])
+        fresh_offsets = np.zeros(lengths.size + 1, np.int64)
+        np.cumsum(lengths, out=fresh_offsets[1:])
+        fresh = (fresh_offsets, np.concatenate([kept, moved[np.lexsort((moved, to))]]).astype(np.int32))
+        new_offsets, new_corners = spliced_matrix((previous.offsets, previous.corners), n_new,
+                                                  np.concatenate([parents, np.arange(n_old, n_new)]), fresh)
+        # every corner in its node's row: a node changed elsewhere than at a parent would not be
+        if device_hexes is None:
+            device_hexes = wp.array(np.ascontiguousarray(hexes, np.int32), dtype=wp.int32, device=device)
+        if device_hexes.shape != hexes.shape or device_hexes.device != device:
+            raise ValueError(f"NodeIncidence.after_cut: device hexes {device_hexes.shape} on {device_hexes.device}, "
+                             f"for {hexes.shape} on {device}")
+        wrong = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(_incidence_mismatches, dim=n_new, device=device, inputs=[new_offsets, new_corners, device_hexes,
+                                                                            wrong])
+        if int(wrong.numpy()[0]) or new_corners.shape[0] != flat.size:
             raise ValueError("NodeIncidence.after_cut: the cut mesh changes corners the parent map does not explain")
         out = cls.__new__(cls)
-        out.device, out.n_elements, out.n_nodes = previous.device, previous.n_elements, n_new
-        out._set(new_offsets, new_corners)
+        out.device, out.n_elements, out.n_nodes = device, previous.n_elements, n_new
+        out._set_device(new_offsets, new_corners)
         return out
 
     def parts(self, scalar) -> wp.array:
@@ -811,6 +860,19 @@ def combine_patterns(nodes, values, weights, out) -> None:
     if values.shape[0] and nodes.shape[0]:
         wp.launch(k.combine_patterns, dim=nodes.shape[0], device=device,
                   inputs=[nodes, values, weights, values.shape[0], out])
+
+
+def element_centres(X, u, hexes, out) -> None:
+    """out[e] = the mean of element e's corners at X + u (simulate.cutting.element_centres' twin, bit for bit)."""
+    if hexes.ndim != 2 or hexes.shape[1] != 8:
+        raise ValueError(f"hexes must be (E, 8), got {hexes.shape}")
+    if out.shape[0] != hexes.shape[0] or X.shape[0] != u.shape[0]:
+        raise ValueError(f"out ({out.shape[0]}) one entry per element ({hexes.shape[0]}), X and u per node")
+    if not (wp.types.types_equal(X.dtype, u.dtype) and wp.types.types_equal(X.dtype, out.dtype)):
+        raise ValueError(f"X, u and out of one vector type, got {X.dtype}, {u.dtype}, {out.dtype}")
+    device = _check_same_device(X, u, hexes, out)
+    wp.launch(elastic_kernels(X.dtype._wp_scalar_type_).centres, dim=hexes.shape[0], device=device,
+              inputs=[X, u, hexes, out])
 
 
 def element_rotations(X, u, hexes, scale, G_ref, R, tol: float, iterations: int = POLAR_MAX_ITERATIONS) -> None:
