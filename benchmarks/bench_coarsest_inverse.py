@@ -66,6 +66,7 @@ def after_cut(n: int, faces: int):
     """(S_old, its inverse, S, faces cut): the coarsest operators of the block before and after bench_cut's cut."""
     from simulate import cutting
     from simulate.hierarchy_patch import patch_hierarchy
+    from simulate.row_patched import whole
 
     model = layered_block(n)
     _, h = _hierarchy(model)
@@ -79,7 +80,7 @@ def after_cut(n: int, faces: int):
                               cut.reference_stiffness(), mass, free, None, 1.0, 1e-6)
     if patched is None or len(patched.operators) != len(h.operators):
         raise RuntimeError(f"n = {n}, {faces} faces: the cut changes the coarsest level; pick a smaller cut")
-    return h.operators[-1], h.coarsest_inverse, patched.operators[-1], found.n_cut
+    return h.operators[-1], h.coarsest_inverse, whole(patched.operators[-1]), found.n_cut  # (a cut's: RowPatched)
 
 
 def main(argv=None) -> int:

@@ -40,7 +40,7 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import concatenated_ranges, replaced_row_offsets
+from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
                                 assembled_operator, cell_pieces, corner_groups,
@@ -83,14 +83,16 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     reweighted = np.union1d(reweighted, np.arange(n_old, fine.n_nodes))  # the appended fine nodes among them
     remade = reweighted if old_mask is None else np.union1d(reweighted, moved)  # the fine nodes
     n1 = new_step.weights.shape[1]
-    P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(new_step.weights[remade])).tocsr()
+    P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(take_rows(new_step.weights, remade))).tocsr()
     P0_rows.eliminate_zeros()
-    P0 = _rows_spliced(previous.prolongations[0], _dofs(remade), P0_rows, shape=(3 * fine.n_nodes, 3 * n1))
+    P0 = RowPatched.of(previous.prolongations[0]).replaced(_dofs(remade), P0_rows,
+                                                          shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
-    if smoothing[0]:
+    if smoothing[0]:  # on whole matrices (smoothing is for meshes small enough: multigrid.SMOOTHING_AUTO_ELEMENTS)
         seeds = changed if old_mask is None else np.union1d(changed, moved)
-        A1, Qd, A1_rows = _patched_smoothed_operator(previous.operators[0], previous.prolongations[0], P0, smoothing[0],
-                                            seeds, fine, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
+        A1, Qd, A1_rows = _patched_smoothed_operator(
+            whole(previous.operators[0]), whole(previous.prolongations[0]), whole(P0), smoothing[0], seeds, fine,
+            material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
     else:
         Qd = _dofs(Q)
         A1, A1_rows = _patched_operator(previous.operators[0], P0, Qd, fine, new_step, material, scale, K_elem,
@@ -129,7 +131,7 @@ def _rotation_map_spliced(rows: np.ndarray, elements: np.ndarray, step: Coarseni
                               shape=(Q.size, step.element_copy.size))
     before = sparse.csr_matrix((np.ones(elements.size, np.int8), elements, rows),
                                shape=(rows.size - 1, step.element_copy.size))
-    spliced = _rows_spliced(before, Q, fresh, shape=(n1, step.element_copy.size))
+    spliced = spliced_rows(before, Q, fresh, shape=(n1, step.element_copy.size))
     return spliced.indptr.astype(np.int32), spliced.indices.astype(np.int32)
 
 
@@ -157,17 +159,17 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
             break
         step, _, coarse_parent, copy_parent, reweighted = patched
         omega = old_smoothing[l] if l < len(old_smoothing) else 0.0
-        P, A_next, changed_dofs, spliced = _patched_galerkin(previous.operators[l], A, changed_dofs,
-                                                    _expand3(old_step.weights), _expand3(step.weights),
-                                                    previous.prolongations[l + 1], omega, previous.operators[l + 1],
-                                                    3 * n_old)
+        remade = np.union1d(reweighted, np.arange(n_old, level.n_nodes))
+        P, A_next, changed_dofs, spliced = _patched_galerkin(previous.operators[l], A, changed_dofs, old_step, step,
+                                                             level, remade, previous.prolongations[l + 1], omega,
+                                                             previous.operators[l + 1])
         prolongations.append(P)
         operators.append(A_next)
         weights.append(step.weights)
         smoothing.append(omega)
         coarsenings.append(step)
         operator_rows.append(_nodes_of(spliced))
-        weight_rows.append(np.union1d(reweighted, np.arange(n_old, level.n_nodes)))
+        weight_rows.append(remade)
         level, A, node_parent, element_parent = step.coarse, A_next, coarse_parent, copy_parent
         l += 1
     else:
@@ -175,7 +177,7 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
                 tuple(operator_rows), tuple(weight_rows))
     # built anew from here (with the old smoothing weights where there were any)
     smooth = bool(previous.smoothing and previous.smoothing[0])
-    rest = galerkin_levels(level, A, coarsest_nodes, max_levels - len(operators),
+    rest = galerkin_levels(level, whole(A), coarsest_nodes, max_levels - len(operators),
                            old_smoothing[l:] if smooth else None)
     anew = (None,) * len(rest[1])
     return (tuple(prolongations) + rest[0], tuple(operators) + rest[1], tuple(weights) + rest[2],
@@ -183,42 +185,53 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
             tuple(weight_rows) + anew)
 
 
-def _patched_galerkin(A_old: sparse.csr_matrix, A: sparse.csr_matrix, changed_dofs: np.ndarray,
-                      P_old: sparse.csr_matrix, P: sparse.csr_matrix, Ps_old: sparse.csr_matrix, omega: float,
-                      G_old: sparse.csr_matrix, n_old: int):
+def _patched_galerkin(A_old, A, changed_dofs: np.ndarray, old_step: Coarsening, step: Coarsening,
+                      level: Lattice, remade: np.ndarray, Ps_old, omega: float, G_old):
     """(P_s, G, changed, spliced) for a coarse level: the transfer P_s = (I - omega D^-1 A) P (P where omega is 0)
     and the next level's G = P_s^T A P_s after a patch, from their values before (``Ps_old``, ``G_old``), with
-    ``A`` changed from ``A_old`` in the rows and columns ``changed_dofs`` and the trilinear ``P`` from ``P_old``
-    (the first ``n_old`` rows) in some rows; ``changed``: G's rows and columns made anew; ``spliced``: G's DoF rows
-    that differ from ``G_old``'s (``changed`` and the rows with an entry in them).
+    ``A`` changed from ``A_old`` in the rows and columns ``changed_dofs`` and the trilinear P = W (x) I3 of
+    ``step`` made anew from ``old_step``'s in the rows of the fine nodes ``remade`` (of ``level``; the appended
+    ones among them); ``changed``: G's rows and columns made anew; ``spliced``: G's DoF rows that differ from
+    ``G_old``'s (``changed`` and the rows with an entry in them).
 
     Rows of P_s change where A's do or (smoothed) where a neighbour's row of P does; an entry (q, r) of G changes
     only where a changed row of P_s, before or after, reaches q or r (every changed entry of A lies in a changed
     row of P_s, or of A where unsmoothed); those rows and columns of G are summed anew from A's rows one ring
-    around P_s's columns, the rest kept."""
-    n, nc = P.shape
-    nc_old = P_old.shape[1]
-    A_old = _resized(A_old, n, n)
-    P_before = _resized(P_old, n, nc)
-    differ = abs(P_before - P).tocsr()
-    differ.eliminate_zeros()
+    around P_s's columns, the rest kept. Trilinear (omega 0), every matrix is read by rows only (P_s is P, kept
+    as the one before with ``remade``'s rows replaced); smoothed, on whole matrices."""
+    n_old = old_step.weights.shape[0]
+    n, nc = 3 * level.n_nodes, 3 * step.coarse.n_nodes
+    nc_old = 3 * old_step.coarse.n_nodes
     rows = np.zeros(n, bool)
-    rows[np.repeat(np.arange(n), np.diff(differ.indptr))] = True
-    rows[n_old:] = True
+    rows[3 * n_old:] = True
     rows[changed_dofs] = True  # (unsmoothed: A's changed rows are P^T A P's through P's columns there)
     if omega:
+        P, P_before = _expand3(whole(step.weights)), RowPatched.of(_expand3(whole(old_step.weights))).grown((n, nc))
+        differ = abs(P_before.tocsr() - P).tocsr()
+        differ.eliminate_zeros()
+        rows[np.repeat(np.arange(n), np.diff(differ.indptr))] = True
+        A, A_old = whole(A), RowPatched.of(A_old).grown((n, n)).tocsr()
         rows |= ((abs(A) + abs(A_old)) @ rows.astype(np.float64)) > 0  # one ring out: P_s = P - omega D^-1 A P
         r = np.flatnonzero(rows)
         new_rows = P[r] - sparse.diags(omega * point_inverse_diagonal(A)[r]) @ (A[r] @ P)
-        Ps_before = _resized(Ps_old, n, nc)
+        Ps_before = RowPatched.of(Ps_old).grown((n, nc)).tocsr()
         pick = sparse.csr_matrix((np.ones(r.size), (r, np.arange(r.size))), shape=(n, r.size))
         Ps = (sparse.diags((~rows).astype(np.float64)) @ Ps_before + pick @ new_rows).tocsr()
+        onto = None
     else:
-        Ps, Ps_before = P.tocsr(), P_before
+        P_rows = _expand3(take_rows(step.weights, remade))
+        Ps = RowPatched.of(Ps_old).replaced(_dofs(remade), P_rows, shape=(n, nc))
+        Ps_before = RowPatched.of(Ps_old).grown((n, nc))
+        kept = remade[remade < n_old]  # the rows of P that differ are among these, and the appended ones
+        differ = abs(take_rows(Ps_before, _dofs(kept)) - P_rows[:3 * kept.size]).tocsr()
+        differ.eliminate_zeros()
+        rows[_dofs(kept)[np.diff(differ.indptr) > 0]] = True
     r = np.flatnonzero(rows)
-    Qc = np.union1d(np.unique(Ps[r].indices), np.unique(Ps_before[r].indices))
+    Qc = np.union1d(np.unique(take_rows(Ps, r).indices), np.unique(take_rows(Ps_before, r).indices))
     Qc = np.union1d(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
-    G, spliced = _galerkin_rows_replaced(_resized(G_old, nc, nc), A, Ps, Qc)
+    if not omega:  # the rows of P with an entry in Qc lie among the fine nodes of the copies at Qc's nodes
+        onto = _dofs(step.fine_nodes_onto(level.elements, _nodes_of(Qc)))
+    G, spliced = _galerkin_rows_replaced(RowPatched.of(G_old).grown((nc, nc)), A, Ps, Qc, onto)
     return Ps, G, Qc, spliced
 
 
@@ -241,7 +254,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     touched = is_changed[fine.elements].any(axis=1)
     touched[n_elements_old:] = True
     if not touched.any():
-        return (dataclasses.replace(step, weights=_resized(step.weights, fine.n_nodes, n1_old)),
+        return (dataclasses.replace(step, weights=RowPatched.of(step.weights, (fine.n_nodes, n1_old))),
                 np.zeros(0, np.int64), np.arange(n1_old), np.arange(n_copies_old), np.zeros(0, np.int64))
     small = fine.size < cell
     if not small[touched].all() or cell <= 0:
@@ -335,7 +348,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     reweighted = p_node[first_pair]  # sorted: the fine nodes whose weights are made anew, the others kept
     new_rows = sparse.csr_matrix((w[first_pair][keep_w], (np.searchsorted(reweighted, rows), cols)),
                                  shape=(reweighted.size, n1))
-    W = _rows_spliced(step.weights, reweighted, new_rows, shape=(fine.n_nodes, n1))
+    W = RowPatched.of(step.weights).replaced(reweighted, new_rows, shape=(fine.n_nodes, n1))
     Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])
@@ -343,18 +356,18 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     return Coarsening(coarse, element_copy, W, cell), Q, node_parent, copy_parent, reweighted
 
 
-def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.ndarray, fine: Lattice,
-                      step: Coarsening, material, scale, K_elem, mass, dof_mask, C, c_mass: float,
-                      c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray]:
+def _patched_operator(A_old, P0: RowPatched, Qd: np.ndarray, fine: Lattice, step: Coarsening, material, scale,
+                      K_elem, mass, dof_mask, C, c_mass: float, c_stiff: float) -> tuple[RowPatched, np.ndarray]:
     """(A_1, spliced): A_1 with its rows and columns ``Qd`` (DoFs) made anew from the elements around them, the
     rest as in ``A_old``; spliced: its DoF rows that differ from A_old's. Row q of P^T A P sums the elements with a
     node that interpolates from q (the fine nodes F of P's columns Qd), element by element as
-    simulate.multigrid.fine_galerkin sums them all."""
+    simulate.multigrid.fine_galerkin sums them all. P is read by the rows of the copies at Qd's nodes only."""
     n1d = P0.shape[1]
-    A_old = _resized(A_old, n1d, n1d)
-    P_Q = P0[:, Qd]  # the columns Qd: a pass over P's rows, not P converted to CSC whole
+    candidates = _dofs(step.fine_nodes_onto(fine.elements, _nodes_of(Qd)))
+    P_near = take_rows(P0, candidates)
+    P_Q = P_near[:, Qd]
     near = np.zeros(fine.n_nodes, bool)
-    near[np.flatnonzero(np.diff(P_Q.indptr)) // 3] = True
+    near[candidates[np.diff(P_Q.indptr) > 0] // 3] = True
     if C is not None:  # an element sees a hanging node through its masters: the hanging nodes of F count too
         reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
         near[reach] = True
@@ -362,9 +375,11 @@ def _patched_operator(A_old: sparse.csr_matrix, P0: sparse.csr_matrix, Qd: np.nd
     K = fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1d // 3, elements=elements)
     R = c_stiff * K[Qd]
     if c_mass:
-        masked_mass = np.repeat(np.asarray(mass, np.float64), 3) * np.asarray(dof_mask, np.float64).reshape(-1)
-        R = R + c_mass * (P_Q.T.tocsr() @ sparse.diags(masked_mass) @ P0)
-    return _with_rows_replaced(A_old, Qd, R)
+        nodes = candidates[::3] // 3
+        masked_mass = np.repeat(np.asarray(mass, np.float64)[nodes], 3) * np.asarray(dof_mask,
+                                                                                      np.float64)[nodes].reshape(-1)
+        R = R + c_mass * (P_Q.T.tocsr() @ sparse.diags(masked_mass) @ P_near)
+    return _with_rows_replaced(RowPatched.of(A_old).grown((n1d, n1d)), Qd, R)
 
 
 def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matrix, P0: sparse.csr_matrix,
@@ -381,7 +396,7 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
     of P0 one ring around Rs. The columns Q_s of P_s lie one ring around P0's, F; their rows of P_s need A one ring
     further, S2: A is assembled only over the elements reaching S2."""
     n, n1d = P0.shape[0] // 3, P0.shape[1]
-    A_old = _resized(A_old, n1d, n1d)
+    A_old = RowPatched.of(A_old).grown((n1d, n1d))
     incidence = sparse.csr_matrix((np.ones(fine.elements.size), (np.repeat(np.arange(fine.elements.shape[0]), 8),
                                    fine.elements.reshape(-1))), shape=(fine.elements.shape[0], n))
     depends = abs(C).tocsr() if C is not None else None  # depends[i, s] != 0: node i follows node s
@@ -422,85 +437,56 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
     return A1, Qd, spliced
 
 
-def _galerkin_rows_replaced(G_old: sparse.csr_matrix, A: sparse.csr_matrix, Ps: sparse.csr_matrix,
-                            changed: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
+def _galerkin_rows_replaced(G_old: RowPatched, A, Ps, changed: np.ndarray,
+                            onto: np.ndarray | None = None) -> tuple[RowPatched, np.ndarray]:
     """(G, spliced): G_old with the rows and columns ``changed`` of P_s^T A P_s summed anew (A P_s[:, changed]
-    first: thin); spliced: G's DoF rows that differ from G_old's."""
-    Y = A @ Ps[:, changed]
-    return _with_rows_replaced(G_old, changed, Y.T @ Ps)
+    first: thin); spliced: G's DoF rows that differ from G_old's. ``onto``: rows of P_s holding every entry in the
+    columns ``changed`` (sorted): A and P_s are then read by rows, those and the ones A couples to them (A is
+    structurally symmetric), summed in the same order as on the whole matrices; None: whole matrices."""
+    if onto is None:
+        A, Ps = whole(A), whole(Ps)
+        Y = A @ Ps[:, changed]
+        return _with_rows_replaced(G_old, changed, Y.T @ Ps)
+    ring = np.unique(take_rows(A, onto).indices)  # the rows of A with an entry in the columns ``onto``
+    Y = take_rows(A, ring)[:, onto] @ take_rows(Ps, onto)[:, changed]  # A P_s[:, changed] in the rows ``ring``
+    return _with_rows_replaced(G_old, changed, Y.T @ take_rows(Ps, ring))
 
 
-def _with_rows_replaced(A: sparse.csr_matrix, rows: np.ndarray, R) -> tuple[sparse.csr_matrix, np.ndarray]:
+def _with_rows_replaced(A: RowPatched, rows: np.ndarray, R) -> tuple[RowPatched, np.ndarray]:
     """(the symmetric ``A`` with its rows and columns ``rows`` replaced by ``R`` (len(rows), n) and its transpose,
     and a unit diagonal where a replaced row is left without one (a coarse DoF nothing interpolates from); the rows
     that differ from A's, sorted).
 
     Only the replaced rows and their neighbours (the rows with an entry in a replaced column, before or after)
-    change: they are made as a small matrix, and the result is A's index and value arrays with those rows
-    spliced in, run by run. The rest is copied, not summed: at 1M elements this took a tenth of the sum of A and
-    the update (and the zero removal after it) over the whole matrix, which it replaces (benchmarks/RESULTS.md,
-    "Grown on the device; the level operators spliced")."""
+    change: they are made as a small matrix and replace A's rows (RowPatched: nothing of A copied). The whole
+    matrix was once summed with the update (and the zeros removed after it): at 1M elements the row splice took
+    a tenth of that (benchmarks/RESULTS.md, "Grown on the device; the level operators spliced"), and keeping A
+    beside its new rows none of it."""
     n = A.shape[0]
-    A = _csr(A)
-    if not A.has_canonical_format:
-        A = A.copy()
-        A.sum_duplicates()
     rows = np.asarray(rows, np.int64)
     replaced = np.zeros(n, bool)
     replaced[rows] = True
     R = sparse.coo_matrix(R)
     r, c = rows[R.row], R.col.astype(np.int64)
-    old_entries = concatenated_ranges(A.indptr[rows], np.diff(A.indptr)[rows])
     affected = np.zeros(n, bool)
     affected[rows] = True
-    affected[A.indices[old_entries]] = True  # symmetric: the rows with an entry in a replaced column
+    affected[take_rows(A, rows).indices] = True  # symmetric: the rows with an entry in a replaced column
     affected[c] = True
     touched = np.flatnonzero(affected)
     # the touched rows anew: their entries outside the replaced columns (none for a replaced row), R, R mirrored
-    t_entries = concatenated_ranges(A.indptr[touched], np.diff(A.indptr)[touched])
-    t_rows = np.repeat(touched, np.diff(A.indptr)[touched])
-    t_cols = A.indices[t_entries].astype(np.int64)
+    T = take_rows(A, touched)
+    t_rows = np.repeat(touched, np.diff(T.indptr))
+    t_cols = T.indices.astype(np.int64)
     stays = ~replaced[t_rows] & ~replaced[t_cols]
     off = ~replaced[c]  # R's entries outside the replaced block appear twice: in the row and, mirrored, the column
     has_diagonal = np.zeros(n, bool)
     has_diagonal[r[(r == c) & (R.data != 0.0)]] = True
     empty = rows[~has_diagonal[rows]]  # a unit diagonal there: a coarse DoF nothing interpolates from
     local = np.searchsorted(touched, np.concatenate([t_rows[stays], r, c[off], empty]))
-    B = sparse.csr_matrix((np.concatenate([A.data[t_entries][stays], R.data, R.data[off], np.ones(empty.size)]),
+    B = sparse.csr_matrix((np.concatenate([T.data[stays], R.data, R.data[off], np.ones(empty.size)]),
                            (local, np.concatenate([t_cols[stays], c, r[off], empty]))), shape=(touched.size, n))
     B.eliminate_zeros()  # canonical already (made from triplets), with R's exact zeros dropped as before
-    return _rows_spliced(A, touched, B), touched
-
-
-def _rows_spliced(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
-                  shape: tuple[int, int] | None = None) -> sparse.csr_matrix:
-    """``A`` (grown to ``shape`` with empty rows and columns appended) with its rows ``rows`` (sorted, unique)
-    replaced by the rows of ``B`` (len(rows), shape[1]) in order: A's index and value arrays copied run by run
-    around them, nothing summed (canonical where A and B are)."""
-    A = _resized(A, *(shape or A.shape))
-    n = A.shape[0]
-    rows = np.asarray(rows, np.int64)
-    if B.shape != (rows.size, A.shape[1]):
-        raise ValueError(f"B: shape {B.shape} for {rows.size} rows of a {A.shape} matrix")
-    indptr = replaced_row_offsets(A.indptr, n, rows, B.indptr)
-    index_type = np.int32 if max(indptr[-1], A.shape[1]) < np.iinfo(np.int32).max else np.int64
-    indices = np.empty(indptr[-1], index_type)
-    data = np.empty(indptr[-1], np.result_type(A.data, B.data))
-    marked = np.zeros(n + 2, np.int8)
-    marked[rows + 1] = 1
-    bounds = np.flatnonzero(np.diff(marked))
-    run_starts, run_ends = bounds[0::2], bounds[1::2]  # the runs of replaced rows [start, end)
-    for a, b in zip(np.concatenate([[0], run_ends]), np.concatenate([run_starts, [n]]), strict=True):
-        if b > a:  # a run of kept rows
-            indices[indptr[a]:indptr[b]] = A.indices[A.indptr[a]:A.indptr[b]]
-            data[indptr[a]:indptr[b]] = A.data[A.indptr[a]:A.indptr[b]]
-    first = np.searchsorted(rows, run_starts)
-    for a, b, i, j in zip(run_starts, run_ends, first, first + (run_ends - run_starts), strict=True):
-        indices[indptr[a]:indptr[b]] = B.indices[B.indptr[i]:B.indptr[j]]
-        data[indptr[a]:indptr[b]] = B.data[B.indptr[i]:B.indptr[j]]
-    out = sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=A.shape)
-    out.has_canonical_format = A.has_canonical_format and B.has_canonical_format
-    return out
+    return A.replaced(touched, B), touched
 
 
 def _nodes_of(dofs: np.ndarray) -> np.ndarray:
@@ -510,22 +496,3 @@ def _nodes_of(dofs: np.ndarray) -> np.ndarray:
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:
     return (3 * np.asarray(nodes, np.int64)[:, None] + np.arange(3)).reshape(-1)
-
-
-def _csr(A: sparse.spmatrix) -> sparse.csr_matrix:
-    """``A`` as CSR: itself where it is, so that its known canonical format stays known (a CSR copy forgets it,
-    and SciPy then checks every row again: 82 checks, 0.17 s of a 1M-element cut's update on the H100 machine)."""
-    return A if isinstance(A, sparse.csr_matrix) else sparse.csr_matrix(A)
-
-
-def _resized(A: sparse.spmatrix, rows: int, cols: int) -> sparse.csr_matrix:
-    """``A`` grown to (rows, cols) with empty rows and columns appended."""
-    A = _csr(A)
-    if A.shape == (rows, cols):
-        return A
-    indptr = np.concatenate([A.indptr, np.full(rows - A.shape[0], A.indptr[-1], A.indptr.dtype)])
-    out = sparse.csr_matrix((A.data, A.indices, indptr), shape=(rows, cols))
-    # empty rows appended keep a canonical matrix canonical (SciPy would otherwise sort it again at each sum)
-    out.has_canonical_format = A.has_canonical_format
-    return out
-

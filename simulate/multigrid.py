@@ -33,6 +33,7 @@ from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
 from simulate.index_ranges import unique_rows
+from simulate.row_patched import whole
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
 COARSEST_NODES = 400
@@ -71,6 +72,16 @@ class Coarsening:
     element_copy: np.ndarray  #: (E,) copy each fine element went into
     weights: sparse.csr_matrix  #: (N_fine, N_coarse) trilinear weights (every fine node, hanging included)
     cell: int = 0  #: the cell edge (lattice units) the small elements were grouped by
+
+    def fine_nodes_onto(self, fine_elements: np.ndarray, coarse_nodes: np.ndarray) -> np.ndarray:
+        """The fine nodes (sorted) of the elements (``fine_elements``: the fine level's, (E, 8)) whose copy has a
+        corner among ``coarse_nodes``: every fine node whose weights reach one of them (a node's weights lie on
+        the corners of a copy holding one of its elements), and some more. The rows of the weights to read for
+        their columns ``coarse_nodes``, instead of the whole matrix."""
+        at = np.zeros(self.coarse.n_nodes, bool)
+        at[np.asarray(coarse_nodes, np.int64)] = True
+        copies = at[self.coarse.elements].any(axis=1)
+        return np.unique(fine_elements[copies[self.element_copy]])
 
 
 def _trilinear(points: np.ndarray, origin: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -266,7 +277,7 @@ class Hierarchy:
         within UPDATE_GROWTH of that residual) where it can be, else made anew (:func:`dense_spd_inverse`). A pure
         function of the chain of hierarchies: a resumed run that replays its cuts makes the run's inverse bit for
         bit."""
-        S = self.operators[-1]
+        S = whole(self.operators[-1])
         if self.coarsest_before is not None:
             S_old, inverse_old, reference = self.coarsest_before
             if reference <= UPDATE_CEILING:
@@ -275,6 +286,15 @@ class Hierarchy:
                     return updated, reference
         inverse = dense_spd_inverse(S.toarray())
         return inverse, probe_residual(S, inverse)
+
+    def fine_nodes_onto(self, transfer: int, coarse_nodes: np.ndarray) -> np.ndarray | None:
+        """Coarsening.fine_nodes_onto of the transfer ``transfer`` (0: fine level to level 1); None where this
+        hierarchy keeps no coarsening for it (rediscretised)."""
+        steps = (self.fine_coarsening, *self.coarsenings)
+        if transfer >= len(steps) or steps[transfer] is None or self.fine_lattice is None:
+            return None
+        fine_elements = self.fine_lattice.elements if transfer == 0 else steps[transfer - 1].coarse.elements
+        return steps[transfer].fine_nodes_onto(fine_elements, coarse_nodes)
 
     @property
     def coarsest_inverse(self) -> np.ndarray:
@@ -335,7 +355,7 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
     if rest.size:
         K = K_elem[material[rest]] * scale[rest, None, None, None, None]
         A = assemble_elements(hexes[rest], K, lattice.n_nodes)
-        P = (sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1)) @ _expand3(step.weights)).tocsr()
+        P = (sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1)) @ _expand3(whole(step.weights))).tocsr()
         if C is not None:
             P = _expand3(C) @ P  # the element sees its hanging nodes through their masters
         out = out + (P.T @ A @ P)
@@ -600,7 +620,7 @@ def changed_rows(S_old: sparse.spmatrix, S: sparse.spmatrix) -> np.ndarray:
     """(n,) bool: rows C of ``S`` whose rows and columns hold every entry that differs from ``S_old`` (the first
     rows): the appended ones, those whose diagonal changed, and for any entry left, the one of its row and column
     with more entries changed. Outside C x C, S and S_old agree bit for bit."""
-    S_old, S = sparse.csr_matrix(S_old), sparse.csr_matrix(S)
+    S_old, S = whole(S_old), whole(S)
     n_old, n = S_old.shape[0], S.shape[0]
     differ = sparse.coo_matrix(S[:n_old, :n_old] - S_old)
     differ.eliminate_zeros()
@@ -634,7 +654,7 @@ def updated_spd_inverse(S_old: sparse.spmatrix, inverse_old: np.ndarray, S: spar
     changed), and S^-1 from it by the Schur complement of the changed rows C: T = S_CC - S_CR X S_RC with
     X = S_RR^-1, S^-1 = [[X + Y T^-1 Y^T, -Y T^-1], [.., T^-1]] for Y = X S_RC. That downdate cancels digits where
     S is ill-conditioned (a spectrum spread evenly over 1e8 can lose five); the probe residual is what guards it."""
-    S_old, S = sparse.csr_matrix(S_old), sparse.csr_matrix(S)
+    S_old, S = whole(S_old), whole(S)
     n_old, n = S_old.shape[0], S.shape[0]
     if n < n_old or inverse_old.shape != (n_old, n_old) or S.shape != (n, n):
         return None

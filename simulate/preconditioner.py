@@ -26,6 +26,7 @@ from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
 from simulate.kernels.sparse_rows import spliced_matrix
 from simulate.multigrid import Hierarchy
+from simulate.row_patched import take_rows, whole
 from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
@@ -46,8 +47,7 @@ class BlockRows:
     def __init__(self, A: sparse.spmatrix, rows: np.ndarray | None = None):
         self.shape = A.shape
         self.rows = np.arange(A.shape[0] // 3) if rows is None else np.asarray(rows, np.int64)
-        if rows is not None:
-            A = sparse.csr_matrix(A)[(3 * self.rows[:, None] + np.arange(3)).reshape(-1)]
+        A = whole(A) if rows is None else take_rows(A, (3 * self.rows[:, None] + np.arange(3)).reshape(-1))
         self.matrix = sparse.bsr_matrix(A, blocksize=(3, 3))
         self.matrix.sort_indices()
 
@@ -251,31 +251,39 @@ class Transfer:
         self.dtype, self.device = dtype, device
 
         def csr(M):
-            M = sparse.csr_matrix(M)
+            M = sparse.csr_matrix(M)  # a copy: sorted here, the hierarchy's left as it is
             M.sort_indices()
             return (wp.array(M.indptr.astype(np.int32), dtype=wp.int32, device=device),
                     wp.array(M.indices.astype(np.int32), dtype=wp.int32, device=device),
                     wp.array(M.data.astype(dtype), dtype=scalar, device=device))
 
+        if arrays is None:
+            W = whole(W)
         self.prolong_csr, self.restrict_csr = (csr(W), csr(W.T)) if arrays is None else arrays
         self.mask = None if mask is None else wp.array(np.ascontiguousarray(mask, dtype=dtype), dtype=vec3,
                                                        device=device)
 
-    def spliced(self, W: sparse.csr_matrix, W_before: sparse.csr_matrix, rows: np.ndarray,
-                mask: np.ndarray | None) -> Transfer:
+    def spliced(self, W, W_before, rows: np.ndarray, mask: np.ndarray | None, onto=None) -> Transfer:
         """The transfer of weights ``W`` that equal ``W_before`` (this one's) but in the fine rows ``rows`` (sorted;
         appended ones among them), with ``mask``: the rows of W and of W^T that a changed row reaches (before or
-        after) are sent anew, the others copied on the device; the same arrays as made from W whole."""
+        after) are sent anew, the others copied on the device; the same arrays as made from W whole. W and
+        W_before are read by rows (simulate.row_patched); ``onto(coarse_nodes)``: fine nodes (sorted) holding every
+        weight on those coarse nodes (Hierarchy.fine_nodes_onto), the rows of W read for its columns there (None:
+        the columns cut from W whole)."""
         rows = np.asarray(rows, np.int64)
-        W = sparse.csr_matrix(W)
-        fresh = W[rows]
-        fresh.sort_indices()
+        fresh = take_rows(W, rows)
         prolong = spliced_matrix(self.prolong_csr, W.shape[0], rows,
                                  (fresh.indptr, fresh.indices, fresh.data.astype(self.dtype)))
         nc_before = W_before.shape[1]
-        before = sparse.csr_matrix(W_before)[rows[rows < W_before.shape[0]]]
+        before = take_rows(W_before, rows[rows < W_before.shape[0]])
         coarse = np.union1d(np.union1d(before.indices, fresh.indices), np.arange(nc_before, W.shape[1]))
-        columns = sparse.csr_matrix(W[:, coarse].T)
+        fine = None if onto is None else onto(coarse)
+        if fine is None:
+            columns = sparse.csr_matrix(whole(W)[:, coarse].T)
+        else:  # W^T's rows ``coarse`` from W's rows ``fine``: their entries, in fine-node order as W^T's
+            local = sparse.csr_matrix(take_rows(W, fine)[:, coarse].T)
+            columns = sparse.csr_matrix((local.data, fine[local.indices], local.indptr),
+                                        shape=(coarse.size, W.shape[0]))
         columns.sort_indices()
         restrict = spliced_matrix(self.restrict_csr, W.shape[1], coarse,
                                   (columns.indptr, columns.indices, columns.data.astype(self.dtype)))
@@ -319,6 +327,7 @@ class MatrixTransfer:
     """A transfer given as a DoF-wise prolongation matrix (3x3 blocks): P and R = P^T as warp.sparse BSR."""
 
     def __init__(self, P: sparse.csr_matrix, dtype, device):
+        P = whole(P)
         self.P = bsr_from_scipy(P, dtype, device)
         self.R = bsr_from_scipy(P.T.tocsr(), dtype, device)
 
@@ -389,7 +398,7 @@ class MultigridPreconditioner:
             elif i == 0:
                 if W_rows is not None and isinstance(base_before, Transfer):
                     t = base_before.spliced(hierarchy.weights[0], previous.hierarchy.weights[0], W_rows,
-                                            hierarchy.fine_mask)
+                                            hierarchy.fine_mask, lambda c: hierarchy.fine_nodes_onto(0, c))
                 else:
                     t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
                 if smoothing[0]:
@@ -397,7 +406,8 @@ class MultigridPreconditioner:
             elif smoothing[i]:
                 t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
             elif W_rows is not None and isinstance(before, Transfer):
-                t = before.spliced(hierarchy.weights[i], previous.hierarchy.weights[i], W_rows, None)
+                t = before.spliced(hierarchy.weights[i], previous.hierarchy.weights[i], W_rows, None,
+                                   lambda c, i=i: hierarchy.fine_nodes_onto(i, c))
             else:
                 t = Transfer(hierarchy.weights[i], None, self.np_dtype, device)
             self.transfers.append(t)

@@ -14,6 +14,7 @@ from simulate.hierarchy_patch import patch_hierarchy
 from simulate.model import Material, Model
 from simulate.multigrid import assembled_operator, build_hierarchy, rotation_map
 from simulate.octree import octree_hex_mesh
+from simulate.row_patched import RowPatched, spliced_rows, whole
 from simulate.settings import SolverSettings
 from simulate.simulation import Simulation
 from simulate.voxel_mesh import voxel_hex_mesh
@@ -58,10 +59,10 @@ def _arguments(model: Model):
 
 def _fine_space(h, levels: int):
     """The coarse correction of ``levels`` levels down in fine DoFs: (P A_l^+ P^T-free forms) P A_l P^T and P P^T."""
-    P = h.prolongations[0]
+    P = whole(h.prolongations[0])
     for k in range(1, levels):
-        P = P @ h.prolongations[k]
-    A = h.operators[levels - 1]
+        P = P @ whole(h.prolongations[k])
+    A = whole(h.operators[levels - 1])
     return (P @ A @ P.T).tocsr(), (P @ P.T).tocsr()
 
 
@@ -85,14 +86,14 @@ def _assert_same_hierarchy(patched, rebuilt, model):
     # and level 1 is the Galerkin product of the cut model's assembled fine operator
     a = _arguments(model)
     A0 = assembled_operator(a[1], a[2], a[3], a[4], a[5], a[6], a[7], C_MASS, C_STIFF)
-    P = patched.prolongations[0]
+    P = whole(patched.prolongations[0])
     if patched.smoothing[0]:  # smoothed aggregation's P_s = (I - omega D^-1 A) P, D the point diagonal
         d = A0.diagonal()
         dinv = np.divide(1.0, d, out=np.ones_like(d), where=d > 0)
         P = P - patched.smoothing[0] * (sparse.diags(dinv) @ (A0 @ P))
     G = (P.T @ A0 @ P).tocsr()
     live = G.diagonal() > 0
-    diff = (patched.operators[0] - G).tocsr()[live][:, live]
+    diff = (whole(patched.operators[0]) - G).tocsr()[live][:, live]
     assert abs(diff).max() <= 1e-12 * abs(G).max()
 
 
@@ -173,13 +174,13 @@ def test_a_patched_hierarchy_never_glues_the_pieces_a_cut_separates():
     piece_of_node = np.zeros(cut.mesh.n_nodes, np.int64)
     piece_of_node[hexes.reshape(-1)] = np.repeat(piece_of_element, 8)
     # every coarse node of every level draws on fine nodes of one piece only
-    W = patched.weights[0].tocsc()
+    W = whole(patched.weights[0]).tocsc()
     for k in range(1, patched.n_levels):
         for col in range(W.shape[1]):
             rows = W.indices[W.indptr[col]:W.indptr[col + 1]]
             assert np.unique(piece_of_node[rows]).size <= 1, (k, col)
         if k < len(patched.weights):
-            W = (W @ patched.weights[k]).tocsc()
+            W = (W @ whole(patched.weights[k])).tocsc()
 
 
 def test_the_run_after_a_cut_preconditions_as_well_as_one_built_anew():
@@ -310,16 +311,18 @@ def test_rows_and_columns_replaced_by_splicing_are_the_dense_replacement(rng):
     expected[:, rows] = fresh[:, rows]
     expected[9, 9] = 1.0
     A = sparse.csr_matrix(dense[:30, :30])
-    grown = hierarchy_patch._resized(A, n, n)
-    out, differ = hierarchy_patch._with_rows_replaced(grown, rows, sparse.csr_matrix(fresh[rows]))
+    grown = RowPatched.of(A, (n, n))
+    patched, differ = hierarchy_patch._with_rows_replaced(grown, rows, sparse.csr_matrix(fresh[rows]))
+    out = patched.tocsr()
     assert out.has_canonical_format and np.all(out.data != 0.0)
     assert np.array_equal(out.toarray(), expected)
     # the rows it names as changed hold every difference (the consumer copies the others as they were)
     same = np.setdiff1d(np.arange(n), differ)
     assert np.all(np.isin(rows, differ))
-    assert all(np.array_equal(out[i].indices, grown[i].indices) and np.array_equal(out[i].data, grown[i].data)
-               for i in same)
+    kept_rows = grown.take(same)
+    assert np.array_equal(out[same].indptr, kept_rows.indptr) and np.array_equal(out[same].indices, kept_rows.indices)
+    assert np.array_equal(out[same].data, kept_rows.data)
     kept = np.setdiff1d(np.arange(n), rows)
-    spliced = hierarchy_patch._rows_spliced(A, kept[:5], sparse.csr_matrix(fresh[kept[:5]]), shape=(n, n))
+    spliced = spliced_rows(A, kept[:5], sparse.csr_matrix(fresh[kept[:5]]), shape=(n, n))
     assert np.array_equal(spliced.toarray()[kept[:5]], fresh[kept[:5]])
     assert np.array_equal(np.delete(spliced.toarray(), kept[:5], axis=0), np.delete(dense, kept[:5], axis=0))

@@ -139,6 +139,22 @@ def test_prolongation_interpolates_linear_fields_exactly():
     assert np.allclose(W @ f(step.coarse.node_index.astype(float)), f(lat.node_index.astype(float)))
 
 
+@pytest.mark.parametrize("cell", [2, 4])
+def test_the_fine_nodes_onto_coarse_nodes_hold_every_weight_on_them(cell, rng):
+    # Coarsening.fine_nodes_onto: the rows a cut's patch reads instead of the weights' columns; on an octree
+    # (hanging nodes, elements of three sizes) it must hold every fine node with a weight on the coarse nodes
+    model = _octree_model()
+    lat = mg.Lattice.of_mesh(model.mesh.node_grid_index, model.mesh.hexes)
+    step = mg.coarsen(lat, cell)
+    W = step.weights.tocsc()
+    for _ in range(5):
+        chosen = np.unique(rng.integers(0, step.coarse.n_nodes, rng.integers(1, 12)))
+        found = step.fine_nodes_onto(lat.elements, chosen)
+        reached = np.unique(W[:, chosen].indices)
+        assert np.all(np.isin(reached, found)), chosen
+        assert np.all(np.diff(found) > 0)
+
+
 def test_pieces_that_touch_only_through_void_share_no_coarse_node():
     # two blocks 1 voxel apart: the gap falls inside coarse cells, whose fine elements belong to both pieces
     labels = np.ones((9, 4, 4), np.int32)
