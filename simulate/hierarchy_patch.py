@@ -85,7 +85,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     n1 = new_step.weights.shape[1]
     P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(take_rows(new_step.weights, remade))).tocsr()
     P0_rows.eliminate_zeros()
-    P0 = RowPatched.of(previous.prolongations[0]).replaced(_dofs(remade), P0_rows,
+    P0 = RowPatched.of(previous.prolongations[0], canonical=False).replaced(_dofs(remade), P0_rows,
                                                           shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
     if smoothing[0]:  # on whole matrices (smoothing is for meshes small enough: multigrid.SMOOTHING_AUTO_ELEMENTS)
@@ -220,8 +220,8 @@ def _patched_galerkin(A_old, A, changed_dofs: np.ndarray, old_step: Coarsening, 
         onto = None
     else:
         P_rows = _expand3(take_rows(step.weights, remade))
-        Ps = RowPatched.of(Ps_old).replaced(_dofs(remade), P_rows, shape=(n, nc))
-        Ps_before = RowPatched.of(Ps_old).grown((n, nc))
+        Ps_before = RowPatched.of(Ps_old, (n, nc), canonical=False)
+        Ps = Ps_before.replaced(_dofs(remade), P_rows)
         kept = remade[remade < n_old]  # the rows of P that differ are among these, and the appended ones
         differ = abs(take_rows(Ps_before, _dofs(kept)) - P_rows[:3 * kept.size]).tocsr()
         differ.eliminate_zeros()
@@ -348,7 +348,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     reweighted = p_node[first_pair]  # sorted: the fine nodes whose weights are made anew, the others kept
     new_rows = sparse.csr_matrix((w[first_pair][keep_w], (np.searchsorted(reweighted, rows), cols)),
                                  shape=(reweighted.size, n1))
-    W = RowPatched.of(step.weights).replaced(reweighted, new_rows, shape=(fine.n_nodes, n1))
+    W = RowPatched.of(step.weights, canonical=False).replaced(reweighted, new_rows, shape=(fine.n_nodes, n1))
     Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])

@@ -28,7 +28,7 @@ COMPACT_FRACTION = 0.25
 
 @dataclass(frozen=True, eq=False)
 class RowPatched:
-    """``base`` (a canonical CSR) grown to ``shape`` with empty rows and columns, its rows ``rows`` (sorted,
+    """``base`` (a CSR) grown to ``shape`` with empty rows and columns, its rows ``rows`` (sorted,
     unique; appended rows among them) replaced by the rows of ``patch`` (len(rows), shape[1]), in order."""
 
     base: sparse.csr_matrix
@@ -44,11 +44,14 @@ class RowPatched:
             raise ValueError(f"base: shape {self.base.shape} larger than {self.shape}")
 
     @staticmethod
-    def of(A: sparse.spmatrix | RowPatched, shape: tuple[int, int] | None = None) -> RowPatched:
-        """``A`` as a RowPatched (nothing replaced; grown to ``shape`` where given); a RowPatched grown."""
+    def of(A: sparse.spmatrix | RowPatched, shape: tuple[int, int] | None = None,
+           canonical: bool = True) -> RowPatched:
+        """``A`` as a RowPatched (nothing replaced; grown to ``shape`` where given); a RowPatched grown.
+        ``canonical``: a CSR's rows sorted first (a copy where they are not); else its rows are kept as they are
+        (rows read from it come in its order; no pass over it)."""
         if isinstance(A, RowPatched):
             return A if shape is None or tuple(shape) == A.shape else A.grown(shape)
-        A = canonical_csr(A)
+        A = canonical_csr(A) if canonical else (A if isinstance(A, sparse.csr_matrix) else sparse.csr_matrix(A))
         shape = tuple(shape or A.shape)
         return RowPatched(A, np.zeros(0, np.int64), sparse.csr_matrix((0, shape[1]), dtype=A.dtype), shape)
 
@@ -86,8 +89,7 @@ class RowPatched:
         # the merged patch: B's rows where replaced now, the patch's before elsewhere
         stacked = _stacked(grown.patch, np.searchsorted(grown.rows, kept), B)
         order = np.argsort(np.concatenate([kept, rows]), kind="stable")
-        patch = stacked[order]
-        patch.has_canonical_format = True  # row selection keeps each row's entries as they were
+        patch = stacked[order]  # row selection keeps each row's entries as they were
         out = RowPatched(grown.base, merged, patch, shape)
         if patch.nnz > COMPACT_FRACTION * max(self.base.nnz, 1):
             return RowPatched.of(out.tocsr())
@@ -114,9 +116,7 @@ class RowPatched:
             src = concatenated_ranges(source.indptr[source_rows[at]], lengths[at])
             indices[out] = source.indices[src]
             data[out] = source.data[src]
-        out = sparse.csr_matrix((data, indices, indptr), shape=(rows.size, self.shape[1]))
-        out.has_canonical_format = True
-        return out
+        return sparse.csr_matrix((data, indices, indptr), shape=(rows.size, self.shape[1]))
 
     def tocsr(self) -> sparse.csr_matrix:
         """The whole matrix as a canonical CSR (made once: base and patch copied run by run, nothing summed)."""
@@ -168,7 +168,7 @@ def spliced_rows(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
                  shape: tuple[int, int] | None = None) -> sparse.csr_matrix:
     """``A`` (grown to ``shape`` with empty rows and columns appended) with its rows ``rows`` (sorted, unique)
     replaced by the rows of ``B`` (len(rows), shape[1]) in order: A's index and value arrays copied run by run
-    around them, nothing summed (canonical where A and B are)."""
+    around them, nothing summed (canonical where A and B are: SciPy finds that out when asked)."""
     shape = tuple(shape or A.shape)
     n = shape[0]
     rows = np.asarray(rows, np.int64)
@@ -191,9 +191,7 @@ def spliced_rows(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
     for a, b, i, j in zip(run_starts, run_ends, first, first + (run_ends - run_starts), strict=True):
         indices[indptr[a]:indptr[b]] = B.indices[B.indptr[i]:B.indptr[j]]
         data[indptr[a]:indptr[b]] = B.data[B.indptr[i]:B.indptr[j]]
-    out = sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=shape)
-    out.has_canonical_format = A.has_canonical_format and B.has_canonical_format
-    return out
+    return sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=shape)
 
 
 def _with_columns(A: sparse.csr_matrix, n_cols: int) -> sparse.csr_matrix:
