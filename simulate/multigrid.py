@@ -317,18 +317,14 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
 
     ``K_elem`` (M, 8, 8, 3, 3): reference element stiffness per material (element e's is scale_e K[m_e])."""
     hexes = lattice.elements
-    node_free = np.all(dof_mask > 0, axis=1)
-    plain = node_free[hexes].all(axis=1)
+    chosen = np.arange(hexes.shape[0]) if elements is None else np.unique(np.asarray(elements, np.int64))
+    # plain: every node free and none hanging (the shared products apply), looked at on the chosen elements only
+    plain = np.all(dof_mask > 0, axis=1)[hexes[chosen]].all(axis=1)
     if C is not None:
-        ident = _identity_rows(C)
-        plain &= ident[hexes].all(axis=1)
-    chosen = np.ones(hexes.shape[0], bool)
-    if elements is not None:
-        chosen[:] = False
-        chosen[elements] = True
+        plain &= _identity_rows(C)[hexes[chosen]].all(axis=1)
     copy_nodes = step.coarse.elements  # (C, 8)
     out = sparse.csr_matrix((3 * n_coarse, 3 * n_coarse))
-    idx = np.flatnonzero(plain & chosen)
+    idx = chosen[plain]
     if idx.size:
         copy = step.element_copy[idx]
         size = lattice.size[idx]
@@ -351,7 +347,7 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
         S = sparse.csr_matrix((np.ones(idx.size), (local, inv)), shape=(copies.size, first.size))
         Kc = np.asarray(S @ T).reshape(copies.size, 8, 8, 3, 3)
         out = out + assemble_elements(copy_nodes[copies], Kc, n_coarse)
-    rest = np.flatnonzero(~plain & chosen)
+    rest = chosen[~plain]
     if rest.size:
         K = K_elem[material[rest]] * scale[rest, None, None, None, None]
         A = assemble_elements(hexes[rest], K, lattice.n_nodes)
