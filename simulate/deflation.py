@@ -53,6 +53,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from simulate.amg import rigid_body_modes
+from simulate.index_ranges import any_flagged
 from simulate.multigrid import dense_spd_inverse
 from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
@@ -144,7 +145,7 @@ class StiffComponents:
         changed = np.zeros(n, bool)
         changed[n_old:] = True
         changed[node_parent[n_old:]] = True
-        touched = np.flatnonzero(changed[hexes].any(axis=1))
+        touched = np.flatnonzero(any_flagged(changed, hexes))
         softest = np.concatenate([self.softest, np.empty(n - n_old)])
         softest[changed] = np.inf  # every element around a changed node is among the touched ones
         np.minimum.at(softest, hexes[touched].reshape(-1),

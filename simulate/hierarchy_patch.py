@@ -40,6 +40,7 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
+from simulate.index_ranges import any_flagged
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
@@ -119,7 +120,7 @@ def _rotation_map_spliced(rows: np.ndarray, elements: np.ndarray, step: Coarseni
     n1 = step.coarse.n_nodes
     is_q = np.zeros(n1, bool)
     is_q[Q] = True
-    copy_at_q = is_q[step.coarse.elements].any(axis=1)
+    copy_at_q = any_flagged(is_q, step.coarse.elements)
     elems = np.flatnonzero(copy_at_q[step.element_copy])  # ascending
     corner = step.coarse.elements[step.element_copy[elems]]
     at_q = is_q[corner]
@@ -251,7 +252,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
         old_copy = np.concatenate([old_copy, old_copy[np.asarray(element_parent, np.int64)[n_elements_old:]]])
     is_changed = np.zeros(fine.n_nodes, bool)
     is_changed[changed] = True
-    touched = is_changed[fine.elements].any(axis=1)
+    touched = any_flagged(is_changed, fine.elements)
     touched[n_elements_old:] = True
     if not touched.any():
         return (dataclasses.replace(step, weights=RowPatched.of(step.weights, (fine.n_nodes, n1_old))),
@@ -293,7 +294,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     affected[old.elements[old_copies]] = True
     others = np.ones(n_copies_old, bool)
     others[old_copies] = False
-    untouched = np.flatnonzero(others & affected[old.elements].any(axis=1))
+    untouched = np.flatnonzero(others & any_flagged(affected, old.elements))
     at_affected = affected[old.elements[untouched]]
     inst_copy = np.concatenate([np.repeat(piece_copy, 8), np.repeat(untouched, 8)[at_affected.reshape(-1)]])
     inst_corner = np.concatenate([np.tile(np.arange(8), n_pieces),
@@ -371,7 +372,7 @@ def _patched_operator(A_old, P0: RowPatched, Qd: np.ndarray, fine: Lattice, step
     if C is not None:  # an element sees a hanging node through its masters: the hanging nodes of F count too
         reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
         near[reach] = True
-    elements = np.flatnonzero(near[fine.elements].any(axis=1))
+    elements = np.flatnonzero(any_flagged(near, fine.elements))
     K = fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1d // 3, elements=elements)
     R = c_stiff * K[Qd]
     if c_mass:

@@ -47,3 +47,29 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     inverse = np.empty(len(order), np.int64)
     inverse[order] = np.cumsum(new) - 1
     return order[new], inverse
+
+
+_ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+
+
+def any_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(K,) bool: whether any of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set, e.g. the
+    elements with a node among some nodes. The m flags of a row are read as one word (NumPy's bools are the bytes
+    0 and 1): ``flags[rows].any(axis=1)`` reduces over the short axis 4-7x slower (1M elements x 8 nodes: 21-37 ms
+    against 5-11 ms, benchmarks/RESULTS.md, "Rows read as words")."""
+    picked = np.take(np.asarray(flags, bool), rows)
+    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
+    if word is None:
+        return picked.any(axis=-1)
+    return np.ascontiguousarray(picked).view(word).reshape(-1) != 0
+
+
+def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (as
+    :func:`any_flagged`, one word per row)."""
+    picked = np.take(np.asarray(flags, bool), rows)
+    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
+    if word is None:
+        return picked.all(axis=-1)
+    every = int.from_bytes(b"\x01" * picked.shape[-1], "little")
+    return np.ascontiguousarray(picked).view(word).reshape(-1) == word(every)

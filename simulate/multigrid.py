@@ -32,7 +32,7 @@ import numpy as np
 from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
-from simulate.index_ranges import unique_rows
+from simulate.index_ranges import all_flagged, any_flagged, unique_rows
 from simulate.row_patched import whole
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
@@ -80,7 +80,7 @@ class Coarsening:
         their columns ``coarse_nodes``, instead of the whole matrix."""
         at = np.zeros(self.coarse.n_nodes, bool)
         at[np.asarray(coarse_nodes, np.int64)] = True
-        copies = at[self.coarse.elements].any(axis=1)
+        copies = any_flagged(at, self.coarse.elements)
         return np.unique(fine_elements[copies[self.element_copy]])
 
 
@@ -319,9 +319,9 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
     hexes = lattice.elements
     chosen = np.arange(hexes.shape[0]) if elements is None else np.unique(np.asarray(elements, np.int64))
     # plain: every node free and none hanging (the shared products apply), looked at on the chosen elements only
-    plain = np.all(dof_mask > 0, axis=1)[hexes[chosen]].all(axis=1)
+    plain = all_flagged(np.all(dof_mask > 0, axis=1), hexes[chosen])
     if C is not None:
-        plain &= _identity_rows(C)[hexes[chosen]].all(axis=1)
+        plain &= all_flagged(_identity_rows(C), hexes[chosen])
     copy_nodes = step.coarse.elements  # (C, 8)
     out = sparse.csr_matrix((3 * n_coarse, 3 * n_coarse))
     idx = chosen[plain]

@@ -1,0 +1,30 @@
+"""simulate.index_ranges: the row helpers against the NumPy expressions they stand for."""
+
+import numpy as np
+import pytest
+
+from simulate.index_ranges import all_flagged, any_flagged, concatenated_ranges, replaced_row_offsets, unique_rows
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 4, 8])
+def test_flags_read_per_row_are_numpys_any_and_all(m, rng):
+    flags = rng.random(50) < 0.3
+    rows = rng.integers(0, 50, (200, m)).astype(np.int32)
+    rows[:5] = np.flatnonzero(flags)[0]  # rows all set
+    rows[5:10] = np.flatnonzero(~flags)[0]  # rows all clear
+    assert np.array_equal(any_flagged(flags, rows), flags[rows].any(axis=1))
+    assert np.array_equal(all_flagged(flags, rows), flags[rows].all(axis=1))
+    assert any_flagged(flags, rows[:0]).shape == (0,)
+    # flags given as numbers count where nonzero, as NumPy's truth does
+    assert np.array_equal(any_flagged(flags.astype(float), rows), flags[rows].any(axis=1))
+
+
+def test_ranges_and_offsets(rng):
+    assert np.array_equal(concatenated_ranges([3, 10, 0], [2, 0, 3]), [3, 4, 0, 1, 2])
+    offsets = np.array([0, 2, 5, 5, 9])
+    out = replaced_row_offsets(offsets, 6, np.array([1, 5]), np.array([0, 1, 4]))
+    assert np.array_equal(np.diff(out), [2, 1, 0, 4, 0, 3])
+    a = rng.integers(0, 3, (40, 2))
+    first, inverse = unique_rows(a)
+    u, f, i = np.unique(a, axis=0, return_index=True, return_inverse=True)
+    assert np.array_equal(a[first], u) and np.array_equal(inverse, i.reshape(-1))
