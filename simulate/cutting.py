@@ -75,7 +75,7 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarr
     have changed; the others keep their place, and the changed ones that stay shared are merged in by binary
     search: the work follows the cut (at 1M elements 0.3-0.6 s against 1.2-1.6 s for re-sorting every face,
     benchmarks/RESULTS.md, "The cut update's host parts follow the cut")."""
-    hexes = np.asarray(hexes, np.int64)
+    hexes = np.asarray(hexes)  # as given (int32 from a cut): a copy in int64 would be a pass over the body
     if faces.overshared.size:
         return shared_faces(hexes)  # a broken mesh: report it as a fresh search would
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
@@ -260,7 +260,7 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     Only the nodes of cut faces can be separated, so only their incidences, in the elements around them, are
     grouped (the work follows the cut, not the body)."""
     given = np.asarray(hexes)
-    hexes = given.astype(np.int64, copy=False)
+    hexes = given  # read as given; only the few rows looked at are widened
     faces = cut.faces
     cand = np.unique(faces.nodes[cut.cut])
     is_cand = np.zeros(n_nodes, bool)
@@ -269,7 +269,7 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     # the incidences (element, corner) at candidate nodes, numbered 0..I-1
     e_loc, corner = np.nonzero(is_cand[hexes[elems]])
     inc_elem = elems[e_loc]
-    node_of = hexes[inc_elem, corner]
+    node_of = hexes[inc_elem, corner].astype(np.int64)
     slot = np.full((elems.size, 8), -1, np.int64)
     slot[e_loc, corner] = np.arange(e_loc.size)
     position = np.full(hexes.shape[0], -1, np.int64)

@@ -92,15 +92,19 @@ class StiffComponents:
     material (``label``, ids unique over materials; -1 for the other materials' elements, which a cut never makes
     stiff: it only separates, so a node's softest neighbour never gets softer)."""
 
-    hexes: np.ndarray  #: (E, 8) int64
+    hexes: np.ndarray  #: (E, 8) node ids (int64 as found, the cut mesh's int32 after a cut)
     material: np.ndarray  #: (E,)
     moduli: np.ndarray  #: Young's modulus per material index
     ratio: float
     softest: np.ndarray  #: (N,)
     label: np.ndarray  #: (E,) int64
+    #: (E,) bool: the element touches one at least ``ratio`` times softer (through a node)
+    touches: np.ndarray | None = None
 
-    def _touches_soft(self, elements: np.ndarray, mi: int) -> np.ndarray:
-        return self.softest[self.hexes[elements]].min(axis=1) * self.ratio <= self.moduli[mi]
+    def __post_init__(self):
+        if self.touches is None:
+            object.__setattr__(self, "touches", _touches_softer(self.softest, self.hexes,
+                                                                self.moduli[self.material], self.ratio))
 
     def _wanted(self):
         """Per material that has clusters: (its elements, their labels, the clusters' labels in order)."""
@@ -108,7 +112,7 @@ class StiffComponents:
             elements = np.flatnonzero(self.material == mi)
             if elements.size == 0 or self.label[elements[0]] < 0:
                 continue
-            touches = self._touches_soft(elements, mi)
+            touches = self.touches[elements]
             if not touches.any():
                 continue
             label = self.label[elements]
@@ -139,7 +143,7 @@ class StiffComponents:
         ``node_parent`` naming where each came from): the softest modulus anew at the cloned nodes and their
         clones, and the components that hold an element on one of them split anew; the rest kept. Equal to
         :func:`stiff_components` of the cut mesh but for the labels' numbering (clusters() gives the same)."""
-        hexes = np.asarray(hexes, np.int64)
+        hexes = np.asarray(hexes)  # as given (int32 from a cut): not copied to int64, a pass over the body
         node_parent = np.asarray(node_parent, np.int64)
         n_old, n = self.softest.size, node_parent.size
         changed = np.zeros(n, bool)
@@ -161,7 +165,19 @@ class StiffComponents:
                 sub = _components(hexes[e], n, shared=4)
                 label[e] = next_id + sub
                 next_id += int(sub.max()) + 1
-        return StiffComponents(hexes, self.material, self.moduli, self.ratio, softest, label)
+        touches = self.touches.copy()  # anew where a node's softest modulus can have changed: the touched elements
+        touches[touched] = _touches_softer(softest, hexes[touched], self.moduli[self.material[touched]], self.ratio)
+        return StiffComponents(hexes, self.material, self.moduli, self.ratio, softest, label, touches)
+
+
+def _touches_softer(softest: np.ndarray, hexes: np.ndarray, modulus: np.ndarray, ratio: float) -> np.ndarray:
+    """(E,) bool: the softest modulus at an element's nodes is at least ``ratio`` times below its ``modulus``. The
+    minimum is taken corner by corner (a pass per corner, not a reduction over each row's 8 values: 26 ms against
+    56 ms for 750k elements)."""
+    lowest = np.take(softest, hexes[:, 0])
+    for corner in range(1, hexes.shape[1]):
+        np.minimum(lowest, np.take(softest, hexes[:, corner]), out=lowest)
+    return lowest * ratio <= modulus
 
 
 def stiff_components(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray, n_nodes: int,
@@ -178,7 +194,7 @@ def stiff_components(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray
     next_id = 0
     for mi in np.unique(material):
         elements = np.flatnonzero(material == mi)
-        if not components._touches_soft(elements, mi).any():
+        if not components.touches[elements].any():
             continue
         sub = _components(hexes[elements], n_nodes, shared=4)
         label[elements] = next_id + sub
@@ -294,13 +310,13 @@ def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, 
     ValueError when the clusters would need more than ``max_vectors`` vectors. ``components``: the mesh's
     StiffComponents where the caller has them (after a cut: updated from those before), else found here."""
     t0 = time.perf_counter()
-    hexes = np.asarray(hexes, np.int64)
     n = int(np.asarray(nodes).shape[0])
     if components is None:
         components = stiff_components(hexes, material, moduli, n, ratio)
     smallest = components.smallest()
     if smallest is None or smallest > FRAGMENT_ELEMENTS:
         return None  # (known from the sizes: the clusters are listed only where some are deflated)
+    hexes = np.asarray(hexes, np.int64)
     clusters = components.clusters()
     if WIDTH * len(clusters) > max_vectors:
         raise ValueError(f"solver.deflation: {len(clusters)} stiff clusters need {WIDTH * len(clusters)} vectors, "
