@@ -2,6 +2,7 @@
 
     python -m benchmarks.profile_cut --n 100 --faces 1000            # 1M elements, CPU
     python -m benchmarks.profile_cut --n 46 --faces 1000 --device cuda
+    python -m benchmarks.profile_cut --n 100 --faces 1000 --no-profile       # the cut timed alone
 
 The simulation of the uncut block is made first, with its cycle as its first step makes it (not profiled), then
 one cut is made and profiled: find, clone, the boundary resolved again, the state grown, the simulation of the cut
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-cycle-before", action="store_true",
                    help="cut before the run's first cycle is made (as a cut before the first step: nothing to "
                         "splice the cycle after the cut from)")
+    p.add_argument("--no-profile", action="store_true",
+                   help="time the cut alone, without cProfile (whose overhead is in the profiled figure)")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -54,29 +57,34 @@ def main(argv=None) -> int:
     run = CuttingStepper(model, held, settings, lambda t0, t1: blade, device=device)
     if not args.no_cycle_before:
         run.simulation.preconditioner()  # made as the first step makes it: the cut's cycle splices from it
-    profile = cProfile.Profile()
+    profile = None if args.no_profile else cProfile.Profile()
     start = time.perf_counter()
-    profile.enable()
+    if profile is not None:
+        profile.enable()
     event = run.cut(0.0, settings.dt)
     if device != "cpu":
         wp.synchronize_device(device)
-    profile.disable()
+    if profile is not None:
+        profile.disable()
     total_ms = 1e3 * (time.perf_counter() - start)
     print(f"{model.mesh.n_elements} elements, {event.faces_cut} faces cut, {event.nodes_cloned} clones: "
-          f"{total_ms:.0f} ms (profiled): find {event.find_ms:.0f}, clone {event.clone_ms:.0f}, rebuild "
-          f"{event.rebuild_ms:.0f} (hierarchy {event.hierarchy_ms:.0f}, cycle {event.preconditioner_ms:.0f})")
-    text = io.StringIO()
-    stats = pstats.Stats(profile, stream=text).sort_stats("cumulative")
-    stats.print_stats(args.top)
-    stats.print_callees(CALLEES)
-    print(text.getvalue())
+          f"{total_ms:.0f} ms ({'not ' if profile is None else ''}profiled): find {event.find_ms:.0f}, clone "
+          f"{event.clone_ms:.0f}, rebuild {event.rebuild_ms:.0f} (hierarchy {event.hierarchy_ms:.0f}, cycle "
+          f"{event.preconditioner_ms:.0f})")
+    if profile is not None:
+        text = io.StringIO()
+        stats = pstats.Stats(profile, stream=text).sort_stats("cumulative")
+        stats.print_stats(args.top)
+        stats.print_callees(CALLEES)
+        print(text.getvalue())
     append_records(args.out, [record(
         "cut_profile", device=device, elements=model.mesh.n_elements, dofs=3 * event.nodes, steps_per_s=None,
         iterations=None, error=None, error_measure=None, peak_memory_bytes=None,
         command=command_line("benchmarks.profile_cut", argv), n=args.n, faces_cut=event.faces_cut,
         nodes_cloned=event.nodes_cloned, update_ms=total_ms, find_ms=event.find_ms, clone_ms=event.clone_ms,
         rebuild_ms=event.rebuild_ms, hierarchy_ms=event.hierarchy_ms, preconditioner_ms=event.preconditioner_ms,
-        profiled=True, nodes_before=int(np.asarray(model.mesh.n_nodes)), cycle_before=not args.no_cycle_before)])
+        profiled=profile is not None, nodes_before=int(np.asarray(model.mesh.n_nodes)),
+        cycle_before=not args.no_cycle_before)])
     return 0
 
 

@@ -74,7 +74,8 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     dof_mask = np.asarray(dof_mask, np.float64)
     old_mask = previous.fine_mask
     if old_mask is not None:  # a node whose support changed: its coarse nodes' rows change too
-        moved = np.flatnonzero(np.any(dof_mask[:n_old] != old_mask[:n_old], axis=1))
+        # (flat: a reduction over each row's 3 values is several times slower at 1M nodes)
+        moved = np.unique(np.flatnonzero(dof_mask[:n_old].reshape(-1) != old_mask[:n_old].reshape(-1)) // 3)
         if moved.size:
             Q = np.union1d(Q, new_step.weights[moved].indices)
     C = constraints_matrix
