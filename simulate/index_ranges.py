@@ -4,6 +4,7 @@ rows), shared by the sparse bookkeeping of constraints, cuts, faces, the meshles
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 
 def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -49,27 +50,47 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order[new], inverse
 
 
-_ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
-
 
 def any_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """(K,) bool: whether any of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set, e.g. the
-    elements with a node among some nodes. The m flags of a row are read as one word (NumPy's bools are the bytes
-    0 and 1): ``flags[rows].any(axis=1)`` reduces over the short axis 4-7x slower (1M elements x 8 nodes: 21-37 ms
-    against 5-11 ms, benchmarks/RESULTS.md, "Rows read as words")."""
-    picked = np.take(np.asarray(flags, bool), rows)
-    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
-    if word is None:
-        return picked.any(axis=-1)
-    return np.ascontiguousarray(picked).view(word).reshape(-1) != 0
+    elements with a node among some nodes. One compiled pass that reads the ids as they are stored (int32 for a
+    mesh's connectivity): NumPy's ``flags[rows].any(axis=1)`` reduces over the short axis several times slower, and
+    any NumPy gather first widens int32 ids to a copy (1M elements x 8 nodes: 3.2-3.3 ms against 19-20 ms, and
+    7.2-7.6 ms for the same test on NumPy's gather, benchmarks/RESULTS.md, "Rows read as words")."""
+    return _any_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
 
 
 def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (as
-    :func:`any_flagged`, one word per row)."""
-    picked = np.take(np.asarray(flags, bool), rows)
-    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
-    if word is None:
-        return picked.all(axis=-1)
-    every = int.from_bytes(b"\x01" * picked.shape[-1], "little")
-    return np.ascontiguousarray(picked).view(word).reshape(-1) == word(every)
+    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (one
+    compiled pass, as :func:`any_flagged`)."""
+    return _all_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
+
+
+@njit(cache=True)
+def _any_in_rows(flags, rows):  # pragma: no cover - compiled
+    out = np.zeros(rows.shape[0], np.bool_)
+    n = flags.shape[0]
+    for i in range(rows.shape[0]):
+        for j in range(rows.shape[1]):
+            k = rows[i, j]
+            if k < 0 or k >= n:
+                raise IndexError("any_flagged: an id outside the flags")
+            if flags[k]:
+                out[i] = True
+                break
+    return out
+
+
+@njit(cache=True)
+def _all_in_rows(flags, rows):  # pragma: no cover - compiled
+    out = np.ones(rows.shape[0], np.bool_)
+    n = flags.shape[0]
+    for i in range(rows.shape[0]):
+        for j in range(rows.shape[1]):
+            k = rows[i, j]
+            if k < 0 or k >= n:
+                raise IndexError("all_flagged: an id outside the flags")
+            if not flags[k]:
+                out[i] = False
+                break
+    return out

@@ -17,6 +17,12 @@ def test_flags_read_per_row_are_numpys_any_and_all(m, rng):
     assert any_flagged(flags, rows[:0]).shape == (0,)
     # flags given as numbers count where nonzero, as NumPy's truth does
     assert np.array_equal(any_flagged(flags.astype(float), rows), flags[rows].any(axis=1))
+    # ids as a mesh stores them (int32), and an id outside the flags refused as NumPy's gather refuses it
+    assert np.array_equal(any_flagged(flags, rows.astype(np.int64)), flags[rows].any(axis=1))
+    with pytest.raises(IndexError):
+        any_flagged(flags, np.full((1, m), 50))
+    with pytest.raises(IndexError):
+        all_flagged(flags, np.full((1, m), -1))
 
 
 def test_ranges_and_offsets(rng):
