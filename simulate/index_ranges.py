@@ -3,8 +3,9 @@ rows), shared by the sparse bookkeeping of constraints, cuts, faces, the meshles
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from numba import njit
 
 
 def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -56,41 +57,51 @@ def any_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
     elements with a node among some nodes. One compiled pass that reads the ids as they are stored (int32 for a
     mesh's connectivity): NumPy's ``flags[rows].any(axis=1)`` reduces over the short axis several times slower, and
     any NumPy gather first widens int32 ids to a copy (1M elements x 8 nodes: 3.2-3.3 ms against 19-20 ms, and
-    7.2-7.6 ms for the same test on NumPy's gather, benchmarks/RESULTS.md, "Rows read as words")."""
-    return _any_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
+    7.2-7.6 ms for the same test on NumPy's gather, benchmarks/RESULTS.md, "Rows read as words"). An id outside
+    the flags raises IndexError."""
+    return _compiled().any_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
 
 
 def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (one
     compiled pass, as :func:`any_flagged`)."""
-    return _all_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
+    return _compiled().all_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
 
 
-@njit(cache=True)
-def _any_in_rows(flags, rows):  # pragma: no cover - compiled
-    out = np.zeros(rows.shape[0], np.bool_)
-    n = flags.shape[0]
-    for i in range(rows.shape[0]):
-        for j in range(rows.shape[1]):
-            k = rows[i, j]
-            if k < 0 or k >= n:
-                raise IndexError("any_flagged: an id outside the flags")
-            if flags[k]:
-                out[i] = True
-                break
-    return out
+@functools.cache
+def _compiled():
+    """The compiled row tests, made on first use: numba is imported only by the stages that test rows (the
+    preprocess stage never does, and its memory ceiling is measured, tests/test_allocation_guards.py)."""
+    from types import SimpleNamespace
 
+    from numba import njit
 
-@njit(cache=True)
-def _all_in_rows(flags, rows):  # pragma: no cover - compiled
-    out = np.ones(rows.shape[0], np.bool_)
-    n = flags.shape[0]
-    for i in range(rows.shape[0]):
-        for j in range(rows.shape[1]):
-            k = rows[i, j]
-            if k < 0 or k >= n:
-                raise IndexError("all_flagged: an id outside the flags")
-            if not flags[k]:
-                out[i] = False
-                break
-    return out
+    @njit(cache=True)
+    def any_in_rows(flags, rows):  # pragma: no cover - compiled
+        out = np.zeros(rows.shape[0], np.bool_)
+        n = flags.shape[0]
+        for i in range(rows.shape[0]):
+            for j in range(rows.shape[1]):
+                k = rows[i, j]
+                if k < 0 or k >= n:
+                    raise IndexError("any_flagged: an id outside the flags")
+                if flags[k]:
+                    out[i] = True
+                    break
+        return out
+
+    @njit(cache=True)
+    def all_in_rows(flags, rows):  # pragma: no cover - compiled
+        out = np.ones(rows.shape[0], np.bool_)
+        n = flags.shape[0]
+        for i in range(rows.shape[0]):
+            for j in range(rows.shape[1]):
+                k = rows[i, j]
+                if k < 0 or k >= n:
+                    raise IndexError("all_flagged: an id outside the flags")
+                if not flags[k]:
+                    out[i] = False
+                    break
+        return out
+
+    return SimpleNamespace(any_in_rows=any_in_rows, all_in_rows=all_in_rows)
