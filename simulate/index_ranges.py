@@ -52,20 +52,42 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 
+#: ids in a row test from which it is compiled (numba, imported then: ~0.6 s once per process): below it NumPy
+#: reads each row's flags as one word, which needs no import but widens int32 ids into a copy first
+COMPILED_FROM = 1 << 22
+
+_ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
+
+
 def any_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """(K,) bool: whether any of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set, e.g. the
-    elements with a node among some nodes. One compiled pass that reads the ids as they are stored (int32 for a
-    mesh's connectivity): NumPy's ``flags[rows].any(axis=1)`` reduces over the short axis several times slower, and
-    any NumPy gather first widens int32 ids to a copy (1M elements x 8 nodes: 3.2-3.3 ms against 19-20 ms, and
-    7.2-7.6 ms for the same test on NumPy's gather, benchmarks/RESULTS.md, "Rows read as words"). An id outside
-    the flags raises IndexError."""
-    return _compiled().any_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
+    elements with a node among some nodes. NumPy's ``flags[rows].any(axis=1)`` reduces over the short axis several
+    times slower. From :data:`COMPILED_FROM` ids on, one compiled pass reads the ids as stored; below it, a row's m
+    flags (bytes 0 and 1) are read as one word. For 1M elements x 8 int32 node ids: 3.2-3.3 ms compiled, 7.2-7.6 ms
+    as words (3.4 ms on int64 ids), 19-20 ms NumPy's way (benchmarks/RESULTS.md, "Rows read as words"). An id
+    outside the flags raises IndexError."""
+    flags, rows = np.asarray(flags, np.bool_), np.asarray(rows)
+    if rows.ndim == 2 and rows.size >= COMPILED_FROM:
+        return _compiled().any_in_rows(flags, rows)
+    picked = np.take(flags, rows)
+    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
+    if word is None:
+        return picked.any(axis=-1)
+    return np.ascontiguousarray(picked).view(word).reshape(-1) != 0
 
 
 def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (one
-    compiled pass, as :func:`any_flagged`)."""
-    return _compiled().all_in_rows(np.asarray(flags, np.bool_), np.asarray(rows))
+    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (as
+    :func:`any_flagged`)."""
+    flags, rows = np.asarray(flags, np.bool_), np.asarray(rows)
+    if rows.ndim == 2 and rows.size >= COMPILED_FROM:
+        return _compiled().all_in_rows(flags, rows)
+    picked = np.take(flags, rows)
+    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
+    if word is None:
+        return picked.all(axis=-1)
+    every = int.from_bytes(b"\x01" * picked.shape[-1], "little")
+    return np.ascontiguousarray(picked).view(word).reshape(-1) == word(every)
 
 
 @functools.cache
