@@ -52,8 +52,9 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 
-#: ids in a row test from which it is compiled (numba, imported then: ~0.6 s once per process): below it NumPy
-#: reads each row's flags as one word, which needs no import but widens int32 ids into a copy first
+#: ids in a row test from which it is compiled (numba: the first call in a process loads the cached code, 0.45 s,
+#: after numba's import, 0.26 s): below it NumPy reads each row's flags as one word, which widens int32 ids into
+#: a copy first
 COMPILED_FROM = 1 << 22
 
 _ROW_WORDS = {1: np.uint8, 2: np.uint16, 4: np.uint32, 8: np.uint64}
