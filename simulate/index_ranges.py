@@ -78,17 +78,9 @@ def any_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set (as
-    :func:`any_flagged`)."""
-    flags, rows = np.asarray(flags, np.bool_), np.asarray(rows)
-    if rows.ndim == 2 and rows.size >= COMPILED_FROM:
-        return _compiled().all_in_rows(flags, rows)
-    picked = np.take(flags, rows)
-    word = _ROW_WORDS.get(picked.shape[-1]) if picked.ndim == 2 else None
-    if word is None:
-        return picked.all(axis=-1)
-    every = int.from_bytes(b"\x01" * picked.shape[-1], "little")
-    return np.ascontiguousarray(picked).view(word).reshape(-1) == word(every)
+    """(K,) bool: whether every one of ``flags`` (bool) at the indices of each row of ``rows`` (K, m) is set: no
+    row holds a clear flag (:func:`any_flagged` of the complement)."""
+    return ~any_flagged(~np.asarray(flags, np.bool_), rows)
 
 
 @functools.cache
@@ -107,24 +99,10 @@ def _compiled():
             for j in range(rows.shape[1]):
                 k = rows[i, j]
                 if k < 0 or k >= n:
-                    raise IndexError("any_flagged: an id outside the flags")
+                    raise IndexError("any_flagged / all_flagged: an id outside the flags")
                 if flags[k]:
                     out[i] = True
                     break
         return out
 
-    @njit(cache=True)
-    def all_in_rows(flags, rows):  # pragma: no cover - compiled
-        out = np.ones(rows.shape[0], np.bool_)
-        n = flags.shape[0]
-        for i in range(rows.shape[0]):
-            for j in range(rows.shape[1]):
-                k = rows[i, j]
-                if k < 0 or k >= n:
-                    raise IndexError("all_flagged: an id outside the flags")
-                if not flags[k]:
-                    out[i] = False
-                    break
-        return out
-
-    return SimpleNamespace(any_in_rows=any_in_rows, all_in_rows=all_in_rows)
+    return SimpleNamespace(any_in_rows=any_in_rows)
