@@ -7,7 +7,9 @@
 3. a static cantilever solved on cuda vs a SciPy sparse direct solve of the assembled system (float64);
 4. the constant-strain patch test on an octree mesh with hanging nodes, on cuda (float64);
 5. a cut's state grown, its cycle spliced and its node incidence moved on the device, entry for entry against NumPy
-   and the ones made anew; the displaced element centres against NumPy.
+   and the ones made anew; the displaced element centres against NumPy;
+6. the smoothers' Lanczos estimate with its steps read on the device against the same steps synced to the host, and
+   a row splice laid out on the device against the host's (the same bits).
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -244,6 +246,63 @@ def check_cycle_splice(device) -> float:
     return float(differ + np.sum(z1.numpy() != z2.numpy()))
 
 
+def check_lanczos_on_device(device) -> float:
+    """The smoothers' Lanczos estimate with its step lengths read on the device (preconditioner.lanczos_estimate)
+    against the same CG steps with every inner product read back to the host between them (spectrum.
+    cg_lanczos_coefficients): the count of estimates that differ, over float64 and float32, point and block
+    Jacobi (0: the same bits)."""
+    from scipy import sparse
+
+    from simulate.kernels.pcg import JacobiPreconditioner, scaled_add
+    from simulate.preconditioner import BlockJacobi, SparseOperator, lanczos_estimate
+    from simulate.spectrum import cg_lanczos_coefficients, ritz_top
+
+    rng = np.random.default_rng(11)
+    n = 700
+    M = sparse.random(3 * n, 3 * n, density=0.004, random_state=4)
+    A = (M @ M.T + sparse.eye(3 * n) * 3.0).tocsr()
+    d = 1.0 / A.diagonal()
+    scratch = wp.zeros(1, dtype=wp.float64, device=device)
+
+    def dot(a, b):  # read back to the host after every inner product, as the steps were
+        inner_product(a, b, scratch, 0)
+        return float(scratch.numpy()[0])
+
+    differ = 0
+    for np_dtype, scalar in ((np.float64, wp.float64), (np.float32, wp.float32)):
+        vec3 = wp.types.vector(3, scalar)
+        operator = SparseOperator(A, np_dtype, device)
+        for diagonal in (JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device)),
+                         BlockJacobi(A, np_dtype, device)):
+            start = rng.standard_normal(3 * n)
+            r = wp.array(start.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device)
+            synced = ritz_top(*cg_lanczos_coefficients(r, operator.apply, diagonal.apply, dot, scaled_add,
+                                                       wp.zeros_like, 20))
+            differ += int(lanczos_estimate(operator, diagonal, n, vec3, device, start=start) != synced)
+    return float(differ)
+
+
+def check_splice_layout(device, rng) -> float:
+    """A row splice laid out on the device (kernels.sparse_rows.spliced_matrix: sources and offsets by a prefix
+    sum) against the host's splice of the same rows (row_patched.spliced_rows): the count of differing entries."""
+    from scipy import sparse
+
+    from simulate.kernels.sparse_rows import spliced_matrix
+    from simulate.row_patched import spliced_rows
+
+    n, m, grow = 20000, 9000, 300
+    A = sparse.random(n, m, density=0.002, random_state=5, format="csr")
+    rows = np.union1d(rng.choice(n, 900, replace=False), np.arange(n, n + grow))
+    B = sparse.random(rows.size, m, density=0.004, random_state=6, format="csr")
+    B.sort_indices()
+    expected = spliced_rows(A, rows, B, shape=(n + grow, m))
+    old = tuple(wp.array(np.asarray(a, t), dtype=w, device=device) for a, t, w in (
+        (A.indptr, np.int32, wp.int32), (A.indices, np.int32, wp.int32), (A.data, np.float64, wp.float64)))
+    offsets, columns, values = spliced_matrix(old, n + grow, rows, (B.indptr, B.indices, B.data))
+    return float(np.sum(offsets.numpy() != expected.indptr) + np.sum(columns.numpy() != expected.indices)
+                 + np.sum(values.numpy() != expected.data))
+
+
 def main() -> int:
     wp.config.quiet = True
     wp.config.log_level = wp.LOG_WARNING
@@ -264,6 +323,8 @@ def main() -> int:
         "cycle spliced at a cut (entries differ)": (lambda: check_cycle_splice(device), 0.0),
         "displaced centres on the device (differ)": (lambda: check_centres(device, rng), 0.0),
         "node incidence moved at a cut (differ)": (lambda: check_incidence_after_cut(device), 0.0),
+        "Lanczos read on the device (estimates differ)": (lambda: check_lanczos_on_device(device), 0.0),
+        "row splice laid out on the device (differ)": (lambda: check_splice_layout(device, rng), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():

@@ -3,6 +3,7 @@
     python -m benchmarks.profile_cut --n 100 --faces 1000            # 1M elements, CPU
     python -m benchmarks.profile_cut --n 46 --faces 1000 --device cuda
     python -m benchmarks.profile_cut --n 100 --faces 1000 --no-profile       # the cut timed alone
+    python -m benchmarks.profile_cut --n 100 --stats cut.pstats              # the profile kept for pstats
 
 The simulation of the uncut block is made first, with its cycle as its first step makes it (not profiled), then
 one cut is made and profiled: find, clone, the boundary resolved again, the state grown, the simulation of the cut
@@ -45,6 +46,8 @@ def main(argv=None) -> int:
                         "splice the cycle after the cut from)")
     p.add_argument("--no-profile", action="store_true",
                    help="time the cut alone, without cProfile (whose overhead is in the profiled figure)")
+    p.add_argument("--stats", type=Path, default=None,
+                   help="also write the profile's pstats here (read with pstats.Stats(path): callers, callees)")
     p.add_argument("--out", type=Path, default=HERE / "results.jsonl")
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -76,6 +79,8 @@ def main(argv=None) -> int:
         stats = pstats.Stats(profile, stream=text).sort_stats("cumulative")
         stats.print_stats(args.top)
         stats.print_callees(CALLEES)
+        if args.stats is not None:
+            stats.dump_stats(args.stats)
         print(text.getvalue())
     append_records(args.out, [record(
         "cut_profile", device=device, elements=model.mesh.n_elements, dofs=3 * event.nodes, steps_per_s=None,

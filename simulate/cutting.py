@@ -244,6 +244,9 @@ class Cloning:
     nodes: np.ndarray  #: (C,) int64 the nodes the cut could separate (those of its faces), the only ones looked at
     groups_before: np.ndarray  #: (C,) int64 their face-connected groups of incident elements before the cut
     groups_after: np.ndarray  #: (C,) int64 the same across uncut faces only (= the node's copies after)
+    #: (I,) int64 ascending flat positions (8 element + corner) of every incidence of those nodes: where the
+    #: connectivity may have changed (the rest of ``hexes`` is the uncut one)
+    corners: np.ndarray
 
     @property
     def n_old(self) -> int:
@@ -303,7 +306,8 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     where = np.searchsorted(cand, pairs[:, 0])
     n_before = np.bincount(where, minlength=cand.size)
     n_after = np.bincount(np.searchsorted(cand, triples[:, 0]), minlength=cand.size)
-    return Cloning(new_hexes, node_parent, cand.astype(np.int64), n_before, n_after)
+    return Cloning(new_hexes, node_parent, cand.astype(np.int64), n_before, n_after,
+                   (8 * inc_elem + corner).astype(np.int64))
 
 
 def pairs_in(pairs: np.ndarray, table: np.ndarray) -> np.ndarray:
@@ -333,8 +337,26 @@ def _row_lookup(table: np.ndarray, rows: np.ndarray) -> np.ndarray:
 
 
 def cut_model(model: Model, cloning: Cloning) -> Model:
-    """The model on the cloned connectivity: clones at their parents' rest positions and lattice points."""
-    return copied_model(model, cloning.hexes, cloning.node_parent)
+    """The model on the cloned connectivity: clones at their parents' rest positions and lattice points. Its
+    lumped mass is ``model``'s but at the cloned nodes and their parents, summed anew there from their
+    incidences, in the order a whole sum takes them (bit for bit that sum; every label's total is kept)."""
+    cut = copied_model(model, cloning.hexes, cloning.node_parent)
+    cut.keep_lumped_mass(_lumped_mass_after_cut(model, cloning))
+    return cut
+
+
+def _lumped_mass_after_cut(model: Model, cloning: Cloning) -> np.ndarray:
+    n_old = cloning.n_old
+    mass = np.concatenate([model.lumped_mass(), np.zeros(cloning.n_clones)])
+    resummed = np.concatenate([np.unique(cloning.node_parent[n_old:]), np.arange(n_old, mass.size)])
+    renamed = np.zeros(mass.size, bool)
+    renamed[resummed] = True
+    # the parents' and clones' incidences, all among the cut nodes' (in ascending flat order: Model.lumped_mass's)
+    ids = np.take(cloning.hexes.reshape(-1), cloning.corners)
+    at = renamed[ids]
+    mass[resummed] = 0.0
+    np.add.at(mass, ids[at], model.corner_masses(cloning.corners[at] // 8))
+    return mass
 
 
 def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:

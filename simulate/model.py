@@ -145,13 +145,34 @@ class Model:
         simulation), 0.06-0.1 s each at 1M elements."""
         cached = self.__dict__.get("_lumped_mass")
         if cached is None:
-            rho = np.array([m.density for m in self.materials])[self.mesh.material]
-            elem_mass = rho * self.reference_volume() * self.mesh.scale**3
             cached = np.zeros(self.mesh.n_nodes)
-            np.add.at(cached, self.mesh.hexes.reshape(-1), np.repeat(elem_mass / 8.0, 8))
-            cached.setflags(write=False)
-            object.__setattr__(self, "_lumped_mass", cached)  # a cache, not a field: dataclasses.replace drops it
+            np.add.at(cached, self.mesh.hexes.reshape(-1), np.repeat(self.corner_masses(), 8))
+            self.keep_lumped_mass(cached)
         return cached
+
+    def materials_present(self) -> np.ndarray:
+        """The material ids some element has, ascending (np.unique of the elements' ids, counted rather than
+        sorted: a pass over 1M elements, not a sort)."""
+        return np.flatnonzero(np.bincount(self.mesh.material, minlength=len(self.materials)))
+
+    def corner_masses(self, elements: np.ndarray | None = None) -> np.ndarray:
+        """rho * V / 8 of each element (of ``elements`` only, where given): what it gives each of its corners.
+        The same arithmetic for a few elements as for all, so a mass summed anew from them is bit for bit the
+        whole sum's."""
+        material, scale = self.mesh.material, self.mesh.scale
+        if elements is not None:
+            material, scale = material[elements], scale[elements]
+        rho = np.array([m.density for m in self.materials])[material]
+        return rho * self.reference_volume() * scale**3 / 8.0
+
+    def keep_lumped_mass(self, mass: np.ndarray) -> None:
+        """Take ``mass`` as :meth:`lumped_mass` (one that the caller summed as it sums, e.g. a cut's update
+        from the mass before it: simulate.cutting.cut_model)."""
+        mass = np.asarray(mass, np.float64)
+        if mass.shape != (self.mesh.n_nodes,):
+            raise ValueError(f"lumped mass: shape {mass.shape}, not ({self.mesh.n_nodes},)")
+        mass.setflags(write=False)
+        object.__setattr__(self, "_lumped_mass", mass)  # a cache, not a field: dataclasses.replace drops it
 
 
 _MATERIAL_DTYPE = np.dtype(

@@ -36,6 +36,12 @@ from simulate.kernels.precision import rotations_to_single, scaled_to_single
 from simulate.model import Constraints
 
 
+def identity_rotations(n: int, mat33, device) -> wp.array:
+    """(n,) identity rotations of type ``mat33``, filled on the device: at 1M elements the host array it
+    replaces was 72 MB to fill and copy over at every cut's update."""
+    return wp.full(n, mat33(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), dtype=mat33, device=device)
+
+
 class ElementData:
     """Per-element and per-node arrays of the warped-stiffness product in one precision.
 
@@ -61,8 +67,7 @@ class ElementData:
         self.scale = wp.array(scale.astype(self.np_dtype), dtype=scalar, device=dev)
         self.K_table = wp.array(K_ref.astype(self.np_dtype), dtype=k.mat33, device=dev)
         self.mass = wp.array(nodal_mass.astype(self.np_dtype), dtype=scalar, device=dev)
-        self.R = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (self.n_elements, 1, 1)), dtype=k.mat33,
-                          device=dev)
+        self.R = identity_rotations(self.n_elements, k.mat33, dev)
         self.constraints = constraints
         self.n_hanging = constraints.count
         self.n_masters = 0
@@ -95,13 +100,17 @@ class ElementData:
         self.incidence = incidence
         if self.deterministic:
             incidence.parts(scalar)  # the corner buffer now, not first inside a captured CUDA graph
-        self.ones = self.vec3(np.ones((self.n_nodes, 3)))
-        self._diag = self.vec3(np.zeros((self.n_nodes, 3)))
+        self.ones = wp.full(self.n_nodes, 1.0, dtype=k.vec3, device=dev)
+        self._diag = self.zeros()
         self._block_columns = None  #: block_jacobi_inverse's three column sums, made when first used
 
     def vec3(self, a: np.ndarray) -> wp.array:
         """A (N, 3) array of this precision on this device."""
         return wp.array(np.ascontiguousarray(a, dtype=self.np_dtype), dtype=self.k.vec3, device=self.device)
+
+    def zeros(self) -> wp.array:
+        """A (N,) vec3 array of zeros of this precision, made on the device (no host array of the body's size)."""
+        return wp.zeros(self.n_nodes, dtype=self.k.vec3, device=self.device)
 
     def expand(self, x: wp.array) -> None:
         """x[hanging] <- interpolation of x at their masters (no-op without hanging nodes)."""
@@ -161,7 +170,7 @@ class ElementData:
         if out.shape[0] != self.n_nodes or not wp.types.types_equal(out.dtype, k.mat33) or out.device != self.device:
             raise ValueError("block_jacobi_inverse: out must be (N,) mat33 of the data's precision and device")
         if self._block_columns is None:
-            self._block_columns = [self.vec3(np.zeros((self.n_nodes, 3))) for _ in range(3)]
+            self._block_columns = [self.zeros() for _ in range(3)]
         parts = self.incidence.parts(self.scalar)
         for column, col in enumerate(self._block_columns):
             wp.launch(k.block_corners, dim=self.n_elements, device=self.device,
@@ -239,8 +248,8 @@ class WarpedStiffnessOperator:
         self.data = data
         self.mask = mask
         self.n = data.n_nodes
-        self._scatter = data.vec3(np.zeros((data.n_nodes, 3)))
-        self._expanded = data.vec3(np.zeros((data.n_nodes, 3))) if data.n_hanging else None
+        self._scatter = data.zeros()
+        self._expanded = data.zeros() if data.n_hanging else None
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         d, k = self.data, self.data.k
@@ -272,11 +281,11 @@ class MixedPrecisionOperator:
         self.k32 = elastic_kernels(wp.float32)
         self.km = mixed_kernels()
         self.mask = wp.array(np.ascontiguousarray(mask, dtype=np.float32), dtype=wp.vec3f, device=dev)
-        self.R = wp.array(np.tile(np.eye(3, dtype=np.float32), (data.n_elements, 1, 1)), dtype=wp.mat33f, device=dev)
-        self._scatter = data.vec3(np.zeros((data.n_nodes, 3)))  # float64
-        self._diag64 = data.vec3(np.zeros((data.n_nodes, 3)))
+        self.R = identity_rotations(data.n_elements, wp.mat33f, dev)
+        self._scatter = data.zeros()  # float64
+        self._diag64 = data.zeros()
         self._mask64 = data.vec3(mask)
-        self._ones32 = wp.array(np.ones((data.n_nodes, 3), np.float32), dtype=wp.vec3f, device=dev)
+        self._ones32 = wp.full(data.n_nodes, 1.0, dtype=wp.vec3f, device=dev)
         if data.n_hanging:
             self._expanded = wp.zeros(data.n_nodes, dtype=wp.vec3f, device=dev)
             self._c_weight = wp.array(data.c_weight.numpy().astype(np.float32), dtype=wp.float32, device=dev)

@@ -23,11 +23,12 @@ import warp.sparse as wps
 from scipy import sparse
 
 from simulate.kernels import multigrid as mgk
-from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add
+from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add, scaled_add_logged
 from simulate.kernels.sparse_rows import spliced_matrix
 from simulate.multigrid import Hierarchy
+from simulate.operator import identity_rotations
 from simulate.row_patched import take_rows, whole
-from simulate.spectrum import LANCZOS_STEPS, cg_lanczos_coefficients, host_lanczos_estimate, ritz_top
+from simulate.spectrum import LANCZOS_STEPS, coefficients_from_products, host_lanczos_estimate, ritz_top
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
            "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
@@ -171,23 +172,46 @@ def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
                      steps: int = LANCZOS_STEPS, start: np.ndarray | None = None) -> float:
     """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A) from below, as the top Ritz
-    value of ``steps`` CG steps from a seeded random vector on the device (zero outside ``support``, an (N,)
-    node mask, where given; ``start``: that vector, where the caller draws it). A cut changes the operator near
-    the crack only: started there, the steps find the modes it adds (a lamella's) before anything else."""
+    value of ``steps`` CG steps from a seeded random vector on the device (drawn on ``support`` alone, an (N,)
+    node mask, where given, zero elsewhere; ``start``: that vector, where the caller draws it). A cut changes the
+    operator near the crack only: started there, the steps find the modes it adds (a lamella's) before anything
+    else."""
     np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
-    x0 = np.random.default_rng(seed).standard_normal((n, 3)) if start is None else \
-        np.array(start, np.float64).reshape(n, 3)
-    if support is not None:
-        x0[~np.asarray(support, bool)] = 0.0
-    scratch = wp.zeros(1, dtype=wp.float64, device=device)
-
-    def dot(a, b):
-        inner_product(a, b, scratch, 0)
-        return float(scratch.numpy()[0])
-
+    if start is not None:
+        x0 = np.array(start, np.float64).reshape(n, 3)
+        if support is not None:
+            x0[~np.asarray(support, bool)] = 0.0
+    elif support is not None:  # drawn on the support alone: after a cut a few thousand nodes of a million
+        support = np.asarray(support, bool)
+        x0 = np.zeros((n, 3))
+        x0[support] = np.random.default_rng(seed).standard_normal((int(support.sum()), 3))
+    else:
+        x0 = np.random.default_rng(seed).standard_normal((n, 3))
     r = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
-    alphas, betas = cg_lanczos_coefficients(r, operator.apply, diagonal.apply, dot, scaled_add, wp.zeros_like, steps)
-    return ritz_top(alphas, betas)
+    return ritz_top(*coefficients_from_products(*_cg_products(r, operator.apply, diagonal.apply, steps)))
+
+
+def _cg_products(r: wp.array, apply_a, apply_inverse, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rz (steps + 1,), pq (steps,)): the inner products of ``steps`` preconditioned CG steps from x = 0 (``r`` is
+    overwritten), the steps of simulate.spectrum.cg_lanczos_coefficients with their ratios read on the device:
+    one read back at the end, not two per step (on an H200 the syncs were most of the coarse levels' 139 ms in
+    a 1M-element cut's update). Steps past a breakdown run on and are dropped (coefficients_from_products)."""
+    # log[0] = 1, the unit coefficient; then r.z before step j at 1 + 2j, its p.Ap at 2 + 2j
+    log = wp.full(2 * steps + 2, 1.0, dtype=wp.float64, device=r.device)
+    z, p, q = wp.zeros_like(r), wp.zeros_like(r), wp.zeros_like(r)
+    apply_inverse(r, z)
+    scaled_add(z, p, 1.0, 0.0)
+    inner_product(r, z, log, 1)
+    for j in range(steps):
+        rz, pq, rz_new = 1 + 2 * j, 2 + 2 * j, 3 + 2 * j
+        apply_a(p, q)
+        inner_product(p, q, log, pq)
+        scaled_add_logged(q, r, log, (rz, pq, -1.0), (0, 0))  # r -= (rz / pq) q
+        apply_inverse(r, z)
+        inner_product(r, z, log, rz_new)
+        scaled_add_logged(z, p, log, (0, 0, 1.0), (rz_new, rz))  # p = z + (rz_new / rz) p
+    values = log.numpy()
+    return values[1::2], values[2::2][:steps]
 
 
 class ChebyshevSmoother:
@@ -452,8 +476,7 @@ class MultigridPreconditioner:
         n1 = self.levels[1].n
         self._rot_rows = wp.array(hierarchy.rotation_rows, dtype=wp.int32, device=device)
         self._rot_elems = wp.array(hierarchy.rotation_elements, dtype=wp.int32, device=device)
-        self.node_rotation = wp.array(np.tile(np.eye(3, dtype=self.np_dtype), (n1, 1, 1)), dtype=mat33,
-                                      device=device)
+        self.node_rotation = identity_rotations(n1, mat33, device)
         self._rotated = False
         self._graphs: dict = {}
 

@@ -66,7 +66,7 @@ class RowPatched:
     @property
     def nnz(self) -> int:
         kept = self.rows[self.rows < self.base.shape[0]]
-        return int(self.base.nnz - np.diff(self.base.indptr)[kept].sum() + self.patch.nnz)
+        return int(self.base.nnz - _row_lengths(self.base, kept).sum() + self.patch.nnz)
 
     def grown(self, shape: tuple[int, int]) -> RowPatched:
         """The same matrix with empty rows and columns appended up to ``shape``."""
@@ -104,8 +104,8 @@ class RowPatched:
         in_patch[in_patch] = self.rows[pos[in_patch]] == rows[in_patch]
         in_base = ~in_patch & (rows < base.shape[0])
         lengths = np.zeros(rows.size, np.int64)
-        lengths[in_patch] = np.diff(patch.indptr)[pos[in_patch]]
-        lengths[in_base] = np.diff(base.indptr)[rows[in_base]]
+        lengths[in_patch] = _row_lengths(patch, pos[in_patch])
+        lengths[in_base] = _row_lengths(base, rows[in_base])
         indptr = np.zeros(rows.size + 1, np.int64)
         np.cumsum(lengths, out=indptr[1:])
         indices = np.empty(indptr[-1], np.int64)
@@ -192,6 +192,12 @@ def spliced_rows(A: sparse.csr_matrix, rows: np.ndarray, B: sparse.csr_matrix,
         indices[indptr[a]:indptr[b]] = B.indices[B.indptr[i]:B.indptr[j]]
         data[indptr[a]:indptr[b]] = B.data[B.indptr[i]:B.indptr[j]]
     return sparse.csr_matrix((data, indices, indptr.astype(index_type)), shape=shape)
+
+
+def _row_lengths(A: sparse.csr_matrix, rows: np.ndarray) -> np.ndarray:
+    """The entry counts of ``A``'s rows ``rows``, read at those rows alone (np.diff of the whole indptr was a pass
+    over every row of a 1M-element level at each of a cut's ~60 row reads)."""
+    return A.indptr[rows + 1].astype(np.int64) - A.indptr[rows]
 
 
 def _with_columns(A: sparse.csr_matrix, n_cols: int) -> sparse.csr_matrix:

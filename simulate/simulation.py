@@ -201,8 +201,8 @@ class Simulation:
                              f"a model of {self.n_nodes} and {self.n_elements} on {dev}")
         self.state = state if state is not None else DeviceState(dev, self.n_nodes, self.n_elements)
         self.state.ensure("X", "node", self.k.vec3, mesh.nodes, on_growth="inherit")
-        self.hexes = wp.array(mesh.hexes.astype(np.int32), dtype=wp.int32, device=dev)
-        self.material = wp.array(mesh.material.astype(np.int32), dtype=wp.int32, device=dev)
+        self.hexes = wp.array(np.ascontiguousarray(mesh.hexes, np.int32), dtype=wp.int32, device=dev)
+        self.material = wp.array(np.ascontiguousarray(mesh.material, np.int32), dtype=wp.int32, device=dev)
         self.G_ref = vec(model.reference_center_gradients())
         nodal_mass = model.lumped_mass()
         c = model.constraints
@@ -237,7 +237,7 @@ class Simulation:
         # state and work arrays (element-centric: everything is per node or per element), owned by the state
         for name in _NODE_ARRAYS:
             self.state.ensure(name, "node", self.k.vec3, on_growth="inherit" if name in _INHERITED else "zero")
-        self.state.ensure("inv_diag", "node", self.k.vec3, np.ones((self.n_nodes, 3)), on_growth="inherit")
+        self.state.ensure("inv_diag", "node", self.k.vec3, on_growth="inherit", fill=1.0)
         self.state.ensure("node_kinetic", "node", wp.float64)
         self.state.ensure("node_work", "node", wp.float64)
         self.state.ensure("elem_energy", "element", wp.float64)
@@ -249,7 +249,7 @@ class Simulation:
         #: the multigrid hierarchy (rest state, host); its device cycles are made per precision when first used
         self.hierarchy: Hierarchy | AmgHierarchy | None = None  #: "amg": pyamg's (simulate.amg)
         if settings.preconditioner == "multigrid":
-            present = np.unique(mesh.material)
+            present = model.materials_present()
             moduli = np.array([model.materials[i].E for i in present])
             contrast = float(moduli.max() / moduli.min()) if moduli.size else 1.0
             smooth = settings.multigrid_smoothing == "on" or (
@@ -299,7 +299,7 @@ class Simulation:
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
             self.ops.jacobi_inverse(self.independent, self._inv_diag)
             smoother_diagonal = self._jacobi64
-            nu_max = max((model.materials[i].nu for i in np.unique(mesh.material)), default=0.0)
+            nu_max = max((model.materials[i].nu for i in model.materials_present()), default=0.0)
             if isinstance(self.hierarchy, Hierarchy) and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
                 self.state.ensure("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)

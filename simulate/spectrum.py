@@ -59,6 +59,21 @@ def cg_lanczos_coefficients(r, apply_a, apply_inverse, dot, axpby, zeros_like, s
     return alphas, betas
 
 
+def coefficients_from_products(rz: np.ndarray, pq: np.ndarray) -> tuple[list, list]:
+    """(alphas, betas) of :func:`cg_lanczos_coefficients` from its inner products, recorded as the steps ran:
+    ``rz`` (k + 1,) r.z before each step and after the last, ``pq`` (k,) p.Ap of each. The same early stops
+    (the Krylov space exhausted, the operator not positive along a direction) and the same float64 ratios."""
+    rz0 = float(rz[0])
+    alphas, betas = [], []
+    for j in range(len(pq)):
+        r_z, p_q = float(rz[j]), float(pq[j])
+        if not r_z > 1e-28 * rz0 or not p_q > 0.0:
+            break
+        alphas.append(r_z / p_q)
+        betas.append(float(rz[j + 1]) / r_z)
+    return alphas, betas
+
+
 def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, steps: int = LANCZOS_STEPS) -> float:
     """simulate.preconditioner.lanczos_estimate on the host (its NumPy twin): A a sparse matrix,
     ``apply_inverse(r)`` -> D^-1 r on flat vectors, from ``start`` (flat, not changed)."""

@@ -62,14 +62,19 @@ class DeviceState:
         return self.n_nodes if kind == "node" else self.n_elements
 
     def add(self, name: str, kind: str, dtype, values: np.ndarray | None = None,
-            on_growth: str = "zero") -> wp.array:
-        """Declare ``name`` (zeros, or ``values`` with one row per node or element) and return its array."""
+            on_growth: str = "zero", fill: float | None = None) -> wp.array:
+        """Declare ``name`` (zeros, ``values`` with one row per node or element, or every component ``fill``,
+        filled on the device) and return its array."""
         if name in self._fields:
             raise ValueError(f"state array {name!r} is declared twice")
         if on_growth not in GROWTH:
             raise ValueError(f"on_growth {on_growth!r}: expected one of {', '.join(GROWTH)}")
         n = self.count(kind)
-        if values is None:
+        if values is not None and fill is not None:
+            raise ValueError(f"state array {name!r}: values or fill, not both")
+        if fill is not None:
+            array = wp.full(n, float(fill), dtype=dtype, device=self.device)
+        elif values is None:
             array = wp.zeros(n, dtype=dtype, device=self.device)
         else:
             values = np.asarray(values)
@@ -82,12 +87,12 @@ class DeviceState:
         return array
 
     def ensure(self, name: str, kind: str, dtype, values: np.ndarray | None = None,
-               on_growth: str = "zero") -> wp.array:
+               on_growth: str = "zero", fill: float | None = None) -> wp.array:
         """:meth:`add`, unless ``name`` is declared so already (a state grown from a run before): then its array,
         as it stands (``values`` are only the start of a new array)."""
         field = self._fields.get(name)
         if field is None:
-            return self.add(name, kind, dtype, values, on_growth)
+            return self.add(name, kind, dtype, values, on_growth, fill)
         if (field.kind, field.dtype, field.on_growth) != (kind, dtype, on_growth):
             raise ValueError(f"state array {name!r} is declared as {field.kind} {field.dtype} {field.on_growth}, "
                              f"asked for as {kind} {dtype} {on_growth}")
@@ -116,17 +121,19 @@ class DeviceState:
                 "element": _checked_parents(element_parent, self.n_elements, "element_parent")}
         out = DeviceState(self.device, maps["node"].size, maps["element"].size)
         out.generation = self.generation + 1
-        parents = {kind: wp.array(parent.astype(np.int32), dtype=wp.int32, device=self.device)
-                   for kind, parent in maps.items()}
+        # only the appended entries' parents go to the device: the kept entries are one contiguous copy
+        appended = {kind: wp.array(parent[self.count(kind):].astype(np.int32), dtype=wp.int32, device=self.device)
+                    for kind, parent in maps.items() if parent.size > self.count(kind)}
         for name, field in self._fields.items():
             old = self._arrays[name]
             new = wp.empty(maps[field.kind].size, dtype=field.dtype, device=self.device)
-            if field.on_growth == "inherit":
-                wp.copy(new, old[parents[field.kind]])  # Warp's indexed view: a gather on the device
-            else:  # the kept entries copied, the appended ones zero
-                wp.copy(new, old, count=old.shape[0])
-                if new.shape[0] > old.shape[0]:
-                    new[old.shape[0]:].zero_()
+            n_old = old.shape[0]
+            wp.copy(new, old, count=n_old)
+            if new.shape[0] > n_old:
+                if field.on_growth == "inherit":
+                    wp.copy(new[n_old:], old[appended[field.kind]])  # Warp's indexed view: a gather on the device
+                else:
+                    new[n_old:].zero_()
             out._fields[name] = field
             out._arrays[name] = new
         return out

@@ -1,6 +1,8 @@
 """Cutting the mesh (simulate.cutting): which faces a swept surface separates, node cloning per separated group
 of elements, the topology validator, and a run that goes on after the cut (a bar cut through falls free)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy import sparse
@@ -45,6 +47,8 @@ def _cut(model, triangles, u=None):
     problems = ct.check_topology(new, ct.allowed_groups_after(cloning, ct.element_groups_per_node(model)),
                                  ct.label_masses(model))
     assert problems == [], problems
+    # the mass summed anew at the cloned nodes and their parents only is bit for bit the whole sum
+    assert np.array_equal(new.lumped_mass(), dataclasses.replace(new).lumped_mass())
     return cut, cloning, new
 
 

@@ -68,9 +68,11 @@ def test_the_device_estimate_is_its_numpy_twin(scalar):
     support[n // 3: n // 2] = True
     for kwargs in ({}, {"support": support}):
         device = lanczos_estimate(operator, diagonal, n, vec3, "cpu", seed=3, **kwargs)
-        start = np.random.default_rng(3).standard_normal((n, 3))
-        if "support" in kwargs:
-            start[~support] = 0.0
+        if "support" in kwargs:  # drawn on the support alone
+            start = np.zeros((n, 3))
+            start[support] = np.random.default_rng(3).standard_normal((int(support.sum()), 3))
+        else:
+            start = np.random.default_rng(3).standard_normal((n, 3))
         host = host_lanczos_estimate(A, lambda r: d * r, start.reshape(-1))
         assert device == pytest.approx(host, rel=1e-10 if scalar == wp.float64 else 1e-4)
 

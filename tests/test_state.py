@@ -65,6 +65,11 @@ def test_an_array_is_declared_once_with_one_row_per_entry(rng):
         s.add("w", "node", wp.vec3d, np.zeros((4, 3)))
     with pytest.raises(ValueError, match="kind"):
         s.add("w", "face", wp.float64)
+    with pytest.raises(ValueError, match="values or fill"):
+        s.add("w", "node", wp.vec3d, np.zeros((5, 3)), fill=1.0)
+    ones = s.add("ones", "node", wp.vec3d, fill=1.0, on_growth="inherit")  # filled on the device
+    assert np.array_equal(ones.numpy(), np.ones((5, 3)))
+    assert s.ensure("ones", "node", wp.vec3d, fill=2.0, on_growth="inherit") is ones  # a fill starts a new one only
 
 
 def _beam():

@@ -132,8 +132,19 @@ def pcg_kernels(scalar) -> SimpleNamespace:
         i = wp.tid()
         y[i] = alpha * x[i] + beta * y[i]
 
+    @wp.kernel(module="unique", enable_backward=False)
+    def axpby_logged(x: wp.array(dtype=vec3), y: wp.array(dtype=vec3), log: wp.array(dtype=wp.float64),
+                     a_num: int, a_den: int, a_sign: wp.float64, b_num: int, b_den: int):
+        # axpby with alpha = a_sign log[a_num] / log[a_den], beta = log[b_num] / log[b_den] read on the device (the
+        # same expression as axpby's, so the same bits as the host's ratios passed to it)
+        i = wp.tid()
+        alpha = scalar(a_sign * (log[a_num] / log[a_den]))
+        beta = scalar(log[b_num] / log[b_den])
+        y[i] = alpha * x[i] + beta * y[i]
+
     return SimpleNamespace(scalar=scalar, vec3=vec3, dot_tiled=dot_tiled, dot_serial=dot_serial,
-                           precondition=precondition, update_x_r=update_x_r, update_p=update_p,
+                           axpby_logged=axpby_logged, precondition=precondition, update_x_r=update_x_r,
+                           update_p=update_p,
                            check_curvature=check_curvature, count_and_shift=count_and_shift, axpy=axpy,
                            axpby=axpby)
 
@@ -179,6 +190,20 @@ def scaled_add(x: wp.array, y: wp.array, alpha: float, beta: float) -> None:
         raise ValueError("scaled_add: x and y must match in shape, dtype and device")
     k = pcg_kernels(x.dtype._wp_scalar_type_)
     wp.launch(k.axpby, dim=x.shape[0], device=x.device, inputs=[x, y, k.scalar(alpha), k.scalar(beta)])
+
+
+def scaled_add_logged(x: wp.array, y: wp.array, log: wp.array, alpha: tuple[int, int, float],
+                      beta: tuple[int, int]) -> None:
+    """y = alpha x + beta y with alpha = sign log[i] / log[j] (``alpha`` = (i, j, sign)) and beta = log[k] / log[l]
+    (``beta`` = (k, l)), ``log`` a float64 device array: a CG's step lengths taken where its inner products
+    were written, with no trip to the host."""
+    if x.shape != y.shape or x.dtype != y.dtype or x.device != y.device or log.device != x.device:
+        raise ValueError("scaled_add_logged: x, y and log must match in shape, dtype and device")
+    if log.dtype != wp.float64:
+        raise ValueError("scaled_add_logged: log must be float64")
+    k = pcg_kernels(x.dtype._wp_scalar_type_)
+    wp.launch(k.axpby_logged, dim=x.shape[0], device=x.device,
+              inputs=[x, y, log, int(alpha[0]), int(alpha[1]), wp.float64(alpha[2]), int(beta[0]), int(beta[1])])
 
 
 class PCG:

@@ -1,6 +1,7 @@
-"""The Warp kernel that splices the rows of a compressed sparse matrix on the device (after a cut: the rows a cut
-left alone copied from the matrix before, the others from rows the host made anew), and its launch wrappers, which
-check shapes, dtypes and devices. One thread per row of the result: no atomics, the same matrix every time.
+"""The Warp kernels that splice the rows of a compressed sparse matrix on the device (after a cut: the rows a cut
+left alone copied from the matrix before, the others from rows the host made anew), the splice's row layout
+(sources and offsets, a prefix sum on the device), and their launch wrappers, which check shapes, dtypes and
+devices. One thread per row of the result: no atomics, the same matrix every time.
 
 Note: no ``from __future__ import annotations`` here: Warp resolves kernel annotations from the closure.
 """
@@ -9,8 +10,6 @@ import functools
 
 import numpy as np
 import warp as wp
-
-from simulate.index_ranges import replaced_row_offsets
 
 __all__ = ["splice_indices", "splice_rows", "spliced_matrix"]
 
@@ -38,6 +37,59 @@ def _splice_kernel(value_type):
                 values[start + k] = fresh_values[a + k]
 
     return splice
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _kept_layout(old_offsets: wp.array(dtype=wp.int32), n_old: int, lengths: wp.array(dtype=wp.int64),
+                 source: wp.array(dtype=wp.int32)):
+    # row i keeps row i of the old matrix (its length), or is an appended row (empty until a fresh one lands)
+    i = wp.tid()
+    source[i] = i
+    if i < n_old:
+        lengths[i] = wp.int64(old_offsets[i + 1] - old_offsets[i])
+    else:
+        lengths[i] = wp.int64(0)
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _fresh_layout(rows: wp.array(dtype=wp.int32), fresh_offsets: wp.array(dtype=wp.int32),
+                  lengths: wp.array(dtype=wp.int64), source: wp.array(dtype=wp.int32)):
+    # the k-th replaced row takes the k-th fresh row: its length, and source -1 - k
+    k = wp.tid()
+    r = rows[k]
+    lengths[r] = wp.int64(fresh_offsets[k + 1] - fresh_offsets[k])
+    source[r] = -1 - k
+
+
+@wp.kernel(module="unique", enable_backward=False)
+def _to_int32(a: wp.array(dtype=wp.int64), out: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    out[i] = wp.int32(a[i])
+
+
+def _device_layout(old_offsets: wp.array, n_rows: int, rows: np.ndarray, fresh_offsets: wp.array):
+    """(offsets (n_rows + 1,) int32, source (n_rows,) int32, nnz) of a row splice, made on the device: the old
+    row lengths are read where they lie, only ``rows`` and the fresh offsets are sent, and the entry count is read
+    back (one number). The sums are int64, so an overflow of the int32 offsets is found, not wrapped."""
+    device = old_offsets.device
+    n_old = old_offsets.shape[0] - 1
+    lengths = wp.empty(n_rows + 1, dtype=wp.int64, device=device)
+    source = wp.empty(n_rows, dtype=wp.int32, device=device)
+    if n_rows:
+        wp.launch(_kept_layout, dim=n_rows, device=device, inputs=[old_offsets, min(n_old, n_rows), lengths, source])
+    if rows.size:
+        wp.launch(_fresh_layout, dim=rows.size, device=device,
+                  inputs=[wp.array(rows.astype(np.int32), dtype=wp.int32, device=device), fresh_offsets,
+                          lengths, source])
+    lengths[n_rows:].zero_()
+    offsets64 = wp.empty(n_rows + 1, dtype=wp.int64, device=device)
+    wp.utils.array_scan(lengths, offsets64, inclusive=False)
+    nnz = int(offsets64[n_rows:].numpy()[0])
+    if nnz >= np.iinfo(np.int32).max:
+        raise ValueError("spliced_matrix: more entries than int32 offsets hold")
+    offsets = wp.empty(n_rows + 1, dtype=wp.int32, device=device)
+    wp.launch(_to_int32, dim=n_rows + 1, device=device, inputs=[offsets64, offsets])
+    return offsets, source, nnz
 
 
 def _checked(name: str, source: wp.array, offsets: wp.array, integer: tuple[wp.array, ...]) -> wp.Device:
@@ -85,21 +137,20 @@ def spliced_matrix(old: tuple[wp.array, ...], n_rows: int, rows: np.ndarray, fre
     """A compressed matrix of ``n_rows`` rows made on the device from ``old`` (device offsets, then its entry
     arrays: column indices, and values where it has them): its rows ``rows`` (sorted, unique; every row past the
     old end among them) are those of ``fresh`` (host offsets and entry arrays, in order), every other row i is
-    row i of ``old``. Returns (offsets, *entry arrays) on the device. Host work: the new offsets (one pass over
-    the row lengths) and sending ``fresh``."""
+    row i of ``old``. Returns (offsets, *entry arrays) on the device. Host work: checking ``rows`` and sending
+    ``fresh``; the layout (each row's source and offset) is made on the device (at 1M nodes the host's was a
+    read-back, a pass over the row lengths and two sends of the body's size per matrix)."""
     device = old[0].device
     rows = np.asarray(rows, np.int64)
-    old_offsets = old[0].numpy()
-    source = np.arange(n_rows, dtype=np.int64)
-    source[rows] = -1 - np.arange(rows.size)
-    if np.any(source[old_offsets.size - 1:] >= 0):
+    n_old = old[0].shape[0] - 1
+    if rows.size and (rows[0] < 0 or rows[-1] >= n_rows or np.any(rows[1:] <= rows[:-1])):
+        raise ValueError("spliced_matrix: rows must be sorted, unique and among the matrix's")
+    if np.count_nonzero(rows >= n_old) != max(n_rows - n_old, 0):
         raise ValueError("spliced_matrix: rows appended to the matrix before must be made anew")
-    offsets = replaced_row_offsets(old_offsets, n_rows, rows, fresh[0])
-    if offsets[-1] >= np.iinfo(np.int32).max:
-        raise ValueError("spliced_matrix: more entries than int32 offsets hold")
-    nnz = int(offsets[-1])
-    i32 = lambda a: wp.array(np.asarray(a, np.int32), dtype=wp.int32, device=device)  # noqa: E731
-    offsets_d, source_d, fresh_offsets = i32(offsets), i32(source), i32(fresh[0])
+    if len(fresh[0]) != rows.size + 1:
+        raise ValueError("spliced_matrix: fresh offsets need one entry per replaced row plus one")
+    fresh_offsets = wp.array(np.asarray(fresh[0], np.int32), dtype=wp.int32, device=device)
+    offsets_d, source_d, nnz = _device_layout(old[0], n_rows, rows, fresh_offsets)
     _checked("spliced_matrix", source_d, offsets_d, (old[0], fresh_offsets))
     out = [offsets_d]
     for old_entries, fresh_entries in zip(old[1:], fresh[1:], strict=True):
