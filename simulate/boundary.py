@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simulate.index_ranges import unique_rows
+from simulate.index_ranges import distinct, unique_rows
 from simulate.model import HexMesh
 
 FACES = ("xmin", "xmax", "ymin", "ymax", "zmin", "zmax")
@@ -365,7 +365,7 @@ def resolve(mesh: HexMesh, bc: BoundaryConditions, nodal_mass: np.ndarray,
             if len(on) == 0:
                 raise SelectionError(tr.source, f"{tr.selection.describe()} covers no face of the outer surface "
                                      f"({bounds})")
-            selected.append(Selected(tr.source, tr.selection.describe(), int(np.unique(on).size), int(len(on))))
+            selected.append(Selected(tr.source, tr.selection.describe(), int(distinct(on).size), int(len(on))))
             p = mesh.nodes[on]
             area = 0.5 * np.linalg.norm(np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 1]), axis=1)
             forces.append((on.reshape(-1), np.repeat(area / 4.0, 4)[:, None] * np.asarray(tr.value)[None, :]))

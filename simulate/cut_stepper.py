@@ -24,6 +24,7 @@ import numpy as np
 
 from simulate import cutting, refinement
 from simulate.boundary import BoundaryConditions, resolve
+from simulate.index_ranges import union
 from simulate.model import Model
 from simulate.pieces import find_pieces, hold_report
 from simulate.settings import SolverSettings
@@ -174,7 +175,7 @@ class CuttingStepper:
                 raise CutError(f"the blades still cross {found.coarse_crossed.size} elements above the finest "
                                f"level after {MAX_REFINEMENTS} refinements (first element {found.coarse_crossed[0]})")
             asked = found.coarse_crossed if refined is None else \
-                np.union1d(refined.refined, refined.element_parent[found.coarse_crossed])
+                union(refined.refined, refined.element_parent[found.coarse_crossed])
             refined, rounds = refinement.refine(self.model, asked, self.cut_faces), rounds + 1
             model = refined.model
             coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh)

@@ -30,7 +30,7 @@ from scipy.sparse import csgraph
 
 from simulate import hex8
 from simulate.boundary import HEX_FACES
-from simulate.index_ranges import any_flagged, concatenated_ranges, sorted_rows, unique_rows
+from simulate.index_ranges import any_flagged, concatenated_ranges, distinct, sorted_rows, unique_rows
 from simulate.model import Constraints, HexMesh, Model
 
 
@@ -217,7 +217,7 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
         hit = near[_segments_cross_triangles(c[pa[near]], c[pb[near]], tri)]
         both = np.concatenate([pa[hit], pb[hit]])
         found.append(both[level[both] > 0])
-    return CutFaces(faces, cut, np.unique(np.concatenate(found)).astype(np.int64))
+    return CutFaces(faces, cut, distinct(np.concatenate(found)).astype(np.int64))
 
 
 def _side_bits(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -265,7 +265,7 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     given = np.asarray(hexes)
     hexes = given  # read as given; only the few rows looked at are widened
     faces = cut.faces
-    cand = np.unique(faces.nodes[cut.cut])
+    cand = distinct(faces.nodes[cut.cut])
     is_cand = np.zeros(n_nodes, bool)
     is_cand[cand] = True
     elems = np.flatnonzero(any_flagged(is_cand, hexes))
@@ -348,7 +348,7 @@ def cut_model(model: Model, cloning: Cloning) -> Model:
 def _lumped_mass_after_cut(model: Model, cloning: Cloning) -> np.ndarray:
     n_old = cloning.n_old
     mass = np.concatenate([model.lumped_mass(), np.zeros(cloning.n_clones)])
-    resummed = np.concatenate([np.unique(cloning.node_parent[n_old:]), np.arange(n_old, mass.size)])
+    resummed = np.concatenate([distinct(cloning.node_parent[n_old:]), np.arange(n_old, mass.size)])
     renamed = np.zeros(mass.size, bool)
     renamed[resummed] = True
     # the parents' and clones' incidences, all among the cut nodes' (in ascending flat order: Model.lumped_mass's)
@@ -493,7 +493,7 @@ def label_masses(model: Model) -> dict[int, float]:
     elem_mass = rho * model.reference_volume() * mesh.scale ** 3
     # what each element gives its 8 nodes, summed per label over the nodes (as the solver lumps it)
     out = {}
-    for label in np.unique(mesh.label):
+    for label in distinct(mesh.label):
         sel = mesh.label == label
         nodal = np.zeros(mesh.n_nodes)
         np.add.at(nodal, mesh.hexes[sel].reshape(-1), np.repeat(elem_mass[sel] / 8.0, 8))
@@ -520,7 +520,7 @@ def element_groups_per_node(model: Model, faces: FacePairs | None = None) -> np.
     groups = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
     # distinct (node, group) pairs as one int64 key each (np.unique over rows is ~13x slower at 68k elements)
     span = int(groups.max(initial=0)) + 1
-    pairs = np.unique(hexes.reshape(-1) * span + groups)
+    pairs = distinct(hexes.reshape(-1) * span + groups)
     return np.bincount(pairs // span, minlength=model.mesh.n_nodes)
 
 

@@ -53,7 +53,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 
 from simulate.amg import rigid_body_modes
-from simulate.index_ranges import any_flagged
+from simulate.index_ranges import any_flagged, distinct
 from simulate.multigrid import dense_spd_inverse
 from simulate.kernels import multigrid as mgk
 from simulate.kernels import smoothing as vk
@@ -108,7 +108,7 @@ class StiffComponents:
 
     def _wanted(self):
         """Per material that has clusters: (its elements, their labels, the clusters' labels in order)."""
-        for mi in np.unique(self.material):
+        for mi in distinct(self.material):
             elements = np.flatnonzero(self.material == mi)
             if elements.size == 0 or self.label[elements[0]] < 0:
                 continue
@@ -116,7 +116,7 @@ class StiffComponents:
             if not touches.any():
                 continue
             label = self.label[elements]
-            wanted = np.unique(label[touches])
+            wanted = distinct(label[touches])
             first = np.full(int(label.max()) + 1, elements.size, np.int64)
             np.minimum.at(first, label, np.arange(elements.size))
             yield elements, label, wanted[np.argsort(first[wanted])]  # by smallest element: connected_components'
@@ -155,12 +155,12 @@ class StiffComponents:
         np.minimum.at(softest, hexes[touched].reshape(-1),
                       np.repeat(np.asarray(self.moduli, np.float64)[self.material[touched]], 8))
         label = self.label.copy()
-        affected = np.unique(label[touched])
+        affected = distinct(label[touched])
         affected = affected[affected >= 0]
         if affected.size:
             redo = np.flatnonzero(np.isin(label, affected))
             next_id = int(label.max()) + 1
-            for mi in np.unique(self.material[redo]):
+            for mi in distinct(self.material[redo]):
                 e = redo[self.material[redo] == mi]
                 sub = _components(hexes[e], n, shared=4)
                 label[e] = next_id + sub
@@ -192,7 +192,7 @@ def stiff_components(hexes: np.ndarray, material: np.ndarray, moduli: np.ndarray
     label = np.full(material.shape[0], -1, np.int64)
     components = StiffComponents(hexes, material, moduli, float(ratio), softest, label)
     next_id = 0
-    for mi in np.unique(material):
+    for mi in distinct(material):
         elements = np.flatnonzero(material == mi)
         if not components.touches[elements].any():
             continue
@@ -322,7 +322,7 @@ def build_deflation(nodes: np.ndarray, hexes: np.ndarray, material: np.ndarray, 
         raise ValueError(f"solver.deflation: {len(clusters)} stiff clusters need {WIDTH * len(clusters)} vectors, "
                          f"more than {max_vectors} (set solver.deflation: off)")
     mask = np.asarray(dof_mask, np.float64)
-    cluster_nodes = [np.unique(hexes[e]) for e in clusters]
+    cluster_nodes = [distinct(hexes[e]) for e in clusters]
     # a node shared by several clusters (a hinge) takes 1/m of each one's modes: a partition of unity over the
     # clusters, so that a mechanism (each cluster rigid, the hinges continuous) is in the span exactly
     multiplicity = np.bincount(np.concatenate(cluster_nodes), minlength=n).astype(np.float64)
@@ -461,7 +461,7 @@ class DeflatedPreconditioner:
         self.refreshes = 0  #: how often this preconditioner took turned modes
         # block patterns: (node, cluster) over each cluster's nodes (Z) and support (A Z); E^-1 dense
         Zc = sparse.csc_matrix(space.Z)
-        z_nodes = [np.unique(Zc[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
+        z_nodes = [distinct(Zc[:, WIDTH * c:WIDTH * (c + 1)].nonzero()[0] // 3) for c in range(k)]
         zr = np.concatenate(z_nodes)
         zc = np.concatenate([np.full(len(x), c) for c, x in enumerate(z_nodes)])
         ar = np.concatenate(space.supports)

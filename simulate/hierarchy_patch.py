@@ -40,7 +40,7 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import any_flagged
+from simulate.index_ranges import any_flagged, distinct, union
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
@@ -66,7 +66,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     fine = dataclasses.replace(previous.fine_lattice, node_index=np.asarray(node_grid_index, np.int64),
                                elements=hexes)
     clones = np.arange(n_old, fine.n_nodes)
-    changed = np.unique(np.concatenate([node_parent[clones], clones]))
+    changed = distinct(np.concatenate([node_parent[clones], clones]))
     patched = patch_coarsening(step, fine, changed)
     if patched is None:
         return None
@@ -75,15 +75,15 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     old_mask = previous.fine_mask
     if old_mask is not None:  # a node whose support changed: its coarse nodes' rows change too
         # (flat: a reduction over each row's 3 values is several times slower at 1M nodes)
-        moved = np.unique(np.flatnonzero(dof_mask[:n_old].reshape(-1) != old_mask[:n_old].reshape(-1)) // 3)
+        moved = distinct(np.flatnonzero(dof_mask[:n_old].reshape(-1) != old_mask[:n_old].reshape(-1)) // 3)
         if moved.size:
-            Q = np.union1d(Q, new_step.weights[moved].indices)
+            Q = union(Q, new_step.weights[moved].indices)
     C = constraints_matrix
     if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
         C = None
     # P0 = diag(mask) kron(W, I3) made anew in the rows of the fine nodes reweighted or whose mask changed
-    reweighted = np.union1d(reweighted, np.arange(n_old, fine.n_nodes))  # the appended fine nodes among them
-    remade = reweighted if old_mask is None else np.union1d(reweighted, moved)  # the fine nodes
+    reweighted = union(reweighted, np.arange(n_old, fine.n_nodes))  # the appended fine nodes among them
+    remade = reweighted if old_mask is None else union(reweighted, moved)  # the fine nodes
     n1 = new_step.weights.shape[1]
     P0_rows = (sparse.diags(dof_mask[remade].reshape(-1)) @ _expand3(take_rows(new_step.weights, remade))).tocsr()
     P0_rows.eliminate_zeros()
@@ -91,7 +91,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
                                                           shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
     if smoothing[0]:  # on whole matrices (smoothing is for meshes small enough: multigrid.SMOOTHING_AUTO_ELEMENTS)
-        seeds = changed if old_mask is None else np.union1d(changed, moved)
+        seeds = changed if old_mask is None else union(changed, moved)
         A1, Qd, A1_rows = _patched_smoothed_operator(
             whole(previous.operators[0]), whole(previous.prolongations[0]), whole(P0), smoothing[0], seeds, fine,
             material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
@@ -105,7 +105,7 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     rows = [_nodes_of(A1_rows), *operator_rows]
     for l, A_old in enumerate(previous.operators[:len(rows)]):  # appended rows are made anew, whatever the patch
         if rows[l] is not None:
-            rows[l] = np.union1d(rows[l], np.arange(A_old.shape[0] // 3, ((A1, *operators)[l]).shape[0] // 3))
+            rows[l] = union(rows[l], np.arange(A_old.shape[0] // 3, ((A1, *operators)[l]).shape[0] // 3))
     changes = RowChanges(previous.token, tuple(rows), (reweighted, *weight_rows))
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
                      (new_step.weights, *weights), dof_mask, (smoothing[0], *lower),
@@ -155,13 +155,13 @@ def _patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, c
         old_step = previous.coarsenings[l]
         n_old = old_step.weights.shape[0]
         split = np.flatnonzero(node_parent != np.arange(node_parent.size))
-        changed = np.unique(np.concatenate([split, node_parent[split]]))
+        changed = distinct(np.concatenate([split, node_parent[split]]))
         patched = patch_coarsening(old_step, level, changed, element_parent)
         if patched is None:
             break
         step, _, coarse_parent, copy_parent, reweighted = patched
         omega = old_smoothing[l] if l < len(old_smoothing) else 0.0
-        remade = np.union1d(reweighted, np.arange(n_old, level.n_nodes))
+        remade = union(reweighted, np.arange(n_old, level.n_nodes))
         P, A_next, changed_dofs, spliced = _patched_galerkin(previous.operators[l], A, changed_dofs, old_step, step,
                                                              level, remade, previous.prolongations[l + 1], omega,
                                                              previous.operators[l + 1])
@@ -229,8 +229,8 @@ def _patched_galerkin(A_old, A, changed_dofs: np.ndarray, old_step: Coarsening, 
         differ.eliminate_zeros()
         rows[_dofs(kept)[np.diff(differ.indptr) > 0]] = True
     r = np.flatnonzero(rows)
-    Qc = np.union1d(np.unique(take_rows(Ps, r).indices), np.unique(take_rows(Ps_before, r).indices))
-    Qc = np.union1d(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
+    Qc = union(take_rows(Ps, r).indices, take_rows(Ps_before, r).indices)
+    Qc = union(Qc, np.arange(nc_old, nc))  # the new coarse DoFs
     if not omega:  # the rows of P with an entry in Qc lie among the fine nodes of the copies at Qc's nodes
         onto = _dofs(step.fine_nodes_onto(level.elements, _nodes_of(Qc)))
     G, spliced = _galerkin_rows_replaced(RowPatched.of(G_old).grown((nc, nc)), A, Ps, Qc, onto)
@@ -265,8 +265,8 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     cell_index = fine.origin // cell
     dims = cell_index.max(axis=0) + 1
     key = np.where(small, np.ravel_multi_index(cell_index.T, dims), -1)
-    region = small & np.isin(key, np.unique(key[touched]))
-    old_copies = np.unique(old_copy[region])
+    region = small & np.isin(key, distinct(key[touched]))
+    old_copies = distinct(old_copy[region])
     if not np.array_equal(np.isin(old_copy, old_copies), region):
         return None  # a copy of those cells holds an element of another cell: not a coarsening this code made
     reg = np.flatnonzero(region)
@@ -310,7 +310,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     involved[piece_copy] = True
     involved[untouched] = True
     elems = np.flatnonzero(involved[element_copy])
-    pairs = np.unique(fine.elements[elems].reshape(-1) * n_copies + np.repeat(element_copy[elems], 8))
+    pairs = distinct(fine.elements[elems].reshape(-1) * n_copies + np.repeat(element_copy[elems], 8))
     p_node, p_copy = np.divmod(pairs, n_copies)
     w = _trilinear(fine.node_index[p_node].astype(np.float64), copy_origin[p_copy], copy_size[p_copy])
     reach = (w > 1e-12) & (instance_of[p_copy[:, None] * 8 + np.arange(8)] >= 0)
@@ -351,7 +351,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     new_rows = sparse.csr_matrix((w[first_pair][keep_w], (np.searchsorted(reweighted, rows), cols)),
                                  shape=(reweighted.size, n1))
     W = RowPatched.of(step.weights, canonical=False).replaced(reweighted, new_rows, shape=(fine.n_nodes, n1))
-    Q = np.union1d(np.flatnonzero(affected), np.arange(n1_old, n1))
+    Q = union(np.flatnonzero(affected), np.arange(n1_old, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])
     copy_parent = np.concatenate([np.arange(n_copies_old), piece_parent[extra]])
@@ -371,7 +371,7 @@ def _patched_operator(A_old, P0: RowPatched, Qd: np.ndarray, fine: Lattice, step
     near = np.zeros(fine.n_nodes, bool)
     near[candidates[np.diff(P_Q.indptr) > 0] // 3] = True
     if C is not None:  # an element sees a hanging node through its masters: the hanging nodes of F count too
-        reach = np.unique(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
+        reach = distinct(_expand3(C).tocsc()[:, _dofs(np.flatnonzero(near))].indices // 3)
         near[reach] = True
     elements = np.flatnonzero(any_flagged(near, fine.elements))
     K = fine_galerkin(fine, step, K_elem, material, scale, dof_mask, C, n1d // 3, elements=elements)
@@ -411,7 +411,7 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
         return near if depends is None else (depends.T @ near.astype(np.float64)) > 0
 
     def columns(P, nodes):  # the coarse DoFs of P's rows at ``nodes``
-        return np.unique(P[_dofs(np.flatnonzero(nodes))].indices)
+        return distinct(P[_dofs(np.flatnonzero(nodes))].indices)
 
     seed = np.zeros(n, bool)
     seed[seeds] = True
@@ -420,13 +420,13 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
     differ = abs(P0[:3 * n_old, :n1_old] - P0_old).tocsr()
     differ.eliminate_zeros()
     grown = np.zeros(n, bool)
-    grown[np.unique(np.concatenate([np.repeat(np.arange(3 * n_old), np.diff(differ.indptr)),
+    grown[distinct(np.concatenate([np.repeat(np.arange(3 * n_old), np.diff(differ.indptr)),
                                     P0[:3 * n_old, n1_old:].tocoo().row])) // 3] = True
     grown[n_old:] = True
     changed_rows = ring(seed) | ring(grown)
     reach = ring(changed_rows)
-    Qd = np.union1d(columns(P0, reach), columns(P0_old, reach[:n_old]))
-    F = ring(np.isin(np.arange(n), np.unique(P0.tocsc()[:, Qd].indices // 3)))
+    Qd = union(columns(P0, reach), columns(P0_old, reach[:n_old]))
+    F = ring(np.isin(np.arange(n), distinct(P0.tocsc()[:, Qd].indices // 3)))
     S2 = ring(F)
     elements = np.flatnonzero((incidence @ followers(S2).astype(np.float64)) > 0)
     A = assembled_operator(fine.elements[elements], material[elements], scale[elements], K_elem, mass, dof_mask, C,
@@ -449,7 +449,7 @@ def _galerkin_rows_replaced(G_old: RowPatched, A, Ps, changed: np.ndarray,
         A, Ps = whole(A), whole(Ps)
         Y = A @ Ps[:, changed]
         return _with_rows_replaced(G_old, changed, Y.T @ Ps)
-    ring = np.unique(take_rows(A, onto).indices)  # the rows of A with an entry in the columns ``onto``
+    ring = distinct(take_rows(A, onto).indices)  # the rows of A with an entry in the columns ``onto``
     Y = take_rows(A, ring)[:, onto] @ take_rows(Ps, onto)[:, changed]  # A P_s[:, changed] in the rows ``ring``
     return _with_rows_replaced(G_old, changed, Y.T @ take_rows(Ps, ring))
 
@@ -493,7 +493,7 @@ def _with_rows_replaced(A: RowPatched, rows: np.ndarray, R) -> tuple[RowPatched,
 
 def _nodes_of(dofs: np.ndarray) -> np.ndarray:
     """The nodes (sorted) of DoF rows."""
-    return np.unique(np.asarray(dofs, np.int64) // 3)
+    return distinct(np.asarray(dofs, np.int64) // 3)
 
 
 def _dofs(nodes: np.ndarray) -> np.ndarray:

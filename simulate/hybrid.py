@@ -43,6 +43,7 @@ from scipy.sparse import diags, kron
 from scipy.sparse import eye as speye
 from scipy.sparse.linalg import splu
 
+from simulate.index_ranges import distinct
 from simulate.overlap import Overlap
 
 
@@ -111,7 +112,7 @@ class HybridCoupling:
         self.gamma_local = local_of_global[self.gamma_dofs]
         n_g = len(self.gamma_dofs)
         # interface nodes and the elements around them: the memory is kept in their co-rotated frame
-        nodes = np.unique(self.gamma_dofs // 3)
+        nodes = distinct(self.gamma_dofs // 3)
         node_row = np.full(sim.n_nodes, -1, np.int64)
         node_row[nodes] = np.arange(len(nodes))
         self._slot = node_row[self.gamma_dofs // 3] * 3 + self.gamma_dofs % 3  # gamma DoF -> (node, axis)
@@ -120,7 +121,7 @@ class HybridCoupling:
         e, corner = np.nonzero(touch)
         self._around = sparse_matrix((np.ones(len(e)), (node_row[hexes[e, corner]], e)),
                                      shape=(len(nodes), len(hexes))).tocsr()
-        self._around_elements = np.unique(e)
+        self._around_elements = distinct(e)
         self._around = self._around[:, self._around_elements]
         self._n_gnodes = len(nodes)
         self.W = np.zeros((n_g, 0))  # remembered directions, as measured, unit energy: diag(W^T S W) = 1

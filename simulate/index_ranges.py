@@ -8,6 +8,25 @@ import functools
 import numpy as np
 
 
+def distinct(values) -> np.ndarray:
+    """``np.unique(values)`` (sorted, flattened) by one sort, for integer and boolean arrays; other dtypes go to
+    np.unique. NumPy 2.x finds a plain unique by a hash table, which on the id arrays a cut handles is 6-100x
+    slower than sorting (400k int64 ids of 3M: 252 ms against 2.5 ms; 100k: 14.5 against 0.5 ms, this CPU)."""
+    a = np.asarray(values)
+    if a.dtype.kind not in "iub":
+        return np.unique(a)
+    s = np.sort(a, axis=None)
+    keep = np.empty(s.size, bool)
+    keep[:1] = True
+    np.not_equal(s[1:], s[:-1], out=keep[1:])
+    return s[keep]
+
+
+def union(a, b) -> np.ndarray:
+    """``np.union1d(a, b)`` by :func:`distinct`."""
+    return distinct(np.concatenate((np.asarray(a), np.asarray(b)), axis=None))
+
+
 def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """(sum(counts),) int64 the indices starts[i], starts[i] + 1, ..., starts[i] + counts[i] - 1, for each i in
     order: the entries of the rows that ``starts``/``counts`` describe (e.g. indptr[r] and the row lengths)."""

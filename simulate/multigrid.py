@@ -32,7 +32,7 @@ import numpy as np
 from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
-from simulate.index_ranges import all_flagged, any_flagged, unique_rows
+from simulate.index_ranges import all_flagged, any_flagged, distinct, unique_rows
 from simulate.row_patched import whole
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
@@ -81,7 +81,7 @@ class Coarsening:
         at = np.zeros(self.coarse.n_nodes, bool)
         at[np.asarray(coarse_nodes, np.int64)] = True
         copies = any_flagged(at, self.coarse.elements)
-        return np.unique(fine_elements[copies[self.element_copy]])
+        return distinct(fine_elements[copies[self.element_copy]])
 
 
 def _trilinear(points: np.ndarray, origin: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -118,7 +118,7 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
 
     # (fine node, copy) incidences and the node's weights on that copy's corners
     pair_key = node_of * n_copies + copy[elem_of]
-    pairs = np.unique(pair_key)
+    pairs = distinct(pair_key)
     p_node, p_copy = pairs // n_copies, pairs % n_copies
     w = _trilinear(fine.node_index[p_node].astype(np.float64), copy_origin[p_copy], copy_size[p_copy])
     # corner instances (copy, corner) -> one coarse node per lattice point where copies meet through a node
@@ -317,7 +317,7 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
 
     ``K_elem`` (M, 8, 8, 3, 3): reference element stiffness per material (element e's is scale_e K[m_e])."""
     hexes = lattice.elements
-    chosen = np.arange(hexes.shape[0]) if elements is None else np.unique(np.asarray(elements, np.int64))
+    chosen = np.arange(hexes.shape[0]) if elements is None else distinct(np.asarray(elements, np.int64))
     # plain: every node free and none hanging (the shared products apply), looked at on the chosen elements only
     plain = all_flagged(np.all(dof_mask > 0, axis=1), hexes[chosen])
     if C is not None:

@@ -25,6 +25,7 @@ import numpy as np
 from scipy import ndimage, sparse
 
 from simulate import hex8
+from simulate.index_ranges import distinct
 from simulate.model import Constraints, HexMesh
 
 #: Lattice offsets of the 8 hex corners in VTK order (unit cube).
@@ -62,7 +63,7 @@ def decompose(material_of_voxel: np.ndarray, min_voxels: int = 1, small: str = "
 
     mat = material_of_voxel
     before = mat.copy()
-    materials = [int(m) for m in np.unique(mat) if m >= 0]
+    materials = [int(m) for m in distinct(mat) if m >= 0]
     if min_voxels > 1:
         if small == "merge":
             mat = remove_islands(mat, dict.fromkeys(materials, min_voxels))
@@ -76,7 +77,7 @@ def decompose(material_of_voxel: np.ndarray, min_voxels: int = 1, small: str = "
     merged = int(np.count_nonzero(before != mat))
     ids = np.full(mat.shape, -1, dtype=np.int32)
     material, voxels = [], []
-    for m in (int(v) for v in np.unique(mat) if v >= 0):
+    for m in (int(v) for v in distinct(mat) if v >= 0):
         pieces, n = ndimage.label(mat == m)
         sel = pieces > 0
         ids[sel] = pieces[sel] - 1 + len(material)
@@ -234,7 +235,7 @@ def hanging_constraints(hexes: np.ndarray, origins: np.ndarray, level: np.ndarra
         c.append(masters.reshape(-1))
         w.append(np.full(nodes.size * k, 1.0 / k))
     r, c, w = np.concatenate(r), np.concatenate(c), np.concatenate(w)
-    hanging = np.unique(r)
+    hanging = distinct(r)
     P = sparse.csr_matrix((w, (r, c)), shape=(n_nodes, n_nodes))
     is_h = np.zeros(n_nodes, bool)
     is_h[hanging] = True

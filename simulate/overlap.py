@@ -31,7 +31,7 @@ from scipy import sparse
 
 from simulate import hex8, meshless
 from simulate.cutting import shared_faces
-from simulate.index_ranges import concatenated_ranges
+from simulate.index_ranges import concatenated_ranges, distinct, union
 from simulate.model import Model
 
 #: Support radius in units of (material distance / local element size): 2.2 gives every point of a
@@ -248,11 +248,11 @@ def updated_after_cut(previous: Overlap, model: Model, node_parent: np.ndarray, 
 
     # the points whose support reached a touched node: their distances anew, from them alone
     D_old = previous.distances
-    reached = np.unique(D_old[np.flatnonzero(touched_old)].indices)
+    reached = distinct(D_old[np.flatnonzero(touched_old)].indices)
     stale_old = np.zeros(n_old, bool)
     stale_old[reached] = True
     stale_old |= touched_old
-    sources = np.union1d(new_of[stale_old & (new_of >= 0)], np.flatnonzero(is_copy))
+    sources = union(new_of[stale_old & (new_of >= 0)], np.flatnonzero(is_copy))
     graph = meshless.element_graph(lay.hexes, lay.X, lay.m)
     s_loc, dst, dist = meshless.bounded_dijkstra(*graph, sources.astype(np.int64), lay.radius[sources])
     src = sources[s_loc]
@@ -265,7 +265,7 @@ def updated_after_cut(previous: Overlap, model: Model, node_parent: np.ndarray, 
     # the rows (nodes) a stale point supports, before or after: their shape functions anew
     redo = np.zeros(n, bool)
     redo[dst] = True
-    rows_old = np.unique(old.row[~keep])
+    rows_old = distinct(old.row[~keep])
     redo[new_of[rows_old][new_of[rows_old] >= 0]] = True
     redo[is_copy] = True
     rows = np.flatnonzero(redo)

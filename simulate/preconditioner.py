@@ -22,6 +22,7 @@ import warp as wp
 import warp.sparse as wps
 from scipy import sparse
 
+from simulate.index_ranges import union
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add, scaled_add_logged
 from simulate.kernels.sparse_rows import spliced_matrix
@@ -300,7 +301,7 @@ class Transfer:
                                  (fresh.indptr, fresh.indices, fresh.data.astype(self.dtype)))
         nc_before = W_before.shape[1]
         before = take_rows(W_before, rows[rows < W_before.shape[0]])
-        coarse = np.union1d(np.union1d(before.indices, fresh.indices), np.arange(nc_before, W.shape[1]))
+        coarse = union(union(before.indices, fresh.indices), np.arange(nc_before, W.shape[1]))
         fine = None if onto is None else onto(coarse)
         if fine is None:
             columns = sparse.csr_matrix(whole(W)[:, coarse].T)

@@ -32,6 +32,7 @@ import numpy as np
 from scipy import sparse
 
 from simulate import cutting
+from simulate.index_ranges import distinct
 from simulate.model import HexMesh, Model
 from simulate.octree import balanced_levels, block_reduce, hanging_constraints, lattice_key, leaves
 
@@ -111,7 +112,7 @@ def elements_in_cells(mesh: HexMesh, cells: np.ndarray) -> np.ndarray:
     cells = np.asarray(cells, bool)
     common = tuple(slice(0, min(a, b)) for a, b in zip(owner.shape, cells.shape, strict=True))
     hit = owner[common][cells[common]]
-    return np.unique(hit[hit >= 0])
+    return distinct(hit[hit >= 0])
 
 
 def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
@@ -141,7 +142,7 @@ def _cell_owner(lat: _Lattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray
     span = (lat.origin + lat.size[:, None]).max(axis=0)
     shape = tuple(int(-(-n // pad_to) * pad_to) for n in span)
     owner = np.full(shape, -1, np.int64)
-    for lv in np.unique(level):
+    for lv in distinct(level):
         sel = np.flatnonzero(level == lv)
         s = 1 << int(lv)
         off = np.stack(np.meshgrid(*[np.arange(s)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -167,7 +168,7 @@ def coarse_neighbour_pairs(mesh: HexMesh) -> np.ndarray:
         pick = coarse[x] | coarse[y]  # before the unique: most cell faces lie between level-0 elements
         x, y = x[pick].astype(np.int64), y[pick].astype(np.int64)
         keys.append(np.minimum(x, y) * n + np.maximum(x, y))
-    keys = np.unique(np.concatenate(keys))  # sorted pairs, in the lexicographic order of the pairs
+    keys = distinct(np.concatenate(keys))  # sorted pairs, in the lexicographic order of the pairs
     return np.stack([keys // n, keys % n], axis=1)
 
 
@@ -178,7 +179,7 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     four nodes are all on its crack's front is cut too, though nothing shows it)."""
     mesh = model.mesh
     lat = _lattice(mesh)
-    elements = np.unique(np.asarray(elements, np.int64))
+    elements = distinct(np.asarray(elements, np.int64))
     elements = elements[mesh.level[elements] > 0]
     E = mesh.n_elements
     L = int(mesh.level.max())

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import concatenated_ranges, replaced_row_offsets
+from simulate.index_ranges import concatenated_ranges, replaced_row_offsets, union
 
 #: a patch holding more entries than this fraction of its base is made whole (one copy) at the next cut
 COMPACT_FRACTION = 0.25
@@ -85,7 +85,7 @@ class RowPatched:
             raise ValueError(f"B: shape {B.shape} for {rows.size} rows of a {shape} matrix")
         grown = self.grown(shape)
         kept = grown.rows[~np.isin(grown.rows, rows)]
-        merged = np.union1d(kept, rows)
+        merged = union(kept, rows)
         # the merged patch: B's rows where replaced now, the patch's before elsewhere
         stacked = _stacked(grown.patch, np.searchsorted(grown.rows, kept), B)
         order = np.argsort(np.concatenate([kept, rows]), kind="stable")

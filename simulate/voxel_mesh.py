@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from simulate import hex8
+from simulate.index_ranges import distinct, union
 from simulate.model import HexMesh
 
 #: Lattice offsets of the 8 hex corners in VTK order (unit cube).
@@ -29,9 +30,9 @@ def block_majority_labels(labels: np.ndarray, k: int, void_label: int) -> np.nda
         return np.full(tuple(len(s) for s in starts), void_label, dtype=labels.dtype)
     sizes = [np.minimum(k, n - s) for n, s in zip(shape, starts, strict=True)]
     missing = k**3 - sizes[0][:, None, None] * sizes[1][None, :, None] * sizes[2][None, None, :]
-    values = np.unique(labels).astype(np.int64)
+    values = distinct(labels).astype(np.int64)
     if missing.any():
-        values = np.union1d(values, [int(void_label)])
+        values = union(values, [int(void_label)])
     acc = np.int32 if k**3 < 2**31 else np.int64  # a block's voxel count
     best = np.zeros(missing.shape, dtype=np.int64)  # index into values
     best_count = np.full(missing.shape, -1, dtype=np.int64)

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from simulate import index_ranges
-from simulate.index_ranges import all_flagged, any_flagged, concatenated_ranges, replaced_row_offsets, unique_rows
+from simulate.index_ranges import (
+    all_flagged, any_flagged, concatenated_ranges, distinct, replaced_row_offsets, union, unique_rows,
+)
 
 
 @pytest.mark.parametrize("compiled", [False, True])
@@ -39,3 +41,17 @@ def test_ranges_and_offsets(rng):
     first, inverse = unique_rows(a)
     u, f, i = np.unique(a, axis=0, return_index=True, return_inverse=True)
     assert np.array_equal(a[first], u) and np.array_equal(inverse, i.reshape(-1))
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.int32, np.uint8, bool, np.float64])
+def test_distinct_and_union_are_numpys_unique_and_union1d(rng, dtype):
+    """The sort-based unique (simulate.index_ranges.distinct, faster than NumPy 2's hashed unique on id arrays) is
+    np.unique bit for bit and dtype for dtype: flattened, sorted, empty inputs too; union is np.union1d."""
+    for shape in [(0,), (1,), (500,), (40, 8)]:
+        a = rng.integers(0, 60, shape).astype(dtype)
+        b = rng.integers(30, 90, shape[0]).astype(dtype)
+        got, want = distinct(a), np.unique(a)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        got, want = union(a, b), np.union1d(a, b)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+    assert np.array_equal(distinct([3, 1, 3, 2]), [1, 2, 3]) and np.array_equal(union([2], [1, 2]), [1, 2])

@@ -33,7 +33,7 @@ import numpy as np
 import warp as wp
 
 from simulate.corotation import POLAR_MAX_ITERATIONS  # the NumPy twin's cap: one number for both
-from simulate.index_ranges import concatenated_ranges
+from simulate.index_ranges import concatenated_ranges, distinct
 from simulate.kernels.sparse_rows import spliced_matrix
 
 
@@ -773,7 +773,7 @@ class NodeIncidence:
         device = previous.device
         flat = hexes.reshape(-1)
         offsets = previous.offsets.numpy().astype(np.int64)
-        parents = np.unique(node_parent[n_old:])
+        parents = distinct(node_parent[n_old:])
         counts = np.diff(offsets)
         at = concatenated_ranges(offsets[parents], counts[parents])  # the entries of the parents' rows
         entries = wp.empty(at.size, dtype=wp.int32, device=device)
