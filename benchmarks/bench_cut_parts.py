@@ -69,9 +69,9 @@ def measure(n: int, faces: int, repeats: int):
 
     clone_ms, (cloning, cut) = _median_ms(clone, repeats)
     cloned = cloning.node_parent[cloning.n_old:]
-    local = "cloned" in inspect.signature(cutting.shared_faces_after_cut).parameters  # a worktree of before has not
-    faces_ms, _ = _median_ms(lambda: cutting.shared_faces_after_cut(shared, cut.mesh.hexes, cloned) if local else
-                             cutting.shared_faces_after_cut(shared, cut.mesh.hexes), repeats)
+    given = inspect.signature(cutting.shared_faces_after_cut).parameters  # a worktree of before may take fewer
+    extra = (cloned, cut.mesh.n_nodes) if "n_nodes" in given else (cloned,) if "cloned" in given else ()
+    faces_ms, _ = _median_ms(lambda: cutting.shared_faces_after_cut(shared, cut.mesh.hexes, *extra), repeats)
     before = NodeIncidence(mesh.hexes, mesh.n_nodes, "cpu")
     incidence_ms, _ = _median_ms(
         lambda: NodeIncidence.after_cut(before, cut.mesh.hexes, cloning.node_parent)

@@ -24,7 +24,7 @@ import numpy as np
 
 from simulate import cutting, refinement
 from simulate.boundary import BoundaryConditions, resolve
-from simulate.index_ranges import union
+from simulate.index_ranges import distinct_rows, union
 from simulate.model import Model
 from simulate.pieces import find_pieces, hold_report
 from simulate.settings import SolverSettings
@@ -191,8 +191,8 @@ class CuttingStepper:
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
         cut = cutting.cut_model(model, cloning)
         t_clone = time.perf_counter()
-        cut_faces = np.unique(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)]),
-                              axis=0).astype(np.int64)
+        cut_faces = distinct_rows(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)])
+                                  .astype(np.int64))
         # a cut alone keeps the elements, so the outer surface the loads act on (its walls are not part of it)
         boundary = resolve(cut.mesh, self.conditions, cut.lumped_mass(),
                            surface=sim.boundary.surface if refined is None else None)
@@ -211,7 +211,7 @@ class CuttingStepper:
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
         # the next sweep's shared faces belong to the update: from the old ones where only clones changed them
         self._faces = cutting.shared_faces(cut.mesh.hexes) if refined is not None else \
-            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes, parent[cloning.n_old:])
+            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes, parent[cloning.n_old:], cut.mesh.n_nodes)
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces

@@ -30,7 +30,7 @@ from scipy.sparse import csgraph
 
 from simulate import hex8
 from simulate.boundary import HEX_FACES
-from simulate.index_ranges import any_flagged, concatenated_ranges, distinct, sorted_rows, unique_rows
+from simulate.index_ranges import any_flagged, concatenated_ranges, distinct, distinct_rows, sorted_rows, unique_rows
 from simulate.model import Constraints, HexMesh, Model
 
 
@@ -65,13 +65,15 @@ def shared_faces(hexes: np.ndarray) -> FacePairs:
     return FacePairs(np.stack([ea, eb], axis=1), corners, nodes, starts[lengths > 2])
 
 
-def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarray) -> FacePairs:
+def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarray,
+                           n_nodes: int | None = None) -> FacePairs:
     """:func:`shared_faces` of the cut mesh ``hexes`` from ``faces``, the uncut one's (same elements, nodes cloned):
     a cut only separates, so the shared faces are those of before whose two elements still name the same four
     nodes, in the order a fresh :func:`shared_faces` gives (their quads sorted anew: clone numbering downstream
     follows it, and a resumed run starts from a fresh one).
 
-    ``cloned``: the nodes the cut cloned (Cloning.node_parent past the old nodes). Only faces with one of them can
+    ``cloned``: the nodes the cut cloned (Cloning.node_parent past the old nodes); ``n_nodes``: the cut mesh's node
+    count, where the caller has it (else read off the faces, a pass over them). Only faces with one of them can
     have changed; the others keep their place, and the changed ones that stay shared are merged in by binary
     search: the work follows the cut (at 1M elements 0.3-0.6 s against 1.2-1.6 s for re-sorting every face,
     benchmarks/RESULTS.md, "The cut update's host parts follow the cut")."""
@@ -79,32 +81,57 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarr
     if faces.overshared.size:
         return shared_faces(hexes)  # a broken mesh: report it as a fresh search would
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
-    is_cloned = np.zeros(int(max(faces.nodes.max(initial=-1), np.max(cloned, initial=-1))) + 1, bool)
+    if n_nodes is None:
+        n_nodes = int(max(faces.nodes.max(initial=-1), np.max(cloned, initial=-1))) + 1
+    is_cloned = np.zeros(int(n_nodes), bool)
     is_cloned[np.asarray(cloned, np.int64)] = True
     touched = np.flatnonzero(any_flagged(is_cloned, faces.nodes))
     qa = hexes[ea[touched, None], faces.corners[touched, :, 0]]
     qb = hexes[eb[touched, None], faces.corners[touched, :, 1]]
     shared = np.all(qa == qb, axis=1)
     moved = shared & np.any(qa != faces.nodes[touched], axis=1)  # still shared, with a clone's id: re-sorted
-    leaves = np.zeros(faces.nodes.shape[0], bool)
-    leaves[touched[~shared | moved]] = True
-    stay = np.flatnonzero(~leaves)  # in sorted order already: their quads did not change
+    # the faces that leave their place (cut apart, or moved by a clone's id), ascending as ``touched``; the others
+    # stay in sorted order (their quads did not change). The staying face of stay-index q is face q + (how many
+    # leave before it): ``_staying`` finds it without listing every staying face
+    left = touched[~shared | moved]
+    before_stay = left - np.arange(left.size)  # the stay-index of the face after each one that leaves
+    n_stay = faces.nodes.shape[0] - left.size
     m_faces, m_quads = touched[moved], qa[moved]
     m_sorted = np.sort(m_quads, axis=1)
     by_quad = np.lexsort(m_sorted.T[::-1])
     m_faces, m_quads, m_sorted = m_faces[by_quad], m_quads[by_quad], m_sorted[by_quad]
     # where each moved face goes among the staying ones: the first staying face whose sorted quad is not smaller
-    lo, hi = np.zeros(m_faces.size, np.int64), np.full(m_faces.size, stay.size, np.int64)
+    lo, hi = np.zeros(m_faces.size, np.int64), np.full(m_faces.size, n_stay, np.int64)
     while np.any(lo < hi):
         mid = (lo + hi) // 2
-        probe = np.sort(faces.nodes[stay[np.minimum(mid, stay.size - 1)]], axis=1)
+        probe = np.sort(faces.nodes[_staying(np.minimum(mid, n_stay - 1), before_stay)], axis=1)
         smaller = _rows_less(probe, m_sorted) & (lo < hi)
         lo, hi = np.where(smaller, mid + 1, lo), np.where(smaller | (lo >= hi), hi, mid)
-    k = np.insert(stay, lo, m_faces)  # lo ascending: the i-th moved face lands at lo[i] + i
-    # rows taken with np.take, not fancy indexing (the three arrays at 1M elements: 15 ms against 69 ms)
-    nodes = np.take(faces.nodes, k, axis=0)
-    nodes[lo + np.arange(lo.size)] = m_quads  # in element a's face order, as a fresh search has them
-    return FacePairs(np.take(faces.elements, k, axis=0), np.take(faces.corners, k, axis=0), nodes, faces.overshared)
+    # the staying faces are runs of the arrays before, between the faces that leave and the places the moved ones
+    # go: copied run by run (a few thousand slices), not gathered row by row over every face (at 1M elements
+    # the three arrays are 170 MB: the gather was 79 ms of a cut's update on the H100 machine)
+    at = _staying(lo, before_stay)  # n_stay: the end
+    m_faces_rows = (np.take(faces.elements, m_faces, axis=0), np.take(faces.corners, m_faces, axis=0), m_quads)
+    pieces = ([], [], [])
+    start = 0
+    for point, kind, i in sorted([(int(x), 0, i) for i, x in enumerate(at)] + [(int(x), 1, -1) for x in left]):
+        for piece, array in zip(pieces, (faces.elements, faces.corners, faces.nodes), strict=True):
+            piece.append(array[start:point])
+        if kind == 0:  # a moved face lands before the staying face ``point`` (at its quad's place)
+            for piece, rows in zip(pieces, m_faces_rows, strict=True):
+                piece.append(rows[i:i + 1])
+            start = point
+        else:  # the face ``point`` leaves
+            start = point + 1
+    for piece, array in zip(pieces, (faces.elements, faces.corners, faces.nodes), strict=True):
+        piece.append(array[start:])
+    elements, corners, nodes = (np.concatenate(piece, axis=0) for piece in pieces)
+    return FacePairs(elements, corners, nodes, faces.overshared)
+
+
+def _staying(q: np.ndarray, before_stay: np.ndarray) -> np.ndarray:
+    """The face index of the staying faces of stay-indices ``q`` (shared_faces_after_cut's ``before_stay``)."""
+    return q + np.searchsorted(before_stay, q, side="right")
 
 
 def _rows_less(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -197,7 +224,8 @@ def find_cut(mesh: HexMesh, triangles: np.ndarray, u: np.ndarray | None = None,
     # only the dual edges inside the sweep's bounds are tested against its triangles, one by one
     t_lo, t_hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
     bits = _side_bits(c, t_lo, t_hi)
-    idx = np.flatnonzero(_boxes_meet(bits, ea, eb) & (level[ea] == 0) & (level[eb] == 0))
+    idx = np.flatnonzero(_boxes_meet(bits, ea, eb))
+    idx = idx[(level[ea[idx]] == 0) & (level[eb[idx]] == 0)]  # level 0 both: read where the sweep's box is only
     cut[idx] = _segments_cross_triangles(c[ea[idx]], c[eb[idx]], tri)
     # a coarse element is crossed when the surface passes between its centre and one of its corners
     coarse = np.flatnonzero(level > 0)
@@ -277,9 +305,12 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     slot[e_loc, corner] = np.arange(e_loc.size)
     position = np.full(hexes.shape[0], -1, np.int64)
     position[elems] = np.arange(elems.size)
-    # the shared faces among those elements join their incidences at candidate nodes
+    # the shared faces among those elements join their incidences at candidate nodes (found by byte flags: two
+    # gathers of int64 positions over every face were most of this function at 1M elements)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
-    near = np.flatnonzero((position[ea] >= 0) & (position[eb] >= 0))
+    is_near = np.zeros(hexes.shape[0], bool)
+    is_near[elems] = True
+    near = np.flatnonzero(is_near[ea] & is_near[eb])
     a = slot[position[ea[near]][:, None], faces.corners[near, :, 0]]  # (F', 4), -1 at non-candidate nodes
     b = slot[position[eb[near]][:, None], faces.corners[near, :, 1]]
     kept = ~cut.cut[near]
@@ -294,7 +325,7 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     after = groups(kept)
     # distinct (node, before-group, after-group) triples; the first after-group of each (node, before-group)
     # keeps the node's id (a pre-existing edge or corner joint stays one node), the others become clones
-    triples = np.unique(np.stack([node_of, before, after], axis=1), axis=0)
+    triples = distinct_rows(np.stack([node_of, before, after], axis=1))
     first_of_pair = np.concatenate([[True], np.any(triples[1:, :2] != triples[:-1, :2], axis=1)])
     clone_rows = np.flatnonzero(~first_of_pair)
     new_id = triples[:, 0].copy()
@@ -302,7 +333,7 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     new_hexes = given.astype(np.int32)  # a copy, made once in the dtype it is returned in
     new_hexes[inc_elem, corner] = new_id[_row_lookup(triples, np.stack([node_of, before, after], axis=1))]
     node_parent = np.concatenate([np.arange(n_nodes), triples[clone_rows, 0]]).astype(np.int64)
-    pairs = np.unique(np.stack([node_of, before], axis=1), axis=0)
+    pairs = distinct_rows(np.stack([node_of, before], axis=1))
     where = np.searchsorted(cand, pairs[:, 0])
     n_before = np.bincount(where, minlength=cand.size)
     n_after = np.bincount(np.searchsorted(cand, triples[:, 0]), minlength=cand.size)

@@ -40,7 +40,7 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import any_flagged, distinct, union
+from simulate.index_ranges import any_flagged, column_max, distinct, union
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
@@ -263,8 +263,8 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
         return None
     # 1. the cells holding a touched element, split into their pieces anew
     cell_index = fine.origin // cell
-    dims = cell_index.max(axis=0) + 1
-    key = np.where(small, np.ravel_multi_index(cell_index.T, dims), -1)
+    dims = column_max(cell_index) + 1
+    key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
     region = small & np.isin(key, distinct(key[touched]))
     old_copies = distinct(old_copy[region])
     if not np.array_equal(np.isin(old_copy, old_copies), region):

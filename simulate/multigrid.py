@@ -32,7 +32,7 @@ import numpy as np
 from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
-from simulate.index_ranges import all_flagged, any_flagged, distinct, unique_rows
+from simulate.index_ranges import all_flagged, any_flagged, column_max, distinct, unique_rows
 from simulate.row_patched import whole
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
@@ -104,7 +104,7 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     small = fine.size < cell
     # the cell holding each small element; a large element is a cell of its own
     cell_index = np.where(small[:, None], fine.origin // cell, 0)
-    dims = cell_index.max(axis=0) + 1 if E else np.ones(3, np.int64)
+    dims = column_max(cell_index) + 1 if E else np.ones(3, np.int64)
     key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
     key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))
     copy = cell_pieces(fine.elements, key)

@@ -161,8 +161,10 @@ def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng
         fresh = ct.shared_faces(new.mesh.hexes)
         cloned = cloning.node_parent[cloning.n_old:]
         kept = ct.shared_faces_after_cut(cut.faces, new.mesh.hexes, cloned)  # those with a cloned node looked at
+        told = ct.shared_faces_after_cut(cut.faces, new.mesh.hexes, cloned, new.mesh.n_nodes)  # the node count given
         for field in ("elements", "corners", "nodes", "overshared"):
             assert np.array_equal(getattr(kept, field), getattr(fresh, field)), field
+            assert np.array_equal(getattr(told, field), getattr(fresh, field)), field
         assert (kept.elements.shape[0] < cut.faces.elements.shape[0]) == (cloning.n_clones > 0)  # a clone parts faces
         # the node incidence of the products, moved from the one before, is the one made anew (the same sums)
         moved = NodeIncidence.after_cut(incidence, new.mesh.hexes, cloning.node_parent)

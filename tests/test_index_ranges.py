@@ -5,7 +5,7 @@ import pytest
 
 from simulate import index_ranges
 from simulate.index_ranges import (
-    all_flagged, any_flagged, concatenated_ranges, distinct, replaced_row_offsets, union, unique_rows,
+    all_flagged, any_flagged, concatenated_ranges, distinct, distinct_rows, replaced_row_offsets, union, unique_rows,
 )
 
 
@@ -55,3 +55,11 @@ def test_distinct_and_union_are_numpys_unique_and_union1d(rng, dtype):
         got, want = union(a, b), np.union1d(a, b)
         assert got.dtype == want.dtype and np.array_equal(got, want)
     assert np.array_equal(distinct([3, 1, 3, 2]), [1, 2, 3]) and np.array_equal(union([2], [1, 2]), [1, 2])
+
+
+def test_distinct_rows_is_numpys_unique_of_rows(rng):
+    """distinct_rows (one lexsort) is np.unique(axis=0): the distinct rows in lexicographic order, negative
+    entries and no rows too."""
+    for a in (np.zeros((0, 2), np.int64), rng.integers(-5, 5, (400, 3)), rng.integers(0, 3, (50, 2))):
+        got, want = distinct_rows(a), np.unique(a, axis=0)
+        assert got.shape == want.shape and np.array_equal(got, want)
