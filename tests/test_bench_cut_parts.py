@@ -19,3 +19,27 @@ def test_the_records_hold_the_cut_the_parts_were_timed_on(tmp_path):
         assert rec["faces_cut"] == faces and rec["nodes_cloned"] > 0
         parts = ("find_ms", "clone_ms", "faces_ms", "incidence_ms", "resolve_ms", "hierarchy_ms")
         assert all(rec[k] > 0 for k in parts)
+
+
+def test_the_ab_comparison_checks_the_outputs_and_records_both_trees(tmp_path):
+    """benchmarks.cut_parts_ab against this tree itself (the same outputs), and against a copy whose clone search
+    gives another result: refused, exit 1, nothing recorded."""
+    from pathlib import Path
+
+    from benchmarks.cut_parts_ab import main as ab_main
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "r.jsonl"
+    assert ab_main(["--base", str(root), "--n", "6", "--faces", "16", "--repeats", "1", "--out", str(out)]) == 0
+    (rec,) = records.load_records(out)
+    assert rec["name"] == "cut_parts_ab" and rec["elements"] == 216 and rec["faces_cut"] == 16
+    assert all(rec[f"{p}_ms"] > 0 and rec[f"{p}_ms_base"] > 0 for p in ("find", "clone", "faces"))
+    broken = tmp_path / "broken" / "simulate"
+    broken.mkdir(parents=True)
+    source = (root / "simulate" / "cutting.py").read_text()
+    numbering = "new_id[clone_rows] = n_nodes + np.arange(clone_rows.size)"
+    assert numbering in source
+    (broken / "cutting.py").write_text(source.replace(numbering, numbering + "[::-1]"))  # clones numbered backwards
+    assert ab_main(["--base", str(broken.parent), "--n", "6", "--faces", "16", "--repeats", "1",
+                    "--out", str(tmp_path / "b.jsonl")]) == 1
+    assert not (tmp_path / "b.jsonl").exists()
