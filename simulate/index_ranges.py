@@ -117,6 +117,16 @@ def all_flagged(flags: np.ndarray, rows: np.ndarray) -> np.ndarray:
     return ~any_flagged(~np.asarray(flags, np.bool_), rows)
 
 
+def prepare_row_tests(n_ids: int) -> None:
+    """Compile the row tests now (or load them from numba's cache) where rows of ``n_ids`` ids will take them, so
+    that a run's first use does not pay for it: a cutting run's first cut at 1M elements spent ~0.4 s of its find
+    and clone on it (the H100 measure in benchmarks/RESULTS.md). Both id widths a cut's rows come in."""
+    if n_ids >= COMPILED_FROM:
+        test, flags = _compiled().any_in_rows, np.zeros(1, np.bool_)
+        for dtype in (np.int32, np.int64):
+            test(flags, np.zeros((1, 8), dtype))
+
+
 @functools.cache
 def _compiled():
     """The compiled row tests, made on first use: numba is imported only by the stages that test rows (the

@@ -63,3 +63,16 @@ def test_distinct_rows_is_numpys_unique_of_rows(rng):
     for a in (np.zeros((0, 2), np.int64), rng.integers(-5, 5, (400, 3)), rng.integers(0, 3, (50, 2))):
         got, want = distinct_rows(a), np.unique(a, axis=0)
         assert got.shape == want.shape and np.array_equal(got, want)
+
+
+def test_the_row_tests_are_prepared_only_for_rows_that_take_the_compiled_pass():
+    """prepare_row_tests compiles (or loads) the compiled row test only where rows of that many ids will use it:
+    a small run never imports numba for it; a large one pays at set-up, and the test then answers as NumPy."""
+    index_ranges._compiled.cache_clear()
+    index_ranges.prepare_row_tests(index_ranges.COMPILED_FROM - 1)
+    assert index_ranges._compiled.cache_info().currsize == 0
+    index_ranges.prepare_row_tests(index_ranges.COMPILED_FROM)
+    assert index_ranges._compiled.cache_info().currsize == 1
+    flags = np.array([False, True, False])
+    rows = np.array([[0, 2], [1, 0]], np.int32)
+    assert np.array_equal(index_ranges._compiled().any_in_rows(flags, rows), [False, True])
