@@ -8,8 +8,8 @@
 4. the constant-strain patch test on an octree mesh with hanging nodes, on cuda (float64);
 5. a cut's state grown, its cycle spliced and its node incidence moved on the device, entry for entry against NumPy
    and the ones made anew; the displaced element centres against NumPy;
-6. the smoothers' Lanczos estimate with its steps read on the device against the same steps synced to the host, and
-   a row splice laid out on the device against the host's (the same bits).
+6. the smoothers' Lanczos estimate with its steps read on the device against its NumPy twin, and a row splice laid
+   out on the device against the host's (the same bits).
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -246,40 +246,34 @@ def check_cycle_splice(device) -> float:
     return float(differ + np.sum(z1.numpy() != z2.numpy()))
 
 
-def check_lanczos_on_device(device) -> float:
-    """The smoothers' Lanczos estimate with its step lengths read on the device (preconditioner.lanczos_estimate)
-    against the same CG steps with every inner product read back to the host between them (spectrum.
-    cg_lanczos_coefficients): the count of estimates that differ, over float64 and float32, point and block
-    Jacobi (0: the same bits)."""
+def check_lanczos_on_device(device, scalar) -> float:
+    """The smoothers' Lanczos estimate on the device, its steps' ratios read there (preconditioner.lanczos_estimate)
+    against its NumPy twin from the same start (spectrum.host_lanczos_estimate, the same CG loop): the largest
+    relative difference over point and block Jacobi."""
     from scipy import sparse
 
-    from simulate.kernels.pcg import JacobiPreconditioner, scaled_add
+    from simulate.kernels.pcg import JacobiPreconditioner
     from simulate.preconditioner import BlockJacobi, SparseOperator, lanczos_estimate
-    from simulate.spectrum import cg_lanczos_coefficients, ritz_top
+    from simulate.spectrum import host_lanczos_estimate
 
     rng = np.random.default_rng(11)
     n = 700
     M = sparse.random(3 * n, 3 * n, density=0.004, random_state=4)
     A = (M @ M.T + sparse.eye(3 * n) * 3.0).tocsr()
     d = 1.0 / A.diagonal()
-    scratch = wp.zeros(1, dtype=wp.float64, device=device)
-
-    def dot(a, b):  # read back to the host after every inner product, as the steps were
-        inner_product(a, b, scratch, 0)
-        return float(scratch.numpy()[0])
-
-    differ = 0
-    for np_dtype, scalar in ((np.float64, wp.float64), (np.float32, wp.float32)):
-        vec3 = wp.types.vector(3, scalar)
-        operator = SparseOperator(A, np_dtype, device)
-        for diagonal in (JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device)),
-                         BlockJacobi(A, np_dtype, device)):
-            start = rng.standard_normal(3 * n)
-            r = wp.array(start.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device)
-            synced = ritz_top(*cg_lanczos_coefficients(r, operator.apply, diagonal.apply, dot, scaled_add,
-                                                       wp.zeros_like, 20))
-            differ += int(lanczos_estimate(operator, diagonal, n, vec3, device, start=start) != synced)
-    return float(differ)
+    np_dtype = np.float64 if scalar == wp.float64 else np.float32
+    vec3 = wp.types.vector(3, scalar)
+    operator, blocks = SparseOperator(A, np_dtype, device), BlockJacobi(A, np_dtype, device)
+    point = JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device))
+    B = blocks.inverse_np
+    worst = 0.0
+    for diagonal, host_inverse in ((point, lambda r: d * r),
+                                   (blocks, lambda r: np.einsum("nij,nj->ni", B, r.reshape(-1, 3)).reshape(-1))):
+        start = rng.standard_normal(3 * n)
+        on_device = lanczos_estimate(operator, diagonal, n, vec3, device, start=start)
+        host = host_lanczos_estimate(A, host_inverse, start)
+        worst = max(worst, abs(on_device - host) / abs(host))
+    return worst
 
 
 def check_splice_layout(device, rng) -> float:
@@ -323,7 +317,8 @@ def main() -> int:
         "cycle spliced at a cut (entries differ)": (lambda: check_cycle_splice(device), 0.0),
         "displaced centres on the device (differ)": (lambda: check_centres(device, rng), 0.0),
         "node incidence moved at a cut (differ)": (lambda: check_incidence_after_cut(device), 0.0),
-        "Lanczos read on the device (estimates differ)": (lambda: check_lanczos_on_device(device), 0.0),
+        "Lanczos on the device vs NumPy (fp64)": (lambda: check_lanczos_on_device(device, wp.float64), 1e-10),
+        "Lanczos on the device vs NumPy (fp32)": (lambda: check_lanczos_on_device(device, wp.float32), 1e-4),
         "row splice laid out on the device (differ)": (lambda: check_splice_layout(device, rng), 0.0),
     }
     ok = True

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simulate import cutting, index_ranges, refinement
+from simulate import cutting, refinement
 from simulate.boundary import BoundaryConditions, resolve
-from simulate.index_ranges import distinct_rows, union
+from simulate.index_ranges import distinct_rows, prepare_row_tests, union
 from simulate.model import Model
 from simulate.pieces import find_pieces, hold_report
 from simulate.settings import SolverSettings
@@ -133,7 +133,7 @@ class CuttingStepper:
                  simulation: Simulation | None = None, origin: np.ndarray | None = None, patch: bool = True,
                  refine: bool = True, cut_faces: np.ndarray | None = None):
         self.model = model
-        index_ranges.prepare_row_tests(model.mesh.hexes.size)  # at set-up, not inside the first cut
+        prepare_row_tests(model.mesh.hexes.size)  # at set-up, not inside the first cut
         self.patch = patch
         self.refine = refine
         self.conditions = conditions

@@ -303,16 +303,15 @@ def clone_nodes(hexes: np.ndarray, n_nodes: int, cut: CutFaces) -> Cloning:
     node_of = hexes[inc_elem, corner].astype(np.int64)
     slot = np.full((elems.size, 8), -1, np.int64)
     slot[e_loc, corner] = np.arange(e_loc.size)
-    position = np.full(hexes.shape[0], -1, np.int64)
-    position[elems] = np.arange(elems.size)
     # the shared faces among those elements join their incidences at candidate nodes (found by byte flags: two
     # gathers of int64 positions over every face were most of this function at 1M elements)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     is_near = np.zeros(hexes.shape[0], bool)
     is_near[elems] = True
     near = np.flatnonzero(is_near[ea] & is_near[eb])
-    a = slot[position[ea[near]][:, None], faces.corners[near, :, 0]]  # (F', 4), -1 at non-candidate nodes
-    b = slot[position[eb[near]][:, None], faces.corners[near, :, 1]]
+    # (F', 4), -1 at non-candidate nodes; an element's row in ``slot`` is its place among ``elems`` (ascending)
+    a = slot[np.searchsorted(elems, ea[near])[:, None], faces.corners[near, :, 0]]
+    b = slot[np.searchsorted(elems, eb[near])[:, None], faces.corners[near, :, 1]]
     kept = ~cut.cut[near]
 
     def groups(select: np.ndarray) -> np.ndarray:

@@ -40,11 +40,11 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import any_flagged, column_max, distinct, union
+from simulate.index_ranges import any_flagged, distinct, union
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
-                                assembled_operator, cell_pieces, corner_groups,
+                                assembled_operator, cell_keys, cell_pieces, corner_groups,
                                 _identity_rows, fine_galerkin, galerkin_levels,
                                 point_inverse_diagonal)
 
@@ -262,9 +262,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     if not small[touched].all() or cell <= 0:
         return None
     # 1. the cells holding a touched element, split into their pieces anew
-    cell_index = fine.origin // cell
-    dims = column_max(cell_index) + 1
-    key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
+    key = cell_keys(fine.origin, cell, small)
     region = small & np.isin(key, distinct(key[touched]))
     old_copies = distinct(old_copy[region])
     if not np.array_equal(np.isin(old_copy, old_copies), region):

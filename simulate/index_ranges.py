@@ -77,7 +77,6 @@ def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return order[new], inverse
 
 
-
 def distinct_rows(a: np.ndarray) -> np.ndarray:
     """``np.unique(a, axis=0)`` of a 2-D integer array, by one lexsort (:func:`unique_rows`): the cut's clone
     triples at 1M elements, 10 ms by np.unique's sort of row records."""

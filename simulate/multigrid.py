@@ -98,22 +98,28 @@ def _trilinear(points: np.ndarray, origin: np.ndarray, size: np.ndarray) -> np.n
 CORNERS = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=np.int64)
 
 
+def cell_keys(origin: np.ndarray, cell: int, small: np.ndarray) -> np.ndarray:
+    """(E,) int64: one key per lattice cell of edge ``cell`` (lattice units) for each ``small`` element (its lowest
+    corner ``origin`` in it), -1 for the others. The cell's index is read column by column (index_ranges.
+    column_max), not by ravel_multi_index and a strided max (1M elements: 20 ms of it)."""
+    index = np.where(np.asarray(small)[:, None], origin // cell, 0)
+    dims = column_max(index) + 1 if index.shape[0] else np.ones(3, np.int64)
+    return np.where(small, (index[:, 0] * dims[1] + index[:, 1]) * dims[2] + index[:, 2], -1)
+
+
 def coarsen(fine: Lattice, cell: int) -> Coarsening:
     """Aggregate ``fine`` into cells of edge ``cell`` (lattice units), one copy per connected piece."""
     E = fine.elements.shape[0]
     small = fine.size < cell
-    # the cell holding each small element; a large element is a cell of its own
-    cell_index = np.where(small[:, None], fine.origin // cell, 0)
-    dims = column_max(cell_index) + 1 if E else np.ones(3, np.int64)
-    key = np.where(small, (cell_index[:, 0] * dims[1] + cell_index[:, 1]) * dims[2] + cell_index[:, 2], -1)
-    key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))
+    key = cell_keys(fine.origin, cell, small)
+    key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))  # a large element is a cell of its own
     copy = cell_pieces(fine.elements, key)
     node_of = fine.elements.reshape(-1)
     elem_of = np.repeat(np.arange(E), 8)
     n_copies = int(copy.max(initial=-1)) + 1
     first = np.full(n_copies, E, np.int64)
     np.minimum.at(first, copy, np.arange(E))
-    copy_origin = np.where(small[first, None], cell_index[first] * cell, fine.origin[first])
+    copy_origin = np.where(small[first, None], fine.origin[first] // cell * cell, fine.origin[first])
     copy_size = np.where(small[first], cell, fine.size[first])
 
     # (fine node, copy) incidences and the node's weights on that copy's corners

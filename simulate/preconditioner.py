@@ -24,12 +24,14 @@ from scipy import sparse
 
 from simulate.index_ranges import union
 from simulate.kernels import multigrid as mgk
-from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add, scaled_add_logged
+from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add_logged
 from simulate.kernels.sparse_rows import spliced_matrix
 from simulate.multigrid import Hierarchy
 from simulate.operator import identity_rotations
 from simulate.row_patched import take_rows, whole
-from simulate.spectrum import LANCZOS_STEPS, coefficients_from_products, host_lanczos_estimate, ritz_top
+from simulate.spectrum import (
+    LANCZOS_STEPS, cg_products, coefficients_from_products, host_lanczos_estimate, ritz_top,
+)
 
 __all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
            "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
@@ -189,30 +191,9 @@ def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, su
     else:
         x0 = np.random.default_rng(seed).standard_normal((n, 3))
     r = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
-    return ritz_top(*coefficients_from_products(*_cg_products(r, operator.apply, diagonal.apply, steps)))
-
-
-def _cg_products(r: wp.array, apply_a, apply_inverse, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rz (steps + 1,), pq (steps,)): the inner products of ``steps`` preconditioned CG steps from x = 0 (``r`` is
-    overwritten), the steps of simulate.spectrum.cg_lanczos_coefficients with their ratios read on the device:
-    one read back at the end, not two per step (on an H200 the syncs were most of the coarse levels' 139 ms in
-    a 1M-element cut's update). Steps past a breakdown run on and are dropped (coefficients_from_products)."""
-    # log[0] = 1, the unit coefficient; then r.z before step j at 1 + 2j, its p.Ap at 2 + 2j
-    log = wp.full(2 * steps + 2, 1.0, dtype=wp.float64, device=r.device)
-    z, p, q = wp.zeros_like(r), wp.zeros_like(r), wp.zeros_like(r)
-    apply_inverse(r, z)
-    scaled_add(z, p, 1.0, 0.0)
-    inner_product(r, z, log, 1)
-    for j in range(steps):
-        rz, pq, rz_new = 1 + 2 * j, 2 + 2 * j, 3 + 2 * j
-        apply_a(p, q)
-        inner_product(p, q, log, pq)
-        scaled_add_logged(q, r, log, (rz, pq, -1.0), (0, 0))  # r -= (rz / pq) q
-        apply_inverse(r, z)
-        inner_product(r, z, log, rz_new)
-        scaled_add_logged(z, p, log, (0, 0, 1.0), (rz_new, rz))  # p = z + (rz_new / rz) p
-    values = log.numpy()
-    return values[1::2], values[2::2][:steps]
+    log = wp.full(2 * steps + 2, 1.0, dtype=wp.float64, device=device)
+    cg_products(r, operator.apply, diagonal.apply, inner_product, scaled_add_logged, wp.zeros_like, log, steps)
+    return ritz_top(*coefficients_from_products(log.numpy(), steps))  # the one read-back
 
 
 class ChebyshevSmoother:

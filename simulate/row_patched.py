@@ -108,18 +108,15 @@ class RowPatched:
         lengths[in_base] = _row_lengths(base, rows[in_base])
         indptr = np.zeros(rows.size + 1, np.int64)
         np.cumsum(lengths, out=indptr[1:])
-        parts = ((in_patch, patch, pos), (in_base, base, rows))
-        for chosen, source, source_rows in parts:
-            if chosen.all():  # every row from this one (as most reads are): its entries in order, no scatter
-                src = concatenated_ranges(source.indptr[source_rows], lengths)
-                return sparse.csr_matrix((source.data[src].astype(self.dtype, copy=False), source.indices[src],
-                                          indptr), shape=(rows.size, self.shape[1]))
         indices = np.empty(indptr[-1], np.int64)
         data = np.empty(indptr[-1], self.dtype)
-        for chosen, source, source_rows in parts:
+        for chosen, source, source_rows in ((in_patch, patch, pos), (in_base, base, rows)):
             at = np.flatnonzero(chosen)
-            out = concatenated_ranges(indptr[at], lengths[at])
             src = concatenated_ranges(source.indptr[source_rows[at]], lengths[at])
+            if at.size == rows.size:  # every row from this one (as most reads are): its entries in order
+                indices, data = source.indices[src], source.data[src].astype(self.dtype, copy=False)
+                break
+            out = concatenated_ranges(indptr[at], lengths[at])
             indices[out] = source.indices[src]
             data[out] = source.data[src]
         return sparse.csr_matrix((data, indices, indptr), shape=(rows.size, self.shape[1]))

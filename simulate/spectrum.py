@@ -1,7 +1,8 @@
 """The top of a preconditioned operator's spectrum, lambda_max(D^-1 A), from below: the top Ritz value of a few
 preconditioned CG steps (Lanczos; Saad, Iterative Methods for Sparse Linear Systems, 6.7.3), what the Chebyshev
-smoothers need (simulate.preconditioner). The CG loop is written once over vector operations, so the device
-estimate (simulate.preconditioner.lanczos_estimate, Warp arrays) and this module's host twin run the same steps.
+smoothers need (simulate.preconditioner). The CG loop (:func:`cg_products`) is written once over vector
+operations, so the device estimate (simulate.preconditioner.lanczos_estimate, Warp arrays) and this module's host
+twin run the same steps.
 """
 
 from __future__ import annotations
@@ -31,46 +32,41 @@ def ritz_top(alphas, betas) -> float:
     return float(np.linalg.eigvalsh(T)[-1])
 
 
-def cg_lanczos_coefficients(r, apply_a, apply_inverse, dot, axpby, zeros_like, steps: int) -> tuple[list, list]:
-    """(alphas, betas) of ``steps`` preconditioned CG steps for A x = r from x = 0 (``r`` is overwritten), on
-    either kind of vector: ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``dot(a, b)`` -> float,
-    ``axpby(x, y, a, b)``: y = a x + b y. Stops early where the Krylov space is exhausted (its Ritz values are
-    then exact) or the operator is not positive along a direction."""
+def cg_products(r, apply_a, apply_inverse, inner, scaled_add_logged, zeros_like, log, steps: int) -> None:
+    """``steps`` preconditioned CG steps for A x = r from x = 0 (``r`` is overwritten), on either kind of vector,
+    their inner products written into ``log`` (2 steps + 2 float64, log[0] = 1 on entry): r.z before step j at
+    1 + 2j, its p.Ap at 2 + 2j. ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``inner(a, b, log,
+    slot)``: log[slot] = a.b; ``scaled_add_logged(x, y, log, (i, j, sign), (k, l))``: y = sign log[i] / log[j] x
+    + log[k] / log[l] y. Each step takes its ratios from ``log`` where they were written, so on a device nothing
+    comes back to the host until the end (on an H200 the two read-backs per step were most of the coarse levels'
+    139 ms in a 1M-element cut's update). Steps past a breakdown run on: :func:`coefficients_from_products`
+    drops them."""
     z, p, q = zeros_like(r), zeros_like(r), zeros_like(r)
     apply_inverse(r, z)
-    axpby(z, p, 1.0, 0.0)
-    rz = rz0 = dot(r, z)
-    alphas, betas = [], []
-    for _ in range(steps):
-        if not rz > 1e-28 * rz0:
-            break
+    scaled_add_logged(z, p, log, (0, 0, 1.0), (0, 0))  # p = z (p is zero)
+    inner(r, z, log, 1)
+    for j in range(steps):
+        rz, pq, rz_new = 1 + 2 * j, 2 + 2 * j, 3 + 2 * j
         apply_a(p, q)
-        pq = dot(p, q)
-        if not pq > 0.0:
-            break
-        alpha = rz / pq
-        axpby(q, r, -alpha, 1.0)
+        inner(p, q, log, pq)
+        scaled_add_logged(q, r, log, (rz, pq, -1.0), (0, 0))  # r -= (rz / pq) q
         apply_inverse(r, z)
-        rz_new = dot(r, z)
-        alphas.append(alpha)
-        betas.append(rz_new / rz)
-        axpby(z, p, 1.0, rz_new / rz)
-        rz = rz_new
-    return alphas, betas
+        inner(r, z, log, rz_new)
+        scaled_add_logged(z, p, log, (0, 0, 1.0), (rz_new, rz))  # p = z + (rz_new / rz) p
 
 
-def coefficients_from_products(rz: np.ndarray, pq: np.ndarray) -> tuple[list, list]:
-    """(alphas, betas) of :func:`cg_lanczos_coefficients` from its inner products, recorded as the steps ran:
-    ``rz`` (k + 1,) r.z before each step and after the last, ``pq`` (k,) p.Ap of each. The same early stops
-    (the Krylov space exhausted, the operator not positive along a direction) and the same float64 ratios."""
-    rz0 = float(rz[0])
+def coefficients_from_products(log: np.ndarray, steps: int) -> tuple[list, list]:
+    """(alphas, betas) of the CG steps :func:`cg_products` logged (``log`` as it wrote it): alpha_j = r.z / p.Ap,
+    beta_j = r.z after / r.z before. Stops where the Krylov space is exhausted (its Ritz values are then exact) or
+    the operator is not positive along a direction."""
+    log = np.asarray(log, np.float64)
+    rz, pq = log[1::2], log[2::2][:steps]
     alphas, betas = [], []
     for j in range(len(pq)):
-        r_z, p_q = float(rz[j]), float(pq[j])
-        if not r_z > 1e-28 * rz0 or not p_q > 0.0:
+        if not rz[j] > 1e-28 * rz[0] or not pq[j] > 0.0:
             break
-        alphas.append(r_z / p_q)
-        betas.append(float(rz[j + 1]) / r_z)
+        alphas.append(float(rz[j] / pq[j]))
+        betas.append(float(rz[j + 1] / rz[j]))
     return alphas, betas
 
 
@@ -78,9 +74,12 @@ def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, 
     """simulate.preconditioner.lanczos_estimate on the host (its NumPy twin): A a sparse matrix,
     ``apply_inverse(r)`` -> D^-1 r on flat vectors, from ``start`` (flat, not changed)."""
 
-    def axpby(x, y, a, b):
-        y *= b
-        y += a * x
+    def inner(a, b, log, slot):
+        log[slot] = float(a @ b)
+
+    def scaled_add_logged(x, y, log, alpha, beta):
+        y *= log[beta[0]] / log[beta[1]]
+        y += alpha[2] * (log[alpha[0]] / log[alpha[1]]) * x
 
     def apply_a(x, out):
         out[:] = A @ x
@@ -88,6 +87,8 @@ def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, 
     def apply_d(r, z):
         z[:] = apply_inverse(r)
 
-    alphas, betas = cg_lanczos_coefficients(np.array(start, np.float64), apply_a, apply_d,
-                                            lambda a, b: float(a @ b), axpby, np.zeros_like, steps)
-    return ritz_top(alphas, betas)
+    log = np.ones(2 * steps + 2)
+    with np.errstate(all="ignore"):  # the steps past a breakdown, dropped below
+        cg_products(np.array(start, np.float64), apply_a, apply_d, inner, scaled_add_logged, np.zeros_like, log,
+                    steps)
+    return ritz_top(*coefficients_from_products(log, steps))
