@@ -109,7 +109,7 @@ def shared_faces_after_cut(faces: FacePairs, hexes: np.ndarray, cloned: np.ndarr
         lo, hi = np.where(smaller, mid + 1, lo), np.where(smaller | (lo >= hi), hi, mid)
     # the staying faces are runs of the arrays before, between the faces that leave and the places the moved ones
     # go: copied run by run (a few thousand slices), not gathered row by row over every face (at 1M elements
-    # the three arrays are 170 MB: the gather was 79 ms of a cut's update on the H100 machine)
+    # the three arrays are 170 MB: its three row gathers were 79 ms of a cut's update on an H200 host)
     at = _staying(lo, before_stay)  # n_stay: the end
     m_faces_rows = (np.take(faces.elements, m_faces, axis=0), np.take(faces.corners, m_faces, axis=0), m_quads)
     pieces = ([], [], [])
