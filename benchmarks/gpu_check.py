@@ -276,6 +276,32 @@ def check_lanczos_on_device(device, scalar) -> float:
     return worst
 
 
+def check_lanczos_replayed(device) -> float:
+    """The Lanczos estimate with its steps replayed from one captured step (preconditioner.replayed_steps) against
+    the same steps launched one by one: the count of estimates (fp64 and fp32, point and block Jacobi, 20 and 40
+    steps) whose bits differ."""
+    from scipy import sparse
+
+    from simulate.kernels.pcg import JacobiPreconditioner
+    from simulate.preconditioner import BlockJacobi, SparseOperator, lanczos_estimate
+
+    n = 900
+    M = sparse.random(3 * n, 3 * n, density=0.003, random_state=8)
+    A = (M @ M.T + sparse.eye(3 * n) * 2.0).tocsr()
+    d = 1.0 / A.diagonal()
+    differ = 0
+    for scalar, np_dtype in ((wp.float64, np.float64), (wp.float32, np.float32)):
+        vec3 = wp.types.vector(3, scalar)
+        operator, blocks = SparseOperator(A, np_dtype, device), BlockJacobi(A, np_dtype, device)
+        point = JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device))
+        for diagonal in (point, blocks):
+            for steps in (20, 40):
+                one_by_one = lanczos_estimate(operator, diagonal, n, vec3, device, seed=4, steps=steps, replay=False)
+                replayed = lanczos_estimate(operator, diagonal, n, vec3, device, seed=4, steps=steps)
+                differ += int(one_by_one != replayed)
+    return float(differ)
+
+
 def check_splice_layout(device, rng) -> float:
     """A row splice laid out on the device (kernels.sparse_rows.spliced_matrix: sources and offsets by a prefix
     sum) against the host's splice of the same rows (row_patched.spliced_rows): the count of differing entries."""
@@ -320,6 +346,7 @@ def main() -> int:
         "Lanczos on the device vs NumPy (fp64)": (lambda: check_lanczos_on_device(device, wp.float64), 1e-10),
         "Lanczos on the device vs NumPy (fp32)": (lambda: check_lanczos_on_device(device, wp.float32), 1e-4),
         "row splice laid out on the device (differ)": (lambda: check_splice_layout(device, rng), 0.0),
+        "Lanczos steps replayed as a graph (differ)": (lambda: check_lanczos_replayed(device), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():

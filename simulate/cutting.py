@@ -395,8 +395,15 @@ def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:
     model so from its checkpoint."""
     mesh = model.mesh
     origin = np.asarray(origin, np.int64)
-    new_mesh = dataclasses.replace(mesh, nodes=mesh.nodes[origin], hexes=np.asarray(hexes, np.int32),
-                                   node_grid_index=mesh.node_grid_index[origin])
+    n = mesh.n_nodes
+    if origin.size >= n and np.array_equal(origin[:n], np.arange(n)):  # a cut's: the old nodes, then the copies
+        def copied(x):  # the kept rows in one block, the copies gathered (a gather over every node: 20-40 ms at 1M)
+            return np.concatenate([x, x[origin[n:]]])
+    else:
+        def copied(x):
+            return x[origin]
+    new_mesh = dataclasses.replace(mesh, nodes=copied(mesh.nodes), hexes=np.asarray(hexes, np.int32),
+                                   node_grid_index=copied(mesh.node_grid_index))
     return dataclasses.replace(model, mesh=new_mesh, constraints=constraints_of_copies(model.constraints, origin))
 
 

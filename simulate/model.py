@@ -25,6 +25,7 @@ Elements of several sizes share one reference shape, so the per-(material, level
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import h5py
@@ -65,10 +66,13 @@ class HexMesh:
     def n_elements(self) -> int:
         return int(self.hexes.shape[0])
 
-    @property
+    @cached_property
     def scale(self) -> np.ndarray:
-        """(E,) float64 size factor of each element relative to the reference hex."""
-        return np.ldexp(1.0, self.level.astype(np.int64))
+        """(E,) float64 size factor of each element relative to the reference hex (made once per mesh, read-only:
+        a cut's update asked for it three times, 10 ms each at 1M elements)."""
+        scale = np.ldexp(1.0, self.level.astype(np.int64))
+        scale.setflags(write=False)
+        return scale
 
 
 

@@ -24,16 +24,19 @@ from scipy import sparse
 
 from simulate.index_ranges import union
 from simulate.kernels import multigrid as mgk
-from simulate.kernels.pcg import JacobiPreconditioner, diagonal_scale, inner_product, scaled_add_logged
+from simulate.kernels.pcg import (
+    JacobiPreconditioner, diagonal_scale, inner_product, record_products, scaled_add_logged,
+)
 from simulate.kernels.sparse_rows import spliced_matrix
 from simulate.multigrid import Hierarchy
 from simulate.operator import identity_rotations
 from simulate.row_patched import take_rows, whole
 from simulate.spectrum import (
-    LANCZOS_STEPS, cg_products, coefficients_from_products, host_lanczos_estimate, ritz_top,
+    LANCZOS_STEPS, LOG_HEAD, cg_products, coefficients_from_products, host_lanczos_estimate, log_size, ritz_top,
+    run_steps,
 )
 
-__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate",
+__all__ = ["JacobiPreconditioner", "MultigridPreconditioner", "lanczos_estimate", "replayed_steps",
            "run_as_graph", "ChebyshevSmoother", "BlockDiagonalPreconditioner", "BlockJacobi", "SparseOperator"]
 
 #: Chebyshev interval [LOWER * lmax, UPPER * lmax] on the estimated largest eigenvalue of D^-1 A
@@ -173,12 +176,14 @@ def bsr_from_dense(M: np.ndarray, dtype, device) -> wps.BsrMatrix:
 
 
 def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, support: np.ndarray | None = None,
-                     steps: int = LANCZOS_STEPS, start: np.ndarray | None = None) -> float:
+                     steps: int = LANCZOS_STEPS, start: np.ndarray | None = None, replay: bool = True) -> float:
     """Largest eigenvalue of D^-1 A (``diagonal.apply``: D^-1, ``operator.apply``: A) from below, as the top Ritz
     value of ``steps`` CG steps from a seeded random vector on the device (drawn on ``support`` alone, an (N,)
     node mask, where given, zero elsewhere; ``start``: that vector, where the caller draws it). A cut changes the
     operator near the crack only: started there, the steps find the modes it adds (a lamella's) before anything
-    else."""
+    else. ``replay``: on CUDA, one step captured and replayed for the others (:func:`replayed_steps`; the same
+    launches, so the same bits)."""
+    device = wp.get_device(device)
     np_dtype = np.float32 if vec3._wp_scalar_type_ == wp.float32 else np.float64
     if start is not None:
         x0 = np.array(start, np.float64).reshape(n, 3)
@@ -191,9 +196,33 @@ def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, su
     else:
         x0 = np.random.default_rng(seed).standard_normal((n, 3))
     r = wp.array(x0.astype(np_dtype), dtype=vec3, device=device)
-    log = wp.full(2 * steps + 2, 1.0, dtype=wp.float64, device=device)
-    cg_products(r, operator.apply, diagonal.apply, inner_product, scaled_add_logged, wp.zeros_like, log, steps)
+    log = wp.full(log_size(steps), 1.0, dtype=wp.float64, device=device)
+    recorded = wp.zeros(1, dtype=wp.int32, device=device)
+    cg_products(r, operator.apply, diagonal.apply, inner_product, scaled_add_logged,
+                lambda log: record_products(log, LOG_HEAD, recorded), wp.zeros_like, log, steps,
+                repeat=replayed_steps(device) if replay else run_steps)
     return ritz_top(*coefficients_from_products(log.numpy(), steps))  # the one read-back
+
+
+def replayed_steps(device):
+    """A ``repeat`` for simulate.spectrum.cg_products on ``device``: on CUDA (outside a capture) the first step
+    launched (it loads the modules, which a capture cannot), the second captured and its graph launched for it
+    and the rest; elsewhere step after step. A step's launches take the same arguments every step, and their
+    Python cost, not the GPU, set a Lanczos bound's time: ~1.4 ms a step, 145 ms for a 1M-element cut's five
+    bounds (profile_cut on an H200 host)."""
+    device = wp.get_device(device)
+
+    def repeat(step, steps: int) -> None:
+        if not device.is_cuda or device.is_capturing or steps < 3:
+            run_steps(step, steps)
+            return
+        step()
+        with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+            step()  # recorded, not run
+        for _ in range(steps - 1):
+            wp.capture_launch(capture.graph)
+
+    return repeat
 
 
 class ChebyshevSmoother:

@@ -32,35 +32,59 @@ def ritz_top(alphas, betas) -> float:
     return float(np.linalg.eigvalsh(T)[-1])
 
 
-def cg_products(r, apply_a, apply_inverse, inner, scaled_add_logged, zeros_like, log, steps: int) -> None:
+#: where a CG log's history starts: slots 0..3 are the step's own (1, r.z, p.Ap, r.z after)
+LOG_HEAD = 4
+
+
+def log_size(steps: int) -> int:
+    """The length of the log :func:`cg_products` writes for ``steps`` steps."""
+    return LOG_HEAD + 2 * steps + 1
+
+
+def run_steps(step, steps: int) -> None:
+    """How :func:`cg_products` repeats its step by default: ``steps`` calls, one after another."""
+    for _ in range(steps):
+        step()
+
+
+def cg_products(r, apply_a, apply_inverse, inner, scaled_add_logged, record, zeros_like, log, steps: int,
+                repeat=run_steps) -> None:
     """``steps`` preconditioned CG steps for A x = r from x = 0 (``r`` is overwritten), on either kind of vector,
-    their inner products written into ``log`` (2 steps + 2 float64, log[0] = 1 on entry): r.z before step j at
-    1 + 2j, its p.Ap at 2 + 2j. ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``inner(a, b, log,
-    slot)``: log[slot] = a.b; ``scaled_add_logged(x, y, log, (i, j, sign), (k, l))``: y = sign log[i] / log[j] x
-    + log[k] / log[l] y. Each step takes its ratios from ``log`` where they were written, so on a device nothing
-    comes back to the host until the end (on an H200 the two read-backs per step were most of the coarse levels'
-    139 ms in a 1M-element cut's update). Steps past a breakdown run on: :func:`coefficients_from_products`
-    drops them."""
+    their inner products written into ``log`` (:func:`log_size` float64, all 1 on entry). A step writes its
+    products at fixed places (log[1]: r.z before, log[2]: p.Ap, log[3]: r.z after) and ``record(log)`` appends
+    them to the history from :data:`LOG_HEAD` (r.z before step j at LOG_HEAD + 2j, its p.Ap after it) and
+    carries r.z on, so every step is the same calls with the same arguments: ``repeat(step, steps)`` may run it
+    as a replayed capture (simulate.preconditioner.lanczos_estimate on CUDA: a step's ~10 launches cost their
+    Python once, not 20 times).
+
+    ``apply_a(x, out)``, ``apply_inverse(r, z)`` (z = D^-1 r), ``inner(a, b, log, slot)``: log[slot] = a.b;
+    ``scaled_add_logged(x, y, log, (i, j, sign), (k, l))``: y = sign log[i] / log[j] x + log[k] / log[l] y.
+    Each step takes its ratios from ``log`` where they were written, so on a device nothing comes back to the
+    host until the end (on an H200 the two read-backs per step were most of the coarse levels' 139 ms in a
+    1M-element cut's update). Steps past a breakdown run on: :func:`coefficients_from_products` drops them."""
     z, p, q = zeros_like(r), zeros_like(r), zeros_like(r)
     apply_inverse(r, z)
     scaled_add_logged(z, p, log, (0, 0, 1.0), (0, 0))  # p = z (p is zero)
     inner(r, z, log, 1)
-    for j in range(steps):
-        rz, pq, rz_new = 1 + 2 * j, 2 + 2 * j, 3 + 2 * j
+
+    def step():
         apply_a(p, q)
-        inner(p, q, log, pq)
-        scaled_add_logged(q, r, log, (rz, pq, -1.0), (0, 0))  # r -= (rz / pq) q
+        inner(p, q, log, 2)
+        scaled_add_logged(q, r, log, (1, 2, -1.0), (0, 0))  # r -= (rz / pq) q
         apply_inverse(r, z)
-        inner(r, z, log, rz_new)
-        scaled_add_logged(z, p, log, (0, 0, 1.0), (rz_new, rz))  # p = z + (rz_new / rz) p
+        inner(r, z, log, 3)
+        scaled_add_logged(z, p, log, (0, 0, 1.0), (3, 1))  # p = z + (rz_new / rz) p
+        record(log)
+
+    repeat(step, steps)
 
 
 def coefficients_from_products(log: np.ndarray, steps: int) -> tuple[list, list]:
     """(alphas, betas) of the CG steps :func:`cg_products` logged (``log`` as it wrote it): alpha_j = r.z / p.Ap,
     beta_j = r.z after / r.z before. Stops where the Krylov space is exhausted (its Ritz values are then exact) or
     the operator is not positive along a direction."""
-    log = np.asarray(log, np.float64)
-    rz, pq = log[1::2], log[2::2][:steps]
+    history = np.asarray(log, np.float64)[LOG_HEAD:]
+    rz, pq = history[0::2], history[1::2][:steps]
     alphas, betas = [], []
     for j in range(len(pq)):
         if not rz[j] > 1e-28 * rz[0] or not pq[j] > 0.0:
@@ -87,8 +111,16 @@ def host_lanczos_estimate(A: sparse.spmatrix, apply_inverse, start: np.ndarray, 
     def apply_d(r, z):
         z[:] = apply_inverse(r)
 
-    log = np.ones(2 * steps + 2)
+    recorded = [0]
+
+    def record(log):
+        c = LOG_HEAD + 2 * recorded[0]
+        log[c:c + 3] = log[1:4]
+        log[1] = log[3]
+        recorded[0] += 1
+
+    log = np.ones(log_size(steps))
     with np.errstate(all="ignore"):  # the steps past a breakdown, dropped below
-        cg_products(np.array(start, np.float64), apply_a, apply_d, inner, scaled_add_logged, np.zeros_like, log,
-                    steps)
+        cg_products(np.array(start, np.float64), apply_a, apply_d, inner, scaled_add_logged, record, np.zeros_like,
+                    log, steps)
     return ritz_top(*coefficients_from_products(log, steps))

@@ -192,6 +192,29 @@ def scaled_add(x: wp.array, y: wp.array, alpha: float, beta: float) -> None:
     wp.launch(k.axpby, dim=x.shape[0], device=x.device, inputs=[x, y, k.scalar(alpha), k.scalar(beta)])
 
 
+@wp.kernel(module="unique", enable_backward=False)
+def _record_products(log: wp.array(dtype=wp.float64), head: int, count: wp.array(dtype=wp.int32)):
+    # one thread: the step's products (log[1..3]) appended to the history after the head, and r.z carried on
+    c = count[0]
+    log[head + 2 * c] = log[1]
+    log[head + 2 * c + 1] = log[2]
+    log[head + 2 * c + 2] = log[3]
+    log[1] = log[3]
+    count[0] = c + 1
+
+
+def record_products(log: wp.array, head: int, count: wp.array) -> None:
+    """A CG step's inner products, written at fixed places of ``log`` (1: r.z before, 2: p.Ap, 3: r.z after),
+    appended to its history at ``head + 2 count`` (r.z, p.Ap, r.z after), log[1] = log[3], count += 1: the
+    step's own launches take the same arguments every step, so one step captured can replay them all
+    (simulate.spectrum.cg_products)."""
+    if log.dtype != wp.float64 or count.dtype != wp.int32 or log.device != count.device:
+        raise ValueError("record_products: log must be float64 and count int32, on one device")
+    if head < 4 or count.shape != (1,):
+        raise ValueError("record_products: head must leave the step's slots 0..3, count must be one entry")
+    wp.launch(_record_products, dim=1, device=log.device, inputs=[log, int(head), count])
+
+
 def scaled_add_logged(x: wp.array, y: wp.array, log: wp.array, alpha: tuple[int, int, float],
                       beta: tuple[int, int]) -> None:
     """y = alpha x + beta y with alpha = sign log[i] / log[j] (``alpha`` = (i, j, sign)) and beta = log[k] / log[l]
