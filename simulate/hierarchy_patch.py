@@ -44,7 +44,7 @@ from simulate.index_ranges import any_flagged, distinct, union
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _trilinear,
-                                assembled_operator, cell_keys, cell_pieces, corner_groups,
+                                assembled_operator, cell_pieces, corner_groups,
                                 _identity_rows, fine_galerkin, galerkin_levels,
                                 point_inverse_diagonal)
 
@@ -262,7 +262,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     if not small[touched].all() or cell <= 0:
         return None
     # 1. the cells holding a touched element, split into their pieces anew
-    key = cell_keys(fine.origin, cell, small)
+    key = step.keys_for(fine, element_parent)
     region = small & np.isin(key, distinct(key[touched]))
     old_copies = distinct(old_copy[region])
     if not np.array_equal(np.isin(old_copy, old_copies), region):
@@ -353,7 +353,7 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
     node_parent = np.concatenate([np.arange(n1_old), comp_old[fresh]])
     copy_parent = np.concatenate([np.arange(n_copies_old), piece_parent[extra]])
-    return Coarsening(coarse, element_copy, W, cell), Q, node_parent, copy_parent, reweighted
+    return Coarsening(coarse, element_copy, W, cell, key), Q, node_parent, copy_parent, reweighted
 
 
 def _patched_operator(A_old, P0: RowPatched, Qd: np.ndarray, fine: Lattice, step: Coarsening, material, scale,

@@ -72,6 +72,20 @@ class Coarsening:
     element_copy: np.ndarray  #: (E,) copy each fine element went into
     weights: sparse.csr_matrix  #: (N_fine, N_coarse) trilinear weights (every fine node, hanging included)
     cell: int = 0  #: the cell edge (lattice units) the small elements were grouped by
+    #: (E,) :func:`cell_keys` of the fine elements (-1: larger than a cell), made once: a cut keeps every element's
+    #: box and a copy appended at a coarser level its parent's, so a patch carries them (at 1M elements the keys
+    #: anew were 14 ms of the fine level's 47 ms patch on the CPU)
+    cell_key: np.ndarray | None = None
+
+    def keys_for(self, fine: Lattice, element_parent: np.ndarray | None = None) -> np.ndarray:
+        """The cell keys of ``fine``'s elements: this step's (and, for elements appended past them, their
+        ``element_parent``'s), or made anew where this step has none."""
+        if self.cell_key is None:
+            return cell_keys(fine.origin, self.cell, fine.size < self.cell)
+        n = self.cell_key.shape[0]
+        if fine.elements.shape[0] == n:
+            return self.cell_key
+        return np.concatenate([self.cell_key, self.cell_key[np.asarray(element_parent, np.int64)[n:]]])
 
     def fine_nodes_onto(self, fine_elements: np.ndarray, coarse_nodes: np.ndarray) -> np.ndarray:
         """The fine nodes (sorted) of the elements (``fine_elements``: the fine level's, (E, 8)) whose copy has a
@@ -111,8 +125,8 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     """Aggregate ``fine`` into cells of edge ``cell`` (lattice units), one copy per connected piece."""
     E = fine.elements.shape[0]
     small = fine.size < cell
-    key = cell_keys(fine.origin, cell, small)
-    key = np.where(small, key, key.max(initial=0) + 1 + np.arange(E))  # a large element is a cell of its own
+    cell_key = cell_keys(fine.origin, cell, small)
+    key = np.where(small, cell_key, cell_key.max(initial=0) + 1 + np.arange(E))  # a large element: a cell alone
     copy = cell_pieces(fine.elements, key)
     node_of = fine.elements.reshape(-1)
     elem_of = np.repeat(np.arange(E), 8)
@@ -164,7 +178,7 @@ def coarsen(fine: Lattice, cell: int) -> Coarsening:
     c = coarse_of_inst[inst[first_pair]][sel]
     W = sparse.csr_matrix((w[first_pair][sel], (r, c)), shape=(fine.n_nodes, n_coarse))
     coarse = Lattice(node_index, coarse_nodes, copy_origin, copy_size)
-    return Coarsening(coarse, copy, W, cell)
+    return Coarsening(coarse, copy, W, cell, cell_key)
 
 
 def cell_pieces(elements: np.ndarray, key: np.ndarray) -> np.ndarray:

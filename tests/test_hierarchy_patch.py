@@ -12,7 +12,7 @@ from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection
 from simulate import hierarchy_patch
 from simulate.hierarchy_patch import patch_hierarchy
 from simulate.model import Material, Model
-from simulate.multigrid import assembled_operator, build_hierarchy, rotation_map
+from simulate.multigrid import assembled_operator, build_hierarchy, cell_keys, rotation_map
 from simulate.octree import octree_hex_mesh
 from simulate.row_patched import RowPatched, spliced_rows, whole
 from simulate.settings import SolverSettings
@@ -79,6 +79,12 @@ def _assert_same_hierarchy(patched, rebuilt, model):
     assert np.array_equal(patched.rotation_rows, rows) and np.array_equal(patched.rotation_elements, elements)
     assert patched.level_nodes() == rebuilt.level_nodes()
     assert patched.smoothing == rebuilt.smoothing
+    # the cell keys each coarsening carries through the patch are those of its fine lattice as it is now
+    lattice = patched.fine_lattice
+    for step in (patched.fine_coarsening, *patched.coarsenings):
+        assert step.cell_key is not None
+        assert np.array_equal(step.cell_key, cell_keys(lattice.origin, step.cell, lattice.size < step.cell))
+        lattice = step.coarse
     for levels in range(1, rebuilt.n_levels):
         (Fp, Sp), (Fr, Sr) = _fine_space(patched, levels), _fine_space(rebuilt, levels)
         assert abs(Fp - Fr).max() <= 1e-12 * abs(Fr).max(), levels
