@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,6 +93,18 @@ def replayed(simulation: Simulation, model: Model, conditions: BoundaryCondition
             origin = _kept(origin, ref.node_source)[parent]
         cut_faces = faces_after
     return simulation, model, origin, cut_faces
+
+
+class _Beside:
+    """``fn(*args)`` run on a thread of its own from now; :meth:`result` waits for it (and raises what it raised)."""
+
+    def __init__(self, fn, *args):
+        pool = ThreadPoolExecutor(1, thread_name_prefix="hexcut-beside")
+        self._future = pool.submit(fn, *args)
+        pool.shutdown(wait=False)  # the thread ends with its one task
+
+    def result(self):
+        return self._future.result()
 
 
 def _kept(origin: np.ndarray, source: np.ndarray) -> np.ndarray:
@@ -190,6 +203,12 @@ class CuttingStepper:
             return None
         found = dataclasses.replace(found, cut=found.cut | remembered)
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
+        # a cut alone keeps the elements, so the next sweep's shared faces follow from the old ones where only clones
+        # changed them: made on a thread beside this one while it makes the cut's simulation (NumPy's passes over
+        # the faces let go of the GIL; at 1M elements the faces took 133 of 1,456 ms on an H200 host, profiled)
+        faces_after = None if refined is not None else _Beside(
+            cutting.shared_faces_after_cut, self._faces, cloning.hexes, cloning.node_parent[cloning.n_old:],
+            cloning.node_parent.size)
         cut = cutting.cut_model(model, cloning)
         t_clone = time.perf_counter()
         cut_faces = distinct_rows(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)])
@@ -210,9 +229,8 @@ class CuttingStepper:
             self.allowed_groups = cutting.allowed_groups_after(cloning, refined.allowed_groups)
             self.origin = _kept(self.origin, refined.node_source)[parent]
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
-        # the next sweep's shared faces belong to the update: from the old ones where only clones changed them
-        self._faces = cutting.shared_faces(cut.mesh.hexes) if refined is not None else \
-            cutting.shared_faces_after_cut(self._faces, cut.mesh.hexes, parent[cloning.n_old:], cut.mesh.n_nodes)
+        # the next sweep's shared faces belong to the update
+        self._faces = cutting.shared_faces(cut.mesh.hexes) if faces_after is None else faces_after.result()
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces

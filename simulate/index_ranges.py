@@ -34,6 +34,16 @@ def union(a, b) -> np.ndarray:
     return distinct(np.concatenate((np.asarray(a), np.asarray(b)), axis=None))
 
 
+def in_sorted(values, table) -> np.ndarray:
+    """``np.isin(values, table)`` for a sorted ``table`` of distinct values, by binary search: NumPy's isin falls
+    back to sorting both and hashing them through unique where the values' range is wide (a row patch's rows)."""
+    values, table = np.asarray(values), np.asarray(table)
+    at = np.searchsorted(table, values)
+    found = at < table.size
+    found[found] = table[at[found]] == values[found]
+    return found
+
+
 def concatenated_ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """(sum(counts),) int64 the indices starts[i], starts[i] + 1, ..., starts[i] + counts[i] - 1, for each i in
     order: the entries of the rows that ``starts``/``counts`` describe (e.g. indptr[r] and the row lengths)."""
@@ -134,7 +144,7 @@ def _compiled():
 
     from numba import njit
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)  # nogil: a cut's faces are made on a thread beside the simulation's update
     def any_in_rows(flags, rows):  # pragma: no cover - compiled
         out = np.zeros(rows.shape[0], np.bool_)
         n = flags.shape[0]

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import concatenated_ranges, replaced_row_offsets, union
+from simulate.index_ranges import concatenated_ranges, in_sorted, replaced_row_offsets, union
 
 #: a patch holding more entries than this fraction of its base is made whole (one copy) at the next cut
 COMPACT_FRACTION = 0.25
@@ -83,8 +83,10 @@ class RowPatched:
         B = canonical_csr(B)
         if B.shape != (rows.size, shape[1]):
             raise ValueError(f"B: shape {B.shape} for {rows.size} rows of a {shape} matrix")
+        if np.any(rows[1:] <= rows[:-1]):
+            raise ValueError("rows: must be sorted and unique")
         grown = self.grown(shape)
-        kept = grown.rows[~np.isin(grown.rows, rows)]
+        kept = grown.rows[~in_sorted(grown.rows, rows)]
         merged = union(kept, rows)
         # the merged patch: B's rows where replaced now, the patch's before elsewhere
         stacked = _stacked(grown.patch, np.searchsorted(grown.rows, kept), B)

@@ -57,6 +57,15 @@ def test_distinct_and_union_are_numpys_unique_and_union1d(rng, dtype):
     assert np.array_equal(distinct([3, 1, 3, 2]), [1, 2, 3]) and np.array_equal(union([2], [1, 2]), [1, 2])
 
 
+@pytest.mark.parametrize("dtype", [np.int32, np.int64])
+def test_in_sorted_is_numpys_isin(rng, dtype):
+    for size, width in ((0, 10), (50, 10), (5000, 1 << 40), (3000, 200)):
+        table = index_ranges.distinct(rng.integers(0, width, size).astype(dtype))
+        values = rng.integers(-2, width + 2, 4000).astype(dtype)
+        values[:table.size // 2] = table[:table.size // 2]  # some present for sure
+        assert np.array_equal(index_ranges.in_sorted(values, table), np.isin(values, table))
+
+
 def test_distinct_rows_is_numpys_unique_of_rows(rng):
     """distinct_rows (one lexsort) is np.unique(axis=0): the distinct rows in lexicographic order, negative
     entries and no rows too."""
