@@ -18,12 +18,12 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from simulate import cutting, refinement
+from simulate.background import Beside
 from simulate.boundary import BoundaryConditions, resolve
 from simulate.index_ranges import distinct_rows, prepare_row_tests, union
 from simulate.model import Model
@@ -93,18 +93,6 @@ def replayed(simulation: Simulation, model: Model, conditions: BoundaryCondition
             origin = _kept(origin, ref.node_source)[parent]
         cut_faces = faces_after
     return simulation, model, origin, cut_faces
-
-
-class _Beside:
-    """``fn(*args)`` run on a thread of its own from now; :meth:`result` waits for it (and raises what it raised)."""
-
-    def __init__(self, fn, *args):
-        pool = ThreadPoolExecutor(1, thread_name_prefix="hexcut-beside")
-        self._future = pool.submit(fn, *args)
-        pool.shutdown(wait=False)  # the thread ends with its one task
-
-    def result(self):
-        return self._future.result()
 
 
 def _kept(origin: np.ndarray, source: np.ndarray) -> np.ndarray:
@@ -206,7 +194,7 @@ class CuttingStepper:
         # a cut alone keeps the elements, so the next sweep's shared faces follow from the old ones where only clones
         # changed them: made on a thread beside this one while it makes the cut's simulation (NumPy's passes over
         # the faces let go of the GIL; at 1M elements the faces took 133 of 1,456 ms on an H200 host, profiled)
-        faces_after = None if refined is not None else _Beside(
+        faces_after = None if refined is not None else Beside(
             cutting.shared_faces_after_cut, self._faces, cloning.hexes, cloning.node_parent[cloning.n_old:],
             cloning.node_parent.size)
         cut = cutting.cut_model(model, cloning)

@@ -28,6 +28,7 @@ from simulate.amg import AmgHierarchy, AmgPreconditioner, build_amg_hierarchy
 from simulate.deflation import (DeflatedPreconditioner, StiffComponents, TurnedModes, build_deflation,
                                 stiff_components)
 from simulate.anderson import AndersonMixing
+from simulate.background import Beside
 from simulate.boundary import NodalPatterns, ResolvedBoundary
 from simulate.kernels.elastic import (NodeIncidence, combine_patterns, elastic_kernels, element_centres,
                                      element_forces, element_rotations)
@@ -218,6 +219,14 @@ class Simulation:
         independent[c.node] = 0.0
         self.c_mass, self.c_stiff = self._coefficients()
         K_ref = model.reference_stiffness()
+        hierarchy_arguments = (mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass,
+                               independent, c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass,
+                               self.c_stiff) if settings.preconditioner == "multigrid" else None
+        # after a cut the hierarchy is patched on a thread beside the device's set-up below (the patch is host
+        # work on the rest state alone; at 1M elements ~0.5 s on an H200 host, the set-up ~0.2 s), joined after it
+        patching = Beside(patch_hierarchy, cut_from[0].hierarchy, cut_from[1], *hierarchy_arguments) if (
+            settings.preconditioner == "multigrid" and cut_from is not None
+            and isinstance(cut_from[0].hierarchy, Hierarchy)) else None
         # after a cut (same elements, clones appended) the node incidence moves the clones' corners, no sort anew
         incidence = None if cut_from is None or cut_from[0].n_elements != self.n_elements else \
             NodeIncidence.after_cut(cut_from[0].ops.incidence, mesh.hexes, cut_from[1], device_hexes=self.hexes)
@@ -256,15 +265,15 @@ class Simulation:
                 settings.multigrid_smoothing == "auto" and settings.multigrid_coarse == "galerkin"
                 and contrast >= SMOOTHING_AUTO_CONTRAST
                 and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
-            arguments = (mesh.node_grid_index, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
-                         c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
-            started = time.perf_counter()
-            if cut_from is not None and isinstance(cut_from[0].hierarchy, Hierarchy):
-                self.hierarchy = patch_hierarchy(cut_from[0].hierarchy, cut_from[1], *arguments)
-            if self.hierarchy is None:
-                self.hierarchy = build_hierarchy(*arguments, smooth=smooth, coarse=settings.multigrid_coarse,
-                                                 lame=model.lame(), K_lame=model.reference_lame_stiffness())
-            self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
+
+            def built() -> Hierarchy:
+                return build_hierarchy(*hierarchy_arguments, smooth=smooth, coarse=settings.multigrid_coarse,
+                                       lame=model.lame(), K_lame=model.reference_lame_stiffness())
+
+            if patching is None:
+                started = time.perf_counter()
+                self.hierarchy = built()
+                self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
         elif settings.preconditioner == "amg":
             started = time.perf_counter()
             self.hierarchy = build_amg_hierarchy(
@@ -294,13 +303,14 @@ class Simulation:
         self._cycles: dict = {}
         self._fine_lambda = None
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
-        if self.hierarchy is not None:
+        if self.hierarchy is not None or patching is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
             self.ops.jacobi_inverse(self.independent, self._inv_diag)
             smoother_diagonal = self._jacobi64
             nu_max = max((model.materials[i].nu for i in model.materials_present()), default=0.0)
-            if isinstance(self.hierarchy, Hierarchy) and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
+            geometric = patching is not None or isinstance(self.hierarchy, Hierarchy)
+            if geometric and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
                 self.state.ensure("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
                 smoother_diagonal = BlockDiagonalPreconditioner(self._blocks64)
@@ -319,6 +329,12 @@ class Simulation:
             else:
                 self._fine_lambda = lanczos_estimate(self._A, smoother_diagonal, self.n_nodes, self.k.vec3, dev)
             self.setup_ms["smoother_bound"] = 1e3 * (time.perf_counter() - started)
+        if patching is not None:  # joined: the hierarchy patched beside the set-up, or built anew where it could not be
+            self.hierarchy = patching.result()
+            started = time.perf_counter()
+            if self.hierarchy is None:
+                self.hierarchy = built()
+            self.setup_ms["hierarchy"] = 1e3 * (patching.seconds + time.perf_counter() - started)
         # a multigrid iteration costs ~5 products: look at the residual more often than Jacobi's
         check_every = (2 if self.hierarchy is not None else 8) if dev.is_cuda else 1
         self._check_every = check_every
