@@ -9,8 +9,9 @@ co-rotational, float32, multigrid. The blade is a square in the plane x = n/2 (b
 whose side is chosen so that it cuts about ``faces`` faces; it is swept in one step, before the step.
 The update is split as the issue asks (find / clone / rebuild), where rebuild is everything
 Simulation.continued_after_cut does: the boundary resolved again, the operators and deflation made anew, the
-multigrid hierarchy patched (hierarchy_ms), the smoother's bound and the device cycle made (preconditioner_ms),
-and the state carried over. Refinement is zero on the voxel grid (``--body block``). ``--body octree`` meshes the
+multigrid hierarchy patched (hierarchy_ms: the patch's own time, on a thread beside the rest), the smoother's
+bound and the device cycle made (preconditioner_ms), and the state carried over. Refinement is zero on the voxel
+grid (``--body block``). ``--body octree`` meshes the
 block as an octree (two materials in halves along z, leaves up to 8 voxels, nothing kept fine for the blade):
 the blade crosses coarse elements, which the cut refines first (refine_ms; the simulation is then made anew
 for the refined mesh, inside rebuild_ms, its hierarchy built whole).

@@ -44,7 +44,9 @@ class TopologyEvent:
     find_ms: float  #: the faces the sweep crosses
     clone_ms: float  #: the clones and the new connectivity
     rebuild_ms: float  #: boundary resolved again, discretisation and state carried over (the next two included)
-    hierarchy_ms: float = 0.0  #: of which: the multigrid hierarchy patched (or built where it cannot be)
+    #: of which: the multigrid hierarchy patched (or built where it cannot be); a patch runs beside the device's
+    #: set-up, so this is its own time and overlaps the rest of the rebuild
+    hierarchy_ms: float = 0.0
     preconditioner_ms: float = 0.0  #: of which: the device cycle made over it (and the smoother's bound)
     elements_refined: int = 0  #: elements above level 0 the sweep crossed, split to level 0 before the cut
     elements: int = 0  #: element count after the change
