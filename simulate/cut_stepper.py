@@ -195,7 +195,7 @@ class CuttingStepper:
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
         # a cut alone keeps the elements, so the next sweep's shared faces follow from the old ones where only clones
         # changed them: made on a thread beside this one while it makes the cut's simulation (NumPy's passes over
-        # the faces let go of the GIL; at 1M elements the faces took 133 of 1,456 ms on an H200 host, profiled)
+        # the faces let go of the GIL; at 1M elements the faces took 134 of 1,456 ms on an H200 host, profiled)
         faces_after = None if refined is not None else Beside(
             cutting.shared_faces_after_cut, self._faces, cloning.hexes, cloning.node_parent[cloning.n_old:],
             cloning.node_parent.size)
