@@ -246,25 +246,33 @@ def check_cycle_splice(device) -> float:
     return float(differ + np.sum(z1.numpy() != z2.numpy()))
 
 
-def check_lanczos_on_device(device, scalar) -> float:
-    """The smoothers' Lanczos estimate on the device, its steps' ratios read there (preconditioner.lanczos_estimate)
-    against its NumPy twin from the same start (spectrum.host_lanczos_estimate, the same CG loop): the largest
-    relative difference over point and block Jacobi."""
+def _lanczos_problem(device, scalar):
+    """A random SPD matrix of 3x3 blocks (700 nodes) as the smoothers see a level: (A, its point-Jacobi inverse
+    diagonal d, n, vec3, the device operator, point Jacobi, block Jacobi) in ``scalar``."""
     from scipy import sparse
 
     from simulate.kernels.pcg import JacobiPreconditioner
-    from simulate.preconditioner import BlockJacobi, SparseOperator, lanczos_estimate
-    from simulate.spectrum import host_lanczos_estimate
+    from simulate.preconditioner import BlockJacobi, SparseOperator
 
-    rng = np.random.default_rng(11)
     n = 700
     M = sparse.random(3 * n, 3 * n, density=0.004, random_state=4)
     A = (M @ M.T + sparse.eye(3 * n) * 3.0).tocsr()
     d = 1.0 / A.diagonal()
     np_dtype = np.float64 if scalar == wp.float64 else np.float32
     vec3 = wp.types.vector(3, scalar)
-    operator, blocks = SparseOperator(A, np_dtype, device), BlockJacobi(A, np_dtype, device)
     point = JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device))
+    return A, d, n, vec3, SparseOperator(A, np_dtype, device), point, BlockJacobi(A, np_dtype, device)
+
+
+def check_lanczos_on_device(device, scalar) -> float:
+    """The smoothers' Lanczos estimate on the device, its steps' ratios read there (preconditioner.lanczos_estimate)
+    against its NumPy twin from the same start (spectrum.host_lanczos_estimate, the same CG loop): the largest
+    relative difference over point and block Jacobi."""
+    from simulate.preconditioner import lanczos_estimate
+    from simulate.spectrum import host_lanczos_estimate
+
+    rng = np.random.default_rng(11)
+    A, d, n, vec3, operator, point, blocks = _lanczos_problem(device, scalar)
     B = blocks.inverse_np
     worst = 0.0
     for diagonal, host_inverse in ((point, lambda r: d * r),
@@ -280,20 +288,11 @@ def check_lanczos_replayed(device) -> float:
     """The Lanczos estimate with its steps replayed from one captured step (preconditioner.replayed_steps) against
     the same steps launched one by one: the count of estimates (fp64 and fp32, point and block Jacobi, 20 and 40
     steps) whose bits differ."""
-    from scipy import sparse
+    from simulate.preconditioner import lanczos_estimate
 
-    from simulate.kernels.pcg import JacobiPreconditioner
-    from simulate.preconditioner import BlockJacobi, SparseOperator, lanczos_estimate
-
-    n = 900
-    M = sparse.random(3 * n, 3 * n, density=0.003, random_state=8)
-    A = (M @ M.T + sparse.eye(3 * n) * 2.0).tocsr()
-    d = 1.0 / A.diagonal()
     differ = 0
-    for scalar, np_dtype in ((wp.float64, np.float64), (wp.float32, np.float32)):
-        vec3 = wp.types.vector(3, scalar)
-        operator, blocks = SparseOperator(A, np_dtype, device), BlockJacobi(A, np_dtype, device)
-        point = JacobiPreconditioner(wp.array(d.reshape(n, 3).astype(np_dtype), dtype=vec3, device=device))
+    for scalar in (wp.float64, wp.float32):
+        _, _, n, vec3, operator, point, blocks = _lanczos_problem(device, scalar)
         for diagonal in (point, blocks):
             for steps in (20, 40):
                 one_by_one = lanczos_estimate(operator, diagonal, n, vec3, device, seed=4, steps=steps, replay=False)

@@ -396,12 +396,13 @@ def copied_model(model: Model, hexes: np.ndarray, origin: np.ndarray) -> Model:
     mesh = model.mesh
     origin = np.asarray(origin, np.int64)
     n = mesh.n_nodes
-    if origin.size >= n and np.array_equal(origin[:n], np.arange(n)):  # a cut's: the old nodes, then the copies
-        def copied(x):  # the kept rows in one block, the copies gathered (a gather over every node: 20-40 ms at 1M)
-            return np.concatenate([x, x[origin[n:]]])
-    else:
-        def copied(x):
-            return x[origin]
+    # a cut's origin starts with the old nodes: those rows are copied in one block and only the copies gathered (a
+    # gather over every node was 20-40 ms at 1M); a resume's may be any map
+    kept = n if origin.size >= n and np.array_equal(origin[:n], np.arange(n)) else 0
+
+    def copied(x):
+        return np.concatenate([x[:kept], x[origin[kept:]]])
+
     new_mesh = dataclasses.replace(mesh, nodes=copied(mesh.nodes), hexes=np.asarray(hexes, np.int32),
                                    node_grid_index=copied(mesh.node_grid_index))
     return dataclasses.replace(model, mesh=new_mesh, constraints=constraints_of_copies(model.constraints, origin))

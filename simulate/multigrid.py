@@ -71,17 +71,15 @@ class Coarsening:
     coarse: Lattice  #: the copies as the next level's elements
     element_copy: np.ndarray  #: (E,) copy each fine element went into
     weights: sparse.csr_matrix  #: (N_fine, N_coarse) trilinear weights (every fine node, hanging included)
-    cell: int = 0  #: the cell edge (lattice units) the small elements were grouped by
+    cell: int  #: the cell edge (lattice units) the small elements were grouped by
     #: (E,) :func:`cell_keys` of the fine elements (-1: larger than a cell), made once: a cut keeps every element's
     #: box and a copy appended at a coarser level its parent's, so a patch carries them (at 1M elements the keys
     #: anew were 14 ms of the fine level's 47 ms patch on the CPU)
-    cell_key: np.ndarray | None = None
+    cell_key: np.ndarray
 
     def keys_for(self, fine: Lattice, element_parent: np.ndarray | None = None) -> np.ndarray:
-        """The cell keys of ``fine``'s elements: this step's (and, for elements appended past them, their
-        ``element_parent``'s), or made anew where this step has none."""
-        if self.cell_key is None:
-            return cell_keys(fine.origin, self.cell, fine.size < self.cell)
+        """The cell keys of ``fine``'s elements: this step's, and for elements appended past them their
+        ``element_parent``'s."""
         n = self.cell_key.shape[0]
         if fine.elements.shape[0] == n:
             return self.cell_key

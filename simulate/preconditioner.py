@@ -32,7 +32,7 @@ from simulate.multigrid import Hierarchy
 from simulate.operator import identity_rotations
 from simulate.row_patched import take_rows, whole
 from simulate.spectrum import (
-    LANCZOS_STEPS, LOG_HEAD, cg_products, coefficients_from_products, host_lanczos_estimate, log_size, ritz_top,
+    LANCZOS_STEPS, cg_products, coefficients_from_products, host_lanczos_estimate, log_size, ritz_top,
     run_steps,
 )
 
@@ -199,7 +199,7 @@ def lanczos_estimate(operator, diagonal, n: int, vec3, device, seed: int = 0, su
     log = wp.full(log_size(steps), 1.0, dtype=wp.float64, device=device)
     recorded = wp.zeros(1, dtype=wp.int32, device=device)
     cg_products(r, operator.apply, diagonal.apply, inner_product, scaled_add_logged,
-                lambda log: record_products(log, LOG_HEAD, recorded), wp.zeros_like, log, steps,
+                lambda log: record_products(log, recorded), wp.zeros_like, log, steps,
                 repeat=replayed_steps(device) if replay else run_steps)
     return ritz_top(*coefficients_from_products(log.numpy(), steps))  # the one read-back
 

@@ -257,8 +257,10 @@ class Simulation:
         self._A_raw = WarpedStiffnessOperator(self.ops, self.ops.ones)
         #: the multigrid hierarchy (rest state, host); its device cycles are made per precision when first used
         self.hierarchy: Hierarchy | AmgHierarchy | None = None  #: "amg": pyamg's (simulate.amg)
-        if settings.preconditioner == "multigrid":
-            present = model.materials_present()
+        present = model.materials_present()
+        #: a geometric hierarchy (simulate.multigrid): built below, or patched beside the set-up after a cut
+        geometric = settings.preconditioner == "multigrid"
+        if geometric:
             moduli = np.array([model.materials[i].E for i in present])
             contrast = float(moduli.max() / moduli.min()) if moduli.size else 1.0
             smooth = settings.multigrid_smoothing == "on" or (
@@ -303,13 +305,12 @@ class Simulation:
         self._cycles: dict = {}
         self._fine_lambda = None
         #: the fine 3x3 block-Jacobi inverse of the geometric cycle's smoother (float64; float32 copy), per step
-        if self.hierarchy is not None or patching is not None:
+        if geometric or self.hierarchy is not None:
             # the fine smoother's spectrum bound, from the rest state: every cycle of the run (made when a rung is
             # first used, also after a resume) is then the same cycle, and a resumed run the uninterrupted one
             self.ops.jacobi_inverse(self.independent, self._inv_diag)
             smoother_diagonal = self._jacobi64
-            nu_max = max((model.materials[i].nu for i in model.materials_present()), default=0.0)
-            geometric = patching is not None or isinstance(self.hierarchy, Hierarchy)
+            nu_max = max((model.materials[i].nu for i in present), default=0.0)
             if geometric and nu_max >= BLOCK_SMOOTHING_NU:  # smooth with the node blocks
                 self.state.ensure("blocks64", "node", wp.mat33d)
                 self.ops.block_jacobi_inverse(self.independent, self._blocks64)
@@ -380,8 +381,7 @@ class Simulation:
         so a resumed run that replays its cuts in order makes the same ones. ``patch=False`` builds the hierarchy
         and the bound anew instead (benchmarks.bench_cut compares the two)."""
         node_parent = np.asarray(node_parent, np.int64)
-        n_old = previous.n_nodes
-        if node_parent.size != model.mesh.n_nodes or np.any(node_parent[:n_old] != np.arange(n_old)):
+        if node_parent.size != model.mesh.n_nodes:  # (the identity over the old nodes: DeviceState.grown checks it)
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
         state = previous.state.grown(node_parent, np.arange(previous.n_elements))
         sim = cls(model, boundary, previous.settings, device=str(previous.device),

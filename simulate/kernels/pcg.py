@@ -26,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from simulate.kernels.precision import add_scaled_single, scaled_to_single
+from simulate.spectrum import LOG_HEAD
 
 # slots of the scalar state array; _FLAG: 0 running, 1 breakdown (p.Ap <= 0 or not finite), 2 non-finite residual
 _RZ, _PAP, _RZ_NEW, _RR, _ATOL_SQ, _BB, _FLAG = 0, 1, 2, 3, 4, 5, 6
@@ -203,16 +204,16 @@ def _record_products(log: wp.array(dtype=wp.float64), head: int, count: wp.array
     count[0] = c + 1
 
 
-def record_products(log: wp.array, head: int, count: wp.array) -> None:
+def record_products(log: wp.array, count: wp.array) -> None:
     """A CG step's inner products, written at fixed places of ``log`` (1: r.z before, 2: p.Ap, 3: r.z after),
-    appended to its history at ``head + 2 count`` (r.z, p.Ap, r.z after), log[1] = log[3], count += 1: the
-    step's own launches take the same arguments every step, so one step captured can replay them all
-    (simulate.spectrum.cg_products)."""
+    appended to its history at ``LOG_HEAD + 2 count`` (r.z, p.Ap, r.z after), log[1] = log[3], count += 1: the
+    step's own launches take the same arguments every step, so one step captured can replay them all (the
+    layout is simulate.spectrum's, whose host twin of this records alike)."""
     if log.dtype != wp.float64 or count.dtype != wp.int32 or log.device != count.device:
         raise ValueError("record_products: log must be float64 and count int32, on one device")
-    if head < 4 or count.shape != (1,):
-        raise ValueError("record_products: head must leave the step's slots 0..3, count must be one entry")
-    wp.launch(_record_products, dim=1, device=log.device, inputs=[log, int(head), count])
+    if count.shape != (1,):
+        raise ValueError("record_products: count must be one entry")
+    wp.launch(_record_products, dim=1, device=log.device, inputs=[log, LOG_HEAD, count])
 
 
 def scaled_add_logged(x: wp.array, y: wp.array, log: wp.array, alpha: tuple[int, int, float],
