@@ -8,7 +8,8 @@ recorded as a :class:`TopologyEvent` with the time its parts took.
 
 A sweep that crosses elements above level 0 refines them first (simulate.refinement: split to level 0, the
 octree balanced again, earlier cuts kept, the state carried over by interpolation), then cuts; the
-simulation is then made anew for the refined mesh (Simulation.continued_after_refinement). A cut alone keeps
+simulation is then made for the refined mesh with its multigrid hierarchy patched from the one before
+(Simulation.continued_after_refinement). A cut alone keeps
 the elements and appends clones: Simulation.continued_after_cut patches the multigrid hierarchy and makes the
 operators anew; a hybrid run's overlap is updated locally (simulate.overlap.updated_after_cut).
 """
@@ -91,7 +92,7 @@ def replayed(simulation: Simulation, model: Model, conditions: BoundaryCondition
             simulation = Simulation.continued_after_cut(simulation, model, boundary, parent)
             origin = origin[parent]
         else:
-            simulation = Simulation.continued_after_refinement(simulation, model, boundary, ref.transfer[parent])
+            simulation = Simulation.continued_after_refinement(simulation, model, boundary, ref, parent)
             origin = _kept(origin, ref.node_source)[parent]
         cut_faces = faces_after
     return simulation, model, origin, cut_faces
@@ -215,7 +216,7 @@ class CuttingStepper:
             self.origin = self.origin[parent]
             change = TopologyChange(parent, np.arange(cut.mesh.n_elements), np.zeros(0, np.int64), cut_faces)
         else:
-            self.simulation = Simulation.continued_after_refinement(sim, cut, boundary, refined.transfer[parent])
+            self.simulation = Simulation.continued_after_refinement(sim, cut, boundary, refined, parent)
             self.allowed_groups = cutting.allowed_groups_after(cloning, refined.allowed_groups)
             self.origin = _kept(self.origin, refined.node_source)[parent]
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)

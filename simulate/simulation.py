@@ -36,9 +36,10 @@ from simulate.kernels.precision import rotations_to_single
 from simulate.kernels.pcg import (CONVERGED, ITERATION_CAP, NON_FINITE, PCG, STAGNATION, JacobiPreconditioner,
                                   inner_product)
 from simulate.model import Model
+from simulate.refinement import Refinement
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.hierarchy_patch import patch_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy, patch_refined_hierarchy
 from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, lanczos_estimate
 from simulate.state import DeviceState, StateArray
 from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings
@@ -174,12 +175,15 @@ class Simulation:
     _inv_diag32, _blocks64, _blocks32 = (StateArray(n, optional=True) for n in ("inv_diag32", "blocks64", "blocks32"))
 
     def __init__(self, model: Model, boundary: ResolvedBoundary, settings: SolverSettings, device: str | None = None,
-                 *, cut_from: tuple[Simulation, np.ndarray] | None = None, state: DeviceState | None = None):
+                 *, cut_from: tuple[Simulation, np.ndarray] | None = None, state: DeviceState | None = None,
+                 refined_from: tuple[Simulation, np.ndarray] | None = None):
         """``cut_from``: (the simulation of the model before a cut, the cut's node parent map): the multigrid
         hierarchy, the smoother's spectrum bound and a hybrid run's meshless overlap are patched from that one's
-        (see :meth:`continued_after_cut`). ``state``: the device state of a run before, grown to this model's
-        counts (DeviceState.grown), taken over as it stands: the caller then sets the time and refreshes the
-        forces (:meth:`_carried_over`)."""
+        (see :meth:`continued_after_cut`). ``refined_from``: (the simulation before a refinement, the old element
+        each element lies in): the multigrid hierarchy is patched from that one's
+        (:meth:`continued_after_refinement`). ``state``: the device state of a run before, grown
+        to this model's counts (DeviceState.grown), taken over as it stands: the caller then sets the time and
+        refreshes the forces (:meth:`_carried_over`)."""
         self.settings = settings
         self.device = dev = wp.get_device(device or pick_device(settings.device))
         self.np_dtype = np.float64  #: the state's precision (hybrid coupling and checkpoints use it)
@@ -227,6 +231,12 @@ class Simulation:
         patching = Beside(patch_hierarchy, cut_from[0].hierarchy, cut_from[1], *hierarchy_arguments) if (
             settings.preconditioner == "multigrid" and cut_from is not None
             and isinstance(cut_from[0].hierarchy, Hierarchy)) else None
+        if settings.preconditioner == "multigrid" and refined_from is not None and isinstance(
+                refined_from[0].hierarchy, Hierarchy):
+            before, element_parent = refined_from
+            patching = Beside(patch_refined_hierarchy, before.hierarchy, element_parent,
+                              before.model.constraints.matrix(before.n_nodes) if before.n_hanging else None,
+                              *hierarchy_arguments)
         # after a cut (same elements, clones appended) the node incidence moves the clones' corners, no sort anew
         incidence = None if cut_from is None or cut_from[0].n_elements != self.n_elements else \
             NodeIncidence.after_cut(cut_from[0].ops.incidence, mesh.hexes, cut_from[1], device_hexes=self.hexes)
@@ -390,17 +400,22 @@ class Simulation:
 
     @classmethod
     def continued_after_refinement(cls, previous: Simulation, model: Model, boundary: ResolvedBoundary,
-                                   transfer) -> Simulation:
-        """The run of ``previous`` going on over ``model``, whose elements and nodes a refinement changed
-        (simulate.refinement; a cut after it included): ``transfer`` (N_new, N_old) carries displacement,
-        velocity and warm start over (a kept node takes its own values, a new one the interpolation inside its
-        old element). Step, time and work carry over; everything else, the multigrid hierarchy included, is
-        made for the new mesh, from the rest state only, so a resumed run that refines alike makes the same."""
-        n_old = previous.n_nodes
-        if transfer.shape != (model.mesh.n_nodes, n_old):
-            raise ValueError(f"transfer: shape {transfer.shape}, not (new nodes, old nodes) = "
-                             f"({model.mesh.n_nodes}, {n_old})")
-        sim = cls(model, boundary, previous.settings, device=str(previous.device))
+                                   refinement: Refinement, node_parent: np.ndarray) -> Simulation:
+        """The run of ``previous`` going on over ``model``: ``refinement`` (simulate.refinement) of the model
+        before, then cut (``node_parent``: the node of the refined model each node copies; the identity where
+        nothing was cut). Displacement, velocity and warm start are carried over by the refinement's transfer (a
+        kept node takes its own values, a new one the interpolation inside its old element). Step, time and work
+        carry over. The multigrid hierarchy is patched from ``previous``'s where the refinement split elements and
+        where the cut cloned nodes (simulate.hierarchy_patch; built anew where it cannot be); everything else is
+        made for the new mesh. All of it depends on the rest state and the changes only, so a resumed run that
+        refines and cuts alike makes the same."""
+        node_parent = np.asarray(node_parent, np.int64)
+        transfer = refinement.transfer[node_parent]
+        if transfer.shape != (model.mesh.n_nodes, previous.n_nodes):
+            raise ValueError(f"refinement, node_parent: a transfer of shape {transfer.shape}, not (new nodes, old "
+                             f"nodes) = ({model.mesh.n_nodes}, {previous.n_nodes})")
+        sim = cls(model, boundary, previous.settings, device=str(previous.device),
+                  refined_from=(previous, refinement.element_parent))
         return sim._carried_over(previous, lambda a: transfer @ a)
 
     def _carried_over(self, previous: Simulation, carry=None) -> Simulation:

@@ -8,9 +8,10 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simulate import cutting as ct
+from simulate import refinement as rf
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
 from simulate import hierarchy_patch
-from simulate.hierarchy_patch import patch_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy, patch_refined_hierarchy
 from simulate.model import Material, Model
 from simulate.multigrid import assembled_operator, build_hierarchy, cell_keys, rotation_map
 from simulate.octree import octree_hex_mesh
@@ -72,7 +73,20 @@ def _rebuilt(model, patched, smooth: bool, **kw):
                            **kw)
 
 
-def _assert_same_hierarchy(patched, rebuilt, model):
+def _probed_space(h, levels: int, X: np.ndarray):
+    """(P A_l P^T X, P P^T X): :func:`_fine_space` applied to the columns of X, for meshes too large for it."""
+    Ps = [whole(h.prolongations[k]) for k in range(levels)]
+    Y = X
+    for P in Ps:
+        Y = P.T @ Y
+    F, S = whole(h.operators[levels - 1]) @ Y, Y
+    for P in reversed(Ps):
+        F, S = P @ F, P @ S
+    return F, S
+
+
+def _assert_same_hierarchy(patched, rebuilt, model, probes: int = 0):
+    """``probes``: compare the coarse spaces on that many random fine vectors, not as matrices (large meshes)."""
     assert patched is not None
     # the rotation map, spliced in the rows of the coarse nodes the cut touched, is the one listed whole
     rows, elements = rotation_map(patched.fine_coarsening)
@@ -85,10 +99,15 @@ def _assert_same_hierarchy(patched, rebuilt, model):
         assert step.cell_key is not None
         assert np.array_equal(step.cell_key, cell_keys(lattice.origin, step.cell, lattice.size < step.cell))
         lattice = step.coarse
+    X = np.random.default_rng(0).standard_normal((patched.prolongations[0].shape[0], probes))
     for levels in range(1, rebuilt.n_levels):
-        (Fp, Sp), (Fr, Sr) = _fine_space(patched, levels), _fine_space(rebuilt, levels)
+        if probes:
+            (Fp, Sp), (Fr, Sr) = _probed_space(patched, levels, X), _probed_space(rebuilt, levels, X)
+            assert abs(Sp - Sr).max() <= 1e-14 * abs(Sr).max(), levels
+        else:
+            (Fp, Sp), (Fr, Sr) = _fine_space(patched, levels), _fine_space(rebuilt, levels)
+            assert abs(Sp - Sr).max() <= 1e-14, levels
         assert abs(Fp - Fr).max() <= 1e-12 * abs(Fr).max(), levels
-        assert abs(Sp - Sr).max() <= 1e-14, levels
     # and level 1 is the Galerkin product of the cut model's assembled fine operator
     a = _arguments(model)
     A0 = assembled_operator(a[1], a[2], a[3], a[4], a[5], a[6], a[7], C_MASS, C_STIFF)
@@ -332,3 +351,85 @@ def test_rows_and_columns_replaced_by_splicing_are_the_dense_replacement(rng):
     spliced = spliced_rows(A, kept[:5], sparse.csr_matrix(fresh[kept[:5]]), shape=(n, n))
     assert np.array_equal(spliced.toarray()[kept[:5]], fresh[kept[:5]])
     assert np.array_equal(np.delete(spliced.toarray(), kept[:5], axis=0), np.delete(dense, kept[:5], axis=0))
+
+
+# ----------------------------------------------------------------------------------------- after a refinement
+def _coarse_octree(shape=(24, 24, 24), max_level=2) -> Model:
+    """Two materials (halves along z) meshed as an octree of leaves up to ``max_level``: a block whose middle
+    holds elements of every level, and hanging nodes where they meet."""
+    lab = np.ones(shape, np.int32)
+    lab[:, :, shape[2] // 2:] = 2
+    om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=max_level)
+    return Model(om.mesh, (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e8, 0.3, 1500.0)),
+                 constraints=om.constraints)
+
+
+def _refined_patch(model, h, refinement, cut=None, **kw):
+    """patch_refined_hierarchy of ``refinement`` of ``model`` (cut after it where ``cut`` is given)."""
+    after = refinement.model if cut is None else cut
+    C_before = model.constraints.matrix(model.mesh.n_nodes) if model.constraints.count else None
+    return patch_refined_hierarchy(h, refinement.element_parent, C_before, *_arguments(after), **kw)
+
+
+def test_a_refinement_patches_every_level_as_it_is_built(monkeypatch):
+    """Elements of the top level split to level 0 (twice, the second from the first's patch): every level is
+    regrouped where they were, none built anew, and the coarse spaces and operators are those built anew."""
+    model = _coarse_octree()
+    assert model.mesh.level.max() >= 2 and model.constraints.count > 0  # elements larger than a coarse cell
+    h = build_hierarchy(*_arguments(model), coarsest_nodes=60)
+    assert h.n_levels >= 4
+
+    def built_anew(*args, **kw):
+        raise AssertionError("a level was built anew")
+
+    monkeypatch.setattr(hierarchy_patch, "galerkin_levels", built_anew)
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        top = np.flatnonzero(model.mesh.level == model.mesh.level.max())
+        r = rf.refine(model, rng.choice(top, size=2, replace=False))
+        assert r.model.mesh.n_elements > model.mesh.n_elements
+        patched = _refined_patch(model, h, r, coarsest_nodes=60)
+        assert patched.changes.source == h.token and patched.changes.weight_rows[0] is None  # made whole
+        _assert_same_hierarchy(patched, _rebuilt(r.model, patched, False, coarsest_nodes=60), r.model, probes=4)
+        model, h = r.model, patched
+
+
+def test_a_refinement_and_the_cut_after_it_are_patched_in_one():
+    """The sweep's refinement and its cut (clones of the refined mesh's nodes) patched from the hierarchy before
+    both, as the run makes them; then a refinement of a cut mesh (the earlier cut kept)."""
+    model = _coarse_octree()
+    h = build_hierarchy(*_arguments(model))
+    blade = _square(0, 6.0 * H, lo=(-1.0, -1.0), hi=(1.0, 0.075))  # between voxel columns 5 and 6
+    found = ct.find_cut(model.mesh, blade, coarse_pairs=rf.coarse_neighbour_pairs(model.mesh))
+    assert found.coarse_crossed.size
+    r = rf.refine(model, found.coarse_crossed)
+    cut, cloning, found = _cut(r.model, blade)
+    assert found.n_cut > 0 and cloning.n_clones > 0 and found.coarse_crossed.size == 0
+    patched = _refined_patch(model, h, r, cut)
+    _assert_same_hierarchy(patched, _rebuilt(cut, patched, False), cut, probes=4)
+    # a second refinement, of the cut mesh: its cut faces kept, nothing cut anew
+    coarse = np.flatnonzero(cut.mesh.level > 0)
+    again = rf.refine(cut, coarse[:3])
+    patched2 = _refined_patch(cut, patched, again)
+    _assert_same_hierarchy(patched2, _rebuilt(again.model, patched2, False), again.model, probes=4)
+
+
+def test_a_refined_run_preconditions_as_well_as_one_built_anew():
+    model = _coarse_octree()
+    settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=4, precision="float64",
+                              tolerance=1e-8, preconditioner="multigrid")
+    sim = Simulation(model, resolve(model.mesh, HELD, model.lumped_mass()), settings, device="cpu")
+    sim.step()
+    r = rf.refine(model, np.flatnonzero(model.mesh.level == 2)[:3])
+    boundary = resolve(r.model.mesh, HELD, r.model.lumped_mass())
+    after = Simulation.continued_after_refinement(sim, r.model, boundary, r, np.arange(r.model.mesh.n_nodes))
+    assert after.hierarchy.changes is not None and after.hierarchy.changes.source == sim.hierarchy.token  # patched
+    fresh = Simulation(r.model, boundary, settings, device="cpu")
+    fresh.restore(sim.step_index, sim.time, sim.external_work, r.transfer @ sim.displacement(),
+                  r.transfer @ sim.velocity(), guess=r.transfer @ sim.solver_guess())
+    assert after.hierarchy.level_nodes() == fresh.hierarchy.level_nodes()
+    a, b = after.step(), fresh.step()
+    assert a.converged and b.converged
+    assert abs(a.cg_iterations - b.cg_iterations) <= 1, (a.cg_iterations, b.cg_iterations)
+    du = np.abs(after.displacement() - fresh.displacement()).max()
+    assert du <= 1e-8 * np.abs(fresh.displacement()).max()

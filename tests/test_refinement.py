@@ -196,9 +196,9 @@ def test_a_continued_run_refuses_a_transfer_that_does_not_fit():
     settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=1, precision="float64")
     sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()), settings, device="cpu")
     r = rf.refine(model, np.flatnonzero(model.mesh.level > 0))
-    with pytest.raises(ValueError, match="transfer"):
-        Simulation.continued_after_refinement(sim, r.model, resolve(r.model.mesh, bc, r.model.lumped_mass()),
-                                              r.transfer[:-1])
+    with pytest.raises(ValueError, match="transfer"):  # a node parent map of one node too few
+        Simulation.continued_after_refinement(sim, r.model, resolve(r.model.mesh, bc, r.model.lumped_mass()), r,
+                                              np.arange(r.model.mesh.n_nodes - 1))
 
 
 def test_a_mesh_off_the_lattice_is_refused():
