@@ -7,7 +7,9 @@
 #   source .warp-device/b/install.sh && HEAD_COMMIT=$(git rev-parse --short HEAD) BASE_COMMIT=c941e1a \
 #     BASE_TREE=gpu_base bash benchmarks/gpu_cut_ab.sh
 # (set HEAD_COMMIT and BASE_COMMIT on this machine: the device copy has no .git). HEAD2_BEFORE: seconds into the
-# call after which the second run of this tree is skipped (default 250).
+# call after which the second run of this tree is skipped (default 250). BENCH_ARGS: bench_cut's arguments after
+# --device cuda (default: the 1M-element block above; e.g. "--body octree --sizes 64 100 --faces 100 1000 --steps 2"
+# for refinements on contact); PROFILE=0 skips the profile.
 set -uo pipefail
 ROOT=$(pwd); OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 BASE_TREE=$(cd "${BASE_TREE:?the base tree, unpacked beside this one}" && pwd)
@@ -16,14 +18,16 @@ q() { grep -v "^Module\|^Warp\|^   \|^$"; }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/device.txt"
 bench() { # tree label commit
   (cd "$1" && PYTHONPATH="$1:$PYTHONPATH" HEXCUT_COMMIT=$3 timeout ${CUT_LIMIT_S:-150} python3 -m benchmarks.bench_cut \
-    --device cuda --sizes 100 --faces 100 1000 --steps 2 --out "$OUT/results.jsonl" 2>&1 | q | tail -8 \
+    --device cuda ${BENCH_ARGS:---sizes 100 --faces 100 1000 --steps 2} --out "$OUT/results.jsonl" 2>&1 | q | tail -8 \
     | sed "s/^/$2 /" | tee -a "$OUT/bench.log"); }
 T0=$(date +%s)
 bench "$ROOT" head "$HEAD_COMMIT"; echo "t=$(( $(date +%s)-T0 ))"
 bench "$BASE_TREE" base "$BASE_COMMIT"; echo "t=$(( $(date +%s)-T0 ))"
-(PYTHONPATH=$ROOT:$PYTHONPATH HEXCUT_COMMIT=$HEAD_COMMIT timeout 150 python3 -m benchmarks.profile_cut --device cuda \
-  --n 100 --faces 1000 --top 45 --stats "$OUT/cut.pstats" --out "$OUT/results.jsonl" 2>&1 | q > "$OUT/profile_cut.log")
-echo "profile rc $? t=$(( $(date +%s)-T0 ))"
+if [ "${PROFILE:-1}" != 0 ]; then
+  (PYTHONPATH=$ROOT:$PYTHONPATH HEXCUT_COMMIT=$HEAD_COMMIT timeout 150 python3 -m benchmarks.profile_cut --device cuda \
+    --n 100 --faces 1000 --top 45 --stats "$OUT/cut.pstats" --out "$OUT/results.jsonl" 2>&1 | q > "$OUT/profile_cut.log")
+  echo "profile rc $? t=$(( $(date +%s)-T0 ))"
+fi
 (PYTHONPATH=$ROOT:$PYTHONPATH timeout 60 python3 -m benchmarks.gpu_check 2>&1 | q | tail -25 > "$OUT/gpu_check.log")
 echo "check rc $? t=$(( $(date +%s)-T0 ))"
 [ $(( $(date +%s)-T0 )) -lt ${HEAD2_BEFORE:-250} ] && bench "$ROOT" head2 "$HEAD_COMMIT"; echo "t=$(( $(date +%s)-T0 ))"

@@ -20,7 +20,8 @@ from simulate.preconditioner import (MultigridPreconditioner, SmoothedTransfer, 
 from simulate.settings import SolverSettings
 from simulate import simulation
 from simulate.simulation import Simulation
-from tests.test_hierarchy_patch import HELD, H, _arguments, _cut, _layered, _square
+from simulate import refinement as rf
+from tests.test_hierarchy_patch import HELD, H, _arguments, _coarse_octree, _cut, _layered, _refined_patch, _square
 
 
 class _Identity:
@@ -100,6 +101,30 @@ def test_a_cycle_spliced_after_cuts_is_the_cycle_made_anew(smooth, scalar):
         fresh.apply(r, z2)
         assert _same(z1, z2)
         model, h, cycle = cut, patched, spliced
+
+
+@pytest.mark.parametrize("scalar", [wp.float32, wp.float64], ids=["float32", "float64"])
+def test_a_cycle_spliced_after_a_refinement_is_the_cycle_made_anew(scalar):
+    """A refinement numbers the fine mesh anew: the fine transfer is made whole, the coarse levels spliced where
+    the patch regrouped them, and the result is the cycle made anew, bit for bit."""
+    model = _coarse_octree()
+    h = build_hierarchy(*_arguments(model), coarsest_nodes=60)
+    cycle = _cycle(h, scalar)
+    r = rf.refine(model, np.flatnonzero(model.mesh.level == model.mesh.level.max())[:2])
+    patched = _refined_patch(model, h, r, coarsest_nodes=60)
+    assert patched.changes.weight_rows[0] is None
+    spliced = _cycle(patched, scalar, previous=cycle)
+    assert spliced.spliced_levels[0]
+    rows = patched.changes.operator_rows[0]
+    assert 0 < rows.size < patched.operators[0].shape[0] // 3  # some rows made anew, most copied
+    fresh = _cycle(patched, scalar)
+    _assert_same_cycle(spliced, fresh)
+    vec3 = wp.types.vector(3, scalar)
+    x = wp.array(np.random.default_rng(5).standard_normal((r.model.mesh.n_nodes, 3)), dtype=vec3, device="cpu")
+    z1, z2 = wp.zeros_like(x), wp.zeros_like(x)
+    spliced.apply(x, z1)
+    fresh.apply(x, z2)
+    assert _same(z1, z2)
 
 
 def test_a_cycle_of_another_hierarchy_is_not_spliced_from():

@@ -12,6 +12,7 @@ from simulate import refinement as rf
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
 from simulate import hierarchy_patch
 from simulate.hierarchy_patch import patch_hierarchy, patch_refined_hierarchy
+from simulate.index_ranges import any_flagged
 from simulate.model import Material, Model
 from simulate.multigrid import assembled_operator, build_hierarchy, cell_keys, rotation_map
 from simulate.octree import octree_hex_mesh
@@ -354,13 +355,13 @@ def test_rows_and_columns_replaced_by_splicing_are_the_dense_replacement(rng):
 
 
 # ----------------------------------------------------------------------------------------- after a refinement
-def _coarse_octree(shape=(24, 24, 24), max_level=2) -> Model:
-    """Two materials (halves along z) meshed as an octree of leaves up to ``max_level``: a block whose middle
-    holds elements of every level, and hanging nodes where they meet."""
+def _coarse_octree(shape=(24, 24, 24), max_level=2, stiff: float = 1e8, nu: float = 0.3) -> Model:
+    """Two materials (halves along z; E 1e5 and ``stiff``) meshed as an octree of leaves up to ``max_level``: a
+    block whose middle holds elements of every level, and hanging nodes where they meet."""
     lab = np.ones(shape, np.int32)
     lab[:, :, shape[2] // 2:] = 2
     om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=max_level)
-    return Model(om.mesh, (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e8, 0.3, 1500.0)),
+    return Model(om.mesh, (Material("a", 1, 1e5, nu, 1000.0), Material("b", 2, stiff, nu, 1500.0)),
                  constraints=om.constraints)
 
 
@@ -414,8 +415,12 @@ def test_a_refinement_and_the_cut_after_it_are_patched_in_one():
     _assert_same_hierarchy(patched2, _rebuilt(again.model, patched2, False), again.model, probes=4)
 
 
-def test_a_refined_run_preconditions_as_well_as_one_built_anew():
-    model = _coarse_octree()
+@pytest.mark.parametrize("stiff, nu", [(1e8, 0.3), (1e11, 0.49)], ids=["contrast1e3", "contrast1e6-nu0.49"])
+def test_a_refined_run_preconditions_as_well_as_one_built_anew(stiff, nu):
+    """The step after a refinement with the patched hierarchy, against a run made anew on the refined mesh: the
+    same iterations (measured equal in both cases, float64 and float32: benchmarks/RESULTS.md, "Refinement on contact")
+    and the same displacements, at a stiffness contrast of 1e6 and nu 0.49 too."""
+    model = _coarse_octree(stiff=stiff, nu=nu)
     settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=4, precision="float64",
                               tolerance=1e-8, preconditioner="multigrid")
     sim = Simulation(model, resolve(model.mesh, HELD, model.lumped_mass()), settings, device="cpu")
@@ -432,4 +437,35 @@ def test_a_refined_run_preconditions_as_well_as_one_built_anew():
     assert a.converged and b.converged
     assert abs(a.cg_iterations - b.cg_iterations) <= 1, (a.cg_iterations, b.cg_iterations)
     du = np.abs(after.displacement() - fresh.displacement()).max()
-    assert du <= 1e-8 * np.abs(fresh.displacement()).max()
+    assert du <= 1e-10 * np.abs(fresh.displacement()).max()
+
+
+def test_a_refinement_that_joins_clones_again_is_built_anew():
+    """A crack that ends at a coarse element's face clones the hanging nodes there (the coarse element does not
+    hold them); refining that element joins each node's two copies again. The patch refuses it (its copies and
+    coarse nodes would have to merge), and the run's hierarchy is then built anew, not patched."""
+    model = _coarse_octree()
+    blade = _square(0, 6.0 * H, lo=(-1.0, -1.0), hi=(1.0, 0.055))
+    found = ct.find_cut(model.mesh, blade, coarse_pairs=rf.coarse_neighbour_pairs(model.mesh))
+    cut, cloning, _ = _cut(rf.refine(model, found.coarse_crossed).model, blade)
+    holds_clone = np.zeros(cut.mesh.n_nodes, bool)
+    holds_clone[cloning.n_old:] = True
+    holds_clone = any_flagged(holds_clone, cut.mesh.hexes)
+    pairs = rf.coarse_neighbour_pairs(cut.mesh)
+    coarse = cut.mesh.level > 0
+    beside = np.concatenate([pairs[holds_clone[pairs[:, 0]] & coarse[pairs[:, 1]], 1],
+                             pairs[holds_clone[pairs[:, 1]] & coarse[pairs[:, 0]], 0]])
+    r = rf.refine(cut, np.unique(beside)[:1])
+
+    def copies(m):  # the nodes beyond one per lattice point: the clones
+        return m.mesh.n_nodes - np.unique(m.mesh.node_grid_index, axis=0).shape[0]
+
+    assert 0 < copies(r.model) < copies(cut)  # some of the clones joined
+    h = build_hierarchy(*_arguments(cut))
+    assert _refined_patch(cut, h, r) is None
+    settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=2, precision="float64", preconditioner="multigrid")
+    sim = Simulation(cut, resolve(cut.mesh, HELD, cut.lumped_mass()), settings, device="cpu")
+    after = Simulation.continued_after_refinement(sim, r.model, resolve(r.model.mesh, HELD, r.model.lumped_mass()),
+                                                  r, np.arange(r.model.mesh.n_nodes))
+    assert after.hierarchy.changes is None  # built anew
+    assert after.step().converged
