@@ -47,7 +47,8 @@ import dataclasses
 import numpy as np
 from scipy import sparse
 
-from simulate.index_ranges import any_flagged, distinct, in_sorted, union
+from simulate.index_ranges import any_flagged, column_max, distinct, in_sorted, union
+from simulate.octree import lattice_key
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
                                 _identity_rows, _trilinear, assembled_operator, cell_keys, cell_pieces, corner_groups,
@@ -528,8 +529,9 @@ def patch_refined_hierarchy(previous: Hierarchy, element_parent: np.ndarray, con
                             max_levels: int = 12) -> Hierarchy | None:
     """The hierarchy of a refined model (simulate.refinement.refine: elements split to level 0, the mesh
     numbered anew), cut after it or not, from ``previous``, its model's before, or None where it cannot be
-    patched (the caller builds anew): a smoothed or rediscretised one, or a refinement that joins nodes a cut had
-    separated.
+    patched (the caller builds anew): a smoothed or rediscretised one, or one where a refinement joins what a cut
+    had parted (a crack ending at a coarse element's face) and leaves a coarse node or copy whose id nothing new
+    takes over (a join with new ones to take the ids over is patched).
 
     ``element_parent`` (E,): the old element each element lies in; ``constraints_before``: the old model's
     hanging-node matrix (None: none); the other arguments as simulate.multigrid.build_hierarchy takes them, of
@@ -547,23 +549,24 @@ def patch_refined_hierarchy(previous: Hierarchy, element_parent: np.ndarray, con
         return None
     element_parent = np.asarray(element_parent, np.int64)
     fine = Lattice.of_mesh(node_grid_index, hexes)
-    node_source = _old_nodes(old_fine, fine, element_parent)
-    if node_source is None:
+    found = _old_nodes(old_fine, fine, element_parent)
+    if found is None:
         return None
-    refined = _refined_coarsening(step, old_fine, fine, element_parent, node_source)
+    node_source, joined = found
+    refined = _refined_coarsening(step, old_fine, fine, element_parent, node_source, joined)
     if refined is None:
         return None
-    new_step, copy_parent, coarse_source, reweighted, region = refined
+    new_step, copy_parent, coarse_source, coarse_changed, gone, reweighted, region = refined
     dof_mask = np.asarray(dof_mask, np.float64)
     C, C_old = _nontrivial(constraints_matrix), _nontrivial(constraints_before)
     P0 = (sparse.diags(dof_mask.reshape(-1)) @ _expand3(whole(new_step.weights))).tocsr()
     P0.eliminate_zeros()
-    Q = _refined_operator_nodes(fine, old_fine, step, new_step, node_source, element_parent, region, reweighted,
-                                C, C_old, dof_mask, previous.fine_mask)
+    Q = _refined_operator_nodes(fine, old_fine, step, new_step, node_source, joined, element_parent, region,
+                                reweighted, C, C_old, dof_mask, previous.fine_mask)
     Qd = _dofs(Q)
     A1, A1_rows = _patched_operator(previous.operators[0], RowPatched.of(P0, canonical=False), Qd, fine, new_step,
                                     material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
-    levels = _RefinedLevels(step.coarse, copy_parent, coarse_source)
+    levels = _RefinedLevels(step.coarse, copy_parent, coarse_source, coarse_changed, gone)
     prolongations, operators, weights, lower, coarsenings, operator_rows, weight_rows = _patched_levels(
         previous, new_step.coarse, A1, Qd, levels.coarsened, coarsest_nodes, max_levels)
     rows = [_nodes_of(A1_rows), *operator_rows]
@@ -581,14 +584,17 @@ class _RefinedLevels:
     """The coarse levels' regrouping after a refinement, level after level (for :func:`_patched_levels`): each
     level's copies that changed are the split elements of the next."""
 
-    def __init__(self, old_level: Lattice, copy_parent: np.ndarray, coarse_source: np.ndarray):
+    def __init__(self, old_level: Lattice, copy_parent: np.ndarray, coarse_source: np.ndarray,
+                 changed: np.ndarray, gone: np.ndarray):
         self.old_level, self.parent, self.source = old_level, copy_parent, coarse_source
+        self.changed, self.gone = changed, gone
 
     def coarsened(self, old_step: Coarsening, level: Lattice):
-        refined = _refined_coarsening(old_step, self.old_level, level, self.parent, self.source)
+        refined = _refined_coarsening(old_step, self.old_level, level, self.parent, self.source, self.changed,
+                                      self.gone)
         if refined is None:
             return None
-        step, self.parent, self.source, reweighted, _ = refined
+        step, self.parent, self.source, self.changed, self.gone, reweighted, _ = refined
         self.old_level = old_step.coarse
         return step, reweighted
 
@@ -598,20 +604,23 @@ def _old_nodes(old_fine: Lattice, fine: Lattice, element_parent: np.ndarray) -> 
     same corner of the element's parent, where the two lie at one lattice point (every corner of an element the
     refinement kept, the parent's corners among a split one's children); where a cut cloned it, its lowest copy
     (the others are new). Not the node a refinement's transfer keeps by a unit row (simulate.refinement): an old
-    hanging node whose first element is a split one's child takes its masters' mean there. None: two old nodes at
-    one node, or an old node at none (clones a cut had made, joined again)."""
+    hanging node whose first element is a split one's child takes its masters' mean there. Also returns the
+    nodes several old nodes meet in (copies a cut had made, joined again by the refinement: the lowest is its old
+    node, and the others are gone). None: an old node at no node."""
     old_corners = old_fine.elements[element_parent]
     same = np.all(fine.node_index[fine.elements] == old_fine.node_index[old_corners], axis=2)
     pairs = distinct(old_corners[same].astype(np.int64) * fine.n_nodes + fine.elements[same])
     old, new = np.divmod(pairs, fine.n_nodes)
-    if distinct(new).size != new.size:
+    if distinct(old).size != old_fine.n_nodes:
         return None
     lowest = np.unique(old, return_index=True)[1]  # by old node, then new: each old node's lowest new one
-    if lowest.size != old_fine.n_nodes:
-        return None
+    old, new = old[lowest], new[lowest]
+    by_new = np.lexsort((old, new))
+    first = np.unique(new[by_new], return_index=True)[1]  # each new node's lowest old one
     source = np.full(fine.n_nodes, -1, np.int64)
-    source[new[lowest]] = old[lowest]
-    return source
+    source[new[by_new][first]] = old[by_new][first]
+    joined = np.bincount(new, minlength=fine.n_nodes) > 1
+    return source, joined
 
 
 def _nontrivial(C):
@@ -633,37 +642,51 @@ def _rows_moved(W, node_source: np.ndarray, n_columns: int) -> sparse.csr_matrix
 
 
 def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, element_parent: np.ndarray,
-                        node_source: np.ndarray):
-    """(coarsening, copy_parent, coarse_source, reweighted, region) of ``fine``, a refinement of ``step``'s fine
-    lattice ``old_fine``: each element of ``fine`` lies in the box of its ``element_parent``, each node is the
-    old node ``node_source`` names (-1: new). Where elements split (a box that is not their parent's) or hold a
-    new node, the old copies holding them are regrouped as :func:`simulate.multigrid.coarsen` groups (the cell's
-    pieces, a large element alone), the first piece of each old copy keeping its id; the corners of the pieces and
-    of every copy meeting them (through a fine node, or at one of their old coarse nodes) are grouped again, and
-    each group takes the old coarse node among its corners (a group without one is a new node, appended). Also
-    returns the old copy each copy comes from and the old coarse node each coarse node is (-1: new), the fine
-    nodes whose weights were made anew, and the fine elements regrouped. None: a group across two old coarse
-    nodes, or an old one left without a copy (not a refinement of the old grouping)."""
+                        node_source: np.ndarray, changed_nodes: np.ndarray | None = None,
+                        gone_elements: np.ndarray | None = None):
+    """(coarsening, copy_parent, coarse_source, coarse_changed, gone_copies, reweighted, region) of ``fine``, a
+    refinement of ``step``'s fine lattice ``old_fine``: each element of ``fine`` lies in the box of its
+    ``element_parent``, each node is the old node ``node_source`` names (-1: new); ``changed_nodes``: nodes that
+    several old ones meet in; ``gone_elements``: old elements no element is any more (merged into others).
+
+    Where elements split (a box that is not their parent's), hold a new or changed node, or their old copy lost
+    an element, the old copies holding them are regrouped as :func:`simulate.multigrid.coarsen` groups (the
+    cell's pieces, a large element alone); each piece takes the lowest old copy among its elements, the first
+    piece of each old copy keeps that copy's id, and the other pieces take the ids of old copies left without
+    a piece, then appended ones. The corners of the pieces and of every copy meeting them (through a fine node,
+    or at one of their old coarse nodes) are grouped again: a group takes the lowest old coarse node among its
+    corners (its old node at that lattice point, where its copy had one there), once; the other groups take the
+    ids of old coarse nodes left without a group, then appended ones. Also returns each copy's old copy, each
+    coarse node's old node (-1: new, or an id taken over), the coarse nodes several old ones met in, the old
+    copies gone (their ids taken over), the fine nodes whose weights were made anew and the fine elements
+    regrouped. None: an old copy or coarse node left without a successor and no new one to take its id (a pure
+    merge, which would leave a hole)."""
     old, cell = step.coarse, step.cell
     n_copies_old, n1_old = old.elements.shape[0], old.n_nodes
     E = fine.elements.shape[0]
     old_copy = step.element_copy[element_parent]
     new_node = node_source < 0
+    touched_node = new_node if changed_nodes is None else (new_node | changed_nodes)
     split = (fine.size != old_fine.size[element_parent]) | np.any(fine.origin != old_fine.origin[element_parent],
                                                                   axis=1)
-    split |= any_flagged(new_node, fine.elements)
+    split |= any_flagged(touched_node, fine.elements)
+    if gone_elements is not None:  # a coarse level (ids kept): its appended copies and ids taken over are new too
+        split[old_fine.elements.shape[0]:] = True
+        split[gone_elements[gone_elements < E]] = True
     small = fine.size < cell
     key = cell_keys(fine.origin, cell, small)
     identity = node_source.size >= old_fine.n_nodes and not new_node[:old_fine.n_nodes].any() and np.array_equal(
         node_source[:old_fine.n_nodes], np.arange(old_fine.n_nodes))
     W_before = RowPatched.of(step.weights, (fine.n_nodes, n1_old), canonical=False) if identity else \
         _rows_moved(step.weights, node_source, n1_old)
-    if not split.any():
-        return (Coarsening(old, old_copy, W_before, cell, key), np.arange(n_copies_old), np.arange(n1_old),
-                np.zeros(0, np.int64), np.zeros(E, bool))
-    # 1. the old copies holding a split element, regrouped into their pieces as coarsening makes them
     in_copy = np.zeros(n_copies_old, bool)
     in_copy[old_copy[split]] = True
+    if gone_elements is not None and gone_elements.size:  # an old copy that lost an element: its pieces change
+        in_copy[step.element_copy[gone_elements]] = True
+    if not in_copy.any():
+        return (Coarsening(old, old_copy, W_before, cell, key), np.arange(n_copies_old), np.arange(n1_old),
+                np.zeros(n1_old, bool), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(E, bool))
+    # 1. the old copies holding a split element, regrouped into their pieces as coarsening makes them
     region = in_copy[old_copy]
     reg = np.flatnonzero(region)
     alone = np.where(small, key, key.max(initial=-1) + 1 + np.arange(E))  # a large element: a cell alone
@@ -671,34 +694,41 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     n_pieces = int(piece.max()) + 1
     first = np.full(n_pieces, reg.size, np.int64)
     np.minimum.at(first, piece, np.arange(reg.size))
-    piece_parent = old_copy[reg][first]
-    if np.any(old_copy[reg] != piece_parent[piece]):
-        return None  # a piece across two old copies: not a refinement of them
+    piece_parent = np.full(n_pieces, n_copies_old, np.int64)
+    np.minimum.at(piece_parent, piece, old_copy[reg])  # a piece across old copies (they were joined): the lowest
     by_first = np.argsort(first)
     keeps = np.zeros(n_pieces, bool)
     keeps[by_first[np.unique(piece_parent[by_first], return_index=True)[1]]] = True
     extra = by_first[~keeps[by_first]]
+    vacated = np.flatnonzero(in_copy & ~np.isin(np.arange(n_copies_old), piece_parent[keeps]))
+    if vacated.size > extra.size:
+        return None  # old copies merged away and no new copy to take their ids
     piece_copy = np.empty(n_pieces, np.int64)
     piece_copy[keeps] = piece_parent[keeps]
-    piece_copy[extra] = n_copies_old + np.arange(extra.size)
-    n_copies = n_copies_old + extra.size
+    piece_copy[extra] = np.concatenate([vacated, n_copies_old + np.arange(extra.size - vacated.size)])
+    n_copies = n_copies_old + extra.size - vacated.size
     e_first = reg[first]
     box_origin = np.where(small[e_first, None], fine.origin[e_first] // cell * cell, fine.origin[e_first])
     box_size = np.where(small[e_first], cell, fine.size[e_first])
-    copy_origin = np.concatenate([old.origin, np.zeros((extra.size, 3), np.int64)])
-    copy_size = np.concatenate([old.size, np.zeros(extra.size, np.int64)])
+    copy_origin = np.concatenate([old.origin, np.zeros((n_copies - n_copies_old, 3), np.int64)])
+    copy_size = np.concatenate([old.size, np.zeros(n_copies - n_copies_old, np.int64)])
     copy_origin[piece_copy], copy_size[piece_copy] = box_origin, box_size
     element_copy = old_copy.copy()
     element_copy[reg] = piece_copy[piece]
 
-    # 2. the corners to group again: the pieces' (an old coarse node where one lies at an old corner of the
-    # piece's copy), and every corner of the copies that meet them
+    # 2. the corners to group again: the pieces' (the old coarse node there of one of the piece's old copies,
+    # where one had a corner there), and every corner of the copies that meet them
     point = box_origin[:, None, :] + CORNERS[None] * box_size[:, None, None]  # (pieces, 8, 3)
-    rel = point - old.origin[piece_parent][:, None, :]
-    edge = old.size[piece_parent][:, None, None]
-    at_corner = np.all((rel == 0) | (rel == edge), axis=2)
-    corner = ((rel == edge) * np.array([1, 2, 4])).sum(axis=2)  # CORNERS' order: x + 2 y + 4 z
-    piece_old = np.where(at_corner, old.elements[piece_parent[:, None], corner], -1)
+    dims = np.maximum(column_max(old.node_index), column_max(point.reshape(-1, 3))) + 1
+    held = distinct(piece * n_copies_old + old_copy[reg])  # (piece, old copy) pairs
+    h_piece, h_copy = np.divmod(held, n_copies_old)
+    h_node = old.elements[h_copy].reshape(-1)
+    h_key = np.repeat(h_piece, 8) * int(np.prod(dims)) + lattice_key(old.node_index[h_node], dims)
+    order = np.lexsort((h_node, h_key))  # by key, then node: each key's lowest old node first
+    h_key, h_node = h_key[order], h_node[order]
+    p_key = np.repeat(np.arange(n_pieces), 8) * int(np.prod(dims)) + lattice_key(point.reshape(-1, 3), dims)
+    at = np.minimum(np.searchsorted(h_key, p_key), h_key.size - 1)
+    piece_old = np.where(h_key[at] == p_key, h_node[at], -1)
     in_region = np.zeros(fine.n_nodes, bool)
     in_region[fine.elements[reg]] = True
     meeting = any_flagged(in_region, fine.elements) & ~region
@@ -707,7 +737,7 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     untouched = union(distinct(old_copy[meeting]), np.flatnonzero(~in_copy & any_flagged(affected, old.elements)))
     inst_copy = np.concatenate([np.repeat(piece_copy, 8), np.repeat(untouched, 8)])
     inst_corner = np.tile(np.arange(8), n_pieces + untouched.size)
-    inst_old = np.concatenate([piece_old.reshape(-1), old.elements[untouched].reshape(-1)])
+    inst_old = np.concatenate([piece_old, old.elements[untouched].reshape(-1)])
     inst_untouched = np.concatenate([np.zeros(8 * n_pieces, bool), np.ones(8 * untouched.size, bool)])
     n_inst = inst_copy.size
     instance_of = np.full(n_copies * 8, -1, np.int64)
@@ -723,12 +753,11 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     point_of = copy_origin[inst_copy] + CORNERS[inst_corner] * copy_size[inst_copy][:, None]
     n_comp, comp = corner_groups(p_node[e_pair], point_of[e_inst], e_inst, n_inst)
     with_old = inst_old >= 0
-    comp_old = np.full(n_comp, -1, np.int64)
-    np.maximum.at(comp_old, comp, inst_old)
-    lowest_old = np.full(n_comp, n1_old, np.int64)
-    np.minimum.at(lowest_old, comp[with_old], inst_old[with_old])
-    if np.any((comp_old >= 0) & (lowest_old != comp_old)):
-        return None  # a group across two old coarse nodes: the refinement joined what coarsening kept apart
+    comp_old = np.full(n_comp, n1_old, np.int64)
+    np.minimum.at(comp_old, comp[with_old], inst_old[with_old])  # a group's lowest old node (n1_old: none)
+    highest = np.full(n_comp, -1, np.int64)
+    np.maximum.at(highest, comp[with_old], inst_old[with_old])
+    several = (highest >= 0) & (highest != comp_old)  # groups that old coarse nodes met in
     reached = np.zeros(n_comp, bool)
     reached[comp[e_inst]] = True
     with_untouched = np.zeros(n_comp, bool)
@@ -737,19 +766,24 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     np.minimum.at(lowest, comp, np.arange(n_inst))
     # each old coarse node keeps its id for one group: a reached one with an untouched corner first
     rank = np.lexsort((lowest, ~with_untouched, ~reached))
-    ranked_old = rank[comp_old[rank] >= 0]
+    ranked_old = rank[comp_old[rank] < n1_old]
     claims = np.zeros(n_comp, bool)
     claims[ranked_old[np.unique(comp_old[ranked_old], return_index=True)[1]]] = True
-    comp_id = np.where(claims, comp_old, -1)
     fresh = rank[~claims[rank]]
-    comp_id[fresh] = n1_old + np.arange(fresh.size)
-    n1 = n1_old + fresh.size
+    instanced = np.zeros(n1_old, bool)
+    instanced[inst_old[with_old]] = True
+    left = np.flatnonzero(instanced & ~np.isin(np.arange(n1_old), comp_old[claims]))  # old nodes without a group
+    if left.size > fresh.size:
+        return None  # old coarse nodes merged away and no new node to take their ids
+    comp_id = np.where(claims, comp_old, -1)
+    comp_id[fresh] = np.concatenate([left, n1_old + np.arange(fresh.size - left.size)])
+    n1 = n1_old + fresh.size - left.size
     inst_id = comp_id[comp]
-    elements = np.concatenate([old.elements, np.zeros((extra.size, 8), np.int64)])
+    elements = np.concatenate([old.elements, np.zeros((n_copies - n_copies_old, 8), np.int64)])
     elements[inst_copy, inst_corner] = inst_id
     if np.bincount(elements.reshape(-1), minlength=n1).min(initial=1) == 0:
         return None  # an old coarse node no copy has now
-    node_index = np.concatenate([old.node_index, np.zeros((fresh.size, 3), np.int64)])
+    node_index = np.concatenate([old.node_index, np.zeros((n1 - n1_old, 3), np.int64)])
     node_index[inst_id] = point_of
 
     # 3. the weights of the involved copies' fine nodes, from each node's first copy (they agree where copies meet)
@@ -758,19 +792,25 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     rows = np.repeat(p_node[first_pair], 8).reshape(-1, 8)[keep_w]
     cols = elements[p_copy[first_pair]][keep_w]
     reweighted = p_node[first_pair]  # sorted
-    if not in_sorted(np.flatnonzero(new_node), reweighted).all():
+    if not in_sorted(np.flatnonzero(touched_node), reweighted).all():
         return None  # a new node outside the regrouped copies
     new_rows = sparse.csr_matrix((w[first_pair][keep_w], (np.searchsorted(reweighted, rows), cols)),
                                  shape=(reweighted.size, n1))
     W = RowPatched.of(W_before, canonical=False).replaced(reweighted, new_rows, shape=(fine.n_nodes, n1))
     coarse = Lattice(node_index, elements, copy_origin, copy_size)
-    coarse_source = np.concatenate([np.arange(n1_old), np.full(fresh.size, -1, np.int64)])
-    copy_parent = np.concatenate([np.arange(n_copies_old), piece_parent[extra]])
-    return Coarsening(coarse, element_copy, W, cell, key), copy_parent, coarse_source, reweighted, region
+    coarse_source = np.concatenate([np.arange(n1_old), np.full(n1 - n1_old, -1, np.int64)])
+    coarse_source[left] = -1  # ids taken over by new nodes
+    coarse_changed = np.zeros(n1, bool)
+    coarse_changed[comp_id[several]] = True
+    copy_parent = np.concatenate([np.arange(n_copies_old), np.zeros(n_copies - n_copies_old, np.int64)])
+    copy_parent[piece_copy] = piece_parent
+    return (Coarsening(coarse, element_copy, W, cell, key), copy_parent, coarse_source, coarse_changed, vacated,
+            reweighted, region)
 
 
 def _refined_operator_nodes(fine: Lattice, old_fine: Lattice, old_step: Coarsening, step: Coarsening,
-                            node_source: np.ndarray, element_parent: np.ndarray, region: np.ndarray,
+                            node_source: np.ndarray, joined: np.ndarray, element_parent: np.ndarray,
+                            region: np.ndarray,
                             reweighted: np.ndarray, C, C_old, dof_mask: np.ndarray, old_mask) -> np.ndarray:
     """The level-1 nodes (sorted) whose rows of P^T A P a refinement changes: those an element that changed
     interpolates from, through its nodes and their masters, before the refinement or after it. An element changed
@@ -778,7 +818,7 @@ def _refined_operator_nodes(fine: Lattice, old_fine: Lattice, old_step: Coarseni
     changed (a hanging node freed, a new one)."""
     kept = np.flatnonzero(node_source >= 0)
     source = node_source[kept]
-    changed = node_source < 0
+    changed = (node_source < 0) | joined
     if old_mask is not None:
         changed[kept] |= np.any(dof_mask[kept] != np.asarray(old_mask)[source], axis=1)
     changed[kept] |= _constraint_rows_changed(C, C_old, node_source, kept)

@@ -440,10 +440,11 @@ def test_a_refined_run_preconditions_as_well_as_one_built_anew(stiff, nu):
     assert du <= 1e-10 * np.abs(fresh.displacement()).max()
 
 
-def test_a_refinement_that_joins_clones_again_is_built_anew():
+def test_a_refinement_that_joins_clones_again_is_patched_as_it_is_built():
     """A crack that ends at a coarse element's face clones the hanging nodes there (the coarse element does not
-    hold them); refining that element joins each node's two copies again. The patch refuses it (its copies and
-    coarse nodes would have to merge), and the run's hierarchy is then built anew, not patched."""
+    hold them); refining that element joins each node's two copies again, and with them the copies and coarse
+    nodes of the pieces they parted. The patch merges those (the ids left over taken by new ones) and is the
+    hierarchy built anew; the run's hierarchy is patched."""
     model = _coarse_octree()
     blade = _square(0, 6.0 * H, lo=(-1.0, -1.0), hi=(1.0, 0.055))
     found = ct.find_cut(model.mesh, blade, coarse_pairs=rf.coarse_neighbour_pairs(model.mesh))
@@ -462,10 +463,11 @@ def test_a_refinement_that_joins_clones_again_is_built_anew():
 
     assert 0 < copies(r.model) < copies(cut)  # some of the clones joined
     h = build_hierarchy(*_arguments(cut))
-    assert _refined_patch(cut, h, r) is None
+    patched = _refined_patch(cut, h, r)
+    _assert_same_hierarchy(patched, _rebuilt(r.model, patched, False), r.model, probes=4)
     settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=2, precision="float64", preconditioner="multigrid")
     sim = Simulation(cut, resolve(cut.mesh, HELD, cut.lumped_mass()), settings, device="cpu")
     after = Simulation.continued_after_refinement(sim, r.model, resolve(r.model.mesh, HELD, r.model.lumped_mass()),
                                                   r, np.arange(r.model.mesh.n_nodes))
-    assert after.hierarchy.changes is None  # built anew
+    assert after.hierarchy.changes is not None and after.hierarchy.changes.source == sim.hierarchy.token
     assert after.step().converged
