@@ -229,7 +229,12 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     cells_of_node = node_cells[cloning.node_parent]
 
     # each node's fields: trilinear in the old element one of its incident elements lies in
-    _, first = np.unique(hexes.reshape(-1), return_index=True)  # every node's first incident element
+    # every node's first incident element, one its parent kept whole first: there an old node (an old hanging one
+    # too) is a corner of its old element, so it keeps its value by a unit row
+    split = size != lat.size[parent]
+    corner_of = np.repeat(np.arange(hexes.shape[0]), 8)
+    order = np.lexsort((corner_of, split[corner_of], hexes.reshape(-1)))
+    first = order[np.unique(hexes.reshape(-1)[order], return_index=True)[1]]
     host = parent[first // 8]
     t = (cells_of_node - lat.origin[host]) / lat.size[host][:, None]  # (N', 3) in [0, 1]
     w = np.prod(np.where(lat.pattern[None, :, :] == 1, t[:, None, :], 1.0 - t[:, None, :]), axis=2)  # (N', 8)

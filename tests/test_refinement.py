@@ -90,6 +90,26 @@ def test_a_refined_octree_is_valid_balanced_and_carries_linear_fields_and_positi
     assert np.all(np.isin(np.arange(model.mesh.n_nodes), r.node_source))  # no node of the old mesh is lost
 
 
+def test_every_old_node_keeps_its_value_whichever_element_comes_first():
+    """An old hanging node lies on a coarse element's face; where that element is refined and one of its children
+    is the node's first element, the node is still the old one (a unit row, its own value), not its masters'
+    mean: its first element is taken among the elements whose parents were kept whole. Three rounds of random
+    coarse elements refined (before this, the second round of this seed lost an old hanging node)."""
+    lab = np.ones((16, 8, 8), np.int32)
+    lab[:, :, 5:] = 2
+    om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2)
+    model = Model(om.mesh, MATERIALS, constraints=om.constraints)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        coarse = np.flatnonzero(model.mesh.level > 0)
+        r = rf.refine(model, rng.choice(coarse, size=min(3, coarse.size), replace=False))
+        kept = r.node_source >= 0
+        assert np.array_equal(np.sort(r.node_source[kept]), np.arange(model.mesh.n_nodes))  # each old node, once
+        w = rng.normal(size=(model.mesh.n_nodes, 3))
+        assert np.array_equal((r.transfer @ w)[kept], w[r.node_source[kept]])
+        model = r.model
+
+
 def test_a_field_that_meets_the_old_hanging_rows_meets_the_new_ones():
     model = _octree()
     c = model.constraints
