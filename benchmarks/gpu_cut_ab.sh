@@ -9,7 +9,8 @@
 # (set HEAD_COMMIT and BASE_COMMIT on this machine: the device copy has no .git). HEAD2_BEFORE: seconds into the
 # call after which the second run of this tree is skipped (default 250). BENCH_ARGS: bench_cut's arguments after
 # --device cuda (default: the 1M-element block above; e.g. "--body octree --sizes 64 100 --faces 100 1000 --steps 2"
-# for refinements on contact); PROFILE=0 skips the profile.
+# for refinements on contact); PROFILE=0 skips the profile; PROFILE_ARGS: profile_cut's arguments after --device cuda
+# (default "--n 100 --faces 1000"; e.g. "--body octree --n 64 --faces 1000").
 set -uo pipefail
 ROOT=$(pwd); OUT="${OUT:-/tmp/out}"; mkdir -p "$OUT"
 BASE_TREE=$(cd "${BASE_TREE:?the base tree, unpacked beside this one}" && pwd)
@@ -25,7 +26,7 @@ bench "$ROOT" head "$HEAD_COMMIT"; echo "t=$(( $(date +%s)-T0 ))"
 bench "$BASE_TREE" base "$BASE_COMMIT"; echo "t=$(( $(date +%s)-T0 ))"
 if [ "${PROFILE:-1}" != 0 ]; then
   (PYTHONPATH=$ROOT:$PYTHONPATH HEXCUT_COMMIT=$HEAD_COMMIT timeout 150 python3 -m benchmarks.profile_cut --device cuda \
-    --n 100 --faces 1000 --top 45 --stats "$OUT/cut.pstats" --out "$OUT/results.jsonl" 2>&1 | q > "$OUT/profile_cut.log")
+    ${PROFILE_ARGS:---n 100 --faces 1000} --top 45 --stats "$OUT/cut.pstats" --out "$OUT/results.jsonl" 2>&1 | q > "$OUT/profile_cut.log")
   echo "profile rc $? t=$(( $(date +%s)-T0 ))"
 fi
 (PYTHONPATH=$ROOT:$PYTHONPATH timeout 60 python3 -m benchmarks.gpu_check 2>&1 | q | tail -25 > "$OUT/gpu_check.log")

@@ -4,10 +4,13 @@
     python -m benchmarks.profile_cut --n 46 --faces 1000 --device cuda
     python -m benchmarks.profile_cut --n 100 --faces 1000 --no-profile       # the cut timed alone
     python -m benchmarks.profile_cut --n 100 --stats cut.pstats              # the profile kept for pstats
+    python -m benchmarks.profile_cut --n 64 --body octree --device cuda      # refined on contact first
 
 The simulation of the uncut block is made first, with its cycle as its first step makes it (not profiled), then
 one cut is made and profiled: find, clone, the boundary resolved again, the state grown, the simulation of the cut
-model with its hierarchy patched and its cycle spliced from the one before. Prints the update's parts
+model with its hierarchy patched and its cycle spliced from the one before. ``--body octree`` (bench_cut's
+halved octree): the blade crosses coarse elements, so the cut refines them first (refine) and the simulation is
+made for the refined mesh, its hierarchy patched from the one before. Prints the update's parts
 (TopologyEvent), the functions by cumulative time and the callees of the rebuild's main functions. Writes one
 ``cut_profile`` record with the parts.
 """
@@ -25,14 +28,15 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from benchmarks.bench_cut import layered_block, square_blade
+from benchmarks.bench_cut import halved_octree, layered_block, square_blade
 from benchmarks.records import append_records, command_line, record
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection
 from simulate.cut_stepper import CuttingStepper
 from simulate.settings import SolverSettings
 
 HERE = Path(__file__).resolve().parent
-CALLEES = "continued_after_cut|simulation.py:.*__init__|_carried_over|patch_hierarchy|preconditioner.py:.*__init__"
+CALLEES = ("continued_after_cut|continued_after_refinement|simulation.py:.*__init__|_carried_over|patch_hierarchy|"
+           "patch_refined_hierarchy|refinement.py:.*refine|preconditioner.py:.*__init__")
 
 
 def main(argv=None) -> int:
@@ -40,6 +44,8 @@ def main(argv=None) -> int:
     p.add_argument("--n", type=int, default=46, help="block edge n (n^3 elements)")
     p.add_argument("--faces", type=int, default=1000, help="faces the blade cuts (about)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--body", default="block", choices=("block", "octree"),
+                   help="voxel grid, or an octree the cut refines on contact (bench_cut's bodies)")
     p.add_argument("--top", type=int, default=40, help="functions listed by cumulative time")
     p.add_argument("--no-cycle-before", action="store_true",
                    help="cut before the run's first cycle is made (as a cut before the first step: nothing to "
@@ -52,7 +58,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
-    model = layered_block(args.n)
+    model = layered_block(args.n) if args.body == "block" else halved_octree(args.n)
     held = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     settings = SolverSettings(analysis="dynamic", corotational=True, dt=1e-3, steps=2, precision="float32",
                               preconditioner="multigrid")
@@ -71,7 +77,8 @@ def main(argv=None) -> int:
         profile.disable()
     total_ms = 1e3 * (time.perf_counter() - start)
     print(f"{model.mesh.n_elements} elements, {event.faces_cut} faces cut, {event.nodes_cloned} clones: "
-          f"{total_ms:.0f} ms ({'not ' if profile is None else ''}profiled): find {event.find_ms:.0f}, clone "
+          f"{total_ms:.0f} ms ({'not ' if profile is None else ''}profiled): find {event.find_ms:.0f}, refine "
+          f"{event.refine_ms:.0f} ({event.elements_refined} elements), clone "
           f"{event.clone_ms:.0f}, rebuild {event.rebuild_ms:.0f} (hierarchy {event.hierarchy_ms:.0f}, cycle "
           f"{event.preconditioner_ms:.0f})")
     if profile is not None:
@@ -89,7 +96,8 @@ def main(argv=None) -> int:
         nodes_cloned=event.nodes_cloned, update_ms=total_ms, find_ms=event.find_ms, clone_ms=event.clone_ms,
         rebuild_ms=event.rebuild_ms, hierarchy_ms=event.hierarchy_ms, preconditioner_ms=event.preconditioner_ms,
         profiled=profile is not None, nodes_before=int(np.asarray(model.mesh.n_nodes)),
-        cycle_before=not args.no_cycle_before)])
+        cycle_before=not args.no_cycle_before, body=args.body, refine_ms=event.refine_ms,
+        elements_refined=event.elements_refined, elements_after=event.elements)])
     return 0
 
 

@@ -154,7 +154,9 @@ class CuttingStepper:
         self.cut_faces = np.zeros((0, 2), np.int64) if cut_faces is None else np.asarray(cut_faces, np.int64)
         self._faces = cutting.shared_faces(model.mesh.hexes)  #: the current model's shared faces
         #: its face-adjacent pairs with a coarse element (what a sweep must refine before it cuts there)
-        self._coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh) if refine else None
+        #: its elements as lattice cubes (what a refinement starts from; a cut keeps them)
+        self._lattice = refinement.cell_lattice(model.mesh) if refine else None
+        self._coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh, self._lattice) if refine else None
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
         self.allowed_groups = cutting.element_groups_per_node(model)
 
@@ -181,10 +183,10 @@ class CuttingStepper:
                                f"level after {MAX_REFINEMENTS} refinements (first element {found.coarse_crossed[0]})")
             asked = found.coarse_crossed if refined is None else \
                 union(refined.refined, refined.element_parent[found.coarse_crossed])
-            refined, rounds = refinement.refine(self.model, asked, self.cut_faces), rounds + 1
-            model = refined.model
-            coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh)
-            found = cutting.find_cut(model.mesh, triangles, refined.transfer @ u_now, coarse_pairs=coarse_pairs)
+            refined, rounds = refinement.refine(self.model, asked, self.cut_faces, self._lattice), rounds + 1
+            model, coarse_pairs = refined.model, refined.coarse_pairs
+            found = cutting.find_cut(model.mesh, triangles, refined.transfer @ u_now, faces=refined.faces,
+                                     coarse_pairs=coarse_pairs)
         t_refine = time.perf_counter()
         # the faces cut before stay cut (where their nodes do not show it yet, too)
         before = self.cut_faces if refined is None else refined.cut_pairs
@@ -194,12 +196,12 @@ class CuttingStepper:
             return None
         found = dataclasses.replace(found, cut=found.cut | remembered)
         cloning = cutting.clone_nodes(model.mesh.hexes, model.mesh.n_nodes, found)
-        # a cut alone keeps the elements, so the next sweep's shared faces follow from the old ones where only clones
-        # changed them: made on a thread beside this one while it makes the cut's simulation (NumPy's passes over
-        # the faces let go of the GIL; at 1M elements the faces took 134 of 1,456 ms on an H200 host, profiled)
-        faces_after = None if refined is not None else Beside(
-            cutting.shared_faces_after_cut, self._faces, cloning.hexes, cloning.node_parent[cloning.n_old:],
-            cloning.node_parent.size)
+        # a cut keeps the elements (of the refined model, after a refinement), so the next sweep's shared faces follow
+        # from those before it where only clones changed them: made on a thread beside this one while it makes the
+        # cut's simulation (NumPy's passes over the faces let go of the GIL; at 1M elements the faces took 134 of
+        # 1,456 ms on an H200 host, profiled)
+        faces_after = Beside(cutting.shared_faces_after_cut, found.faces, cloning.hexes,
+                             cloning.node_parent[cloning.n_old:], cloning.node_parent.size)
         cut = cutting.cut_model(model, cloning)
         t_clone = time.perf_counter()
         cut_faces = distinct_rows(np.concatenate([before, np.sort(found.faces.elements[found.cut], axis=1)])
@@ -221,11 +223,13 @@ class CuttingStepper:
             self.origin = _kept(self.origin, refined.node_source)[parent]
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
         # the next sweep's shared faces belong to the update
-        self._faces = cutting.shared_faces(cut.mesh.hexes) if faces_after is None else faces_after.result()
+        self._faces = faces_after.result()
         t_rebuild = time.perf_counter()
         self.model = cut
         self.cut_faces = cut_faces
         self._coarse_pairs = coarse_pairs  # a cut keeps the elements and their lattice cells
+        if refined is not None:
+            self._lattice = refined.lattice
         setup = self.simulation.setup_ms
         event = TopologyEvent(sim.step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,
                               1e3 * (t_find - start), 1e3 * (t_clone - t_refine), 1e3 * (t_rebuild - t_clone),

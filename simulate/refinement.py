@@ -52,10 +52,14 @@ class Refinement:
     refined: np.ndarray  #: (K,) int64 the old elements asked for (refined to level 0)
     allowed_groups: np.ndarray  #: (N_new,) the element groups each node may join (cutting.check_topology)
     cut_pairs: np.ndarray  #: (F, 2) int64 the cut faces as pairs of (level-0) elements of the refined model
+    #: the refined model's shared faces (cutting.shared_faces of its hexes, made from the uncut ones' as a cut's)
+    faces: cutting.FacePairs
+    coarse_pairs: np.ndarray  #: (P, 2) int64 its face-adjacent pairs with a coarse member (coarse_neighbour_pairs)
+    lattice: CellLattice  #: its elements as lattice cubes (cell_lattice of its mesh; a cut keeps it)
 
 
 @dataclass(frozen=True, eq=False)
-class _Lattice:
+class CellLattice:
     """A mesh's elements as aligned cubes on the cell lattice (cell = a level-0 element's edge)."""
 
     unit: int  #: lattice units per cell (node_grid_index = unit * cell corner)
@@ -64,7 +68,9 @@ class _Lattice:
     pattern: np.ndarray  #: (8, 3) int64 corner offsets (0/1) of the element node order
 
 
-def _lattice(mesh: HexMesh) -> _Lattice:
+def cell_lattice(mesh: HexMesh) -> CellLattice:
+    """``mesh``'s elements as aligned cubes of the cell lattice (a pass over the elements: a caller that keeps the
+    elements, as a cut does, keeps it)."""
     grid = np.asarray(mesh.node_grid_index, np.int64)
     corners = grid[np.asarray(mesh.hexes, np.int64)]  # (E, 8, 3)
     lo = corners.min(axis=1)
@@ -77,7 +83,7 @@ def _lattice(mesh: HexMesh) -> _Lattice:
         and np.all((lo // unit) % size[:, None] == 0)
     if not ok:
         raise RefinementError("the mesh's elements are not aligned lattice cubes of its levels (node_grid_index)")
-    return _Lattice(unit, lo // unit, size, pattern)
+    return CellLattice(unit, lo // unit, size, pattern)
 
 
 #: the most levels below the voxel a mesh is subdivided by (each is 8x the cells of the refinement's lattice)
@@ -108,7 +114,7 @@ def subdivided(model: Model, k: int) -> Model:
 def elements_in_cells(mesh: HexMesh, cells: np.ndarray) -> np.ndarray:
     """(K,) int64 the elements covering at least one of ``cells`` (a bool grid over the mesh's cell lattice,
     cell (i, j, k) the level-0 element at lattice cell (i, j, k); cells outside the mesh are ignored)."""
-    owner = _cell_owner(_lattice(mesh), np.asarray(mesh.level))
+    owner = _cell_owner(cell_lattice(mesh), np.asarray(mesh.level))
     cells = np.asarray(cells, bool)
     common = tuple(slice(0, min(a, b)) for a, b in zip(owner.shape, cells.shape, strict=True))
     hit = owner[common][cells[common]]
@@ -124,10 +130,10 @@ def _balanced(allowed: np.ndarray, solid: np.ndarray, L: int) -> np.ndarray:
     return balanced_levels(allowed.copy(), uniform, solid, L)
 
 
-def cut_face_cells(mesh: HexMesh, lat: _Lattice | None = None) -> np.ndarray:
+def cut_face_cells(mesh: HexMesh, lat: CellLattice | None = None) -> np.ndarray:
     """(F, 2, 3) int64 the cut faces of ``mesh`` as the cells of their two level-0 elements: faces two elements
     share on the lattice but not by their nodes."""
-    lat = _lattice(mesh) if lat is None else lat
+    lat = cell_lattice(mesh) if lat is None else lat
     grid = np.asarray(mesh.node_grid_index, np.int64)
     dims = grid.max(axis=0) + 2
     _, on_lattice = np.unique(lattice_key(grid, dims), return_inverse=True)
@@ -137,7 +143,7 @@ def cut_face_cells(mesh: HexMesh, lat: _Lattice | None = None) -> np.ndarray:
     return lat.origin[lattice_faces[~kept]].reshape(-1, 2, 3)
 
 
-def _cell_owner(lat: _Lattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray:
+def _cell_owner(lat: CellLattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray:
     """Every cell's element (-1: none), on a grid padded to a multiple of ``pad_to``."""
     span = (lat.origin + lat.size[:, None]).max(axis=0)
     shape = tuple(int(-(-n // pad_to) * pad_to) for n in span)
@@ -151,15 +157,23 @@ def _cell_owner(lat: _Lattice, level: np.ndarray, pad_to: int = 1) -> np.ndarray
     return owner
 
 
-def coarse_neighbour_pairs(mesh: HexMesh) -> np.ndarray:
+def coarse_neighbour_pairs(mesh: HexMesh, lattice: CellLattice | None = None) -> np.ndarray:
     """(P, 2) int64 the pairs of face-adjacent elements of which one at least is above level 0: the dual edges
-    a cut cannot separate until the coarse one is refined (simulate.cutting.find_cut tests them)."""
-    if not np.any(mesh.level > 0):
+    a cut cannot separate until the coarse one is refined (simulate.cutting.find_cut tests them). ``lattice``:
+    the mesh's :func:`cell_lattice`, where the caller keeps it."""
+    level = np.asarray(mesh.level)
+    if not np.any(level > 0):
         return np.zeros((0, 2), np.int64)
-    owner = _cell_owner(_lattice(mesh), np.asarray(mesh.level))
-    coarse = np.asarray(mesh.level) > 0
+    return _coarse_pairs(_cell_owner(cell_lattice(mesh) if lattice is None else lattice, level), level)
+
+
+def _coarse_pairs(owner: np.ndarray, level: np.ndarray) -> np.ndarray:
+    """:func:`coarse_neighbour_pairs` from the cells' owners (a grid at least as large as the mesh's cells)."""
+    coarse = level > 0
+    if not coarse.any():
+        return np.zeros((0, 2), np.int64)
     keys = []
-    n = np.int64(mesh.n_elements)
+    n = np.int64(level.size)
     for axis in range(3):
         a = np.moveaxis(owner, axis, 0)
         x, y = a[:-1].reshape(-1), a[1:].reshape(-1)
@@ -172,13 +186,17 @@ def coarse_neighbour_pairs(mesh: HexMesh) -> np.ndarray:
     return np.stack([keys // n, keys % n], axis=1)
 
 
-def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = None) -> Refinement:
+def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = None,
+           lattice: CellLattice | None = None) -> Refinement:
     """``model`` with ``elements`` (ids above level 0; others are ignored) split to level 0 and the octree
     balanced again around them; an earlier cut kept (see the module's docstring). ``cut_pairs`` (F, 2): the
     faces cut so far as pairs of level-0 elements (default: those the nodes show separated; a cut face whose
-    four nodes are all on its crack's front is cut too, though nothing shows it)."""
+    four nodes are all on its crack's front is cut too, though nothing shows it). ``lattice``: the model's
+    :func:`cell_lattice`, where the caller keeps it (the Refinement hands on the refined model's)."""
     mesh = model.mesh
-    lat = _lattice(mesh)
+    lat = cell_lattice(mesh) if lattice is None else lattice
+    if lat.origin.shape[0] != mesh.n_elements:
+        raise ValueError(f"lattice: {lat.origin.shape[0]} elements, for a mesh of {mesh.n_elements}")
     elements = distinct(np.asarray(elements, np.int64))
     elements = elements[mesh.level[elements] > 0]
     E = mesh.n_elements
@@ -226,6 +244,10 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     cloning = cutting.clone_nodes(hexes_uncut, used.size, cutting.CutFaces(faces, is_cut, np.zeros(0, np.int64)))
     hexes = cloning.hexes.astype(np.int64)
     n_new = cloning.node_parent.size
+    # the refined mesh's faces as a cut's (its clones only re-sorted), its lattice and coarse pairs from the leaves
+    faces_after = cutting.shared_faces_after_cut(faces, cloning.hexes, cloning.node_parent[used.size:], n_new)
+    new_lattice = CellLattice(lat.unit, origins, size, lat.pattern)
+    coarse_pairs = _coarse_pairs(_cell_owner(new_lattice, level), level)
     cells_of_node = node_cells[cloning.node_parent]
 
     # each node's fields: trilinear in the old element one of its incident elements lies in
@@ -262,4 +284,4 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
                                   constraints=cutting.constraints_of_copies(constraints, cloning.node_parent))
     return Refinement(refined, parent, transfer, node_source, elements,
                       cutting.allowed_groups_after(cloning, allowed_uncut),
-                      np.sort(faces.elements[is_cut], axis=1).astype(np.int64))
+                      np.sort(faces.elements[is_cut], axis=1).astype(np.int64), faces_after, coarse_pairs, new_lattice)

@@ -32,7 +32,7 @@ def _quad(*corners) -> np.ndarray:
 
 
 def _levels_by_cell(model: Model) -> np.ndarray:
-    lat = rf._lattice(model.mesh)
+    lat = rf.cell_lattice(model.mesh)
     span = (lat.origin + lat.size[:, None]).max(axis=0)
     levels = np.full(span, -1, np.int64)
     for e in range(model.mesh.n_elements):
@@ -67,6 +67,7 @@ def test_a_refined_octree_is_valid_balanced_and_carries_linear_fields_and_positi
     assert np.all(new.mesh.level[np.isin(r.element_parent, asked)] == 0)
     assert _balanced(_levels_by_cell(new))
     assert ct.check_topology(new, r.allowed_groups, ct.label_masses(model), rtol=1e-12) == []
+    _assert_hands_on_what_a_fresh_look_finds(r)
     # the rest positions are the map from the lattice the old ones follow, at the new lattice points
     lattice = new.mesh.node_grid_index.astype(float)
     fit, *_ = np.linalg.lstsq(np.c_[model.mesh.node_grid_index, np.ones(model.mesh.n_nodes)], model.mesh.nodes,
@@ -151,19 +152,33 @@ def test_an_earlier_cut_survives_a_refinement_elsewhere_and_across_it():
         assert new.mesh.n_nodes - np.unique(new.mesh.node_grid_index, axis=0).shape[0] == cloning.n_clones
         assert _pieces(new) == pieces
         assert np.array_equal(rf.cut_face_cells(new.mesh).shape, rf.cut_face_cells(cut.mesh).shape)
+        _assert_hands_on_what_a_fresh_look_finds(r)
         # a field with a jump across the crack (a random one on the cut mesh, conforming at hanging nodes)
         # carries over inside every element as its old element had it: each new element's nodal values are its
         # parent's trilinear field at its corners (a node took them from an element on its own side)
         rng = np.random.default_rng(11)
         u = cut.constraints.matrix(cut.mesh.n_nodes) @ rng.normal(size=(cut.mesh.n_nodes, 3))
         v = r.transfer @ u
-        old, lat_new = rf._lattice(cut.mesh), rf._lattice(new.mesh)
+        old, lat_new = rf.cell_lattice(cut.mesh), rf.cell_lattice(new.mesh)
         p = r.element_parent
         corners = lat_new.origin[:, None, :] + lat_new.pattern[None] * lat_new.size[:, None, None]  # (E', 8, 3)
         t = (corners - old.origin[p][:, None, :]) / old.size[p][:, None, None]
         w = np.prod(np.where(old.pattern[None, None] == 1, t[:, :, None, :], 1.0 - t[:, :, None, :]), axis=3)
         inside = np.einsum("eck,ekd->ecd", w, u[cut.mesh.hexes[p]])  # (E', 8, 3)
         assert np.abs(v[new.mesh.hexes] - inside).max() <= 1e-14 * np.abs(u).max()
+
+
+def _assert_hands_on_what_a_fresh_look_finds(r: rf.Refinement) -> None:
+    """The refined model's shared faces, coarse pairs and lattice, which a refinement hands on to the next sweep
+    (made from its own leaves and the uncut faces), are those made anew from its mesh."""
+    mesh = r.model.mesh
+    fresh = ct.shared_faces(mesh.hexes)
+    for name in ("elements", "corners", "nodes", "overshared"):
+        assert np.array_equal(getattr(r.faces, name), getattr(fresh, name)), name
+    assert np.array_equal(r.coarse_pairs, rf.coarse_neighbour_pairs(mesh))
+    lattice = rf.cell_lattice(mesh)
+    for name in ("unit", "origin", "size", "pattern"):
+        assert np.array_equal(getattr(r.lattice, name), getattr(lattice, name)), name
 
 
 def _pieces(model) -> int:
@@ -314,7 +329,7 @@ def test_subdividing_refuses_levels_it_does_not_make():
 
 def test_elements_in_cells_are_those_covering_a_marked_cell():
     model = _octree(shape=(8, 8, 8), split=4, max_level=2)
-    lat = rf._lattice(model.mesh)
+    lat = rf.cell_lattice(model.mesh)
     cells = np.zeros((10, 10, 10), bool)  # larger than the mesh: the cells outside are ignored
     cells[3, 3, 3] = cells[9, 9, 9] = True
     hit = rf.elements_in_cells(model.mesh, cells)
@@ -359,7 +374,7 @@ def test_coarse_neighbour_pairs_are_the_face_adjacent_pairs_with_a_coarse_member
     """Brute force over the octree's elements as lattice boxes: two elements are face-adjacent when their boxes
     touch over a face of positive area."""
     model = _octree()
-    lat = rf._lattice(model.mesh)
+    lat = rf.cell_lattice(model.mesh)
     lo, hi = lat.origin, lat.origin + lat.size[:, None]
     coarse = model.mesh.level > 0
     overlap = np.minimum(hi[:, None], hi[None]) - np.maximum(lo[:, None], lo[None])  # (E, E, 3)
