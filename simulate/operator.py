@@ -27,6 +27,8 @@ static problems, at about 1.8x the cost per iteration on an H200).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import warp as wp
 
@@ -42,16 +44,70 @@ def identity_rotations(n: int, mat33, device) -> wp.array:
     return wp.full(n, mat33(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0), dtype=mat33, device=device)
 
 
+@dataclass(frozen=True, eq=False)
+class HangingLayout:
+    """The hanging-node constraints' index arrays on a device, in no precision: C's rows by hanging node, C^T's by
+    master (in hanging-row order) and the terms diag(C^T K C) adds at the masters
+    (:func:`constrained_diagonal_terms`); the weights stay float64 on the host for each precision to round. Made once
+    per mesh and shared by its ElementData of every precision (at 109k octree elements a layout took 0.3 s of host
+    work on an H100 host, and the float32 operators made it again, twice: benchmarks/RESULTS.md)."""
+
+    device: wp.Device
+    n_nodes: int
+    node: wp.array  #: (H,) int32 the hanging nodes
+    row_ptr: wp.array  #: (H + 1,) int32 their rows of C
+    master: wp.array  #: (W,) int32 each row entry's master
+    masters: wp.array  #: (M,) int32 the masters, ascending
+    master_ptr: wp.array  #: (M + 1,) int32 each master's entries of C^T
+    master_hanging: wp.array  #: (W,) int32 the hanging node of each, in hanging-row order
+    #: (masters, term_ptr, term_element, term_corners) of constrained_diagonal_terms, int32
+    diagonal_terms: tuple
+    weight: np.ndarray  #: (W,) float64 C's weights, row by row
+    master_weight: np.ndarray  #: (W,) float64 the same in C^T's order
+    diagonal_weight: np.ndarray  #: (T,) float64 the diagonal terms' weights
+
+    @property
+    def n_hanging(self) -> int:
+        return int(self.node.shape[0])
+
+    @property
+    def n_masters(self) -> int:
+        return int(self.masters.shape[0])
+
+    @property
+    def n_diagonal_masters(self) -> int:
+        return int(self.diagonal_terms[0].shape[0])
+
+    @classmethod
+    def of(cls, hexes: np.ndarray, constraints: Constraints, n_nodes: int, device) -> HangingLayout:
+        """The layout of ``constraints`` (with hanging nodes) over the mesh ``hexes`` (host), on ``device``."""
+        device = wp.get_device(device)
+
+        def ints(a):
+            return wp.array(np.ascontiguousarray(a, np.int32), dtype=wp.int32, device=device)
+
+        rows = np.repeat(np.arange(constraints.count), np.diff(constraints.row_ptr))
+        order = np.argsort(constraints.master, kind="stable")
+        masters, counts = np.unique(constraints.master[order], return_counts=True)
+        terms = constrained_diagonal_terms(hexes, constraints, n_nodes)
+        weight = np.asarray(constraints.weight, np.float64)
+        return cls(device, int(n_nodes), ints(constraints.node), ints(constraints.row_ptr), ints(constraints.master),
+                   ints(masters), ints(np.concatenate([[0], np.cumsum(counts)])), ints(constraints.node[rows[order]]),
+                   tuple(ints(a) for a in terms[:4]), weight, weight[order], np.asarray(terms[4], np.float64))
+
+
 class ElementData:
     """Per-element and per-node arrays of the warped-stiffness product in one precision.
 
     ``incidence``: the mesh's node -> (element, corner) CSR and corner buffer, made here when None (data of
-    another precision over the same mesh passes its own to share it). ``deterministic`` (default): node sums
-    in a fixed order, bit-reproducible; False: float atomics (their order varies on CUDA)."""
+    another precision over the same mesh passes its own to share it); ``hanging``: the constraints'
+    :class:`HangingLayout`, likewise (made here when None and the mesh has hanging nodes). ``deterministic``
+    (default): node sums in a fixed order, bit-reproducible; False: float atomics (their order varies on CUDA)."""
 
     def __init__(self, scalar, device, hexes: wp.array, material: wp.array, scale: np.ndarray,
                  K_ref: np.ndarray, nodal_mass: np.ndarray, constraints: Constraints, c_mass: float,
-                 c_stiff: float, incidence: NodeIncidence | None = None, deterministic: bool = True):
+                 c_stiff: float, incidence: NodeIncidence | None = None, deterministic: bool = True,
+                 hanging: HangingLayout | None = None):
         self.scalar = scalar
         self.np_dtype = np.float32 if scalar == wp.float32 else np.float64
         self.k = k = elastic_kernels(scalar)
@@ -71,26 +127,22 @@ class ElementData:
         self.constraints = constraints
         self.n_hanging = constraints.count
         self.n_masters = 0
+        #: the constraints' index arrays on the device, shared with the data of another precision over this mesh
+        self.hanging = None
         if self.n_hanging:
-            self.c_node = wp.array(constraints.node.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_row_ptr = wp.array(constraints.row_ptr.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_master = wp.array(constraints.master.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_weight = wp.array(constraints.weight.astype(self.np_dtype), dtype=scalar, device=dev)
-            # C^T by master: master_ptr rows over (hanging node, weight) in hanging-row order
-            rows = np.repeat(np.arange(self.n_hanging), np.diff(constraints.row_ptr))
-            order = np.argsort(constraints.master, kind="stable")
-            masters, counts = np.unique(constraints.master[order], return_counts=True)
-            self.n_masters = len(masters)
-            self.c_masters = wp.array(masters.astype(np.int32), dtype=wp.int32, device=dev)
-            self.c_master_ptr = wp.array(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32), dtype=wp.int32,
-                                         device=dev)
-            self.c_master_hanging = wp.array(constraints.node[rows[order]].astype(np.int32), dtype=wp.int32,
-                                             device=dev)
-            self.c_master_weight = wp.array(constraints.weight[order].astype(self.np_dtype), dtype=scalar, device=dev)
-            terms = constrained_diagonal_terms(hexes.numpy(), constraints, self.n_nodes)
-            self.n_diagonal_masters = int(terms[0].shape[0])
-            self._diag_terms = [wp.array(a, dtype=wp.int32, device=dev) for a in terms[:4]] + [
-                wp.array(terms[4].astype(self.np_dtype), dtype=scalar, device=dev)]
+            if hanging is None:
+                hanging = HangingLayout.of(hexes.numpy(), constraints, self.n_nodes, dev)
+            elif hanging.device != dev or hanging.n_hanging != self.n_hanging or hanging.n_nodes != self.n_nodes:
+                raise ValueError("ElementData: the hanging layout is of other constraints or another device")
+            self.hanging = h = hanging
+            self.c_node, self.c_row_ptr, self.c_master = h.node, h.row_ptr, h.master
+            self.c_weight = wp.array(h.weight.astype(self.np_dtype), dtype=scalar, device=dev)
+            self.n_masters = h.n_masters
+            self.c_masters, self.c_master_ptr, self.c_master_hanging = h.masters, h.master_ptr, h.master_hanging
+            self.c_master_weight = wp.array(h.master_weight.astype(self.np_dtype), dtype=scalar, device=dev)
+            self.n_diagonal_masters = h.n_diagonal_masters
+            self._diag_terms = [*h.diagonal_terms, wp.array(h.diagonal_weight.astype(self.np_dtype), dtype=scalar,
+                                                            device=dev)]
         self.c_mass, self.c_stiff = float(c_mass), float(c_stiff)
         self.deterministic = bool(deterministic)
         if incidence is None:
@@ -324,7 +376,8 @@ class SinglePrecisionOperator:
         self.data = data
         self.single = ElementData(wp.float32, data.device, data.hexes, data.material, data.scale.numpy(),
                                   data.K_table.numpy(), data.mass.numpy(), data.constraints, data.c_mass,
-                                  data.c_stiff, incidence=data.incidence, deterministic=data.deterministic)
+                                  data.c_stiff, incidence=data.incidence, deterministic=data.deterministic,
+                                  hanging=data.hanging)
         self.mask = self.single.vec3(mask)
         self._op = WarpedStiffnessOperator(self.single, self.mask)
         self.n = data.n_nodes

@@ -907,7 +907,8 @@ class Simulation:
         ``precision_rung``: the rung the run stood on, for an identical continuation)."""
         self.step_index, self.time, self.external_work = int(step), float(time), float(external_work)
         self.prescribed_work = float(prescribed_work)
-        if precision_rung is not None and self.float32_iterations:
+        if precision_rung is not None and self.float32_iterations and int(precision_rung) != self.precision_rung:
+            # (on the same rung its operator and cycles stand: the refresh below gives them the state's rotations)
             self.precision_rung = int(precision_rung)
             self._inner_ops.clear()
             self._cycles.clear()

@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 from simulate.kernels.elastic import NodeIncidence, element_forces, element_rotations
+from simulate.kernels.precision import rotations_to_single
 from simulate.model import Material, Model
 from simulate.octree import octree_hex_mesh
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
@@ -207,3 +208,40 @@ def test_one_corner_buffer_serves_every_precision_in_any_order(case):
     assert np.array_equal(first, z64_ref.numpy())
     assert d.incidence.nbytes == 4 * (model.mesh.n_nodes + 1) + 4 * 8 * model.mesh.n_elements \
         + 24 * 8 * model.mesh.n_elements
+
+
+def test_the_float32_data_shares_the_hanging_layout_and_is_the_data_made_on_its_own():
+    """The float32 operator's data takes the float64 data's hanging-node layout (index arrays and diagonal terms,
+    made once per mesh) and rounds the weights itself: its diagonal and product are those of float32 data that
+    made its own layout, to the bit."""
+    model = _octree_model()
+    c = model.constraints
+    assert c.count > 0
+    hexes = wp.array(model.mesh.hexes.astype(np.int32), dtype=wp.int32, device=DEV)
+    material = wp.array(model.mesh.material.astype(np.int32), dtype=wp.int32, device=DEV)
+    args = (hexes, material, model.mesh.scale, model.reference_stiffness(), model.lumped_mass(), c, C_MASS, C_STIFF)
+    d = ElementData(wp.float64, DEV, *args)
+    mask = np.ones((model.mesh.n_nodes, 3))
+    mask[c.node] = 0.0
+    single = SinglePrecisionOperator(d, mask)
+    assert single.single.hanging is d.hanging and d.hanging.n_hanging == c.count
+    own = ElementData(wp.float32, DEV, *args)
+    assert own.hanging is not d.hanging
+    rng = np.random.default_rng(5)
+    R = wp.array(np.stack([random_rotation(rng) for _ in range(model.mesh.n_elements)]), dtype=wp.mat33d, device=DEV)
+    single.copy_rotations(R)
+    rotations_to_single(R, own.R)
+    own_mask = own.vec3(mask)
+    own_op = WarpedStiffnessOperator(own, own_mask)
+    x = wp.array(rng.normal(size=(model.mesh.n_nodes, 3)).astype(np.float32), dtype=wp.vec3f, device=DEV)
+    y, diag, y_own, diag_own = (wp.zeros_like(x) for _ in range(4))
+    single.apply(x, y)
+    single.jacobi_inverse(diag)
+    own_op.apply(x, y_own)
+    own.jacobi_inverse(own_mask, diag_own)
+    assert np.array_equal(y.numpy(), y_own.numpy())
+    assert np.array_equal(diag.numpy(), diag_own.numpy())
+    with pytest.raises(ValueError, match="hanging layout"):
+        ElementData(wp.float32, DEV, *args[:5], c.__class__(c.node[:-1], c.row_ptr[:-1], c.master[:c.row_ptr[-2]],
+                                                          c.weight[:c.row_ptr[-2]]), C_MASS, C_STIFF,
+                    hanging=d.hanging)
