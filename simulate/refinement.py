@@ -12,6 +12,10 @@ asks, and hands back the refined model with:
   one takes the old element's field there. The old fields satisfy the old hanging-node rows, so the carried
   ones satisfy the new rows too.
 
+- what the next sweep's find needs of the refined model, so that it does not pass over every element again:
+  its shared faces, its face-adjacent pairs with a coarse member and its cell lattice. The faces of the uncut
+  refined mesh come from its cells' owners (same-size neighbours share a face), not by sorting every quad.
+
 An earlier cut survives a refinement: its faces (pairs of level-0 elements that share a lattice quad but not
 its nodes) are found on the current model, the refined mesh is numbered as if uncut, and every cut face is
 separated again at once (simulate.cutting.clone_nodes). Level-0 elements stay as they are, so the cut faces
@@ -32,6 +36,7 @@ import numpy as np
 from scipy import sparse
 
 from simulate import cutting
+from simulate.boundary import HEX_FACES
 from simulate.index_ranges import distinct
 from simulate.model import HexMesh, Model
 from simulate.octree import balanced_levels, block_reduce, hanging_constraints, lattice_key, leaves
@@ -186,6 +191,43 @@ def _coarse_pairs(owner: np.ndarray, level: np.ndarray) -> np.ndarray:
     return np.stack([keys // n, keys % n], axis=1)
 
 
+def _faces_on_lattice(hexes: np.ndarray, lattice: CellLattice, owner: np.ndarray) -> cutting.FacePairs:
+    """:func:`cutting.shared_faces` of a conforming mesh on the cell lattice (nodes one per lattice point), found
+    from the cells' owners instead of by sorting every element's six quads: two elements share a face where the
+    cell beyond one's face is the first cell of an element of its size. In shared_faces' order (by sorted quad;
+    the lower element first), entry for entry (tests/test_refinement.py)."""
+    hexes = np.asarray(hexes, np.int64)
+    origin, size = lattice.origin, lattice.size
+    side_face = {}  # (axis, 0 low / 1 high) -> the local face (HEX_FACES row) on that side, by the node order
+    for j, quad in enumerate(HEX_FACES):
+        offsets = lattice.pattern[quad]
+        axis = int(np.flatnonzero(np.all(offsets == offsets[0], axis=0))[0])
+        side_face[axis, int(offsets[0, axis])] = j
+    ea, eb, fa, fb = [], [], [], []
+    for axis in range(3):
+        beyond = origin.copy()
+        beyond[:, axis] += size
+        e = np.flatnonzero(beyond[:, axis] < owner.shape[axis])
+        f = owner[tuple(beyond[e].T)]
+        e, f = e[f >= 0], f[f >= 0]
+        same = (size[f] == size[e]) & np.all(origin[f] == beyond[e], axis=1)
+        e, f = e[same], f[same]
+        low_first = e < f  # e's high face meets f's low one
+        high, low = side_face[axis, 1], side_face[axis, 0]
+        ea.append(np.where(low_first, e, f))
+        eb.append(np.where(low_first, f, e))
+        fa.append(np.where(low_first, high, low))
+        fb.append(np.where(low_first, low, high))
+    ea, eb, fa, fb = (np.concatenate(a).astype(np.int64) for a in (ea, eb, fa, fb))
+    nodes = np.take_along_axis(hexes[ea], HEX_FACES[fa], axis=1)  # (F, 4) in element a's face order
+    order = np.lexsort(np.sort(nodes, axis=1).T[::-1])
+    ea, eb, fa, fb, nodes = ea[order], eb[order], fa[order], fb[order], nodes[order]
+    quads_b = np.take_along_axis(hexes[eb], HEX_FACES[fb], axis=1)
+    place = np.argmax(quads_b[:, None, :] == nodes[:, :, None], axis=2)
+    corners = np.stack([HEX_FACES[fa], np.take_along_axis(HEX_FACES[fb], place, axis=1)], axis=2).astype(np.int8)
+    return cutting.FacePairs(np.stack([ea, eb], axis=1), corners, nodes, np.zeros(0, np.int64))
+
+
 def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = None,
            lattice: CellLattice | None = None) -> Refinement:
     """``model`` with ``elements`` (ids above level 0; others are ignored) split to level 0 and the octree
@@ -222,11 +264,14 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     hexes_uncut = inverse.reshape(-1, 8).astype(np.int64)
     node_cells = np.stack(np.unravel_index(used, tuple(dims)), axis=-1).astype(np.int64)
     constraints = hanging_constraints(hexes_uncut, origins, level, used, dims)
+    # its lattice and the cells' owners: its shared faces (as if uncut) and coarse pairs follow from them
+    new_lattice = CellLattice(lat.unit, origins, size, lat.pattern)
+    new_owner = _cell_owner(new_lattice, level)
 
     # the cuts so far, separated again in one go
     cut_cells = cut_face_cells(mesh, lat) if cut_pairs is None else \
         lat.origin[np.unique(np.sort(np.asarray(cut_pairs, np.int64).reshape(-1, 2), axis=1), axis=0)]
-    faces = cutting.shared_faces(hexes_uncut)
+    faces = _faces_on_lattice(hexes_uncut, new_lattice, new_owner)
     ea, eb = faces.elements[:, 0], faces.elements[:, 1]
     cdims = origins.max(axis=0) + 2
     fine = (level[ea] == 0) & (level[eb] == 0)
@@ -244,10 +289,9 @@ def refine(model: Model, elements: np.ndarray, cut_pairs: np.ndarray | None = No
     cloning = cutting.clone_nodes(hexes_uncut, used.size, cutting.CutFaces(faces, is_cut, np.zeros(0, np.int64)))
     hexes = cloning.hexes.astype(np.int64)
     n_new = cloning.node_parent.size
-    # the refined mesh's faces as a cut's (its clones only re-sorted), its lattice and coarse pairs from the leaves
+    # the refined mesh's faces as a cut's (its clones only re-sorted)
     faces_after = cutting.shared_faces_after_cut(faces, cloning.hexes, cloning.node_parent[used.size:], n_new)
-    new_lattice = CellLattice(lat.unit, origins, size, lat.pattern)
-    coarse_pairs = _coarse_pairs(_cell_owner(new_lattice, level), level)
+    coarse_pairs = _coarse_pairs(new_owner, level)
     cells_of_node = node_cells[cloning.node_parent]
 
     # each node's fields: trilinear in the old element one of its incident elements lies in

@@ -387,3 +387,21 @@ def test_coarse_neighbour_pairs_are_the_face_adjacent_pairs_with_a_coarse_member
     pairs = rf.coarse_neighbour_pairs(model.mesh)
     assert coarse.any() and a.size > 0
     assert np.array_equal(pairs, np.stack([a, b], axis=1))  # each pair once, ascending, in lexicographic order
+
+
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_the_faces_found_on_the_lattice_are_the_shared_faces_entry_for_entry(mirrored):
+    """A conforming octree's shared faces from its cells' owners (what a refinement uses for the uncut refined
+    mesh) are cutting.shared_faces of its hexes: same pairs, corners and nodes, in the same order. Checked on an
+    octree with three levels, on either node order, and on it refined (elements of all sizes side by side)."""
+    direction = np.diag([1.0, -1.0, 1.0]) if mirrored else np.eye(3)
+    model = _octree(shape=(20, 12, 16), split=10, max_level=3, direction=direction)
+    refined = rf.refine(model, np.flatnonzero(model.mesh.level > 0)[::7]).model
+    for mesh in (model.mesh, refined.mesh):
+        lattice = rf.cell_lattice(mesh)
+        found = rf._faces_on_lattice(mesh.hexes, lattice, rf._cell_owner(lattice, np.asarray(mesh.level)))
+        fresh = ct.shared_faces(mesh.hexes)
+        assert fresh.elements.shape[0] > 3 * mesh.n_elements // 2
+        for name in ("elements", "corners", "nodes", "overshared"):
+            got, want = getattr(found, name), getattr(fresh, name)
+            assert got.dtype == want.dtype and np.array_equal(got, want), name
