@@ -14,7 +14,7 @@ bound and the device cycle made (preconditioner_ms), and the state carried over.
 grid (``--body block``). ``--body octree`` meshes the
 block as an octree (two materials in halves along z, leaves up to 8 voxels, nothing kept fine for the blade):
 the blade crosses coarse elements, which the cut refines first (refine_ms; the simulation is then made anew
-for the refined mesh, inside rebuild_ms, its hierarchy patched from the one before: hierarchy_patch.
+for the refined mesh, inside rebuild_ms, its hierarchy patched from the one before: refined_hierarchy_patch.
 patch_refined_hierarchy).
 Then the steps after the cut are timed against steps of the same body uncut (medians of ``--steps``,
 after one untimed warm-up step); the first step after the cut is among them (it makes its cycle anew).

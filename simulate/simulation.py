@@ -39,7 +39,8 @@ from simulate.model import Model
 from simulate.refinement import Refinement
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.hierarchy_patch import patch_hierarchy, patch_refined_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy
+from simulate.refined_hierarchy_patch import patch_refined_hierarchy
 from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, lanczos_estimate
 from simulate.state import DeviceState, StateArray
 from simulate.settings import BLOCK_SMOOTHING_NU, SMOOTHING_AUTO_CONTRAST, SMOOTHING_AUTO_ELEMENTS, SolverSettings

@@ -11,7 +11,8 @@ from simulate import cutting as ct
 from simulate import refinement as rf
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
 from simulate import hierarchy_patch
-from simulate.hierarchy_patch import patch_hierarchy, patch_refined_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy
+from simulate.refined_hierarchy_patch import patch_refined_hierarchy
 from simulate.index_ranges import any_flagged
 from simulate.model import Material, Model
 from simulate.multigrid import assembled_operator, build_hierarchy, cell_keys, rotation_map
