@@ -16,7 +16,7 @@ import time
 import warp as wp
 
 import simulate.simulation as simulation
-from benchmarks.bench_cut import HERE, measure
+from benchmarks.bench_cut import HERE, measure, step_medians
 from benchmarks.records import append_records, command_line, record
 from simulate.background import Beside
 
@@ -48,13 +48,14 @@ def main(argv=None) -> int:
     for _ in range(args.repeats):
         for mode, runner in (("beside", Beside), ("in_line", InLine)):
             simulation.Beside = runner  # the simulation's set-up only (the stepper's faces stay beside)
-            model, ev, t_before, t_after = measure(args.n, args.faces, 1, device, "float32", body=args.body)
+            model, ev, _, after, _ = measure(args.n, args.faces, 1, device, "float32", body=args.body)
+            t_after, cg_after = step_medians(after)
             update = ev.find_ms + ev.refine_ms + ev.clone_ms + ev.rebuild_ms
             print(f"{mode:>8} {update:>10.1f} {ev.refine_ms:>8.1f} {ev.rebuild_ms:>8.1f} {ev.hierarchy_ms:>10.1f}",
                   flush=True)
             append_records(args.out, [record(
                 "cut_update", device=device, elements=model.mesh.n_elements, dofs=3 * ev.nodes, steps_per_s=1 / t_after,
-                iterations=None, error=None, error_measure=None, peak_memory_bytes=None,
+                iterations=cg_after, error=None, error_measure=None, peak_memory_bytes=None,
                 command=command_line("benchmarks.patch_beside_ab", argv), n=args.n, faces_cut=ev.faces_cut,
                 nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=ev.refine_ms,
                 clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, hierarchy_ms=ev.hierarchy_ms,
