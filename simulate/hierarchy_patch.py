@@ -339,14 +339,8 @@ def patch_coarsening(step: Coarsening, fine: Lattice, changed: np.ndarray, eleme
     comp_old[comp] = inst_old
     if np.any(comp_old[comp] != inst_old):
         return None  # a group across two old coarse nodes: not a refinement of the old grouping
-    reached = np.zeros(n_comp, bool)
-    reached[comp[e_inst]] = True
-    with_untouched = np.zeros(n_comp, bool)
-    with_untouched[comp[inst_untouched]] = True
-    lowest = np.full(n_comp, n_inst, np.int64)
-    np.minimum.at(lowest, comp, np.arange(n_inst))
     # each old coarse node keeps its id for one group: a reached one with an untouched corner first
-    rank = np.lexsort((lowest, ~with_untouched, ~reached))
+    rank = claim_order(comp, n_comp, e_inst, inst_untouched)
     claims = np.zeros(n_comp, bool)
     claims[rank[np.unique(comp_old[rank], return_index=True)[1]]] = True
     comp_id = np.where(claims, comp_old, -1)
@@ -506,6 +500,21 @@ def _with_rows_replaced(A: RowPatched, rows: np.ndarray, R) -> tuple[RowPatched,
                            (local, np.concatenate([t_cols[stays], c, r[off], empty]))), shape=(touched.size, n))
     B.eliminate_zeros()  # canonical already (made from triplets), with R's exact zeros dropped as before
     return A.replaced(touched, B), touched
+
+
+def claim_order(comp: np.ndarray, n_comp: int, reached: np.ndarray, untouched: np.ndarray) -> np.ndarray:
+    """(n_comp,) the groups of a coarsening patch's corner instances (``comp``: each instance's group) in the
+    order they claim their old coarse nodes' ids: first those holding an instance a fine node reaches
+    (``reached``: instances), then those holding an untouched copy's corner (``untouched``: instances, or a mask
+    over them), then by their lowest instance. A cut's patch and a refinement's share it, so that both give the
+    ids as the other would."""
+    is_reached = np.zeros(n_comp, bool)
+    is_reached[comp[reached]] = True
+    with_untouched = np.zeros(n_comp, bool)
+    with_untouched[comp[untouched]] = True
+    lowest = np.full(n_comp, comp.size, np.int64)
+    np.minimum.at(lowest, comp, np.arange(comp.size))
+    return np.lexsort((lowest, ~with_untouched, ~is_reached))
 
 
 def nodes_of_dofs(dofs: np.ndarray) -> np.ndarray:

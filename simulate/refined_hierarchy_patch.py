@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-from simulate.hierarchy_patch import node_dofs, nodes_of_dofs, patched_levels, patched_operator
+from simulate.hierarchy_patch import claim_order, node_dofs, nodes_of_dofs, patched_levels, patched_operator
 from simulate.index_ranges import any_flagged, column_max, distinct, in_sorted, union
 from simulate.octree import lattice_key
 from simulate.row_patched import RowPatched, take_rows, whole
@@ -259,14 +259,8 @@ def _refined_coarsening(step: Coarsening, old_fine: Lattice, fine: Lattice, elem
     highest = np.full(n_comp, -1, np.int64)
     np.maximum.at(highest, comp[with_old], inst_old[with_old])
     several = (highest >= 0) & (highest != comp_old)  # groups that old coarse nodes met in
-    reached = np.zeros(n_comp, bool)
-    reached[comp[e_inst]] = True
-    with_untouched = np.zeros(n_comp, bool)
-    with_untouched[comp[inst_untouched]] = True
-    lowest = np.full(n_comp, n_inst, np.int64)
-    np.minimum.at(lowest, comp, np.arange(n_inst))
     # each old coarse node keeps its id for one group: a reached one with an untouched corner first
-    rank = np.lexsort((lowest, ~with_untouched, ~reached))
+    rank = claim_order(comp, n_comp, e_inst, inst_untouched)
     ranked_old = rank[comp_old[rank] < n1_old]
     claims = np.zeros(n_comp, bool)
     claims[ranked_old[np.unique(comp_old[ranked_old], return_index=True)[1]]] = True
