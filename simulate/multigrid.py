@@ -33,7 +33,7 @@ from scipy import linalg, sparse
 from scipy.sparse import csgraph
 
 from simulate.index_ranges import all_flagged, any_flagged, column_max, distinct, unique_rows
-from simulate.row_patched import whole
+from simulate.row_patched import canonical_csr, take_rows, whole
 
 #: stop coarsening at this many nodes (the coarsest level is solved by a dense factorisation)
 COARSEST_NODES = 400
@@ -367,13 +367,31 @@ def fine_galerkin(lattice: Lattice, step: Coarsening, K_elem, material: np.ndarr
         out = out + assemble_elements(copy_nodes[copies], Kc, n_coarse)
     rest = chosen[~plain]
     if rest.size:
-        K = K_elem[material[rest]] * scale[rest, None, None, None, None]
-        A = assemble_elements(hexes[rest], K, lattice.n_nodes)
-        P = (sparse.diags(np.asarray(dof_mask, np.float64).reshape(-1)) @ _expand3(whole(step.weights))).tocsr()
-        if C is not None:
-            P = _expand3(C) @ P  # the element sees its hanging nodes through their masters
-        out = out + (P.T @ A @ P)
+        out = out + _galerkin_of_elements(hexes[rest], K_elem[material[rest]] * scale[rest, None, None, None, None],
+                                          step.weights, dof_mask, C, n_coarse)
     return out.tocsr()
+
+
+def _galerkin_of_elements(hexes: np.ndarray, blocks: np.ndarray, weights, dof_mask: np.ndarray,
+                          C: sparse.csr_matrix | None, n_coarse: int) -> sparse.csr_matrix:
+    """(3 n_coarse, 3 n_coarse) P^T A P of the elements ``hexes`` (K, 8) with matrices ``blocks`` alone, P = C mask W
+    (DoF-wise) read in the rows of their nodes and of those nodes' masters only: a refinement's patch sums ~20k
+    such elements of a 122k-element mesh, where P made over every node cost most of the patch's time."""
+    nodes, local = np.unique(np.asarray(hexes, np.int64), return_inverse=True)
+    A = assemble_elements(local.reshape(-1, 8), blocks, nodes.size)
+    mask = np.asarray(dof_mask, np.float64)
+    if C is None:
+        masters, C_near = nodes, None
+    else:  # the element sees its hanging nodes through their masters
+        C_rows = canonical_csr(C)[nodes]
+        masters = distinct(C_rows.indices)
+        C_near = C_rows[:, masters]
+    W = take_rows(weights, masters)
+    P = sparse.diags(mask[masters].reshape(-1)) @ _expand3(W)
+    if C_near is not None:
+        P = _expand3(C_near) @ P
+    P = sparse.csr_matrix(P)
+    return sparse.csr_matrix(P.T @ A @ P, shape=(3 * n_coarse, 3 * n_coarse))
 
 
 def _identity_rows(C: sparse.csr_matrix) -> np.ndarray:

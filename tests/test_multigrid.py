@@ -128,6 +128,34 @@ def test_level_one_is_the_galerkin_product_of_the_fine_operator(case, c_mass):
     assert np.all(abs(P).sum(axis=1).A1[mask.reshape(-1) == 0] == 0)
 
 
+def test_level_one_summed_over_some_elements_is_their_galerkin_product(rng):
+    # a patch sums level 1 over the elements around what changed: there P is read in the rows of their nodes and
+    # of their hanging nodes' masters only; against P^T K_S P with P made whole and K_S of those elements alone
+    model = _octree_model()
+    mesh = model.mesh
+    mask = _fixed_xmin(model)
+    mask[mesh.nodes[:, 1] < 1e-3, 2] = 0.0
+    C = model.constraints.matrix(mesh.n_nodes)
+    h = _hierarchy(model, mask, 0.0, 1.0, coarsest_nodes=10)
+    step, fine = h.fine_coarsening, h.fine_lattice
+    hanging = np.zeros(mesh.n_nodes, bool)
+    hanging[model.constraints.node] = True
+    with_hanging = np.flatnonzero(hanging[mesh.hexes].any(axis=1))
+    chosen = np.concatenate([rng.choice(with_hanging, 20, replace=False), rng.choice(mesh.n_elements, 20)])
+    n1 = step.coarse.n_nodes
+    K = mg.fine_galerkin(fine, step, model.reference_stiffness(), mesh.material, mesh.scale, mask, C, n1,
+                         elements=chosen)
+    picked = np.unique(chosen)
+    blocks = model.reference_stiffness()[mesh.material[picked]] * mesh.scale[picked, None, None, None, None]
+    K_S = mg.assemble_elements(mesh.hexes[picked].astype(np.int64), blocks, mesh.n_nodes)
+    C3 = sparse.kron(C, sparse.identity(3), format="csr")
+    P = C3 @ sparse.diags(mask.reshape(-1)) @ sparse.kron(step.weights, sparse.identity(3), format="csr")
+    reference = (P.T @ K_S @ P).tocsr()
+    assert K.shape == reference.shape == (3 * n1, 3 * n1)
+    assert abs(reference).max() > 0
+    assert abs(K - reference).max() <= 1e-12 * abs(reference).max()
+
+
 def test_prolongation_interpolates_linear_fields_exactly():
     # trilinear weights: a linear field on the coarse nodes' lattice positions is reproduced on the fine nodes
     model = _octree_model()
