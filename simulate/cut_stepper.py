@@ -159,6 +159,8 @@ class CuttingStepper:
         self._coarse_pairs = refinement.coarse_neighbour_pairs(model.mesh, self._lattice) if refine else None
         #: each node's joints (element groups meeting only by an edge or corner) the validator allows
         self.allowed_groups = cutting.element_groups_per_node(model)
+        #: {label: mass} of the model at the start, which every cut and refinement must keep (the validator's)
+        self.label_masses = cutting.label_masses(model)
 
     def cut(self, t0: float, t1: float) -> TopologyEvent | None:
         """Separate what the blades sweep between t0 and t1 in the body as it is now (refining the coarse
@@ -249,5 +251,6 @@ class CuttingStepper:
         return self.simulation.step()
 
     def check(self) -> list[str]:
-        """The topology validator on the current model (simulate.cutting.check_topology)."""
-        return cutting.check_topology(self.model, self.allowed_groups)
+        """The topology validator on the current model (simulate.cutting.check_topology), each label's mass
+        against the start's and the faces parted against the faces cut."""
+        return cutting.check_topology(self.model, self.allowed_groups, self.label_masses, cut_faces=self.cut_faces)

@@ -466,15 +466,22 @@ def crack_faces_on_lattice(hexes: np.ndarray, node_grid_index: np.ndarray) -> np
 
 
 def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_before: dict | None = None,
-                   rtol: float = 1e-12) -> list[str]:
+                   rtol: float = 1e-12, cut_faces: np.ndarray | None = None) -> list[str]:
     """What is wrong with a (cut) model's topology; empty when nothing is.
 
     - every element has positive volume (its Jacobian at the 8 Gauss points);
     - no face is shared by more than two elements;
     - each node's incident elements are face-connected across its shared faces, except that a node may keep
       ``allowed_groups[i]`` groups (the joints by an edge or corner its parent had; default 1 for all);
+    - clone counts equal the groups the cut made: at each lattice point, the copies number one more than the
+      face-connected groups of its elements (across shared faces) beyond those of the same elements with every
+      lattice face shared (the joints, which stay on one node); ``cut_faces`` ((F, 2) element pairs, where given:
+      the faces the blades cut): every face two elements share on the lattice but not by their nodes is one of
+      them (no clone parts what no blade cut);
     - hanging-node constraints name existing, independent nodes, rows summing to 1, and the copies of a hanging
       node are hanging too;
+    - the nodal masses the solver takes (``model.lumped_mass()``, redistributed at each cut) are the elements'
+      row sums to ``rtol`` of the largest;
     - ``mass_before`` ({label: mass}): each label's mass is unchanged to ``rtol``."""
     mesh = model.mesh
     problems = []
@@ -496,6 +503,30 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
     unused = np.flatnonzero(per_node == 0)
     if unused.size:
         problems.append(f"{unused.size} nodes belong to no element (first {unused[0]})")
+    grid = np.asarray(mesh.node_grid_index, np.int64)
+    _, point = np.unique(np.ravel_multi_index(grid.T, grid.max(axis=0) + 1), return_inverse=True)
+    point = point.reshape(-1)
+    on_lattice = point[np.asarray(mesh.hexes, np.int64)]  # the same elements, one node per lattice point
+    lattice_faces = shared_faces(on_lattice)
+    joints = _groups_per_node(on_lattice, int(point.max(initial=-1)) + 1, lattice_faces)
+    copies = np.bincount(point, minlength=joints.size)
+    made = np.bincount(point, per_node, minlength=joints.size) - joints  # the groups the cut parted
+    wrong = np.flatnonzero(copies != 1 + made)
+    if wrong.size:
+        k = wrong[0]
+        problems.append(f"{wrong.size} lattice points have as many copies as the cut's groups do not make (first "
+                        f"node {np.flatnonzero(point == k)[0]}: {copies[k]} copies for {int(made[k])} groups parted)")
+    if cut_faces is not None:
+        walls = lattice_faces.elements[~pairs_in(lattice_faces.elements, faces.elements)]
+        uncut = walls[~pairs_in(walls, np.asarray(cut_faces, np.int64).reshape(-1, 2))]
+        if uncut.size:
+            problems.append(f"{uncut.shape[0]} faces are parted that no blade cut (first elements "
+                            f"{uncut[0, 0]}, {uncut[0, 1]})")
+    nodal = np.zeros(mesh.n_nodes)
+    np.add.at(nodal, np.asarray(mesh.hexes, np.int64).reshape(-1), np.repeat(model.corner_masses(), 8))
+    kept = np.asarray(model.lumped_mass())
+    if kept.shape != nodal.shape or np.max(np.abs(kept - nodal), initial=0.0) > rtol * np.max(nodal, initial=0.0):
+        problems.append("the nodal masses are not the elements' row sums (mass lost or moved at a cut)")
     c = model.constraints
     if c.count:
         if c.node.max() >= mesh.n_nodes or c.master.max() >= mesh.n_nodes or min(c.node.min(), c.master.min()) < 0:
@@ -506,8 +537,6 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
         if sums.size and np.max(np.abs(sums - 1.0)) > 1e-12:
             problems.append("hanging-node rows do not sum to 1")
         # the copies of one lattice point are all hanging or none (a copy left free would open the coarse face)
-        grid = np.asarray(mesh.node_grid_index, np.int64)
-        _, point = np.unique(np.ravel_multi_index(grid.T, grid.max(axis=0) + 1), return_inverse=True)
         hanging = np.zeros(mesh.n_nodes, bool)
         hanging[c.node[c.node < mesh.n_nodes]] = True
         some = np.bincount(point, hanging, minlength=point.max() + 1)
@@ -554,12 +583,16 @@ def element_groups_per_node(model: Model, faces: FacePairs | None = None) -> np.
     """(N,) how many groups of face-connected elements meet at each node (1 but at edge and corner joints);
     ``faces``: the mesh's shared faces where the caller has them."""
     hexes = np.asarray(model.mesh.hexes, np.int64)
-    faces = shared_faces(hexes) if faces is None else faces
+    return _groups_per_node(hexes, model.mesh.n_nodes, shared_faces(hexes) if faces is None else faces)
+
+
+def _groups_per_node(hexes: np.ndarray, n_nodes: int, faces: FacePairs) -> np.ndarray:
+    """(N,) the groups of elements face-connected across ``faces`` (shared faces of ``hexes``) at each node."""
     groups = _incidence_groups(hexes, faces, np.ones(faces.elements.shape[0], bool))
     # distinct (node, group) pairs as one int64 key each (np.unique over rows is ~13x slower at 68k elements)
     span = int(groups.max(initial=0)) + 1
     pairs = distinct(hexes.reshape(-1) * span + groups)
-    return np.bincount(pairs // span, minlength=model.mesh.n_nodes)
+    return np.bincount(pairs // span, minlength=n_nodes)
 
 
 def allowed_groups_after(cloning: Cloning, allowed_before: np.ndarray) -> np.ndarray:

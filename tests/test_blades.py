@@ -468,7 +468,7 @@ def test_a_bad_blade_is_one_line_naming_the_key(case, tmp_path):
     assert "\n" not in text and text.startswith(f"{path}: {field}: "), text
 
 
-@pytest.mark.parametrize("case", ["NaN position", "keyframes out of order", "unknown key", "zero-length edge"])
+@pytest.mark.parametrize("case", sorted(BAD))
 def test_a_bad_blade_through_the_cli_exits_2_with_one_line(case, tmp_path, capsys):
     from pipeline.cli import EXIT_INPUT, main
 

@@ -136,6 +136,45 @@ def test_the_validator_finds_what_is_broken():
         label=np.append(m.label, m.label[0]), level=np.append(m.level, m.level[0])))
     problems = ct.check_topology(tripled, allowed, ct.label_masses(model))
     assert any("more than two" in p for p in problems) and any("mass" in p for p in problems)
+    # the cut's nodal masses with a clone's share left on its parent: the label masses still sum, the nodes not
+    lost = new.lumped_mass().copy()
+    parent = cloning.node_parent[clone]
+    lost[parent] += lost[clone]
+    lost[clone] = 0.0
+    moved = dataclasses.replace(new)
+    moved.keep_lumped_mass(lost)
+    assert ct.check_topology(new, allowed, ct.label_masses(model)) == []
+    assert any("row sums" in p for p in ct.check_topology(moved, allowed, ct.label_masses(model)))
+
+
+def test_the_validator_counts_the_clones_against_the_faces_cut():
+    # a cross-section parted, each node cloned once per side: valid as a cut of those faces, and of no other
+    model = _bar()
+    cut, cloning, new = _cut(model, _plane_x(0.025))
+    allowed = ct.allowed_groups_after(cloning, ct.element_groups_per_node(model))
+    faces = np.sort(cut.faces.elements[cut.cut], axis=1)
+    assert faces.shape[0] == 9 and ct.check_topology(new, allowed, cut_faces=faces) == []
+    problems = ct.check_topology(new, allowed, cut_faces=faces[1:])
+    assert problems == ["1 faces are parted that no blade cut (first elements "
+                        f"{faces[0, 0]}, {faces[0, 1]})"], problems
+    assert any("no blade cut" in p for p in ct.check_topology(new, allowed, cut_faces=np.zeros((0, 2))))
+    # two voxels joined by an edge only share its two nodes (one group each, a joint): parted without a cut,
+    # the edge's copies outnumber the groups any cut made
+    lab = np.zeros((2, 2, 1), np.int32)
+    lab[0, 0, 0] = lab[1, 1, 0] = 1
+    joint = _bar(labels=lab)
+    h = joint.mesh.hexes.astype(np.int64)
+    shared = np.intersect1d(h[0], h[1])
+    assert shared.size == 2
+    allowed = ct.element_groups_per_node(joint)
+    assert ct.check_topology(joint, allowed) == [] and allowed[shared].tolist() == [2, 2]
+    m = joint.mesh.n_nodes
+    h2 = h.copy()
+    for k, node in enumerate(shared):
+        h2[1][h[1] == node] = m + k
+    apart = ct.copied_model(joint, h2, np.concatenate([np.arange(m), shared]))
+    problems = ct.check_topology(apart, np.ones(m + 2, np.int64))
+    assert any("copies" in p for p in problems), problems
 
 
 def test_random_planes_through_a_heterogeneous_block_keep_the_topology_valid(rng):
@@ -180,7 +219,7 @@ def test_a_bar_cut_through_drops_its_free_end_in_free_fall_and_the_held_end_stay
     g = -9.81
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, g)))
     dt = 1e-3
-    settings = SolverSettings(analysis="dynamic", dt=dt, steps=40, tolerance=1e-10, precision="float64",
+    settings = SolverSettings(analysis="dynamic", dt=dt, steps=1200, tolerance=1e-10, precision="float64",
                               preconditioner="multigrid")
     sim = Simulation(model, resolve(model.mesh, bc, model.lumped_mass()), settings, device="cpu")
     # cut at t = 0, at rest: the free end holds no stress and falls as a rigid body
@@ -193,16 +232,18 @@ def test_a_bar_cut_through_drops_its_free_end_in_free_fall_and_the_held_end_stay
     held_nodes = np.unique(new.mesh.hexes[c[:, 0] < 0.045])
     assert not np.intersect1d(free_nodes, held_nodes).size
     mass = new.lumped_mass()
-    n = 40
-    for _ in range(n):
+    # backward Euler's free fall: v_k = k g dt, z_k = g dt^2 k (k + 1) / 2, which lags g t^2 / 2 by exactly 1/k
+    # (relative): the centre of mass follows g t^2 / 2 to within 1e-3 once past step 1000 (t = 1 s)
+    n = 1200
+    for k in range(1, n + 1):
         assert sim.step().converged
-    u = sim.displacement()
-    com = (mass[free_nodes, None] * u[free_nodes]).sum(axis=0) / mass[free_nodes].sum()
-    # backward Euler's free fall, v_k = k g dt, z_n = g dt^2 n (n + 1) / 2; g t^2 / 2 to O(dt)
-    z_be = g * dt * dt * n * (n + 1) / 2
-    assert abs(com[2] - z_be) <= 1e-3 * abs(z_be), (com, z_be)
-    assert abs(com[2] - g * (n * dt) ** 2 / 2) <= abs(g) * dt * (n * dt)  # the scheme's O(dt) lag
-    assert abs(com[0]) < 1e-9 and abs(com[1]) < 1e-9
+        u = sim.displacement()
+        com = (mass[free_nodes, None] * u[free_nodes]).sum(axis=0) / mass[free_nodes].sum()
+        z_be, z = g * dt * dt * k * (k + 1) / 2, g * (k * dt) ** 2 / 2
+        assert abs(com[2] - z_be) <= 1e-9 * abs(z_be), (k, com, z_be)  # the scheme, step by step
+        if k > 1000:
+            assert abs(com[2] - z) <= 1e-3 * abs(z), (k, com, z)
+        assert abs(com[0]) < 1e-9 and abs(com[1]) < 1e-9
     # the free end did not deform: every node fell alike
     assert np.ptp(u[free_nodes], axis=0).max() <= 1e-6 * abs(z_be)
     # the held end only sags: far less than the fall
@@ -268,26 +309,80 @@ def _crack_opening(u, model, cloning) -> float:
     return float(np.mean(u[plus, 0] - u[minus, 0]))
 
 
-def test_a_partial_cut_under_tension_opens_and_pressing_it_shut_does_not_glue_it():
-    from simulate.boundary import LoadCurve, Traction
+def test_a_partial_cut_under_tension_opens_as_far_as_the_bars_added_compliance_says():
+    # linear statics, the bar held at x-min and pulled at x-max, cut over half its cross-section or not: with w the
+    # uncut answer on the cut mesh (a clone takes its parent's value), r = K_cut w - f is zero but at the cloned
+    # pairs (r_clone = -r_parent: the force the uncut bar carries across the crack there), and reciprocity gives
+    # f . (u_cut - w) = -sum over clones of r_clone . (u_clone - u_parent): the load's extra work is the crack's
+    # opening against those forces, exactly; it is positive (a cut only frees)
+    from simulate import multigrid as mg
+    from simulate.boundary import Traction
 
     model = _bar(8, 4, 4)
-    # the plane x = 3.5 cm over half the cross-section (voxel rows y = 0, 1 of 4)
     _, cloning, new = _cut(model, _plane_x(0.035, y_range=(-1.0, 0.015)))
     assert cloning.n_clones == 2 * 5 and _pieces(new) == 1
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
+                            tractions=(Traction(Selection(face="xmax"), (1e3, 0.0, 0.0)),))
+    settings = SolverSettings(analysis="static", corotational=False, dt=1.0, steps=1, tolerance=1e-13,
+                              precision="float64", preconditioner="multigrid")
+
+    def solved(m):
+        boundary = resolve(m.mesh, bc, m.lumped_mass())
+        sim = Simulation(m, boundary, settings, device="cpu")
+        assert sim.step().converged
+        return sim.displacement(), boundary.forces_at(1.0)
+
+    u_cut, f = solved(new)
+    u, _ = solved(model)
+    w = u[cloning.node_parent]
+    mesh = new.mesh
+    K = mg.assemble_elements(mesh.hexes.astype(np.int64), new.reference_stiffness()[mesh.material]
+                             * mesh.scale[:, None, None, None, None], mesh.n_nodes)
+    r = (K @ w.reshape(-1)).reshape(-1, 3) - f
+    clones = np.arange(cloning.n_old, mesh.n_nodes)
+    parents = cloning.node_parent[clones]
+    held = mesh.nodes[:, 0] < 1e-9
+    elsewhere = np.ones(mesh.n_nodes, bool)
+    elsewhere[np.concatenate([clones, parents])] = False
+    elsewhere &= ~held
+    assert np.abs(r[elsewhere]).max() <= 1e-9 * np.abs(f).max()
+    assert np.abs(r[clones] + r[parents]).max() <= 1e-9 * np.abs(r[clones]).max()
+    extra_work = float(np.sum(f * (u_cut - w)))
+    crack_work = -float(np.sum(r[clones] * (u_cut[clones] - u_cut[parents])))
+    assert extra_work > 0.0
+    assert abs(extra_work - crack_work) <= 1e-8 * extra_work, (extra_work, crack_work)
+    assert _crack_opening(u_cut, new, cloning) > 0.0
+
+
+def test_a_partial_cut_under_tension_opens_and_pressing_it_shut_does_not_glue_it():
+    from types import SimpleNamespace
+
+    from simulate.boundary import LoadCurve, Traction
+    from simulate.cut_stepper import CuttingStepper
+
+    model = _bar(8, 4, 4)
+    # the plane x = 3.5 cm over half the cross-section (voxel rows y = 0, 1 of 4), swept in the first step only
+    plane = _plane_x(0.035, y_range=(-1.0, 0.015))
     # one run: pulled (t = 1), pushed (t = 2), pulled again (t = 3)
     curve = LoadCurve((1.0, 2.0, 3.0), (1.0, -1.0, 1.0))
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),),
                             tractions=(Traction(Selection(face="xmax"), (1e3, 0.0, 0.0), curve),))
     settings = SolverSettings(analysis="static", corotational=True, dt=1.0, steps=3, tolerance=1e-12,
                               precision="float64", preconditioner="multigrid")
-    sim = Simulation(new, resolve(new.mesh, bc, new.lumped_mass()), settings, device="cpu")
-    gaps = []
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    gaps, nodes, walls = [], [], []
     for _ in range(3):
-        assert sim.step().converged
-        gaps.append(_crack_opening(sim.displacement(), new, cloning))
-    stretch = np.abs(sim.displacement()[:, 0]).max()
-    assert gaps[0] > 1e-3 * stretch  # open, by a measured amount
+        assert run.step().converged
+        assert run.check() == []  # the faces parted are the faces cut, each label's mass kept
+        cloning = SimpleNamespace(n_old=model.mesh.n_nodes, node_parent=run.changes[0].node_parent)
+        gaps.append(_crack_opening(run.simulation.displacement(), run.model, cloning))
+        nodes.append(run.model.mesh.n_nodes)
+        walls.append(ct.shared_faces(run.model.mesh.hexes).elements.shape[0])
+    assert len(run.events) == 1 and run.events[0].nodes_cloned == 2 * 5
+    assert nodes == [model.mesh.n_nodes + 10] * 3 and walls[0] == walls[1] == walls[2]  # pressed: no face shared anew
+    stretch = np.abs(run.simulation.displacement()[:, 0]).max()
+    assert gaps[0] > 0.0 and stretch > 0.0  # open (by how far: the test above)
     assert gaps[1] < 0.0  # pushed: no contact model, the faces pass each other rather than weld
     assert abs(gaps[2] - gaps[0]) <= 1e-6 * gaps[0]  # pulled again: the same crack opens as far
 
@@ -599,7 +694,7 @@ def test_a_cut_through_a_material_interface_lengthens_the_meshless_distances_and
     assert cloning.n_clones > 0
 
     def distances(m):
-        ov = build_overlap(m, 2)
+        ov = build_overlap(m, 2, for_cuts=True)  # with its material distances and Gauss points kept
         hexes = np.searchsorted(ov.nodes, m.mesh.hexes[ov.elements])
         indptr, indices, weights = meshless.element_graph(hexes, m.mesh.nodes[ov.nodes], ov.m)
         G = sparse.csr_matrix((weights, indices, indptr), shape=(ov.n, ov.n))
@@ -614,10 +709,37 @@ def test_a_cut_through_a_material_interface_lengthens_the_meshless_distances_and
     ia, ib = np.searchsorted(before.nodes, [a, b])
     ja, jb = np.searchsorted(after.nodes, [a, b])  # the uncloned nodes keep their ids
     assert D1[ja, jb] > 2.0 * D0[ia, ib], (D0[ia, ib], D1[ja, jb])  # around the crack's front now
-    # the cut overlap's shape functions: a partition of unity that reproduces linear fields
+    # the overlap's own distances (D[J, I], within the supports) are these: b lies in a's support (radius 5.5 cm)
+    # before the cut at 2 cm, after it at 4.8 cm, around the crack's front
+    assert ia in before.distances[ib].indices and ja in after.distances[jb].indices
+    assert np.isclose(before.distances[ib, ia], D0[ia, ib], rtol=1e-12, atol=0.0)
+    assert np.isclose(after.distances[jb, ja], D1[ja, jb], rtol=1e-12, atol=0.0)
+    # the cut overlap's shape functions: a partition of unity that reproduces linear fields, at its nodes ...
     Xa = cut.mesh.nodes[after.nodes]
     assert np.abs(after.E @ np.ones(after.n) - 1.0).max() <= 1e-10
     assert np.abs(after.E @ Xa - Xa).max() <= 1e-10 * np.abs(Xa).max()
+    # ... and at the Gauss points the EFG rows integrate: sum phi = 1, sum phi X = x, sum grad phi = 0,
+    # sum grad phi (x) X = I
+    from simulate import hex8
+
+    gp_ptr, support, phi, dphi = after.gauss
+    N = hex8.shape_functions(hex8.gauss_2x2x2()[0])  # (8 q, 8 a)
+    xq = np.einsum("qa,eak->eqk", N, Xa[after.hexes]).reshape(-1, 3)
+    point = np.repeat(np.arange(gp_ptr.size - 1), np.diff(gp_ptr))
+    n_q = gp_ptr.size - 1
+    assert n_q == 8 * after.elements.size and support.size > 4 * n_q
+
+    def summed(v):
+        out = np.zeros((n_q,) + v.shape[1:])
+        np.add.at(out, point, v)
+        return out
+
+    scale = np.abs(Xa).max()
+    assert np.abs(summed(phi) - 1.0).max() <= 1e-10
+    assert np.abs(summed(phi[:, None] * Xa[support]) - xq).max() <= 1e-10 * scale
+    assert np.abs(summed(dphi)).max() <= 1e-10 / scale
+    grad_x = summed(dphi[:, :, None] * Xa[support][:, None, :])  # (q, derivative, coordinate)
+    assert np.abs(grad_x - np.eye(3)).max() <= 1e-10
 
 
 def test_a_hybrid_run_goes_on_through_a_cut_across_the_interface():
@@ -653,40 +775,44 @@ def _octree_labels():
     return _OCTREE_LABELS
 
 
-def test_two_hundred_random_blade_paths_through_a_heterogeneous_octree_keep_it_valid_and_bounded():
-    # seeded (derandomised) hypothesis: a straight edge on two random poses (position and turn) sweeps a small
-    # octree of three materials (contrast 1e3) held at x-min, dynamic and co-rotational, for 3 steps; the octree
-    # keeps the path at level 0 (as the mesh stage does); after every step: the validator passes, the state is
-    # finite, kinetic + elastic energy stay below the work put in, and every solve converged
+def _random_blade_paths(examples: int, lab: np.ndarray, prerefined: bool, lo=(-0.01, -0.01, -0.01),
+                        hi=(0.13, 0.09, 0.09)) -> list[tuple[int, int]]:
+    """Seeded (derandomised) hypothesis: a straight edge on two random poses (position and turn) sweeps a small
+    octree of three materials (contrast 1e3) held at x-min, dynamic and co-rotational, for 3 steps; the octree
+    keeps the path at level 0 (``prerefined``, as the mesh stage does) or is refined where the blade meets coarse
+    elements (on contact). After every step: the validator passes (each label's mass, the faces parted against
+    those cut), the state is finite, kinetic + elastic energy stay below the work put in, and every solve
+    converged. ``lab``: the labels (1, 2, 3); the blade's poses lie in the box ``lo``..``hi`` [m]. Returns (faces
+    cut, elements refined) per path."""
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from simulate.blades import Blade, Keyframe, swept_voxels
+    from simulate.blades import Blade, Keyframe, swept_triangles, swept_voxels
     from simulate.cut_stepper import CuttingStepper
     from simulate.octree import octree_hex_mesh
 
-    lab = _octree_labels()
     mats = (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e7, 0.45, 1200.0),
             Material("c", 3, 1e8, 0.3, 1500.0))
     bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
     solver = SolverSettings(analysis="dynamic", corotational=True, dt=0.01, steps=3, tolerance=1e-8,
                             precision="float64", preconditioner="multigrid", rayleigh_alpha=0.5)
-    coord = st.floats(-0.01, 0.13)
-    pos = st.tuples(coord, st.floats(-0.01, 0.09), st.floats(-0.01, 0.09))
+    pos = st.tuples(*[st.floats(a, b) for a, b in zip(lo, hi, strict=True)])
     turn = st.tuples(*[st.floats(-0.8, 0.8)] * 3)
-    cuts = []  # faces cut per example: the paths must mostly meet the body for the test to mean something
+    paths = []
+    uniform = None if prerefined else octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3),
+                                                      max_level=2)
 
-    @settings(max_examples=200, deadline=None, derandomize=True, database=None)
+    @settings(max_examples=examples, deadline=None, derandomize=True, database=None)
     @given(length=st.floats(0.01, 0.05), p0=pos, p1=pos, r0=turn, r1=turn)
     def one(length, p0, p1, r0, r1):
-        if np.linalg.norm(np.subtract(p1, p0)) < 1e-3 and np.linalg.norm(np.subtract(r1, r0)) < 1e-3:
-            return  # a blade at rest sweeps nothing
+        if np.linalg.norm(np.subtract(p1, p0)) < 5e-3:  # a blade (nearly) at rest would sweep (next to) nothing
+            p1 = (p0[0] + 0.02, p0[1], p0[2])
         blade = Blade("b", ((0.0, 0.0, 0.0), (0.0, 0.0, length)), (Keyframe(0.0, p0, r0), Keyframe(0.03, p1, r1)))
-        refine = swept_voxels(blade, lab.shape, np.zeros(3), np.full(3, H), np.eye(3), margin=2)
-        om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2, refine=refine)
+        om = uniform
+        if prerefined:
+            refine = swept_voxels(blade, lab.shape, np.zeros(3), np.full(3, H), np.eye(3), margin=2)
+            om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2, refine=refine)
         model = Model(om.mesh, mats, constraints=om.constraints)
-        from simulate.blades import swept_triangles
-
         run = CuttingStepper(model, bc, solver, lambda t0, t1: swept_triangles(blade, t0, t1), device="cpu")
         for _ in range(3):
             stats = run.step()
@@ -695,10 +821,28 @@ def test_two_hundred_random_blade_paths_through_a_heterogeneous_octree_keep_it_v
             assert np.isfinite(run.simulation.displacement()).all()
             energy = stats.kinetic_energy + stats.elastic_energy
             assert energy <= stats.external_work + 1e-9 * max(abs(stats.external_work), 1e-12)
-        cuts.append(sum(e.faces_cut for e in run.events))
+        paths.append((sum(e.faces_cut for e in run.events), sum(e.elements_refined for e in run.events)))
 
     one()
-    assert len(cuts) >= 150 and np.count_nonzero(cuts) >= 0.5 * len(cuts), (len(cuts), np.count_nonzero(cuts))
+    return paths
+
+
+def test_two_hundred_random_blade_paths_through_a_heterogeneous_octree_keep_it_valid_and_bounded():
+    # (this volume's octree is level 0 throughout: every voxel lies next to a sub-domain's boundary)
+    cuts = [faces for faces, _ in _random_blade_paths(200, _octree_labels(), prerefined=True)]
+    # every example is a path (measured at 2ac0652: 173 of the 200 cut, a median of 9 faces)
+    assert len(cuts) == 200 and np.count_nonzero(cuts) >= 0.8 * len(cuts), (len(cuts), np.count_nonzero(cuts))
+
+
+def test_random_blade_paths_through_a_coarse_octree_refine_it_on_contact_and_keep_it_valid():
+    # two materials in 5-voxel slabs: their octree (max level 2) has 24 elements of level 1 among 1,008 of level 0
+    # inside the slabs; the octree as the mesh stage makes it without the blade, the poses inside the body: the
+    # sweep meets coarse elements, which each step refines (the hierarchy patched) before it cuts
+    lab = np.ones((12, 10, 10), np.int32)
+    lab[:, :, 5:] = 2
+    paths = _random_blade_paths(60, lab, prerefined=False, lo=(0.02, 0.02, 0.02), hi=(0.10, 0.08, 0.08))
+    # measured at 2ac0652: all 60 cut, 58 refined first
+    assert len(paths) == 60 and sum(r > 0 for _, r in paths) >= 0.75 * len(paths)
 
 
 def test_a_static_cut_that_frees_a_piece_nothing_holds_is_refused_naming_it():
