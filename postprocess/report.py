@@ -15,8 +15,10 @@ from postprocess.vtkhdf import write_vtkhdf
 from postprocess.vtu import write_polygons_vtp, write_pvd, write_step_vtu
 from postprocess.xdmf import write_xdmf
 from simulate.blades import swept_triangles
+from simulate.boundary import outer_surface_of
 from simulate.cutting import crack_faces, crack_faces_on_lattice
 from simulate.model import read_model
+from simulate.overlap import element_subdomains
 from simulate.results import topology_nodes
 
 
@@ -41,6 +43,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
         # on copies of its nodes (simulate.results); every other run has the first only
         topologies = [(mesh.nodes, mesh.hexes, mesh.material, mesh.label, mesh.level, f["fields"])]
         cracks = [None]  # per topology, the crack's faces (both sides; simulate.cutting.crack_faces)
+        grids = [mesh.node_grid_index]  # per topology, its nodes' lattice points (a clone keeps its parent's)
         subdomains = [model.domains.get("subdomain")]  # per topology, an octree model's sub-domain of each element
         overlaps = [f["overlap/elements"][()] if "overlap" in f else None]  # per topology, a hybrid run's overlap
         for name in sorted(f["topologies"], key=int) if "topologies" in f else ():
@@ -49,12 +52,14 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             topologies.append((topology_nodes(g, mesh.nodes), g["hexes"][()], g["material_id"][()], g["label"][()],
                                g["level"][()], g["fields"]))
             subdomains.append(g["subdomain"][()] if "subdomain" in g else subdomains[0])
+            grids.append(g["node_grid_index"][()] if "node_grid_index" in g else mesh.node_grid_index[origin])
             cracks.append(crack_faces_on_lattice(topologies[-1][1], g["node_grid_index"][()])
                           if "node_grid_index" in g else crack_faces(mesh.hexes, topologies[-1][1], origin))
             overlaps.append(g["overlap_elements"][()] if "overlap_elements" in g else overlaps[0])
         outputs = [(piece, k) for piece in topologies for k in range(piece[5]["step"].shape[0])]
         counts = [piece[5]["step"].shape[0] for piece in topologies]  # outputs per topology
         crack_of = [c for c, n in zip(cracks, counts, strict=True) for _ in range(n)]
+        topology_of = [j for j, n in enumerate(counts) for _ in range(n)]
         subdomain_of = [d for d, n in zip(subdomains, counts, strict=True) for _ in range(n)]
         overlap_of = [o for o, n in zip(overlaps, counts, strict=True) for _ in range(n)]
         steps = np.concatenate([piece[5]["step"][()] for piece in topologies])
@@ -87,7 +92,8 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             )
         }
         selection = json.loads(_attr(f, "boundary_selection") or "[]")
-        vtus, pvd_entries, cut_vtps, blade_vtps = [], [], [], []
+        vtus, pvd_entries, cut_vtps, blade_vtps, surface_vtps = [], [], [], [], []
+        outer_faces = {}  # per topology, its outer surface's faces (the crack's walls not among them)
         overlap = None
         if "overlap" in f:  # a hybrid run: mark the meshless layer's elements
             overlap = np.zeros(mesh.n_elements, np.int32)
@@ -146,6 +152,18 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                         write_polygons_vtp(tmp / blade_name, swept.reshape(-1, 3),
                                            np.arange(swept.shape[0] * 3).reshape(-1, 3))
                     blade_vtps.append(blade_name)
+                    # ... and the body's whole surface, the crack's walls marked (cell data cut = 1)
+                    j = topology_of[i]
+                    if j not in outer_faces:
+                        outer_faces[j] = outer_surface_of(hexes, grids[j]).nodes(hexes)
+                    walls = crack if crack is not None else np.zeros((0, 4), np.int64)
+                    surface_name = f"surface_{int(step):05d}.vtp"
+                    with named(tmp / surface_name):
+                        write_polygons_vtp(tmp / surface_name, nodes, np.concatenate([outer_faces[j], walls]),
+                                           {"displacement": u},
+                                           {"cut": np.repeat(np.array([0, 1], np.int32),
+                                                             [len(outer_faces[j]), len(walls)])})
+                    surface_vtps.append(surface_name)
             if vtus:
                 with named(tmp / "results.pvd"):
                     write_pvd(tmp / "results.pvd", pvd_entries)
@@ -197,7 +215,10 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "dofs": 3 * mesh.n_nodes,
             "hanging_nodes": model.constraints.count,
             "elements_per_level": np.bincount(mesh.level.astype(np.int64)).tolist(),
-            "subdomains": int(len(model.domains["material"])) if "material" in model.domains else None,
+            # an octree model keeps its sub-domains' materials; a voxel model's are its connected pieces of one
+            # material, counted (a hybrid run couples them)
+            "subdomains": int(len(model.domains["material"])) if "material" in model.domains else
+            int(element_subdomains(model).max(initial=-1)) + 1,
             "materials": [m.name for m in model.materials],
             "overlap_elements": int(overlap.sum()) if overlap is not None else 0,
         },
@@ -257,6 +278,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             "xdmf": xdmf,  # results.xdmf (Xdmf3 readers), results.xdmf2 (XDMF Reader) [, xdmf_arrays.h5]
             "cut_vtp": cut_vtps,  # a cutting run: the crack's faces per output step (post/cut_NNNNN.vtp)
             "blade_vtp": blade_vtps,  # and the surface the blades swept since the output before
+            "surface_vtp": surface_vtps,  # and the body's surface with the crack's walls marked (cut = 1)
             "png": pngs,
             "results_h5": str(results_path),
         },

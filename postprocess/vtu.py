@@ -35,9 +35,10 @@ def write_pvd(path: Path, entries: list[tuple[float, str]]) -> None:
     ET.ElementTree(root).write(path, xml_declaration=True, encoding="utf-8")
 
 
-def write_polygons_vtp(path: Path, points: np.ndarray, polygons: np.ndarray, point_data: dict | None = None) -> None:
-    """A VTP of polygons (each row of ``polygons`` the point ids of one, all of one size) with point data
-    (pyvista; meshio writes no PolyData)."""
+def write_polygons_vtp(path: Path, points: np.ndarray, polygons: np.ndarray, point_data: dict | None = None,
+                       cell_data: dict | None = None) -> None:
+    """A VTP of polygons (each row of ``polygons`` the point ids of one, all of one size) with point data and
+    cell data (one value per polygon) (pyvista; meshio writes no PolyData)."""
     import pyvista as pv
 
     polygons = np.asarray(polygons, dtype=np.int64)
@@ -49,4 +50,9 @@ def write_polygons_vtp(path: Path, points: np.ndarray, polygons: np.ndarray, poi
         mesh.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     for name, value in (point_data or {}).items():
         mesh.point_data[name] = np.asarray(value)
+    for name, value in (cell_data or {}).items():
+        value = np.asarray(value)
+        if value.shape[0] != len(polygons):
+            raise ValueError(f"cell data {name!r}: {value.shape[0]} values for {len(polygons)} polygons")
+        mesh.cell_data[name] = value
     mesh.save(path, binary=True)

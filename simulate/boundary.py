@@ -293,12 +293,18 @@ def outer_surface(mesh: HexMesh) -> SurfaceFaces:
     on a finer neighbour's four (an octree's 2:1 interface, whose nodes hang), and the walls of a cut (twins on
     one lattice quad: a clone keeps its parent's lattice point). Each is found by the faces facing it on its
     plane: the same square, its four quarters, or the square twice its size it is a quarter of."""
-    index = _boundary_face_index(mesh.hexes)
+    return outer_surface_of(mesh.hexes, mesh.node_grid_index)
+
+
+def outer_surface_of(hexes: np.ndarray, node_grid_index: np.ndarray) -> SurfaceFaces:
+    """:func:`outer_surface` of the elements ``hexes`` over nodes at the lattice points ``node_grid_index``
+    (e.g. a topology of a cutting run's results)."""
+    index = _boundary_face_index(hexes)
     element, side = index // 6, index % 6
     if index.size == 0:
         return SurfaceFaces(element, side)
-    hexes = np.asarray(mesh.hexes, np.int64)
-    grid = np.asarray(mesh.node_grid_index, np.int64)
+    hexes = np.asarray(hexes, np.int64)
+    grid = np.asarray(node_grid_index, np.int64)
     corners = grid[hexes[element[:, None], HEX_FACES[side]]]  # (F, 4, 3) lattice points
     lo, hi = corners.min(axis=1), corners.max(axis=1)
     axis = np.argmin(hi - lo, axis=1)  # the face's normal axis: its corners share that coordinate

@@ -351,9 +351,11 @@ def _spliced_rows(K_old: sparse.csr_matrix, parent_of: np.ndarray, rows: np.ndar
     slot = np.full(n, -1, np.int64)
     slot[rows] = np.arange(rows.size)
     K_old, K_rows = K_old.tocsr(), K_rows.tocsr()
-    length = np.where(np.repeat(slot >= 0, 3), np.diff(K_rows.indptr)[(3 * np.maximum(slot, 0)[:, None]
-                                                                      + np.arange(3)).reshape(-1)],
-                      np.diff(K_old.indptr)[(3 * parent_of[:, None] + np.arange(3)).reshape(-1)])
+    # each new row's length: K_rows' where replaced, else its old row's (no row replaced: a cut the overlap's
+    # points did not see, K_rows empty)
+    replaced = np.repeat(slot >= 0, 3)
+    length = np.diff(K_old.indptr)[(3 * parent_of[:, None] + np.arange(3)).reshape(-1)]
+    length[replaced] = np.diff(K_rows.indptr)[(3 * slot[slot >= 0][:, None] + np.arange(3)).reshape(-1)]
     indptr = np.concatenate([[0], np.cumsum(length)]).astype(np.int64)
     indices, data = meshless.spliced_block_rows(K_old.indptr.astype(np.int64), K_old.indices, K_old.data,
                                                 K_rows.indptr.astype(np.int64), K_rows.indices, K_rows.data,

@@ -89,8 +89,8 @@ def _field_datasets(group, n: int, e: int, field_dtype) -> dict:
         "time": _grow(group, "time", (), np.float64, False),
         "displacement": _grow(group, "displacement", (n, 3), field_dtype),
         "velocity": _grow(group, "velocity", (n, 3), field_dtype),
-        "stress": _grow(group, "stress", (e, 3, 3), np.float32),
-        "von_mises": _grow(group, "von_mises", (e,), np.float32),
+        "stress": _grow(group, "stress", (e, 3, 3), field_dtype),
+        "von_mises": _grow(group, "von_mises", (e,), field_dtype),
     }
 
 

@@ -601,6 +601,9 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
         assert steps.tolist() == [0, 2, 4, 6, 8]
         u_last = last["fields/displacement"][-1]
         origin = last["origin"][()]
+        # a float64 run keeps its stresses in float64 too, in every topology
+        assert all(g[name].dtype == np.float64 for g in (f["fields"], last["fields"])
+                   for name in ("displacement", "stress", "von_mises"))
     # the VTU of each output has that output's topology; the free end has fallen, the held one has not
     report = json.loads((out / "report.json").read_text())
     assert report["cutting"]["cuts"] == cuts and report["cutting"]["final_nodes"] == n0 + 16
@@ -635,6 +638,17 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
         pts = vtk_to_numpy(tri.GetPoints().GetData()).reshape(-1, 3, 3) if tri.GetNumberOfPoints() else []
         area += sum(0.5 * np.linalg.norm(np.cross(t[1] - t[0], t[2] - t[0])) for t in pts)
     assert abs(area - 0.04 * 0.05) <= 1e-12  # the 4 cm edge came down 5 cm
+    # the body's surface per output, the crack's walls marked: before the cut the bar's outer faces alone; after
+    # it the same outer faces and both walls, closing each piece (every edge on exactly two faces)
+    assert len(report["outputs"]["surface_vtp"]) == 5
+    first, last = (polydata(report["outputs"]["surface_vtp"][k]) for k in (0, -1))
+    cut_flag = [vtk_to_numpy(p.GetCellData().GetArray("cut")) for p in (first, last)]
+    assert cut_flag[0].size == first.GetNumberOfPolys() > 0 and not cut_flag[0].any()
+    assert last.GetNumberOfPolys() == first.GetNumberOfPolys() + 2 * 9 and int(cut_flag[1].sum()) == 2 * 9
+    quads = vtk_to_numpy(last.GetPolys().GetConnectivityArray()).reshape(-1, 4)
+    edges = np.sort(np.stack([quads, np.roll(quads, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
+    _, uses = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(uses == 2)
 
 
 def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
@@ -1117,3 +1131,33 @@ def test_pairs_in_finds_the_unordered_pairs_of_a_table(rng):
     assert np.array_equal(ct.pairs_in(pairs, table), expected)
     assert not ct.pairs_in(pairs, np.zeros((0, 2), np.int64)).any()
     assert ct.pairs_in(np.zeros((0, 2), np.int64), table).shape == (0,)
+
+
+def test_a_hybrid_run_goes_on_through_a_cut_that_misses_the_overlap():
+    # a partial cut in the soft part, a column away from the overlap's outer ring (the overlap: two rings of
+    # elements about the interface at x = 4 cm): no sampling point changes, the overlap carries over as it was
+    from simulate.cut_stepper import CuttingStepper
+    from simulate.overlap import build_overlap
+
+    labels = np.ones((8, 3, 3), np.int32)
+    labels[4:] = 2
+    model = _bar(labels=labels)
+    # two cuts: the overlap after the first is built for the local update, which the second takes
+    planes = [_plane_x(0.005, (-1.0, 0.015), (-1.0, 1.0)), _plane_x(0.005, (0.015, 1.0), (-1.0, 0.015))]
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="ymin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    settings = SolverSettings(analysis="dynamic", dt=0.01, steps=3, tolerance=1e-10, precision="float64",
+                              coupling="hybrid", corotational=False)
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: planes[round(t0 / 0.01)] if t0 < 0.015 else
+                         np.zeros((0, 3, 3)), device="cpu")
+    before = run.simulation.overlap
+    for _ in range(3):
+        assert run.step().converged
+        assert run.check() == []
+    after = run.simulation.overlap
+    assert len(run.events) == 2 and run.events[0].nodes_cloned == 2 * 4 and run.events[1].nodes_cloned > 0
+    clones = set(range(model.mesh.n_nodes, run.model.mesh.n_nodes))
+    assert not clones & set(after.nodes.tolist())  # the cut missed the overlap
+    fresh = build_overlap(run.model, 2, for_cuts=True)
+    assert np.array_equal(after.nodes, before.nodes) and np.array_equal(after.nodes, fresh.nodes)
+    assert abs(after.K - fresh.K).max() <= 1e-12 * abs(fresh.K).max()
+    assert abs(after.E - fresh.E).max() <= 1e-12

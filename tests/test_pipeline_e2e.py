@@ -66,6 +66,7 @@ def test_report_json_and_pngs(tiny_run):
     out, proc = tiny_run
     report = json.loads((out / "report.json").read_text())
     assert report["problem"]["elements"] == 24
+    assert report["problem"]["subdomains"] == 1  # one material in one piece (a voxel model's, counted)
     steps = report["steps"]
     assert len(steps) == 4
     for s in steps:
