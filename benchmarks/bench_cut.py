@@ -7,10 +7,11 @@
 Body: an n x n x n voxel block (1 cm voxels, two materials in layers, contrast 1e3), held at x-min, dynamic,
 co-rotational, float32, multigrid. The blade is a square in the plane x = n/2 (between two voxel columns)
 whose side is chosen so that it cuts about ``faces`` faces; it is swept in one step, before the step.
-The update is split as the issue asks (find / clone / rebuild), where rebuild is everything
+The update is split as the issue asks (find / refine / clone / rebuild), where rebuild is everything
 Simulation.continued_after_cut does: the boundary resolved again, the operators and deflation made anew, the
 multigrid hierarchy patched (hierarchy_ms: the patch's own time, on a thread beside the rest), the smoother's
-bound and the device cycle made (preconditioner_ms), and the state carried over. Refinement is zero on the voxel
+bound and the device cycle made (preconditioner_ms), and the remap (remap_ms: the device state grown from the
+parent maps, the fields carried over). Refinement is zero on the voxel
 grid (``--body block``). ``--body octree`` meshes the
 block as an octree (two materials in halves along z, leaves up to 8 voxels, nothing kept fine for the blade):
 the blade crosses coarse elements, which the cut refines first (refine_ms; the simulation is then made anew
@@ -139,7 +140,8 @@ def main(argv=None) -> int:
     command = command_line("benchmarks.bench_cut", argv)
     print(f"{'n':>4} {'elements':>9} {'faces':>6} {'clones':>7} {'smoothed':>8} {'hierarchy':>9} {'find ms':>8} "
           f"{'refined':>8} {'refine ms':>9} {'clone ms':>9} "
-          f"{'rebuild ms':>11} {'of it: mg':>10} {'cycle':>7} {'update ms':>10} {'step s':>8} {'after/before':>12} "
+          f"{'rebuild ms':>11} {'of it: mg':>10} {'cycle':>7} {'remap':>7} {'update ms':>10} {'step s':>8} "
+          f"{'after/before':>12} "
           f"{'CG b/a':>7} {'after/uncut':>11}")
     for n, faces, smoothing, how in ((n, f, s, h) for n in args.sizes for f in args.faces for s in args.smoothing
                                      for h in args.hierarchy):
@@ -158,7 +160,8 @@ def main(argv=None) -> int:
                      peak_memory_bytes=None, command=command, n=n, faces_cut=ev.faces_cut,
                      nodes_cloned=ev.nodes_cloned, update_ms=update, find_ms=ev.find_ms, refine_ms=ev.refine_ms,
                      clone_ms=ev.clone_ms, rebuild_ms=ev.rebuild_ms, hierarchy_ms=ev.hierarchy_ms,
-                     preconditioner_ms=ev.preconditioner_ms, step_s_before=t_before, step_s_after=t_after,
+                     preconditioner_ms=ev.preconditioner_ms, remap_ms=ev.remap_ms, step_s_before=t_before,
+                     step_s_after=t_after,
                      step_ratio=t_after / t_before, cg_before=cg_before, cg_after=cg_after,
                      precision=args.precision, hierarchy=how, smoothing=smoothing, body=args.body,
                      elements_refined=ev.elements_refined, elements_after=ev.elements, **twin)
@@ -166,7 +169,8 @@ def main(argv=None) -> int:
         print(f"{n:>4} {model.mesh.n_elements:>9} {ev.faces_cut:>6} {ev.nodes_cloned:>7} {smoothing:>8} {how:>9} "
               f"{ev.find_ms:>8.1f} {ev.elements_refined:>8} {ev.refine_ms:>9.1f} "
               f"{ev.clone_ms:>9.1f} {ev.rebuild_ms:>11.1f} {ev.hierarchy_ms:>10.1f} {ev.preconditioner_ms:>7.1f} "
-              f"{update:>10.1f} {t_after:>8.3f} {t_after / t_before:>12.2f} {cg_before:>3.0f}/{cg_after:<3.0f} "
+              f"{ev.remap_ms:>7.1f} {update:>10.1f} {t_after:>8.3f} {t_after / t_before:>12.2f} "
+              f"{cg_before:>3.0f}/{cg_after:<3.0f} "
               f"{twin.get('step_ratio_uncut', float('nan')):>11.2f}", flush=True)
     return 0
 

@@ -52,6 +52,9 @@ class TopologyEvent:
     elements_refined: int = 0  #: elements above level 0 the sweep crossed, split to level 0 before the cut
     elements: int = 0  #: element count after the change
     refine_ms: float = 0.0  #: the refinement, with the finds it makes again on the refined mesh
+    #: of rebuild_ms: the remap, every per-node and per-element array of the device state grown from the parent
+    #: maps (after a cut alone) and the displacement, velocity and warm start carried over
+    remap_ms: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -238,7 +241,8 @@ class CuttingStepper:
                               setup.get("hierarchy", 0.0), setup.get("smoother_bound", 0.0)
                               + setup.get("preconditioner", 0.0),
                               elements_refined=0 if refined is None else int(refined.refined.size),
-                              elements=cut.mesh.n_elements, refine_ms=1e3 * (t_refine - t_find))
+                              elements=cut.mesh.n_elements, refine_ms=1e3 * (t_refine - t_find),
+                              remap_ms=setup.get("remap", 0.0))
         self.events.append(event)
         self.changes.append(change)
         return event

@@ -21,8 +21,8 @@
                       overlap_elements (a hybrid run's overlap on the cut model);
                       fields/{step, time, displacement, velocity, stress, von_mises} as /fields, its outputs
     /topology_events/<stat>   cutting runs, one entry per cut: step, time, faces_cut, nodes_cloned, nodes,
-                              find_ms, clone_ms, rebuild_ms, hierarchy_ms, preconditioner_ms
-                              (simulate.cut_stepper.TopologyEvent)
+                              find_ms, clone_ms, rebuild_ms, hierarchy_ms, preconditioner_ms,
+                              elements_refined, elements, refine_ms, remap_ms (simulate.cut_stepper.TopologyEvent)
     attrs: scene (the scene file's text), hexcut_version, git_commit, device, precision, analysis,
            corotational, started, finished, inputs_digest, complete (True only once finished),
            resume_digest (what a partial file may be resumed under: the model, loads, boundary, analysis, dt),
@@ -65,7 +65,7 @@ _FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises
 
 #: /topology_events' columns (simulate.cut_stepper.TopologyEvent's fields), the integer ones
 EVENT_FIELDS = ("step", "time", "faces_cut", "nodes_cloned", "nodes", "find_ms", "clone_ms", "rebuild_ms",
-                "hierarchy_ms", "preconditioner_ms", "elements_refined", "elements", "refine_ms")
+                "hierarchy_ms", "preconditioner_ms", "elements_refined", "elements", "refine_ms", "remap_ms")
 _EVENT_INTS = {"step", "faces_cut", "nodes_cloned", "nodes", "elements_refined", "elements"}
 
 

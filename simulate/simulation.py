@@ -394,9 +394,12 @@ class Simulation:
         node_parent = np.asarray(node_parent, np.int64)
         if node_parent.size != model.mesh.n_nodes:  # (the identity over the old nodes: DeviceState.grown checks it)
             raise ValueError("node_parent: one entry per node of the cut model, the identity over the old nodes")
+        started = time.perf_counter()
         state = previous.state.grown(node_parent, np.arange(previous.n_elements))
+        grown_ms = 1e3 * (time.perf_counter() - started)
         sim = cls(model, boundary, previous.settings, device=str(previous.device),
                   cut_from=(previous, node_parent) if patch else None, state=state)
+        sim.setup_ms["remap"] = grown_ms  # (the fields carried over add theirs)
         return sim._carried_over(previous)
 
     @classmethod
@@ -425,10 +428,13 @@ class Simulation:
         simulation's state already, grown from ``previous``'s); then its preconditioner made, as part of the
         topology's update rather than of the next step."""
         self.notes.extend(previous.notes)
+        started = time.perf_counter()
         u, v, guess = (None, None, None) if carry is None else (
             carry(previous.displacement()), carry(previous.velocity()), carry(previous.solver_guess()))
         self.restore(previous.step_index, previous.time, previous.external_work, u, v, guess=guess,
                      prescribed_work=previous.prescribed_work, precision_rung=previous.precision_rung)
+        # remap: the state grown from the parent maps (after a cut) and the fields carried over
+        self.setup_ms["remap"] = self.setup_ms.get("remap", 0.0) + 1e3 * (time.perf_counter() - started)
         started = time.perf_counter()
         self._preconditioner(self.precision_rung, previous=previous)
         self.setup_ms["preconditioner"] = 1e3 * (time.perf_counter() - started)

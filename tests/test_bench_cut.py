@@ -1,6 +1,8 @@
 """benchmarks.bench_cut: its records name the cut and the steps they timed, and ``--twin`` times the same scene
 uncut, in turn with the cut one, at the same step numbers (a small block here; no times asserted)."""
 
+import pytest
+
 from benchmarks import records
 from benchmarks.bench_cut import layered_block, main, measure, square_blade
 from simulate import cutting
@@ -25,3 +27,6 @@ def test_the_record_holds_the_cut_its_iterations_and_the_twin(tmp_path):
     assert rec["iterations"] == rec["cg_after"] and rec["cg_before"] > 0 and rec["cg_uncut"] > 0
     assert rec["step_ratio_uncut"] == rec["step_s_after"] / rec["step_s_uncut"]
     assert rec["step_ratio"] == rec["step_s_after"] / rec["step_s_before"]
+    # the update's parts: the remap (state grown, fields carried over) is part of the rebuild
+    assert 0.0 < rec["remap_ms"] < rec["rebuild_ms"] and rec["update_ms"] == pytest.approx(
+        rec["find_ms"] + rec["refine_ms"] + rec["clone_ms"] + rec["rebuild_ms"], rel=1e-12)

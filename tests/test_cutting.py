@@ -676,8 +676,15 @@ def _interrupt_and_resume(scene, out, monkeypatch, step):
 
 def _assert_same_cutting_run(full, cut, topology_names, event_names):
     """The two runs' results.h5 agree bit for bit: every topology's ``topology_names``, the events'
-    ``event_names`` and the per-step series."""
+    ``event_names`` and the per-step series; and past those, every dataset either file holds but the wall-clock
+    timings (series/wall_s, the events' *_ms): each topology's fields (stress and von Mises too), parent maps and
+    faces cut, the first topology's fields, a hybrid run's overlap."""
     import h5py
+
+    def datasets(f):
+        out = {}
+        f.visititems(lambda name, obj: out.__setitem__(name, obj) if isinstance(obj, h5py.Dataset) else None)
+        return out
 
     with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
         assert sorted(a["topologies"]) == sorted(b["topologies"])
@@ -688,6 +695,51 @@ def _assert_same_cutting_run(full, cut, topology_names, event_names):
             assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
         for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
             assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
+        da, db = datasets(a), datasets(b)
+        assert sorted(da) == sorted(db)
+        timed = [n for n in da if n == "series/wall_s" or (n.startswith("topology_events/") and n.endswith("_ms"))]
+        for name in sorted(set(da) - set(timed)):
+            x, y = da[name][()], db[name][()]
+            assert x.dtype == y.dtype and x.shape == y.shape, name
+            assert np.array_equal(x, y) if x.dtype.kind not in "fc" else np.array_equal(x, y, equal_nan=True), name
+
+
+HYBRID_CUT_SCENE = """
+name: hybrid_cut
+volume: {phantom: bar, size: [20, 3, 3], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: soft, E: 1.0e8, nu: 0.3, density: 1000.0}
+  2: {name: stiff, E: 3.0e9, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e8, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+solver: {analysis: dynamic, dt: 0.02, steps: 8, device: cpu, precision: float64, coupling: hybrid,
+         corotational: false, tolerance: 1.0e-9}
+output: {every: 2}
+blades:
+  - name: knife                # an edge across the bar (y -1 .. 4 cm) down through two of its three rows at
+    edge: [[0, -0.01, 0], [0, 0.04, 0]]    # x = 12.5 cm, in the stiff section, inside the overlap
+    keyframes:
+      - {time: 0.0, position: [0.125, 0.0, 0.035]}
+      - {time: 0.1, position: [0.125, 0.0, 0.005]}
+"""
+
+
+def test_a_hybrid_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
+    from pipeline.cli import main
+
+    scene = tmp_path / "hybrid_cut.yaml"
+    scene.write_text(HYBRID_CUT_SCENE)
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    import h5py
+
+    with h5py.File(full / "results.h5") as f:
+        assert "overlap" in f and len(f["topology_events/step"]) >= 2  # hybrid, cut in more than one step
+        assert int(f["topology_events/step"][0]) <= 4
+    _interrupt_and_resume(scene, cut, monkeypatch, 4)  # Ctrl-C after step 4: the checkpoint holds a cut
+    _assert_same_cutting_run(full, cut, ("hexes", "origin", "fields/displacement", "fields/efg_correction"),
+                             ("step", "faces_cut", "nodes_cloned"))
 
 
 def test_a_cut_through_a_material_interface_lengthens_the_meshless_distances_and_keeps_the_shape_functions():
