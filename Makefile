@@ -75,8 +75,12 @@ workflows/data/libcgal-demo.deb:
 workflows/data/armadillo_labels.nii.gz: workflows/armadillo.py workflows/data/libcgal-demo.deb $(STAMP)
 	$(PY) -m workflows.armadillo --deb workflows/data/libcgal-demo.deb --out $@
 
-armadillo: workflows/data/armadillo_labels.nii.gz
+workflows/data/armadillo_regions.nii.gz: workflows/armadillo.py workflows/data/libcgal-demo.deb $(STAMP)
+	$(PY) -m workflows.armadillo --deb workflows/data/libcgal-demo.deb --layout regions --out $@
+
+armadillo: workflows/data/armadillo_labels.nii.gz workflows/data/armadillo_regions.nii.gz
 	$(PY) -m pipeline run workflows/scenes/armadillo_cut.yaml
+	$(PY) -m pipeline run workflows/scenes/armadillo_single_cut.yaml
 
 bench-coupling: $(STAMP)
 	$(PY) -m benchmarks.bench_hybrid --steps 20
@@ -91,6 +95,7 @@ bench-gpu:
 SCENES  := $(wildcard workflows/scenes/*.yaml)
 runs/mni152/report.json: workflows/data/mni152_tissues.nii.gz
 runs/armadillo_cut/report.json runs/armadillo/report.json: workflows/data/armadillo_labels.nii.gz
+runs/armadillo_single_cut/report.json: workflows/data/armadillo_regions.nii.gz
 REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))
 
 scenes: $(REPORTS)   ## `make -j2 scenes` runs two at a time; hexcut itself skips stages that are up to date

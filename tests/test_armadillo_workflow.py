@@ -33,3 +33,17 @@ def test_a_cube_voxelises_to_the_voxels_inside_it_in_three_layers():
     assert np.all(labels[want][depth_x == 1] == 1)  # the skin: 1 cm deep at most
     centre = tuple(np.argwhere(want).mean(axis=0).round().astype(int))
     assert labels[centre] == 3  # 5 cm deep: the core
+
+
+def test_the_regions_layout_labels_each_height_band_through_and_through():
+    # the cube 10 cm tall at 1 cm voxels, the centres inside at z = 1 .. 9 cm: below 0.35 x 10 cm the legs (z = 1,
+    # 2, 3 cm: 3 slices of 9 x 9), from 0.66 x 10 cm up the head (7, 8, 9 cm), the torso between (4, 5, 6 cm)
+    points, triangles = armadillo.read_off(_cube_off(0.1))
+    inside, origin = armadillo.voxelise(points, triangles, 0.01)
+    centres = origin + 0.01 * np.argwhere(np.ones(inside.shape, bool))
+    want = np.all((centres > 0.0) & (centres < 0.1), axis=1).reshape(inside.shape)
+    labels = armadillo.region_labels(want, origin, 0.01, 0.1)
+    assert np.all(labels[~want] == 0)
+    z = origin[2] + 0.01 * np.argwhere(want)[:, 2]
+    assert np.array_equal(labels[want], np.where(z < 0.035, 1, np.where(z < 0.066, 2, 3)))
+    assert [int((labels == k).sum()) for k in (1, 2, 3)] == [3 * 81] * 3

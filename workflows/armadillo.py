@@ -10,10 +10,17 @@ How the volume is made:
 - meshio reads the OFF surface;
 - it is scaled so the figure stands ``--height`` tall (20 cm) on z = 0;
 - VTK voxelises it (vtkPolyDataToImageStencil, ``--voxel`` edge);
-- the inside is split into three layers by the Euclidean distance to the outside (SciPy):
-  1 skin (within ``--skin`` of the surface), 2 flesh, 3 a core deeper than ``--core``.
+- ``--layout layers`` (default): the inside is split into three layers by the Euclidean distance to the
+  outside (SciPy): 1 skin (within ``--skin`` of the surface), 2 flesh, 3 a core deeper than ``--core``. A soft
+  shell over a stiffer core;
+- ``--layout regions``: three regions by height, each a material through and through: 1 the legs (below
+  ``REGION_HEIGHTS[0]`` of the height), 2 the torso, 3 the head and shoulders (above ``REGION_HEIGHTS[1]``).
+  A cut inside the torso stays in one sub-domain: the paper's Figure 12 is "a large-scale cutting operation in
+  a single FEM domain" of the three-material Armadillo (`armadillo_single_cut.yaml`).
 
-This gives a soft shell over a stiffer core, as in the figure. Label 0 is outside.
+Label 0 is outside.
+
+    python -m workflows.armadillo --deb libcgal-demo.deb --layout regions --out workflows/data/armadillo_regions.nii.gz
 """
 
 from __future__ import annotations
@@ -31,6 +38,10 @@ INSTALLED = Path("/usr/share/doc/libcgal-dev/data.tar.gz")
 MEMBER = "data/meshes/armadillo.off"
 DEFAULT_OUT = Path(__file__).parent / "data" / "armadillo_labels.nii.gz"
 LABELS = {1: "skin", 2: "flesh", 3: "core"}
+REGION_LABELS = {1: "legs", 2: "torso", 3: "head"}
+#: the regions' bounds, as fractions of the figure's height (the torso: from the hips to the shoulders)
+REGION_HEIGHTS = (0.35, 0.66)
+LAYOUTS = ("layers", "regions")
 
 
 def off_from_package(deb: Path | None = None) -> bytes:
@@ -107,8 +118,21 @@ def layered_labels(inside: np.ndarray, voxel: float, skin: float, core: float) -
     return labels
 
 
+def region_labels(inside: np.ndarray, origin: np.ndarray, voxel: float, height: float,
+                  bounds: tuple[float, float] = REGION_HEIGHTS) -> np.ndarray:
+    """uint8 labels by the height of each voxel centre (z, the figure standing on z = 0): 1 below
+    ``bounds[0] * height``, 3 from ``bounds[1] * height`` up, 2 between."""
+    z = origin[2] + voxel * np.arange(inside.shape[2])
+    band = np.where(z < bounds[0] * height, 1, np.where(z < bounds[1] * height, 2, 3)).astype(np.uint8)
+    labels = np.broadcast_to(band, inside.shape).copy()
+    labels[~inside] = 0
+    return labels
+
+
 def build(out: Path = DEFAULT_OUT, deb: Path | None = None, height: float = 0.2, voxel: float = 0.004,
-          skin: float = 0.006, core: float = 0.016) -> tuple[Path, np.ndarray]:
+          skin: float = 0.006, core: float = 0.016, layout: str = "layers") -> tuple[Path, np.ndarray]:
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: one of {', '.join(LAYOUTS)}, got {layout!r}")
     import nibabel as nib
 
     points, triangles = read_off(off_from_package(deb))
@@ -119,7 +143,8 @@ def build(out: Path = DEFAULT_OUT, deb: Path | None = None, height: float = 0.2,
     points = points[:, order]
     points = (points - points.min(axis=0)) * (height / extent[up])
     inside, origin = voxelise(points, triangles, voxel)
-    labels = layered_labels(inside, voxel, skin, core)
+    labels = layered_labels(inside, voxel, skin, core) if layout == "layers" else \
+        region_labels(inside, origin, voxel, height)
     affine = np.diag([voxel * 1000.0] * 3 + [1.0])  # millimetres, as NIfTI readers expect
     affine[:3, 3] = origin * 1000.0
     img = nib.Nifti1Image(labels, affine)
@@ -137,13 +162,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p.add_argument("--height", type=float, default=0.2, help="the figure's height [m]")
     p.add_argument("--voxel", type=float, default=0.004, help="voxel edge [m]")
+    p.add_argument("--layout", choices=LAYOUTS, default="layers",
+                   help="three layers by depth (skin, flesh, core) or three regions by height (legs, torso, head)")
     args = p.parse_args(argv)
     try:
-        path, labels = build(args.out, args.deb, args.height, args.voxel)
+        path, labels = build(args.out, args.deb, args.height, args.voxel, layout=args.layout)
     except (FileNotFoundError, subprocess.CalledProcessError, KeyError) as exc:
         print(f"armadillo: error: {exc}", file=sys.stderr)
         return 2
-    counts = {LABELS[k]: int((labels == k).sum()) for k in LABELS}
+    names = LABELS if args.layout == "layers" else REGION_LABELS
+    counts = {names[k]: int((labels == k).sum()) for k in names}
     print(f"armadillo: {labels.shape} label map -> {path}; voxels {counts}")
     return 0
 
