@@ -95,7 +95,7 @@ bench-gpu:
 SCENES  := $(wildcard workflows/scenes/*.yaml)
 runs/mni152/report.json: workflows/data/mni152_tissues.nii.gz
 runs/armadillo_cut/report.json runs/armadillo/report.json: workflows/data/armadillo_labels.nii.gz
-runs/armadillo_single_cut/report.json: workflows/data/armadillo_regions.nii.gz
+runs/armadillo_single_cut/report.json runs/armadillo_single/report.json: workflows/data/armadillo_regions.nii.gz
 REPORTS := $(patsubst workflows/scenes/%.yaml,runs/%/report.json,$(SCENES))
 
 scenes: $(REPORTS)   ## `make -j2 scenes` runs two at a time; hexcut itself skips stages that are up to date

@@ -64,7 +64,8 @@ def test_phantoms_follow_the_paper():
 def test_builtin_scenes_load(path: Path, tmp_path):
     made_by_make = {"mni152.yaml": "mni152_tissues.nii.gz", "armadillo_cut.yaml": "armadillo_labels.nii.gz",
                     "armadillo.yaml": "armadillo_labels.nii.gz",
-                    "armadillo_single_cut.yaml": "armadillo_regions.nii.gz"}
+                    "armadillo_single_cut.yaml": "armadillo_regions.nii.gz",
+                    "armadillo_single.yaml": "armadillo_regions.nii.gz"}
     data = made_by_make.get(path.name)
     if data is not None and not (ROOT / "workflows" / "data" / data).is_file():
         # its volume is made by `make mni152` / `make armadillo` (workflows/mni152.py, armadillo.py); a scene
