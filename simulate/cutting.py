@@ -514,8 +514,9 @@ def check_topology(model: Model, allowed_groups: np.ndarray | None = None, mass_
     wrong = np.flatnonzero(copies != 1 + made)
     if wrong.size:
         k = wrong[0]
-        problems.append(f"{wrong.size} lattice points have as many copies as the cut's groups do not make (first "
-                        f"node {np.flatnonzero(point == k)[0]}: {copies[k]} copies for {int(made[k])} groups parted)")
+        problems.append(f"{wrong.size} lattice points have more or fewer copies than the groups the cut parted "
+                        f"account for (first node {np.flatnonzero(point == k)[0]}: {copies[k]} copies for "
+                        f"{int(made[k])} groups parted)")
     if cut_faces is not None:
         walls = lattice_faces.elements[~pairs_in(lattice_faces.elements, faces.elements)]
         uncut = walls[~pairs_in(walls, np.asarray(cut_faces, np.int64).reshape(-1, 2))]
