@@ -675,10 +675,10 @@ def _interrupt_and_resume(scene, out, monkeypatch, step):
 
 
 def _assert_same_cutting_run(full, cut, topology_names, event_names):
-    """The two runs' results.h5 agree bit for bit: every topology's ``topology_names``, the events'
-    ``event_names`` and the per-step series; and past those, every dataset either file holds but the wall-clock
-    timings (series/wall_s, the events' *_ms): each topology's fields (stress and von Mises too), parent maps and
-    faces cut, the first topology's fields, a hybrid run's overlap."""
+    """The two runs' results.h5 hold the same datasets, equal bit for bit, but the wall-clock timings
+    (series/wall_s, the events' *_ms): each topology's fields (stress and von Mises too), parent maps and faces
+    cut, the first topology's fields, the per-step series, a hybrid run's overlap. Among them, every topology has
+    ``topology_names`` and the events ``event_names``."""
     import h5py
 
     def datasets(f):
@@ -687,21 +687,16 @@ def _assert_same_cutting_run(full, cut, topology_names, event_names):
         return out
 
     with h5py.File(full / "results.h5") as a, h5py.File(cut / "results.h5") as b:
-        assert sorted(a["topologies"]) == sorted(b["topologies"])
-        for k in a["topologies"]:
-            for name in topology_names:
-                assert np.array_equal(a["topologies"][k][name][()], b["topologies"][k][name][()]), (k, name)
-        for name in event_names:
-            assert np.array_equal(a["topology_events"][name][()], b["topology_events"][name][()])
-        for name in ("cg_iterations", "kinetic_energy", "elastic_energy", "external_work"):
-            assert np.array_equal(a["series"][name][()], b["series"][name][()]), name
         da, db = datasets(a), datasets(b)
         assert sorted(da) == sorted(db)
+        assert a["topologies"] and all(f"topologies/{k}/{name}" in da for k in a["topologies"] for name in
+                                       topology_names)
+        assert all(f"topology_events/{name}" in da for name in event_names)
         timed = [n for n in da if n == "series/wall_s" or (n.startswith("topology_events/") and n.endswith("_ms"))]
         for name in sorted(set(da) - set(timed)):
             x, y = da[name][()], db[name][()]
             assert x.dtype == y.dtype and x.shape == y.shape, name
-            assert np.array_equal(x, y) if x.dtype.kind not in "fc" else np.array_equal(x, y, equal_nan=True), name
+            assert np.array_equal(x, y, equal_nan=x.dtype.kind in "fc"), name
 
 
 HYBRID_CUT_SCENE = """
