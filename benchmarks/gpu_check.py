@@ -9,7 +9,10 @@
 5. a cut's state grown, its cycle spliced and its node incidence moved on the device, entry for entry against NumPy
    and the ones made anew; the displaced element centres against NumPy;
 6. the smoothers' Lanczos estimate with its steps read on the device against its NumPy twin, and a row splice laid
-   out on the device against the host's (the same bits).
+   out on the device against the host's (the same bits);
+7. a cutting run with each recorded cycle nested in the PCG's graphs as a child graph against the same run with the
+   cycle's launches recorded again there (the same bits), and a cycle captured without a first run whose kernel's
+   module was never loaded (the capture falls back to a first run; the result is the cycle's).
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -301,6 +304,79 @@ def check_lanczos_replayed(device) -> float:
     return float(differ)
 
 
+def check_nested_cycles(device) -> float:
+    """A dynamic co-rotational cutting run (layered block, float32 multigrid, a cut at step 2 of 4) with each
+    recorded V-cycle nested in the PCG's iteration graphs as a child graph (simulate.preconditioner.run_as_graph)
+    against the same run with the cycle's launches recorded again inside them: the count of displacement entries
+    whose bits differ. Also fails where no cycle was nested (the check would compare a path with itself)."""
+    import simulate.preconditioner as preconditioner
+    from benchmarks.bench_cut import layered_block, square_blade
+    from benchmarks.bench_step import settings
+    from simulate.boundary import Gravity
+    from simulate.cut_stepper import CuttingStepper
+
+    n, dt = 12, 1.0 / 60.0
+    blade = square_blade(n, 60)
+    conditions = BoundaryConditions(constraints=(Constraint(Selection(face="zmin")),),
+                                    gravity=Gravity((0.0, 0.0, -9.81)))
+
+    def sweep(t0, t1):  # the blade in the second step only
+        return blade if t0 < 1.5 * dt <= t1 else np.zeros((0, 3, 3))
+
+    nested, runs = [0], []
+    capture_if = wp.capture_if
+
+    def counted(*args, **kwargs):
+        nested[0] += 1
+        return capture_if(*args, **kwargs)
+
+    try:
+        for nest in (True, False):
+            preconditioner.NESTED_CYCLES = nest
+            wp.capture_if = counted
+            run = CuttingStepper(layered_block(n), conditions, settings("float32", 1e-6, 2000), sweep,
+                                 device=device)
+            for _ in range(4):
+                run.step()
+            if not run.events:
+                raise RuntimeError("the blade cut nothing")
+            runs.append(run.simulation.displacement())
+    finally:
+        preconditioner.NESTED_CYCLES = True
+        wp.capture_if = capture_if
+    if not nested[0]:
+        raise RuntimeError("no cycle was nested as a child graph")
+    print(f"gpu_check: cycles nested as child graphs: {nested[0]}; runs bit-identical: "
+          f"{bool(np.array_equal(runs[0], runs[1]))}")
+    return float(np.sum(runs[0] != runs[1]))
+
+
+def check_capture_fallback(device) -> float:
+    """run_as_graph on a cycle whose kind counts as run before but whose kernel's module was never loaded (a kernel
+    of its own module): the count of output entries that differ from 2 r, then of a plain launch after it (the
+    device still works)."""
+    import simulate.preconditioner as preconditioner
+
+    @wp.kernel(module="unique")
+    def doubled(r: wp.array(dtype=wp.vec3f), z: wp.array(dtype=wp.vec3f)):
+        i = wp.tid()
+        z[i] = 2.0 * r[i]
+
+    def cycle(r, z):
+        wp.launch(doubled, dim=r.shape[0], inputs=[r, z], device=device)
+
+    dev = wp.get_device(device)
+    x = np.random.default_rng(3).standard_normal((1000, 3)).astype(np.float32)
+    r = wp.array(x, dtype=wp.vec3f, device=dev)
+    z = wp.zeros_like(r)
+    preconditioner._RUN_BEFORE.add(preconditioner._cycle_kind(dev, cycle, r, z))
+    preconditioner.run_as_graph(dev, {}, cycle, r, z)
+    differ = int(np.sum(z.numpy() != 2.0 * x))
+    z2 = wp.zeros_like(r)
+    cycle(r, z2)
+    return float(differ + np.sum(z2.numpy() != 2.0 * x))
+
+
 def check_splice_layout(device, rng) -> float:
     """A row splice laid out on the device (kernels.sparse_rows.spliced_matrix: sources and offsets by a prefix
     sum) against the host's splice of the same rows (row_patched.spliced_rows): the count of differing entries."""
@@ -346,6 +422,8 @@ def main() -> int:
         "Lanczos on the device vs NumPy (fp32)": (lambda: check_lanczos_on_device(device, wp.float32), 1e-4),
         "row splice laid out on the device (differ)": (lambda: check_splice_layout(device, rng), 0.0),
         "Lanczos steps replayed as a graph (differ)": (lambda: check_lanczos_replayed(device), 0.0),
+        "cycles nested in the PCG graphs (differ)": (lambda: check_nested_cycles(device), 0.0),
+        "cycle captured, module unloaded (differ)": (lambda: check_capture_fallback(device), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():

@@ -256,20 +256,60 @@ class ChebyshevSmoother:
             mgk.chebyshev_next(self.t, self.dinv, c_d, c_z, self.r, self.d, x)
 
 
+#: the kinds of cycle (function, owner's class and dtype, vector dtypes) run on a device before: the modules of their
+#: kernels are loaded there, so a new cycle of the same kind (after a cut, from the patched hierarchy) is captured
+#: without a first run to load them, which costs what a recording costs (a capture cannot load a module)
+_RUN_BEFORE: set = set()
+#: nest recorded cycles in captures as child graphs (False: record their launches again there; gpu_check compares)
+NESTED_CYCLES = True
+#: per device, an int32 [1] holding 1: the condition under which a capture takes a recorded cycle as a child graph
+_ALWAYS: dict = {}
+
+
+def _cycle_kind(device, cycle, r: wp.array, z: wp.array) -> tuple:
+    owner = getattr(cycle, "__self__", None)
+    return (device.alias, getattr(cycle, "__qualname__", repr(cycle)), type(owner).__qualname__,
+            str(getattr(owner, "dtype", None)), r.dtype, z.dtype)
+
+
+def _recorded(device, cycle, r: wp.array, z: wp.array):
+    """``cycle(r, z)`` captured as a graph (not run), run first where no cycle of its kind ran on the device yet."""
+    if device.alias not in _ALWAYS:
+        _ALWAYS[device.alias] = wp.ones(1, dtype=wp.int32, device=device)
+    kind = _cycle_kind(device, cycle, r, z)
+    if kind in _RUN_BEFORE:
+        try:
+            with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+                cycle(r, z)
+            return capture.graph
+        except RuntimeError:  # a module it needs was not loaded after all: load it as below
+            _RUN_BEFORE.discard(kind)
+    cycle(r, z)  # loads the modules
+    _RUN_BEFORE.add(kind)
+    with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+        cycle(r, z)
+    return capture.graph
+
+
 def run_as_graph(device, graphs: dict, cycle, r: wp.array, z: wp.array) -> None:
     """``cycle(r, z)``; on CUDA outside a capture replayed as a graph, one per (r, z) pair. A cycle is
-    some 80 small launches, whose Python cost alone is 3x its GPU time at 1M elements; inside a capture
-    (the PCG's iteration blocks) its launches are simply recorded."""
-    if not device.is_cuda or device.is_capturing:
+    some 80 small launches, whose Python cost alone is 3x its GPU time at 1M elements. Inside a capture (the
+    PCG's iteration blocks) the graph already recorded for the pair goes in as a child graph (a conditional
+    node on a constant 1: Warp's public way to nest a graph), so a new cycle after a cut is recorded once, not
+    again in every block that applies it; without conditional nodes (CUDA < 12.4) its launches are recorded."""
+    if not device.is_cuda:
         cycle(r, z)
         return
     key = (r.ptr, z.ptr)
     graph = graphs.get(key)
-    if graph is None:
-        cycle(r, z)  # loads the modules: a capture cannot
-        with wp.ScopedCapture(device=device, force_module_load=False) as capture:
+    if device.is_capturing:
+        if graph is not None and NESTED_CYCLES and wp.is_conditional_graph_supported():
+            wp.capture_if(_ALWAYS[device.alias], on_true=graph)
+        else:
             cycle(r, z)
-        graph = graphs[key] = capture.graph
+        return
+    if graph is None:
+        graph = graphs[key] = _recorded(device, cycle, r, z)
     wp.capture_launch(graph)
 
 
