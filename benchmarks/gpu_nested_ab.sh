@@ -2,8 +2,8 @@
 # GPU machine, one call (issue 14): gpu_check, then the steak uncut and cut (Figure 11) on CUDA with this tree and an
 # older one, alternately (this, the base, this, the base), then whether the two trees' steak_cut results.h5 hold the
 # same bits but for the timings, then the profile of the steps right after a cut (benchmarks.step_after_cut_profile)
-# for this tree. Results: $OUT/<tree><round>/scenes.txt and results.jsonl (scene_steps), $OUT/same_bits.txt,
-# $OUT/gpu_check.log, $OUT/profile/. Stage the base tree here first (the GPU machine has no git history):
+# for this tree. Results: $OUT/scenes.txt and results.jsonl (scene_steps, each run's), $OUT/same_bits.txt,
+# $OUT/gpu_check.log (CHECK=0 skips it), $OUT/profile/. Stage the base tree here first (the GPU machine has no git history):
 #   git archive 1d291c4 | (mkdir -p gpu_base && tar -x -C gpu_base)      # untracked: carried with the tree
 #   source .warp-device/b/install.sh && HEAD_COMMIT=$(git rev-parse --short HEAD) BASE_COMMIT=1d291c4 \
 #     BASE_TREE=gpu_base bash benchmarks/gpu_nested_ab.sh
@@ -13,8 +13,10 @@ BASE_TREE=$(cd "${BASE_TREE:?the base tree, unpacked beside this one}" && pwd)
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=/tmp/warp-cache
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/device.txt"
 T0=$(date +%s)
-(PYTHONPATH=$ROOT:$PYTHONPATH timeout 240 python3 -m benchmarks.gpu_check 2>&1 | grep "^gpu_check" > "$OUT/gpu_check.log")
-echo "check rc $? t=$(( $(date +%s)-T0 ))"; cat "$OUT/gpu_check.log"
+if [ "${CHECK:-1}" != 0 ]; then
+  (PYTHONPATH=$ROOT:$PYTHONPATH timeout 240 python3 -m benchmarks.gpu_check 2>&1 | grep "^gpu_check" > "$OUT/gpu_check.log")
+  echo "check rc $? t=$(( $(date +%s)-T0 ))"; cat "$OUT/gpu_check.log"
+fi
 scenes() { # tree label commit
   (cd "$1" && HEXCUT_COMMIT=$3 OUT="$OUT/$2" SCENES="steak steak_cut" bash benchmarks/gpu_cut_scenes.sh 2>&1 | tail -4)
   echo "$2 t=$(( $(date +%s)-T0 ))"; }
@@ -42,5 +44,7 @@ with h5py.File(sys.argv[1]) as a, h5py.File(sys.argv[2]) as b:
 EOF
 (PYTHONPATH=$ROOT:$PYTHONPATH timeout 150 python3 -m benchmarks.step_after_cut_profile steak_cut "$OUT/profile" 2>&1 \
   | tail -2)
-rm -rf "$OUT"/*/scenes/*/ "$OUT/profile/run"
+for run in head1 base1 head2 base2; do sed "s/^/$run /" "$OUT/$run/scenes.txt"; cat "$OUT/$run/results.jsonl" >> "$OUT/results.jsonl"
+  done | tee "$OUT/scenes.txt"
+rm -rf "$OUT"/head? "$OUT"/base? "$OUT/profile/run"   # the results come back in few files
 echo "done t=$(( $(date +%s)-T0 ))"

@@ -33,9 +33,7 @@ def main(argv=None) -> int:
 
         preconditioner.run_as_graph = direct
         deflation.run_as_graph = direct
-        advance = pcg.PCG._advance
-        pcg.PCG._advance = lambda self, apply, precond, x, count, replay: advance(self, apply, precond, x, count,
-                                                                                 False)
+        pcg.PCG._advance = lambda self, apply, precond, x, count, first: self._iterations(apply, precond, x, count)
     from pipeline.cli import main as hexcut
 
     for stage in ("preprocess", "mesh", "simulate"):

@@ -49,6 +49,11 @@ REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 #: residual norm itself rises 100x and more on a stiff cantilever before it falls)
 _GROWTH = 1e12
 
+#: the kinds of PCG block (device, precision, operator and preconditioner) launched before: their kernels' modules
+#: are loaded, so a new solver of the same kind (after a cut) captures its first block too, which would otherwise be
+#: launched one by one to load them (a capture cannot load a module)
+_BLOCKS_RUN: set = set()
+
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
 _DOT_BLOCK = wp.constant(DOT_BLOCK)  # the same, for kernels
@@ -265,26 +270,37 @@ class PCG:
             wp.launch(k.update_p, dim=n, device=dev, inputs=[self.state, self.prev_rr, self.z, self.p])
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
-    def _advance(self, apply, precond, x, count: int, replay: bool) -> None:
-        """``count`` iterations; on CUDA a full block after the first replays as a captured graph (the
-        arrays are the same every solve, and the iterations read their scalars from the device)."""
-        if self.device.is_cuda and count == self.check_every and replay:
-            key = (id(apply), id(precond), x.ptr)
-            graph = self._graphs.get(key)
-            if graph is None:
-                try:
-                    with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                        self._iterations(apply, precond, x, count)
-                    graph = self._graphs[key] = capture.graph
-                except RuntimeError as e:  # something in the block cannot be captured: launch it as it is
-                    graph = self._graphs[key] = False
-                    self.capture_failures.append(str(e))
-            if graph is False:
-                self._iterations(apply, precond, x, count)
-            else:
-                wp.capture_launch(graph)
-        else:
+    def _advance(self, apply, precond, x, count: int, first: bool) -> None:
+        """``count`` iterations; on CUDA a full block replays as a captured graph (the arrays are the same every
+        solve, and the iterations read their scalars from the device), but the ``first`` block of a solve of a
+        kind never launched on the device before, which loads the modules."""
+        if not (self.device.is_cuda and count == self.check_every):
             self._iterations(apply, precond, x, count)
+            return
+        kind = (self.device.alias, self.k.vec3, getattr(apply, "__qualname__", type(apply).__qualname__),
+                type(precond).__qualname__, str(getattr(precond, "dtype", None)))
+        key = (id(apply), id(precond), x.ptr)
+        graph = self._graphs.get(key)
+        if graph is None and first and kind not in _BLOCKS_RUN:
+            self._iterations(apply, precond, x, count)
+            _BLOCKS_RUN.add(kind)
+            return
+        if graph is None:
+            try:
+                with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
+                    self._iterations(apply, precond, x, count)
+                graph = self._graphs[key] = capture.graph
+            except RuntimeError as e:
+                if first:  # a module of the block was not loaded after all: launch it as it is, and load them
+                    _BLOCKS_RUN.discard(kind)
+                    self._iterations(apply, precond, x, count)
+                    return
+                graph = self._graphs[key] = False  # something in the block cannot be captured: launch it as it is
+                self.capture_failures.append(str(e))
+        if graph is False:
+            self._iterations(apply, precond, x, count)
+        else:
+            wp.capture_launch(graph)
 
     def _inner(self, a, b, slot: int) -> None:
         inner_product(a, b, self.state, slot)
@@ -331,7 +347,7 @@ class PCG:
         reason = CONVERGED if rr <= atol_sq else ITERATION_CAP
         while rr > atol_sq and it < maxiter:
             count = min(self.check_every, maxiter - it)
-            self._advance(apply, precond, x, count, replay=it > 0)
+            self._advance(apply, precond, x, count, first=it == 0)
             it += count
             state = self.state.numpy()
             rr, flag = float(state[_RR]), float(state[_FLAG])
@@ -411,7 +427,7 @@ class PCG:
             limit = max(_STALL_MIN, _STALL_FACTOR * longest) if longest else maxiter
             while it < maxiter:
                 count = min(self.check_every, maxiter - it)
-                self._advance(apply, precond, x, count, replay=it > 0)
+                self._advance(apply, precond, x, count, first=it == 0)
                 it += count
                 state = self.state.numpy()
                 if state[_FLAG] != 0.0 or not state[_RR] <= _GROWTH * true_sq or state[_RR] <= atol_sq:
