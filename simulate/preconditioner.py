@@ -22,6 +22,7 @@ import warp as wp
 import warp.sparse as wps
 from scipy import sparse
 
+from simulate.captures import captured
 from simulate.index_ranges import union
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import (
@@ -217,10 +218,9 @@ def replayed_steps(device):
             run_steps(step, steps)
             return
         step()
-        with wp.ScopedCapture(device=device, force_module_load=False) as capture:
-            step()  # recorded, not run
+        graph = captured(device, step)  # recorded, not run
         for _ in range(steps - 1):
-            wp.capture_launch(capture.graph)
+            wp.capture_launch(graph)
 
     return repeat
 
@@ -279,16 +279,12 @@ def _recorded(device, cycle, r: wp.array, z: wp.array):
     kind = _cycle_kind(device, cycle, r, z)
     if kind in _RUN_BEFORE:
         try:
-            with wp.ScopedCapture(device=device, force_module_load=False) as capture:
-                cycle(r, z)
-            return capture.graph
+            return captured(device, lambda: cycle(r, z))
         except RuntimeError:  # a module it needs was not loaded after all: load it as below
             _RUN_BEFORE.discard(kind)
     cycle(r, z)  # loads the modules
     _RUN_BEFORE.add(kind)
-    with wp.ScopedCapture(device=device, force_module_load=False) as capture:
-        cycle(r, z)
-    return capture.graph
+    return captured(device, lambda: cycle(r, z))
 
 
 def run_as_graph(device, graphs: dict, cycle, r: wp.array, z: wp.array) -> None:

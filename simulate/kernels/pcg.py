@@ -25,6 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
+from simulate.captures import captured
 from simulate.kernels.precision import add_scaled_single, scaled_to_single
 from simulate.spectrum import LOG_HEAD
 
@@ -287,9 +288,8 @@ class PCG:
             return
         if graph is None:
             try:
-                with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
-                    self._iterations(apply, precond, x, count)
-                graph = self._graphs[key] = capture.graph
+                graph = self._graphs[key] = captured(self.device,
+                                                     lambda: self._iterations(apply, precond, x, count))
             except RuntimeError as e:
                 if first:  # a module of the block was not loaded after all: launch it as it is, and load them
                     _BLOCKS_RUN.discard(kind)
