@@ -3,10 +3,11 @@ graph capture that leaves it on (GPU, a diagnostic; no record written).
 
     python3 -m benchmarks.gc_in_capture steak_cut /tmp/out/gc/steak_cut
 
-What the collector may do at any moment, done where it hurts: a collection inside a capture frees what earlier
-solvers left in reference cycles. Since simulate.captures holds the collector off while recording, the forced
-collections find it off and skip; a tree before that stops with CUDA error 901 (benchmarks/RESULTS.md, "Graphs
-after a cut"). Prints how many captures ran a collection and how many objects those freed.
+What the collector may do at any moment, done where it would hurt: a collection inside a capture frees what
+earlier solvers left in reference cycles. simulate.captures holds the collector off while recording, so with it the
+forced collections find it off and skip. The test of simulate.captures' suspected cause: a tree before it (1d291c4)
+should stop with CUDA error 901 (benchmarks/RESULTS.md, "Graphs after a cut"; not run yet). Prints how many
+captures ran a collection and how many objects those freed.
 """
 
 from __future__ import annotations

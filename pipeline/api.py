@@ -447,6 +447,8 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                           topology=cut_topology())
 
     failed: list = []
+    coupling_short: list = []  #: steps whose hybrid coupling stopped above its tolerance
+    steps_run = 0
     policy = settings.on_failure
     # the run writes results.h5.partial in place, flushed and checkpointed (sidecar, atomic) at every output
     # step, so whatever ends the process (Ctrl-C, SIGTERM, kill -9, a failed step) leaves it resumable;
@@ -508,6 +510,9 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                 _checkpoint(sim, writer, cut_topology())
                 raise SimulationFailed(f"simulate: step {step}: {exc}") from None
             writer.add_step(stats)
+            steps_run += 1
+            if not stats.coupling_reached:
+                coupling_short.append(stats)
             if not (np.isfinite(stats.kinetic_energy) and np.isfinite(stats.elastic_energy)) \
                     or stats.failure == NON_FINITE:
                 _keep_last_good(sim, writer, cut_topology())
@@ -531,6 +536,14 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
         notes = list(sim.notes)
         for note in notes[:5]:
             log(f"simulate: note: {note}")
+        if coupling_short:
+            worst = max(coupling_short, key=lambda x: x.coupling_residual)
+            log(f"simulate: warning: the hybrid coupling stopped at solver.coupling_iterations "
+                f"({settings.coupling_iterations}) above solver.coupling_tolerance ({settings.coupling_tolerance:g}) "
+                f"in {len(coupling_short)} of the {steps_run} steps run "
+                f"(largest interface residual {worst.coupling_residual:.2e}, step {worst.step}): those steps are "
+                "that approximation (results.h5 series/coupling_reached; raise coupling_iterations, or run "
+                "coupling: monolithic)")
         if failed:
             log(f"simulate: {'warning: ' if policy == 'warn' else ''}{len(failed)} of {settings.steps} steps did "
                 f"not converge (first: {_failure_line(failed[0], settings)}); marked in results.h5 "

@@ -249,6 +249,9 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
             else 0.0,
             "converged_steps": int(converged.sum()),
             "failed_steps": int((~converged).sum()),
+            # hybrid: steps whose coupling stopped at solver.coupling_iterations above solver.coupling_tolerance
+            "coupling_short_steps": int((~series["coupling_reached"].astype(bool)).sum())
+            if "coupling_reached" in series else 0,
             "failures": failed[:100],
         },
         # a cutting run: each cut (simulate.cut_stepper.TopologyEvent) and the topology it left

@@ -1,11 +1,14 @@
 """CUDA graph capture with Python's cyclic garbage collector held off.
 
-A collection that runs while a stream is capturing can free what an earlier solver left in reference cycles (its
-graphs, its arrays: a cut replaces the whole Simulation). Destroying a graph or freeing memory is not allowed in a
-capture, the driver invalidates it, and the next launch fails with CUDA error 901 ("operation failed due to a
-previous error during capture"). steak_cut on an H200 stopped so in 2 of 5 runs at 1d291c4, at whichever step the
-collector happened to run (benchmarks/RESULTS.md, "Graphs after a cut"). Frees by reference counting stay
-deterministic; only the collector's timing is not.
+Why: at 1d291c4, steak_cut on an H200 stopped in 2 of 8 runs with CUDA error 901 ("operation failed due to a
+previous error during capture") at a launch inside a capture, at no fixed step; no run of the same scene failed
+in 12 with the cycles nested (c8d098b, 272ff45), which capture less. The suspected cause is the collector: a
+collection while a stream is capturing can free what an earlier solver left in reference cycles (a cut replaces
+the whole Simulation: its graphs, its arrays), and destroying a graph or freeing memory inside a capture
+invalidates it. Frees by reference counting are deterministic and were not seen to fail; only the collector's
+timing is not. Not yet confirmed on a GPU: ``python3 -m benchmarks.gc_in_capture steak_cut OUT`` forces a
+collection into every capture that leaves the collector on, so a tree before this one should stop there and this
+one not (benchmarks/RESULTS.md, "Graphs after a cut").
 """
 
 from __future__ import annotations

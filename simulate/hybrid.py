@@ -56,6 +56,9 @@ class CouplingStats:
     memory: int = 0  #: remembered interface directions
     forgotten: int = 0  #: 1 when the memory was found stale and learnt again in this solve
     domain_reason: str = "converged"  #: the first domain solve of the step that did not converge says why
+    #: the interface residual reached its target (coupling_tolerance x its first, or the loads' floor); False:
+    #: it stopped at coupling_iterations (or on a direction without energy) above it
+    reached: bool = True
 
 
 class HybridCoupling:
@@ -326,7 +329,8 @@ class HybridCoupling:
         wp.launch(k.axpy_vec3, dim=s.n_nodes, device=s.device, inputs=[self._y1, k.scalar(-1.0), self._corr])
         self.stats = CouplingStats(iterations=it, domain_cg_iterations=inner, residual=rel,
                                    initial_residual=first, memory=self.W.shape[1], forgotten=forgotten,
-                                   domain_reason=self._domain_reason)
+                                   domain_reason=self._domain_reason,
+                                   reached=bool(rel <= max(self.tolerance * first, floor)))
         return inner, rel
 
     def correction_field(self) -> np.ndarray:

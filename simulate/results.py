@@ -3,7 +3,8 @@
     /mesh/nodes (N, 3) float64, /mesh/hexes (E, 8) int32, /mesh/material_id (E,) int32, /mesh/label (E,)
     /series/<stat>       (S,)  one entry per time step: step, time, wall_s, cg_iterations, residual,
                                nonlinear_iterations, kinetic_energy, elastic_energy, external_work,
-                               coupling_iterations, coupling_residual
+                               coupling_iterations, coupling_residual, coupling_reached (hybrid: the
+                               coupling reached coupling_tolerance; False: it stopped at coupling_iterations)
     /fields/step (K,) int32, /fields/time (K,) float64      the output steps (step 0 = initial state)
     /fields/displacement (K, N, 3), /fields/velocity (K, N, 3)        point data [m], [m/s]
     /fields/stress (K, E, 3, 3) [Pa], /fields/von_mises (K, E) [Pa]     cell data (Cauchy, centre)
@@ -177,7 +178,12 @@ class ResultsWriter:
         if resume:
             self.f = h5py.File(self._io, "r+")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
-            self._s = {k: self.f["series"][k] for k in SERIES_FIELDS}
+            sg = self.f["series"]
+            for name in ("coupling_reached",):  # a column a file of an earlier version lacks: not known, True
+                if name not in sg:
+                    sg.create_dataset(name, data=np.ones(sg["step"].shape[0], bool), maxshape=(None,),
+                                      chunks=(1024,))
+            self._s = {k: sg[k] for k in SERIES_FIELDS}
             self._events = None
             if "topology_events" in self.f:
                 eg = self.f["topology_events"]
@@ -218,6 +224,7 @@ class ResultsWriter:
             "coupling_iterations": np.int32,
             "refinements": np.int32,
             "converged": np.bool_,
+            "coupling_reached": np.bool_,
             "failure": h5py.string_dtype(),
         }
         self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}

@@ -68,6 +68,9 @@ class StepStats:
     failure: str = ""  #: why not, when not converged: simulate.kernels.pcg.REASONS or a nonlinear reason
     prescribed_work: float = 0.0  #: cumulative work of the reactions on prescribed motion [J]
     refinements: int = 0  #: outer float64 residual evaluations of the step's solves (defect correction)
+    #: hybrid: the coupling of the step's last solve reached its target (False: it stopped at
+    #: coupling_iterations above coupling_tolerance; the step still converged, to that approximation)
+    coupling_reached: bool = True
 
 
 @dataclass(frozen=True)
@@ -856,6 +859,7 @@ class Simulation:
             coupling_iterations=self.coupling.stats.iterations if self.coupling is not None else 0,
             coupling_residual=self.coupling.stats.residual if self.coupling is not None else 0.0,
             converged=not failure, failure=failure, prescribed_work=self.prescribed_work, refinements=refinements,
+            coupling_reached=self.coupling.stats.reached if self.coupling is not None else True,
         )
 
     def preconditioner(self):

@@ -259,3 +259,42 @@ def test_multigrid_domain_solves_reach_the_same_coupled_answer_in_far_fewer_iter
     for u, _ in out.values():
         assert np.linalg.norm(u - ref.displacement()) <= 1e-7 * np.linalg.norm(ref.displacement())
     assert out["multigrid"][1] * 5 <= out["jacobi"][1], (out["multigrid"][1], out["jacobi"][1])
+
+
+def test_a_coupling_that_stops_above_its_tolerance_is_flagged_and_warned_of(tmp_path, capsys):
+    """A hybrid step whose coupling stops at solver.coupling_iterations above solver.coupling_tolerance converged
+    to that approximation, not to the coupled answer: results.h5 marks it (series/coupling_reached False), the
+    stage warns once with the count and the largest interface residual, and report.json counts it. With room to
+    reach the tolerance, nothing is marked or said."""
+    import json
+
+    import h5py
+
+    from pipeline.cli import main
+
+    loads = "{traction: [{face: xmax, value: [0, 0, -1.0e3]}]}"
+    # co-rotational, one coupling iteration a step: the first step learns the interface (its warm-up), the next
+    # two stop after one iteration with the memory gone stale under the rotations (measured: interface residuals
+    # 0.094 and 0.53 of the loads, against a target of 1e-9 of the first)
+    scene = _two_beams_scene(tmp_path / "short.yaml", "steps: 3, coupling: hybrid, precision: float64, "
+                             "tolerance: 1.0e-10, coupling_iterations: 1, coupling_tolerance: 1.0e-9", loads)
+    assert main(["run", str(scene), "--out", str(tmp_path / "short"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    warned = [line for line in out.splitlines() if "stopped at solver.coupling_iterations (1)" in line]
+    assert len(warned) == 1 and "in 2 of the 3 steps run" in warned[0]
+    with h5py.File(tmp_path / "short" / "results.h5") as f:
+        reached = f["series/coupling_reached"][()]
+        residual = f["series/coupling_residual"][()]
+        assert reached.tolist() == [True, False, False] and residual[1:].min() > 1e-3
+        assert f"{residual.max():.2e}, step {int(np.argmax(residual)) + 1}" in warned[0]
+        assert f["series/converged"][()].all()  # to the approximation asked for
+    report = json.loads((tmp_path / "short" / "report.json").read_text())
+    assert report["summary"]["coupling_short_steps"] == 2 and report["summary"]["failed_steps"] == 0
+
+    scene.write_text(scene.read_text().replace("coupling_iterations: 1, coupling_tolerance: 1.0e-9",
+                                               "coupling_iterations: 200, coupling_tolerance: 1.0e-6"))
+    assert main(["run", str(scene), "--out", str(tmp_path / "room"), "--no-progress"]) == 0
+    assert "solver.coupling_iterations" not in capsys.readouterr().out
+    with h5py.File(tmp_path / "room" / "results.h5") as f:
+        assert f["series/coupling_reached"][()].all()
+    assert json.loads((tmp_path / "room" / "report.json").read_text())["summary"]["coupling_short_steps"] == 0
