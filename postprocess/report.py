@@ -142,7 +142,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                     cut_name = f"cut_{int(step):05d}.vtp"
                     with named(tmp / cut_name):
                         write_polygons_vtp(tmp / cut_name, nodes, crack if crack is not None else
-                                           np.zeros((0, 4), np.int64), {"displacement": u})
+                                           np.zeros((0, 4), np.int64), {"displacement": u}, compact=True)
                     cut_vtps.append(cut_name)
                     # ... and what the blades swept since the output before (world coordinates)
                     t_before = float(times[i - 1]) if i > 0 else float(t)
@@ -162,7 +162,7 @@ def write_post(scene, model_path: Path, results_path: Path, post_dir: Path, repo
                         write_polygons_vtp(tmp / surface_name, nodes, np.concatenate([outer_faces[j], walls]),
                                            {"displacement": u},
                                            {"cut": np.repeat(np.array([0, 1], np.int32),
-                                                             [len(outer_faces[j]), len(walls)])})
+                                                             [len(outer_faces[j]), len(walls)])}, compact=True)
                     surface_vtps.append(surface_name)
             if vtus:
                 with named(tmp / "results.pvd"):

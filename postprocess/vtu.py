@@ -36,12 +36,20 @@ def write_pvd(path: Path, entries: list[tuple[float, str]]) -> None:
 
 
 def write_polygons_vtp(path: Path, points: np.ndarray, polygons: np.ndarray, point_data: dict | None = None,
-                       cell_data: dict | None = None) -> None:
+                       cell_data: dict | None = None, compact: bool = False) -> None:
     """A VTP of polygons (each row of ``polygons`` the point ids of one, all of one size) with point data and
-    cell data (one value per polygon) (pyvista; meshio writes no PolyData)."""
+    cell data (one value per polygon) (pyvista; meshio writes no PolyData). ``compact``: only the points the
+    polygons use, with point data ``node_id``, each one's index in ``points`` (a crack's faces use a few hundred
+    of a mesh's nodes; merging points by position instead would glue a crack's two walls back together)."""
     import pyvista as pv
 
     polygons = np.asarray(polygons, dtype=np.int64)
+    if compact:
+        used, inverse = np.unique(polygons, return_inverse=True)
+        polygons = inverse.reshape(polygons.shape)
+        points = np.asarray(points).reshape(-1, 3)[used]
+        point_data = {"node_id": used, **{k: np.asarray(v)[used] for k, v in (point_data or {}).items()}} \
+            if used.size else {}  # no crack yet: an empty file (VTK keeps no arrays of no points)
     if polygons.size:
         faces = np.hstack([np.full((len(polygons), 1), polygons.shape[1]), polygons]).ravel()
         mesh = pv.PolyData(np.asarray(points, dtype=np.float64), faces)

@@ -630,7 +630,14 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
 
     assert len(report["outputs"]["cut_vtp"]) == len(report["outputs"]["blade_vtp"]) == 5
     crack = polydata(report["outputs"]["cut_vtp"][-1])
-    assert crack.GetNumberOfPolys() == 2 * 9 and crack.GetNumberOfPoints() == n0 + 16
+    # the crack's points alone: the 4 x 4 nodes of the cut plane and their 16 clones, each with its node of the VTU
+    # (point data node_id) and that node's position and displacement
+    assert crack.GetNumberOfPolys() == 2 * 9 and crack.GetNumberOfPoints() == 2 * 16
+    node_id = vtk_to_numpy(crack.GetPointData().GetArray("node_id"))
+    assert np.array_equal(np.sort(node_id), np.unique(node_id)) and node_id.size == 32
+    assert np.array_equal(vtk_to_numpy(crack.GetPoints().GetData()), mesh.points[node_id])
+    assert np.array_equal(vtk_to_numpy(crack.GetPointData().GetArray("displacement")), u_last[node_id])
+    assert np.intersect1d(node_id, free).size == 16 and np.intersect1d(node_id, held).size == 16
     assert polydata(report["outputs"]["cut_vtp"][0]).GetNumberOfPolys() == 0
     area = 0.0
     for name in report["outputs"]["blade_vtp"]:
@@ -649,6 +656,11 @@ def test_a_cutting_scene_runs_through_the_pipeline_and_writes_each_topology(tmp_
     edges = np.sort(np.stack([quads, np.roll(quads, -1, axis=1)], axis=2).reshape(-1, 2), axis=1)
     _, uses = np.unique(edges, axis=0, return_counts=True)
     assert np.all(uses == 2)
+    # the surface's points alone, each on one of its faces (the bar's interior nodes are left out)
+    surface_nodes = vtk_to_numpy(last.GetPointData().GetArray("node_id"))
+    assert np.array_equal(np.unique(quads), np.arange(last.GetNumberOfPoints()))
+    assert last.GetNumberOfPoints() < mesh.points.shape[0]
+    assert np.array_equal(vtk_to_numpy(last.GetPoints().GetData()), mesh.points[surface_nodes])
 
 
 def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
