@@ -256,5 +256,17 @@ class CuttingStepper:
 
     def check(self) -> list[str]:
         """The topology validator on the current model (simulate.cutting.check_topology), each label's mass
-        against the start's and the faces parted against the faces cut."""
-        return cutting.check_topology(self.model, self.allowed_groups, self.label_masses, cut_faces=self.cut_faces)
+        against the start's and the faces parted against the faces cut; and the nodal masses the solver steps with
+        (on its device) against the model's, to 1e-12 relative (hanging nodes' given to their masters)."""
+        problems = cutting.check_topology(self.model, self.allowed_groups, self.label_masses,
+                                          cut_faces=self.cut_faces)
+        sim = self.simulation
+        expected = np.asarray(sim.nodal_mass, np.float64)
+        on_device = sim.mass.numpy().astype(np.float64)
+        if on_device.shape != expected.shape:
+            problems.append(f"the solver steps with {on_device.size} nodal masses for {expected.size} nodes")
+        elif not np.all(np.abs(on_device - expected) <= 1e-12 * np.abs(expected).max()):
+            worst = int(np.argmax(np.abs(on_device - expected)))
+            problems.append(f"the solver's nodal masses are not the model's (node {worst}: {on_device[worst]:.17g} "
+                            f"instead of {expected[worst]:.17g})")
+        return problems

@@ -354,6 +354,31 @@ def test_a_partial_cut_under_tension_opens_as_far_as_the_bars_added_compliance_s
     assert _crack_opening(u_cut, new, cloning) > 0.0
 
 
+def test_the_check_compares_the_masses_the_solver_steps_with():
+    """CuttingStepper.check reads the nodal masses on the solver's device, not only the model's: after a cut they
+    agree; one node's mass moved by 1e-9 of the largest (as a remap that grew masses from the parents wrongly
+    would) is named."""
+    import warp as wp
+
+    from simulate.cut_stepper import CuttingStepper
+
+    model = _bar(8, 2, 2)
+    plane = _plane_x(0.035)
+    settings = SolverSettings(analysis="dynamic", corotational=False, dt=0.01, steps=2, tolerance=1e-10,
+                              precision="float64")
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),))
+    run = CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                         device="cpu")
+    run.step()
+    assert run.events and run.check() == []
+    mass = run.simulation.mass.numpy()
+    clone = run.model.mesh.n_nodes - 1  # a clone the cut appended
+    mass[clone] += 1e-9 * mass.max()
+    run.simulation.mass.assign(wp.array(mass, dtype=run.simulation.mass.dtype, device="cpu"))
+    problems = run.check()
+    assert len(problems) == 1 and f"node {clone}:" in problems[0] and "nodal masses" in problems[0]
+
+
 def test_a_partial_cut_under_tension_opens_and_pressing_it_shut_does_not_glue_it():
     from types import SimpleNamespace
 
