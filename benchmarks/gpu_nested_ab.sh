@@ -3,7 +3,8 @@
 # older one, alternately (this, the base, this, the base), then whether the two trees' steak_cut results.h5 hold the
 # same bits but for the timings, then the profile of the steps right after a cut (benchmarks.step_after_cut_profile)
 # for this tree. Results: $OUT/scenes.txt and results.jsonl (scene_steps, each run's), $OUT/same_bits.txt,
-# $OUT/gpu_check.log (CHECK=0 skips it), $OUT/profile/. Stage the base tree here first (the GPU machine has no git history):
+# $OUT/gpu_check.log (CHECK=0 skips it), $OUT/gc_in_capture.txt (benchmarks.gc_in_capture in both trees; GC_TEST=0
+# skips it), $OUT/profile/. Stage the base tree here first (the GPU machine has no git history):
 #   git archive 1d291c4 | (mkdir -p gpu_base && tar -x -C gpu_base)      # untracked: carried with the tree
 #   source .warp-device/b/install.sh && HEAD_COMMIT=$(git rev-parse --short HEAD) BASE_COMMIT=1d291c4 \
 #     BASE_TREE=gpu_base bash benchmarks/gpu_nested_ab.sh
@@ -16,6 +17,14 @@ T0=$(date +%s)
 if [ "${CHECK:-1}" != 0 ]; then
   (PYTHONPATH=$ROOT:$PYTHONPATH timeout 240 python3 -m benchmarks.gpu_check 2>&1 | grep "^gpu_check" > "$OUT/gpu_check.log")
   echo "check rc $? t=$(( $(date +%s)-T0 ))"; cat "$OUT/gpu_check.log"
+fi
+if [ "${GC_TEST:-1}" != 0 ]; then  # simulate.captures' suspected cause: a collection inside a capture (CUDA error 901)
+  cp "$ROOT/benchmarks/gc_in_capture.py" "$BASE_TREE/benchmarks/"
+  for t in "$BASE_TREE:base" "$ROOT:head"; do
+    (cd "${t%%:*}" && PYTHONPATH=${t%%:*}:$PYTHONPATH timeout 150 python3 -m benchmarks.gc_in_capture steak_cut \
+      "$OUT/gc_${t##*:}" 2>&1 | grep "gc_in_capture\|error" | tail -2 | cut -c1-300 | sed "s/^/${t##*:} /")
+    rm -rf "$OUT/gc_${t##*:}"
+  done | tee "$OUT/gc_in_capture.txt"
 fi
 scenes() { # tree label commit
   (cd "$1" && HEXCUT_COMMIT=$3 OUT="$OUT/$2" SCENES="steak steak_cut" bash benchmarks/gpu_cut_scenes.sh 2>&1 | tail -4)
