@@ -755,6 +755,9 @@ def _case_result(case_dir: Path) -> dict:
             out["status"] = "steps failed"
             out["message"] = (f"{s['failed_steps']} steps did not converge (first: step {first.get('step')}, "
                               f"{first.get('reason')})")
+        elif s.get("coupling_short_steps"):  # converged, to the coupling's approximation in those steps
+            out["message"] = (f"{s['coupling_short_steps']} of {s.get('steps')} steps: the hybrid coupling stopped at "
+                              "solver.coupling_iterations above solver.coupling_tolerance")
         try:
             out.update(_final_fields(case_dir / "results.h5", data.get("problem", {}).get("materials", [])))
         except (OSError, KeyError) as exc:

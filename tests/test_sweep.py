@@ -420,6 +420,38 @@ def test_a_failing_case_is_recorded_while_the_others_finish(tmp_path, capfd):
     assert (out / "max_iterations10000-E1e6" / "report.json").stat().st_mtime_ns == good_stamp
 
 
+HYBRID_BASE = """\
+name: beams
+volume: {phantom: beams, size: [8, 2, 2], spacing: [0.01, 0.01, 0.01]}
+materials:
+  1: {name: a, E: 1.0e7, nu: 0.3, density: 1000.0}
+  2: {name: b, E: 3.0e5, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {traction: [{face: xmax, value: [0, 0, -1.0e3]}]}
+solver: {dt: 0.01, steps: 3, coupling: hybrid, precision: float64, tolerance: 1.0e-10, coupling_iterations: 1,
+         coupling_tolerance: 1.0e-9}
+output: {every: 1, png: false}
+"""
+
+
+def test_the_report_says_where_a_case_s_coupling_stopped_short(tmp_path):
+    """A case whose hybrid coupling stopped above its tolerance converged, to that approximation: its row stays
+    ok and says how many steps (the co-rotating beams of tests/test_hybrid.py: 2 of 3 at one iteration a step,
+    none at 200)."""
+    import csv
+
+    (tmp_path / "base.yaml").write_text(HYBRID_BASE)
+    path = _sweep_file(tmp_path, "name: coupling\nbase: base.yaml\nparameters:\n"
+                       "  solver.coupling_iterations: [1, 200]\n")
+    out = tmp_path / "out"
+    run = _make("-j2", "sweep", f"SWEEP={path}", f"SWEEP_OUT={out}")
+    assert run.returncode == 0, run.stderr[-2000:]
+    rows = {r["solver.coupling_iterations"]: r for r in csv.DictReader((out / "report.csv").open())}
+    assert rows["1"]["status"] == rows["200"]["status"] == "ok"
+    assert rows["1"]["message"].startswith("2 of 3 steps: the hybrid coupling stopped at solver.coupling_iterations")
+    assert rows["200"]["message"] == ""
+
+
 def test_case_runs_on_the_gpu_of_its_index_round_robin(tmp_path, monkeypatch):
     _tiny_base(tmp_path)
     path = _sweep_file(tmp_path, "base: base.yaml\nparameters:\n  materials.1.E: [1e5, 1e6, 1e7]\n")
