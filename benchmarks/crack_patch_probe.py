@@ -1,12 +1,13 @@
 """A scene run with an exact solve on a patch around the crack added to the multigrid cycle (CPU, a probe).
 
-    python -m benchmarks.crack_patch_probe workflows/scenes/steak_cut.yaml /tmp/cp/steak_cut 2 [additive]
+    python -m benchmarks.crack_patch_probe workflows/scenes/steak_cut.yaml /tmp/cp/steak_cut 2 [additive|warped]
 
 RINGS: the patch is every node whose lattice point a cut has copied (the crack's two walls), grown by that many
 rings of elements (0: no patch, the cycle alone). With B = S A_p^-1 S^T (S the patch's DoFs, A_p the fine
 operator at rest, c_mass M + c_stiff K without the prescribed DoFs, on them, factorised on the host at each cut)
 and V the run's V-cycle, each preconditioner application becomes symmetric multiplicative Schwarz,
-M^-1 = B + (I - B A) V (I - A B), or with ``additive`` z = V r + B r. The wrapper reads r and writes z through
+M^-1 = B + (I - B A) V (I - A B) (A at rest; with ``warped`` the PCG's own rotated operator), or with
+``additive`` z = V r + B r. The wrapper reads r and writes z through
 NumPy, so only the iteration counts mean anything, not the time. Compare the runs'
 ``summary.total_cg_iterations`` in report.json. A probe, no record written: what it found is in
 benchmarks/RESULTS.md, "A local solve at the crack".
@@ -45,8 +46,19 @@ class PatchPlusCycle:
     z1 = B r, z2 = z1 + V (r - A z1), z = z2 + B (r - A z2), i.e. M^-1 = B + (I - B A) V (I - A B), SPD for V and
     B SPD (A: the assembled operator at rest, the same in both corrections)."""
 
-    def __init__(self, cycle, dofs: np.ndarray, factor, A: sparse.csr_matrix, additive: bool):
+    def __init__(self, cycle, dofs: np.ndarray, factor, A: sparse.csr_matrix, additive: bool, operator=None):
         self.cycle, self.dofs, self.factor, self.A, self.additive = cycle, dofs, factor, A, additive
+        self.operator = operator  #: the PCG's own operator (apply(x, out)) for the two A's, else A at rest
+
+    def _product(self, v: np.ndarray, like) -> np.ndarray:
+        if self.operator is None:
+            return self.A @ v
+        import warp as wp
+
+        x = wp.array(v.reshape(-1, 3).astype(like.numpy().dtype), dtype=like.dtype, device=like.device)
+        out = wp.zeros_like(x)
+        self.operator.apply(x, out)
+        return out.numpy().reshape(-1).astype(np.float64)
 
     def __getattr__(self, name):  # update_rotations and the rest: the cycle's
         return getattr(self.cycle, name)
@@ -66,10 +78,10 @@ class PatchPlusCycle:
             z.assign((z.numpy().reshape(-1).astype(np.float64) + self._patch(rv)).reshape(-1, 3).astype(dtype))
             return
         z1 = self._patch(rv)
-        t = wp.array((rv - self.A @ z1).reshape(-1, 3).astype(dtype), dtype=r.dtype, device=r.device)
+        t = wp.array((rv - self._product(z1, r)).reshape(-1, 3).astype(dtype), dtype=r.dtype, device=r.device)
         self.cycle.apply(t, z)
         z2 = z1 + z.numpy().reshape(-1).astype(np.float64)
-        z.assign((z2 + self._patch(rv - self.A @ z2)).reshape(-1, 3).astype(dtype))
+        z.assign((z2 + self._patch(rv - self._product(z2, r))).reshape(-1, 3).astype(dtype))
 
 
 def main(argv=None) -> int:
@@ -79,6 +91,7 @@ def main(argv=None) -> int:
         return 2
     scene, out, rings = argv[0], argv[1], int(argv[2])
     additive = len(argv) > 3 and argv[3] == "additive"
+    warped = len(argv) > 3 and argv[3] == "warped"  # the two A's the PCG's own (rotated) operator
     made = simulation.Simulation._preconditioner
     sizes: list[int] = []
 
@@ -99,7 +112,8 @@ def main(argv=None) -> int:
         dofs = dofs[mask.reshape(-1)[dofs] > 0]
         A_p = sparse.csr_matrix(A)[dofs][:, dofs].toarray()
         sizes.append(dofs.size)
-        wrapped = PatchPlusCycle(cycle, dofs, cho_factor(A_p), sparse.csr_matrix(A), additive)
+        operator = (self._A if rung >= len(simulation.PRECISION_RUNGS) - 1 else self._inner) if warped else None
+        wrapped = PatchPlusCycle(cycle, dofs, cho_factor(A_p), sparse.csr_matrix(A), additive, operator)
         self._cycles[rung] = wrapped
         return wrapped
 
