@@ -1,13 +1,13 @@
 """A scene run with an exact solve on a patch around the crack added to the multigrid cycle (CPU, a probe).
 
-    python -m benchmarks.crack_patch_probe workflows/scenes/steak_cut.yaml /tmp/cp/steak_cut 2 [additive|warped]
+    python -m benchmarks.crack_patch_probe workflows/scenes/steak_cut.yaml /tmp/cp/steak_cut 2 [additive|warped [OMEGA]]
 
 RINGS: the patch is every node whose lattice point a cut has copied (the crack's two walls), grown by that many
 rings of elements (0: no patch, the cycle alone). With B = S A_p^-1 S^T (S the patch's DoFs, A_p the fine
 operator at rest, c_mass M + c_stiff K without the prescribed DoFs, on them, factorised on the host at each cut)
 and V the run's V-cycle, each preconditioner application becomes symmetric multiplicative Schwarz,
-M^-1 = B + (I - B A) V (I - A B) (A at rest; with ``warped`` the PCG's own rotated operator), or with
-``additive`` z = V r + B r. The wrapper reads r and writes z through
+M^-1 = B + (I - B A) V (I - A B) (A at rest; with ``warped`` the PCG's own rotated operator, and B damped by
+OMEGA where given), or with ``additive`` z = V r + B r. The wrapper reads r and writes z through
 NumPy, so only the iteration counts mean anything, not the time. Compare the runs'
 ``summary.total_cg_iterations`` in report.json. A probe, no record written: what it found is in
 benchmarks/RESULTS.md, "A local solve at the crack".
@@ -63,9 +63,11 @@ class PatchPlusCycle:
     def __getattr__(self, name):  # update_rotations and the rest: the cycle's
         return getattr(self.cycle, name)
 
+    omega = 1.0  #: B = omega S A_p^-1 S^T
+
     def _patch(self, v: np.ndarray) -> np.ndarray:
         out = np.zeros_like(v)
-        out[self.dofs] = cho_solve(self.factor, v[self.dofs])
+        out[self.dofs] = self.omega * cho_solve(self.factor, v[self.dofs])
         return out
 
     def apply(self, r, z) -> None:
@@ -86,12 +88,13 @@ class PatchPlusCycle:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    if len(argv) not in (3, 4):
+    if len(argv) not in (3, 4, 5):
         print(__doc__)
         return 2
     scene, out, rings = argv[0], argv[1], int(argv[2])
     additive = len(argv) > 3 and argv[3] == "additive"
     warped = len(argv) > 3 and argv[3] == "warped"  # the two A's the PCG's own (rotated) operator
+    PatchPlusCycle.omega = float(argv[4]) if len(argv) > 4 else 1.0
     made = simulation.Simulation._preconditioner
     sizes: list[int] = []
 
