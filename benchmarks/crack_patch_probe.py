@@ -22,6 +22,7 @@ from scipy import sparse
 from scipy.linalg import cho_factor, cho_solve
 
 import simulate.simulation as simulation
+from simulate.kernels.pcg import JacobiPreconditioner
 from simulate.multigrid import assembled_operator
 
 
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
 
     def preconditioner(self, rung, previous=None):
         cycle = made(self, rung, previous)
-        if rings <= 0 or cycle is self._jacobi64 or cycle is self._jacobi32 or isinstance(cycle, PatchPlusCycle):
+        if rings <= 0 or isinstance(cycle, (JacobiPreconditioner, PatchPlusCycle)):
             return cycle
         mesh = self.model.mesh
         cracked = crack_nodes(mesh.node_grid_index)
