@@ -356,6 +356,7 @@ def check_capture_fallback(device) -> float:
     of its own module): the count of output entries that differ from 2 r, then of a plain launch after it (the
     device still works)."""
     import simulate.preconditioner as preconditioner
+    from simulate.captures import LOADED
 
     @wp.kernel(module="unique")
     def doubled(r: wp.array(dtype=wp.vec3f), z: wp.array(dtype=wp.vec3f)):
@@ -369,7 +370,7 @@ def check_capture_fallback(device) -> float:
     x = np.random.default_rng(3).standard_normal((1000, 3)).astype(np.float32)
     r = wp.array(x, dtype=wp.vec3f, device=dev)
     z = wp.zeros_like(r)
-    preconditioner._RUN_BEFORE.add(preconditioner._cycle_kind(dev, cycle, r, z))
+    LOADED.add(preconditioner._cycle_kind(dev, cycle, r, z))
     preconditioner.run_as_graph(dev, {}, cycle, r, z)
     differ = int(np.sum(z.numpy() != 2.0 * x))
     z2 = wp.zeros_like(r)

@@ -18,7 +18,12 @@ from collections.abc import Callable
 
 import warp as wp
 
-__all__ = ["captured"]
+__all__ = ["captured", "LOADED"]
+
+#: what has run on a device outside a capture, as the callers name it (device, what, its types): the modules of its
+#: kernels are loaded there, so a new object of the same kind (a cut's new cycle or solver) can be captured without
+#: a first run to load them, which costs what a recording costs. A capture that fails all the same drops the kind
+LOADED: set = set()
 
 
 def captured(device, launches: Callable[[], None]) -> wp.Graph:

@@ -299,7 +299,8 @@ class HybridCoupling:
         floor = max(tol, min(1e-6, self.tolerance)) * loads / b_norm
         # the memory's pairs must be exact: the responses are solved tighter than the step (float64)
         tight = min(tol, 1e-12) if s.np_dtype == np.float64 else tol
-        while it < cap and rel > max(self.tolerance * first, floor):
+        target = max(self.tolerance * first, floor)
+        while it < cap and rel > target:
             d, promised = self._correction(r)  # steps 2-3: the material-aware correction
             # step 4: the domains' response to the corrected interface, all domains in one solve
             self._xg.assign(self._scatter(d))
@@ -330,7 +331,7 @@ class HybridCoupling:
         self.stats = CouplingStats(iterations=it, domain_cg_iterations=inner, residual=rel,
                                    initial_residual=first, memory=self.W.shape[1], forgotten=forgotten,
                                    domain_reason=self._domain_reason,
-                                   reached=bool(rel <= max(self.tolerance * first, floor)))
+                                   reached=bool(rel <= target))
         return inner, rel
 
     def correction_field(self) -> np.ndarray:

@@ -22,7 +22,7 @@ import warp as wp
 import warp.sparse as wps
 from scipy import sparse
 
-from simulate.captures import captured
+from simulate.captures import LOADED, captured
 from simulate.index_ranges import union
 from simulate.kernels import multigrid as mgk
 from simulate.kernels.pcg import (
@@ -256,10 +256,6 @@ class ChebyshevSmoother:
             mgk.chebyshev_next(self.t, self.dinv, c_d, c_z, self.r, self.d, x)
 
 
-#: the kinds of cycle (function, owner's class and dtype, vector dtypes) run on a device before: the modules of their
-#: kernels are loaded there, so a new cycle of the same kind (after a cut, from the patched hierarchy) is captured
-#: without a first run to load them, which costs what a recording costs (a capture cannot load a module)
-_RUN_BEFORE: set = set()
 #: nest recorded cycles in captures as child graphs (False: record their launches again there; gpu_check compares)
 NESTED_CYCLES = True
 #: per device, an int32 [1] holding 1: the condition under which a capture takes a recorded cycle as a child graph
@@ -267,8 +263,9 @@ _ALWAYS: dict = {}
 
 
 def _cycle_kind(device, cycle, r: wp.array, z: wp.array) -> tuple:
+    """A cycle's kind for captures.LOADED: its function, its owner's class and dtype, the vectors' dtypes."""
     owner = getattr(cycle, "__self__", None)
-    return (device.alias, getattr(cycle, "__qualname__", repr(cycle)), type(owner).__qualname__,
+    return (device.alias, "cycle", getattr(cycle, "__qualname__", repr(cycle)), type(owner).__qualname__,
             str(getattr(owner, "dtype", None)), r.dtype, z.dtype)
 
 
@@ -277,13 +274,13 @@ def _recorded(device, cycle, r: wp.array, z: wp.array):
     if device.alias not in _ALWAYS:
         _ALWAYS[device.alias] = wp.ones(1, dtype=wp.int32, device=device)
     kind = _cycle_kind(device, cycle, r, z)
-    if kind in _RUN_BEFORE:
+    if kind in LOADED:
         try:
             return captured(device, lambda: cycle(r, z))
         except RuntimeError:  # a module it needs was not loaded after all: load it as below
-            _RUN_BEFORE.discard(kind)
+            LOADED.discard(kind)
     cycle(r, z)  # loads the modules
-    _RUN_BEFORE.add(kind)
+    LOADED.add(kind)
     return captured(device, lambda: cycle(r, z))
 
 

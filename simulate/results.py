@@ -50,7 +50,7 @@ import os
 import signal
 import struct
 import threading
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 import h5py
@@ -61,6 +61,10 @@ from simulate.model import Model
 from simulate.simulation import StepStats
 
 SERIES_FIELDS = tuple(f.name for f in fields(StepStats))
+#: /series' dtypes other than float64
+_SERIES_KINDS = {"step": np.int32, "cg_iterations": np.int32, "nonlinear_iterations": np.int32,
+                 "coupling_iterations": np.int32, "refinements": np.int32, "converged": np.bool_,
+                 "coupling_reached": np.bool_, "failure": h5py.string_dtype()}
 _FIELD_NAMES = ("step", "time", "displacement", "velocity", "stress", "von_mises")
 
 
@@ -179,10 +183,11 @@ class ResultsWriter:
             self.f = h5py.File(self._io, "r+")
             self._d = {k: self.f["fields"][k] for k in _FIELD_NAMES + ("efg_correction",) if k in self.f["fields"]}
             sg = self.f["series"]
-            for name in ("coupling_reached",):  # a column a file of an earlier version lacks: not known, True
-                if name not in sg:
-                    sg.create_dataset(name, data=np.ones(sg["step"].shape[0], bool), maxshape=(None,),
-                                      chunks=(1024,))
+            for f in fields(StepStats):  # a column a file of an earlier version lacks: its default, per step
+                if f.name not in sg and f.default is not MISSING:
+                    kind = _SERIES_KINDS.get(f.name, np.float64)
+                    sg.create_dataset(f.name, data=np.full(sg["step"].shape[0], f.default, dtype=kind),
+                                      maxshape=(None,), chunks=(1024,), dtype=kind)
             self._s = {k: sg[k] for k in SERIES_FIELDS}
             self._events = None
             if "topology_events" in self.f:
@@ -217,17 +222,7 @@ class ResultsWriter:
             og.create_dataset("interface", data=overlap.interface.astype(bool))
             self._d["efg_correction"] = grow(fg, "efg_correction", (n, 3), field_dtype)
         sg = self.f.create_group("series")
-        kinds = {
-            "step": np.int32,
-            "cg_iterations": np.int32,
-            "nonlinear_iterations": np.int32,
-            "coupling_iterations": np.int32,
-            "refinements": np.int32,
-            "converged": np.bool_,
-            "coupling_reached": np.bool_,
-            "failure": h5py.string_dtype(),
-        }
-        self._s = {k: grow(sg, k, (), kinds.get(k, np.float64), False) for k in SERIES_FIELDS}
+        self._s = {k: grow(sg, k, (), _SERIES_KINDS.get(k, np.float64), False) for k in SERIES_FIELDS}
         self._events = None  #: the topology events' datasets, made at the first cut
 
     @_deferring_signals

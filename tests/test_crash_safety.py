@@ -154,6 +154,36 @@ def test_a_resumed_hybrid_run_is_the_uninterrupted_one(tmp_path, monkeypatch):
         assert np.array_equal(f["fields/efg_correction"][()], g["fields/efg_correction"][()])
 
 
+def test_a_partial_of_an_earlier_version_resumes_with_its_missing_series_columns_at_their_defaults(tmp_path,
+                                                                                                    monkeypatch):
+    """A results.h5.partial written before a /series column existed (here two: coupling_reached, refinements) resumes:
+    each column is made with StepStats' default for the steps already taken, and the resumed steps write theirs as
+    the uninterrupted run does."""
+    from pipeline.cli import main
+    from conftest import interrupt_simulation_at
+    from test_hybrid import _two_beams_scene
+
+    scene = _two_beams_scene(tmp_path / "old.yaml", "steps: 6, corotational: false, precision: float64",
+                             loads="{traction: [{face: xmax, value: [0, 0, -1.0e3]}]}")
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    restore = interrupt_simulation_at(monkeypatch, 3)  # Ctrl-C after step 3
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress"]) == 130
+    restore()
+    with h5py.File(cut / "results.h5.partial", "r+") as f:
+        taken = f["series/step"].shape[0]
+        for name in ("coupling_reached", "refinements"):
+            del f["series"][name]
+    assert main(["run", str(scene), "--out", str(cut), "--no-progress", "--resume"]) == 0
+    with h5py.File(full / "results.h5") as f, h5py.File(cut / "results.h5") as g:
+        assert g["series/coupling_reached"].dtype == bool and g["series/coupling_reached"][()].all()
+        refinements = g["series/refinements"][()]
+        assert refinements.dtype == np.int32 and refinements.shape == f["series/refinements"].shape
+        assert taken == 3 and f["series/refinements"][()].all()  # steps 1-3 before the stop; each one solve or more
+        assert not refinements[:3].any() and np.array_equal(refinements[3:], f["series/refinements"][3:])
+        assert np.array_equal(f["series/step"][()], g["series/step"][()])
+
+
 def test_checkpoint_every_checkpoints_between_outputs(tmp_path, monkeypatch):
     """output.every 4 with checkpoint_every 1: a run stopped at step 6 resumes from step 6, not 4."""
     from pipeline.cli import main

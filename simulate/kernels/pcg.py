@@ -25,7 +25,7 @@ from types import SimpleNamespace
 import numpy as np
 import warp as wp
 
-from simulate.captures import captured
+from simulate.captures import LOADED, captured
 from simulate.kernels.precision import add_scaled_single, scaled_to_single
 from simulate.spectrum import LOG_HEAD
 
@@ -49,11 +49,6 @@ REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 #: solve_reliable: a float32 residual 1e6 times above the last true one (squared: 1e12) is a breakdown (CG's
 #: residual norm itself rises 100x and more on a stiff cantilever before it falls)
 _GROWTH = 1e12
-
-#: the kinds of PCG block (device, precision, operator and preconditioner) launched before: their kernels' modules
-#: are loaded, so a new solver of the same kind (after a cut) captures its first block too, which would otherwise be
-#: launched one by one to load them (a capture cannot load a module)
-_BLOCKS_RUN: set = set()
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
@@ -278,21 +273,23 @@ class PCG:
         if not (self.device.is_cuda and count == self.check_every):
             self._iterations(apply, precond, x, count)
             return
-        kind = (self.device.alias, self.k.vec3, getattr(apply, "__qualname__", type(apply).__qualname__),
-                type(precond).__qualname__, str(getattr(precond, "dtype", None)))
         key = (id(apply), id(precond), x.ptr)
         graph = self._graphs.get(key)
-        if graph is None and first and kind not in _BLOCKS_RUN:
-            self._iterations(apply, precond, x, count)
-            _BLOCKS_RUN.add(kind)
-            return
         if graph is None:
+            # the block's kind for captures.LOADED (a new solver of a kind run before captures its first block too)
+            kind = (self.device.alias, "pcg block", self.k.vec3,
+                    getattr(apply, "__qualname__", type(apply).__qualname__), type(precond).__qualname__,
+                    str(getattr(precond, "dtype", None)))
+            if first and kind not in LOADED:
+                self._iterations(apply, precond, x, count)
+                LOADED.add(kind)
+                return
             try:
                 graph = self._graphs[key] = captured(self.device,
                                                      lambda: self._iterations(apply, precond, x, count))
             except RuntimeError as e:
                 if first:  # a module of the block was not loaded after all: launch it as it is, and load them
-                    _BLOCKS_RUN.discard(kind)
+                    LOADED.discard(kind)
                     self._iterations(apply, precond, x, count)
                     return
                 graph = self._graphs[key] = False  # something in the block cannot be captured: launch it as it is
