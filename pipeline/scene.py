@@ -640,7 +640,7 @@ def _solver(sec: _Section) -> SolverSettings:
                "nonlinear_iterations", "nonlinear_tolerance", "precision", "device", "coupling", "overlap_layers",
                "coupling_iterations", "coupling_tolerance", "coupling_memory", "coupling_warmup", "on_failure",
                "load_step_halving", "anderson_depth", "preconditioner", "multigrid_smoothing", "multigrid_coarse",
-               "deflation", "reproducible"})
+               "crack_smoothing", "deflation", "reproducible"})
     d = SolverSettings()
     dt = sec.number("dt", d.dt, gt=0.0)
     if sec.has("steps") and sec.has("t_end"):
@@ -685,6 +685,7 @@ def _solver(sec: _Section) -> SolverSettings:
         preconditioner=preconditioner,
         multigrid_smoothing=smoothing,
         multigrid_coarse=coarse,
+        crack_smoothing=sec.integer("crack_smoothing", d.crack_smoothing, ge=0),
         deflation=_on_off(sec, "deflation", DEFLATION, d.deflation),
         device=sec.choice("device", DEVICES, d.device),
         reproducible=sec.boolean("reproducible", d.reproducible),

@@ -47,6 +47,7 @@ from scipy import sparse
 from simulate.index_ranges import any_flagged, distinct, union
 from simulate.row_patched import RowPatched, spliced_rows, take_rows, whole
 from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, Lattice, RowChanges, _expand3,
+                                copied_lattice_nodes, crack_neighbourhood, smoothing_weight,
                                 _identity_rows, _trilinear, assembled_operator, cell_pieces, corner_groups,
                                 fine_galerkin, galerkin_levels, point_inverse_diagonal)
 
@@ -54,11 +55,14 @@ from simulate.multigrid import (COARSEST_NODES, CORNERS, Coarsening, Hierarchy, 
 def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_index: np.ndarray, hexes: np.ndarray,
                     material: np.ndarray, scale: np.ndarray, K_elem: np.ndarray, mass: np.ndarray,
                     dof_mask: np.ndarray, constraints_matrix, c_mass: float, c_stiff: float,
-                    coarsest_nodes: int = COARSEST_NODES, max_levels: int = 12) -> Hierarchy | None:
+                    coarsest_nodes: int = COARSEST_NODES, max_levels: int = 12,
+                    crack_rings: int = 0) -> Hierarchy | None:
     """The hierarchy of the cut model from ``previous`` (its uncut one), or None where it cannot be patched.
 
-    ``node_parent`` (N_new,): the node each node of the cut model copies (the identity over the old ones); the
-    other arguments as simulate.multigrid.build_hierarchy takes them, of the cut model."""
+    ``node_parent`` (N_new,): the node each node of the cut model copies (the identity over the old ones);
+    ``crack_rings``: smooth the fine transfer at every node a cut copied so far and this many element rings around
+    them (SolverSettings.crack_smoothing; 0: not), where it is not smoothed everywhere; the other arguments as
+    simulate.multigrid.build_hierarchy takes them, of the cut model."""
     step = previous.fine_coarsening
     if step is None or previous.masked_transfers or previous.fine_lattice is None:
         return None
@@ -92,12 +96,22 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     P0 = RowPatched.of(previous.prolongations[0], canonical=False).replaced(node_dofs(remade), P0_rows,
                                                           shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
-    if smoothing[0]:  # on whole matrices (smoothing is for meshes small enough: multigrid.SMOOTHING_AUTO_ELEMENTS)
+    everywhere = bool(smoothing[0]) and previous.fine_smoothing_nodes is None
+    crack_core, smoothed = None, None
+    if crack_rings and not everywhere:  # the fine transfer smoothed around the crack (SolverSettings.crack_smoothing)
+        crack_core = union(previous.crack_core if previous.crack_core is not None else [], changed)
+        smoothed = crack_neighbourhood(crack_core, hexes, crack_rings, fine.n_nodes)
+    if everywhere or smoothed is not None:  # on whole matrices
         seeds = changed if old_mask is None else union(changed, moved)
-        A1, Qd, A1_rows = _patched_smoothed_operator(
-            whole(previous.operators[0]), whole(previous.prolongations[0]), whole(P0), smoothing[0], seeds, fine,
-            material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
+        A1, Qd, A1_rows, omega = _patched_smoothed_operator(
+            whole(previous.operators[0]), whole(previous.prolongations[0]), whole(P0), smoothing[0] or None, seeds,
+            fine, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff, smoothed,
+            previous.fine_smoothing_nodes)
+        smoothing = (omega, *smoothing[1:])
+        B = None if smoothed is None else crack_smoothing_matrix(smoothed, fine.elements, material, scale, K_elem,
+                                                                  mass, dof_mask, C, c_mass, c_stiff)
     else:
+        B = None
         Qd = node_dofs(Q)
         A1, A1_rows = patched_operator(previous.operators[0], P0, Qd, fine, new_step, material, scale, K_elem,
                                         mass, dof_mask, C, c_mass, c_stiff)
@@ -113,7 +127,38 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
     return Hierarchy((P0, *prolongations), (A1, *operators), rot_rows, rot_elems,
                      (new_step.weights, *weights), dof_mask, (smoothing[0], *lower),
                      fine_coarsening=new_step, fine_lattice=fine, coarsenings=coarsenings,
-                     coarsest_before=(previous.operators[-1], *previous.coarsest), changes=changes)
+                     coarsest_before=(previous.operators[-1], *previous.coarsest), changes=changes,
+                     fine_smoothing_nodes=smoothed, fine_smoothing_matrix=B, crack_core=crack_core)
+
+
+def with_crack_smoothing(h: Hierarchy, node_grid_index: np.ndarray, hexes: np.ndarray, material: np.ndarray,
+                         scale: np.ndarray, K_elem: np.ndarray, mass: np.ndarray, dof_mask: np.ndarray,
+                         constraints_matrix, c_mass: float, c_stiff: float, crack_rings: int,
+                         coarsest_nodes: int = COARSEST_NODES, max_levels: int = 12) -> Hierarchy:
+    """``h``, a trilinear hierarchy built anew on a model a cut copied nodes of (after a refinement, or a cut
+    :func:`patch_hierarchy` could not take), with its fine transfer smoothed around the crack as a patch would
+    have left it (same rows, an omega of its own): level 1 made anew in the rows the smoothing changes, the levels
+    below built anew. ``h`` itself where nothing was copied, or its fine transfer is smoothed already."""
+    core = copied_lattice_nodes(node_grid_index)
+    if not crack_rings or core.size == 0 or any(h.smoothing or ()) or h.fine_coarsening is None or \
+            h.masked_transfers:
+        return h
+    fine = h.fine_lattice
+    smoothed = crack_neighbourhood(core, hexes, crack_rings, fine.n_nodes)
+    C = constraints_matrix
+    if C is not None and C.nnz == C.shape[0] and _identity_rows(C).all():
+        C = None
+    P0 = whole(h.prolongations[0])
+    A1, _, _, omega = _patched_smoothed_operator(whole(h.operators[0]), P0, P0, None, np.zeros(0, np.int64), fine,
+                                                 material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff,
+                                                 smoothed)
+    A1 = whole(A1)
+    lower = galerkin_levels(h.fine_coarsening.coarse, A1, coarsest_nodes, max_levels)
+    B = crack_smoothing_matrix(smoothed, hexes, material, scale, K_elem, mass, dof_mask, C, c_mass, c_stiff)
+    return dataclasses.replace(h, prolongations=(h.prolongations[0], *lower[0]), operators=(A1, *lower[1]),
+                               weights=(h.weights[0], *lower[2]), smoothing=(omega, *lower[3]),
+                               coarsenings=lower[4], fine_smoothing_nodes=smoothed, fine_smoothing_matrix=B,
+                               crack_core=core)
 
 
 def _rotation_map_spliced(rows: np.ndarray, elements: np.ndarray, step: Coarsening, Q: np.ndarray):
@@ -197,7 +242,7 @@ def patched_levels(previous: Hierarchy, level: Lattice, A: sparse.csr_matrix, ch
         return (tuple(prolongations), tuple(operators), tuple(weights), tuple(smoothing), tuple(coarsenings),
                 tuple(operator_rows), tuple(weight_rows))
     # built anew from here (with the old smoothing weights where there were any)
-    smooth = bool(previous.smoothing and previous.smoothing[0])
+    smooth = bool(previous.smoothing and previous.smoothing[0]) and previous.fine_smoothing_nodes is None
     rest = galerkin_levels(level, whole(A), coarsest_nodes, max_levels - len(operators),
                            old_smoothing[l:] if smooth else None)
     anew = (None,) * len(rest[1])
@@ -396,12 +441,17 @@ def patched_operator(A_old, P0: RowPatched, Qd: np.ndarray, fine: Lattice, step:
 
 
 def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matrix, P0: sparse.csr_matrix,
-                               omega: float, seeds: np.ndarray, fine: Lattice, material, scale, K_elem, mass,
-                               dof_mask, C, c_mass: float,
-                               c_stiff: float) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray]:
-    """(A_1, Q_s, spliced): A_1 = P_s^T A P_s of the smoothed prolongation P_s = (I - omega D^-1 A) P0 after a
-    cut, with the old omega, made anew in the rows and columns where it changed and kept elsewhere; spliced: its
-    DoF rows that differ from A_old's.
+                               omega: float | None, seeds: np.ndarray, fine: Lattice, material, scale, K_elem, mass,
+                               dof_mask, C, c_mass: float, c_stiff: float, smoothed: np.ndarray | None = None,
+                               smoothed_before: np.ndarray | None = None):
+    """(A_1, Q_s, spliced, omega): A_1 = P_s^T A P_s of the smoothed prolongation P_s = (I - omega D^-1 A) P0
+    after a cut, with the old omega, made anew in the rows and columns where it changed and kept elsewhere;
+    spliced: its DoF rows that differ from A_old's.
+
+    ``smoothed`` (bool per fine node): smooth only those rows, P_s = (I - omega S D^-1 A) P0 with S their
+    indicator (a crack's neighbourhood); ``smoothed_before`` the rows A_old's P_s smoothed (all False: A_old is
+    the trilinear P0_old^T A P0_old). A row whose flag changed is a changed row of P_s. ``omega`` None (the
+    first smoothed rows): 4 / (3 lambda_max) of D^-1 A on those rows (multigrid.smoothing_weight).
 
     The fine operator A changes only in the rows one ring around ``seeds`` (cloned nodes, their clones, nodes
     whose mask changed): Ra. A row of P_s changes where A's row or a neighbour's row of P0 changed: Rs. An entry
@@ -435,6 +485,11 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
                                     P0[:3 * n_old, n1_old:].tocoo().row])) // 3] = True
     grown[n_old:] = True
     changed_rows = ring(seed) | ring(grown)
+    if smoothed is not None:
+        before = np.zeros(n, bool)
+        if smoothed_before is not None:
+            before[:smoothed_before.size] = smoothed_before
+        changed_rows |= smoothed != before
     reach = ring(changed_rows)
     Qd = union(columns(P0, reach), columns(P0_old, reach[:n_old]))
     F = ring(np.isin(np.arange(n), distinct(P0.tocsc()[:, Qd].indices // 3)))
@@ -444,10 +499,35 @@ def _patched_smoothed_operator(A_old: sparse.csr_matrix, P0_old: sparse.csr_matr
                            c_mass, c_stiff)
     rows = sparse.diags(np.repeat(S2, 3).astype(np.float64))
     A_rows = (rows @ A).tocsr()  # exact on S2, dropped elsewhere
-    Ps = (rows @ P0 - omega * (sparse.diags(point_inverse_diagonal(A)) @ (A_rows @ P0))).tocsr()  # exact on S2
+    dinv = point_inverse_diagonal(A)
+    if smoothed is not None:
+        on = np.repeat(smoothed, 3)
+        if omega is None:  # from the smoothed rows this patch assembled exactly (a principal submatrix)
+            exact = np.flatnonzero(on & np.repeat(S2, 3))
+            omega = smoothing_weight(A[exact][:, exact].tocsr())
+        dinv = dinv * on
+    Ps = (rows @ P0 - omega * (sparse.diags(dinv) @ (A_rows @ P0))).tocsr()  # exact on S2
     # P_s's columns Qd lie in F, and A P_s[:, Qd] in S2, where A_rows is exact
     A1, spliced = _galerkin_rows_replaced(A_old, A_rows, Ps, Qd)
-    return A1, Qd, spliced
+    return A1, Qd, spliced, omega
+
+
+def crack_smoothing_matrix(smoothed: np.ndarray, hexes: np.ndarray, material, scale, K_elem, mass, dof_mask, C,
+                           c_mass: float, c_stiff: float) -> sparse.csr_matrix:
+    """B = S D^-1 A (3N x 3N): the rows of the rest-state fine operator A (multigrid.assembled_operator) at the
+    nodes ``smoothed`` (bool (N,); S their indicator), scaled by its point Jacobi inverse, zero elsewhere
+    (Hierarchy.fine_smoothing_matrix). A is assembled over the elements that reach those rows only: those with a
+    node among them, or with a hanging node that follows one."""
+    reach = smoothed
+    if C is not None:
+        reach = (abs(C).tocsr() @ smoothed.astype(np.float64)) > 0
+    elements = np.flatnonzero(any_flagged(reach, hexes))
+    A = assembled_operator(hexes[elements], material[elements], scale[elements], K_elem, mass, dof_mask, C,
+                           c_mass, c_stiff)
+    on = np.repeat(smoothed, 3).astype(np.float64)
+    B = (sparse.diags(on * point_inverse_diagonal(A)) @ A).tocsr()
+    B.eliminate_zeros()
+    return B
 
 
 def _galerkin_rows_replaced(G_old: RowPatched, A, Ps, changed: np.ndarray,

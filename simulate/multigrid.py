@@ -272,6 +272,14 @@ class Hierarchy:
     #: consumer with the fine operator (``prolongations[0]`` is then the trilinear one); the coarser ones are
     #: smoothed in ``prolongations[l]`` already (their ``weights`` no longer describe them).
     smoothing: tuple[float, ...] = ()
+    #: the fine nodes where the fine transfer is smoothed (smoothing[0]), bool (N,): a crack's nodes and the rings
+    #: around them (:func:`crack_neighbourhood`); None: every node (or none, where smoothing[0] is 0)
+    fine_smoothing_nodes: np.ndarray | None = None
+    #: with ``fine_smoothing_nodes``: B = S D^-1 A (3N x 3N, rows only there), the rest-state fine operator's
+    #: Jacobi-scaled rows, so that P_s = (I - smoothing[0] B) prolongations[0]: what the device cycle applies
+    fine_smoothing_matrix: sparse.csr_matrix | None = None
+    #: the nodes at a lattice point a cut copied (sorted ids): the crack that ``fine_smoothing_nodes`` grows from
+    crack_core: np.ndarray | None = None
     #: the prolongations carry DoF masks on both sides (a rediscretised hierarchy's Dirichlet DoFs on every
     #: level): the consumer applies them as matrices, not through ``weights``
     masked_transfers: bool = False
@@ -725,6 +733,36 @@ def updated_spd_inverse(S_old: sparse.spmatrix, inverse_old: np.ndarray, S: spar
     out[:, new_changed] = rows.T
     out = 0.5 * (out + out.T)
     return out if probe_residual(S, out, seed) <= tolerance else None
+
+
+def copied_lattice_nodes(node_index: np.ndarray) -> np.ndarray:
+    """The nodes (sorted ids) that share their lattice point with another node: a cut's clones and the nodes they
+    copy (simulate.cutting appends a clone at its parent's lattice point)."""
+    index = np.asarray(node_index, np.int64)
+    if index.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    span = index.max(axis=0) - index.min(axis=0) + 1
+    key = ((index[:, 2] - index[:, 2].min()) * span[1] + index[:, 1] - index[:, 1].min()) * span[0] \
+        + index[:, 0] - index[:, 0].min()
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    shared = np.zeros(k.size, bool)
+    same = k[1:] == k[:-1]
+    shared[1:] |= same
+    shared[:-1] |= same
+    return np.sort(order[shared])
+
+
+def crack_neighbourhood(core: np.ndarray, hexes: np.ndarray, rings: int, n_nodes: int) -> np.ndarray:
+    """Bool (N,): the nodes ``core`` and those ``rings`` rings of elements around them (a ring: every node of an
+    element with a node already in)."""
+    near = np.zeros(n_nodes, bool)
+    near[np.asarray(core, np.int64)] = True
+    for _ in range(rings):
+        if not near.any():
+            break
+        near[np.asarray(hexes)[any_flagged(near, hexes)]] = True
+    return near
 
 
 def point_inverse_diagonal(A: sparse.csr_matrix) -> np.ndarray:

@@ -391,6 +391,29 @@ class SmoothedTransfer:
         self.base.restrict(self._w, coarse)
 
 
+class CrackSmoothedTransfer:
+    """A transfer smoothed in a crack's rows: P_s = (I - omega B) P, R = P_s^T = P^T (I - omega B^T), with
+    B = S D^-1 A the rest-state fine operator's Jacobi-scaled rows at the crack's nodes (S their indicator;
+    Hierarchy.fine_smoothing_matrix, made on the host at each cut): the two products more are sparse and as small
+    as the crack, where SmoothedTransfer's are the whole fine operator's."""
+
+    def __init__(self, base: Transfer, B: sparse.csr_matrix, omega: float, dtype, n: int, vec3, device):
+        self.base, self.omega = base, float(omega)
+        self.B, self.Bt = bsr_from_scipy(B, dtype, device), bsr_from_scipy(B.T.tocsr(), dtype, device)
+        self._w, self._t = wp.zeros(n, dtype=vec3, device=device), wp.zeros(n, dtype=vec3, device=device)
+        self._ones = wp.full(n, vec3(1.0, 1.0, 1.0), dtype=vec3, device=device)
+
+    def prolong_add(self, coarse: wp.array, fine: wp.array) -> None:
+        self.base.prolong_add(coarse, self._w, accumulate=False)
+        wps.bsr_mv(self.B, self._w, self._t, alpha=1.0, beta=0.0)
+        mgk.smoothed_update(self._w, self._t, self._ones, self.omega, fine, accumulate=True)
+
+    def restrict(self, fine: wp.array, coarse: wp.array) -> None:
+        wps.bsr_mv(self.Bt, fine, self._t, alpha=1.0, beta=0.0)
+        mgk.smoothed_update(fine, self._t, self._ones, self.omega, self._w, accumulate=False)
+        self.base.restrict(self._w, coarse)
+
+
 class MatrixTransfer:
     """A transfer given as a DoF-wise prolongation matrix (3x3 blocks): P and R = P^T as warp.sparse BSR."""
 
@@ -460,7 +483,7 @@ class MultigridPreconditioner:
         for i, A in enumerate(hierarchy.operators):
             W_rows = changes.weight_rows[i] if previous is not None and i < len(changes.weight_rows) else None
             before = previous.transfers[i] if previous is not None and i < len(previous.transfers) else None
-            base_before = before.base if isinstance(before, SmoothedTransfer) else before
+            base_before = before.base if isinstance(before, (SmoothedTransfer, CrackSmoothedTransfer)) else before
             if hierarchy.masked_transfers:
                 t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)
             elif i == 0:
@@ -469,7 +492,10 @@ class MultigridPreconditioner:
                                             hierarchy.fine_mask, lambda c: hierarchy.fine_nodes_onto(0, c))
                 else:
                     t = Transfer(hierarchy.weights[0], hierarchy.fine_mask, self.np_dtype, device)
-                if smoothing[0]:
+                if hierarchy.fine_smoothing_matrix is not None:
+                    t = CrackSmoothedTransfer(t, hierarchy.fine_smoothing_matrix, smoothing[0], self.np_dtype, n_fine,
+                                              vec3, device)
+                elif smoothing[0]:
                     t = SmoothedTransfer(t, fine_operator, fine_diagonal.inv_diag, smoothing[0], n_fine, vec3, device)
             elif smoothing[i]:
                 t = MatrixTransfer(hierarchy.prolongations[i], self.np_dtype, device)

@@ -57,6 +57,10 @@ class SolverSettings:
     #: measurement that made it the default (3,441 off, >6,000 on) had a wrong Jacobi diagonal at hanging nodes:
     #: with the right one 440 off, 377 on (before deflation; RESULTS.md "Real data")
     multigrid_smoothing: str = "off"
+    #: after a cut, smooth the multigrid's fine transfer (P_s = (I - omega S D^-1 A) P, S the rows smoothed) at
+    #: every node a cut copied and this many element rings around them, where it is not smoothed everywhere
+    #: (simulate.hierarchy_patch): the coarse functions then follow the crack's walls; 0: off
+    crack_smoothing: int = 0
     #: MULTIGRID_COARSE; galerkin by measurement (benchmarks/RESULTS.md, "Galerkin or rediscretised")
     multigrid_coarse: str = "galerkin"
     #: DEFLATION: around whichever preconditioner, deflate the rigid motions of stiff clusters that hang on softer

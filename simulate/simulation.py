@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import warp as wp
@@ -39,7 +40,7 @@ from simulate.model import Model
 from simulate.refinement import Refinement
 from simulate.multigrid import Hierarchy, build_hierarchy
 from simulate.operator import ElementData, MixedPrecisionOperator, SinglePrecisionOperator, WarpedStiffnessOperator
-from simulate.hierarchy_patch import patch_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy, with_crack_smoothing
 from simulate.refined_hierarchy_patch import patch_refined_hierarchy
 from simulate.preconditioner import BlockDiagonalPreconditioner, MultigridPreconditioner, lanczos_estimate
 from simulate.state import DeviceState, StateArray
@@ -232,7 +233,8 @@ class Simulation:
                                self.c_stiff) if settings.preconditioner == "multigrid" else None
         # after a cut the hierarchy is patched on a thread beside the device's set-up below (the patch is host
         # work on the rest state alone; at 1M elements ~0.5 s on an H200 host, the set-up ~0.2 s), joined after it
-        patching = Beside(patch_hierarchy, cut_from[0].hierarchy, cut_from[1], *hierarchy_arguments) if (
+        patching = Beside(partial(patch_hierarchy, crack_rings=settings.crack_smoothing), cut_from[0].hierarchy,
+                          cut_from[1], *hierarchy_arguments) if (
             settings.preconditioner == "multigrid" and cut_from is not None
             and isinstance(cut_from[0].hierarchy, Hierarchy)) else None
         if settings.preconditioner == "multigrid" and refined_from is not None and isinstance(
@@ -283,8 +285,10 @@ class Simulation:
                 and self.n_elements <= SMOOTHING_AUTO_ELEMENTS)
 
             def built() -> Hierarchy:
-                return build_hierarchy(*hierarchy_arguments, smooth=smooth, coarse=settings.multigrid_coarse,
-                                       lame=model.lame(), K_lame=model.reference_lame_stiffness())
+                h = build_hierarchy(*hierarchy_arguments, smooth=smooth, coarse=settings.multigrid_coarse,
+                                    lame=model.lame(), K_lame=model.reference_lame_stiffness())
+                # a model cut before (its clones): the fine transfer smoothed around the crack, as a patch leaves it
+                return with_crack_smoothing(h, *hierarchy_arguments, settings.crack_smoothing)
 
             if patching is None:
                 started = time.perf_counter()

@@ -11,11 +11,12 @@ from simulate import cutting as ct
 from simulate import refinement as rf
 from simulate.boundary import BoundaryConditions, Constraint, Gravity, Selection, resolve
 from simulate import hierarchy_patch
-from simulate.hierarchy_patch import patch_hierarchy
+from simulate.hierarchy_patch import patch_hierarchy, with_crack_smoothing
 from simulate.refined_hierarchy_patch import patch_refined_hierarchy
 from simulate.index_ranges import any_flagged
 from simulate.model import Material, Model
-from simulate.multigrid import assembled_operator, build_hierarchy, cell_keys, rotation_map
+from simulate.multigrid import (assembled_operator, build_hierarchy, cell_keys, copied_lattice_nodes,
+                                crack_neighbourhood, rotation_map)
 from simulate.octree import octree_hex_mesh
 from simulate.row_patched import RowPatched, spliced_rows, whole
 from simulate.settings import SolverSettings
@@ -184,6 +185,74 @@ def test_an_octree_with_hanging_nodes_is_patched_as_it_is_built(smooth):
     assert found.n_cut > 0 and found.coarse_crossed.size == 0
     patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut))
     _assert_same_hierarchy(patched, _rebuilt(cut, patched, smooth), cut)
+
+
+def _assert_crack_smoothed(patched, model, rings: int):
+    """``patched`` smooths its fine transfer at the nodes a cut copied and ``rings`` rings around them, P_s =
+    (I - omega S D^-1 A) P with A the cut model's assembled operator, and every level is the Galerkin product of
+    the one above through its transfer."""
+    mesh = model.mesh
+    core = copied_lattice_nodes(mesh.node_grid_index)
+    assert core.size > 0 and np.array_equal(patched.crack_core, core)
+    S = crack_neighbourhood(core, mesh.hexes, rings, mesh.n_nodes)
+    assert np.array_equal(patched.fine_smoothing_nodes, S) and 0 < S.sum() < mesh.n_nodes
+    a = _arguments(model)
+    A0 = assembled_operator(a[1], a[2], a[3], a[4], a[5], a[6], a[7], C_MASS, C_STIFF)
+    d = A0.diagonal()
+    B = sparse.diags(np.repeat(S, 3) * np.divide(1.0, d, out=np.ones_like(d), where=d > 0)) @ A0
+    assert abs(patched.fine_smoothing_matrix - B).max() <= 1e-12 * abs(B).max()
+    omega = patched.smoothing[0]
+    assert 0.0 < omega <= 4.0 / 3.0  # 4 / (3 lambda_max) of D^-1 A, whose lambda_max is at least 1 (e_i^T D^-1 A e_i)
+    P = whole(patched.prolongations[0])
+    Ps = P - omega * (B @ P)
+    assert abs(Ps - P)[np.repeat(~S, 3)].max() == 0.0  # rows away from the crack stay trilinear
+    above = A0
+    for level, (Pl, G) in enumerate(zip((Ps, *map(whole, patched.prolongations[1:])), patched.operators,
+                                                   strict=True)):
+        want = (Pl.T @ above @ Pl).tocsr()
+        live = want.diagonal() > 0
+        diff = (whole(G) - want).tocsr()[live][:, live]
+        assert abs(diff).max() <= 1e-12 * abs(want).max(), level
+        above = whole(G)
+    assert not any(patched.smoothing[1:])  # the coarse transfers stay trilinear
+
+
+@pytest.mark.parametrize("octree", [False, True], ids=["voxels", "octree"])
+def test_a_cut_smooths_the_fine_transfer_around_the_crack(octree):
+    """solver.crack_smoothing: after each cut the fine transfer is smoothed at every node a cut copied so far and
+    two rings around them, the levels below are Galerkin products of it, and nothing glues the crack: the
+    coarse space still splits where the trilinear patch splits it."""
+    if octree:
+        lab = np.ones((16, 8, 8), np.int32)
+        lab[:, :, 5:] = 2
+        refine = np.zeros(lab.shape, bool)
+        refine[5:11] = True
+        om = octree_hex_mesh(lab - 1, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=2, refine=refine)
+        model = Model(om.mesh, (Material("a", 1, 1e5, 0.3, 1000.0), Material("b", 2, 1e8, 0.3, 1500.0)),
+                      constraints=om.constraints)
+        cuts = [_square(0, 7.7 * H, hi=(1.0, 0.055))]
+    else:
+        n = 12
+        model = _layered(n)
+        cuts = [_square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)),  # partial
+                _square(1, (n // 3 + 1.5) * H, lo=((n // 4) * H, -1.0)),  # a second partial one beside it
+                _square(0, (n // 2 + 0.5) * H)]  # all the way through, meeting both
+    h = build_hierarchy(*_arguments(model), coarsest_nodes=60)
+    h_trilinear = h
+    for triangles in cuts:
+        cut, cloning, found = _cut(model, triangles)
+        assert found.n_cut > 0 and cloning.n_clones > 0
+        patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut), coarsest_nodes=60, crack_rings=2)
+        _assert_crack_smoothed(patched, cut, 2)
+        h_trilinear = patch_hierarchy(h_trilinear, cloning.node_parent, *_arguments(cut), coarsest_nodes=60)
+        assert patched.level_nodes() == h_trilinear.level_nodes()
+        assert abs(whole(patched.prolongations[0]) - whole(h_trilinear.prolongations[0])).max() == 0.0
+        model, h = cut, patched
+    # built anew on the cut model (after a refinement, or a cut no patch takes): smoothed as the patches left it
+    anew = with_crack_smoothing(build_hierarchy(*_arguments(model), coarsest_nodes=60), *_arguments(model), 2,
+                                coarsest_nodes=60)
+    _assert_crack_smoothed(anew, model, 2)
+    assert anew.level_nodes() == h.level_nodes()
 
 
 def test_a_patched_hierarchy_never_glues_the_pieces_a_cut_separates():
