@@ -5,9 +5,10 @@ graph capture that leaves it on (GPU, a diagnostic; no record written).
 
 What the collector may do at any moment, done where it would hurt: a collection inside a capture frees what
 earlier solvers left in reference cycles. simulate.captures holds the collector off while recording, so with it the
-forced collections find it off and skip. The test of simulate.captures' suspected cause: a tree before it (1d291c4)
-should stop with CUDA error 901 (benchmarks/RESULTS.md, "Graphs after a cut"; not run yet). Prints how many
-captures ran a collection and how many objects those freed.
+forced collections find it off and skip. The test of simulate.captures' suspected cause of CUDA error
+901: run at 1d291c4 on an H200, 104 captures each ran a collection (21,763 objects freed) and the run
+finished; forced collections did not bring the error about (benchmarks/RESULTS.md, "CUDA error 901: the
+collector not borne out"). Prints how many captures ran a collection and how many objects those freed.
 """
 
 from __future__ import annotations

@@ -1,14 +1,13 @@
 """CUDA graph capture with Python's cyclic garbage collector held off.
 
-Why: at 1d291c4, steak_cut on an H200 stopped in 2 of 8 runs with CUDA error 901 ("operation failed due to a
-previous error during capture") at a launch inside a capture, at no fixed step; no run of the same scene failed
-in 12 with the cycles nested (c8d098b, 272ff45), which capture less. The suspected cause is the collector: a
-collection while a stream is capturing can free what an earlier solver left in reference cycles (a cut replaces
-the whole Simulation: its graphs, its arrays), and destroying a graph or freeing memory inside a capture
-invalidates it. Frees by reference counting are deterministic and were not seen to fail; only the collector's
-timing is not. Not yet confirmed on a GPU: ``python3 -m benchmarks.gc_in_capture steak_cut OUT`` forces a
-collection into every capture that leaves the collector on, so a tree before this one should stop there and this
-one not (benchmarks/RESULTS.md, "Graphs after a cut").
+Why it is held off: at 1d291c4, steak_cut on an H200 stopped in 2 of 8 runs with CUDA error 901 ("operation failed
+due to a previous error during capture") at a launch inside a capture, at no fixed step. A collection inside a
+capture was the suspect: it can free what an earlier solver left in reference cycles, and freeing a graph or
+memory inside a capture invalidates it. The test of it did not bear that out: ``python3 -m
+benchmarks.gc_in_capture steak_cut OUT`` forced a collection into every one of 104 captures of 1d291c4's
+steak_cut (21,763 objects freed) on an H200, and the run finished (benchmarks/RESULTS.md, "CUDA error 901: the
+collector not borne out"). The cause of 901 is open; the collector stays off here because a capture is no place for
+frees whose timing nobody controls, and it costs nothing.
 """
 
 from __future__ import annotations

@@ -255,6 +255,38 @@ def test_a_cut_smooths_the_fine_transfer_around_the_crack(octree):
     assert anew.level_nodes() == h.level_nodes()
 
 
+def test_the_device_transfer_applies_the_crack_smoothed_prolongation_and_its_transpose():
+    """preconditioner.CrackSmoothedTransfer (Warp, float64, CPU) against P_s = (I - omega B) P and P_s^T on the
+    host, for a crack-smoothed hierarchy after a cut."""
+    import warp as wp
+
+    from simulate.preconditioner import CrackSmoothedTransfer, Transfer
+
+    n = 12
+    model = _layered(n)
+    h = build_hierarchy(*_arguments(model))
+    cut, cloning, _ = _cut(model, _square(1, (n // 3 + 0.5) * H, hi=(1.0, (n // 2) * H)))
+    patched = patch_hierarchy(h, cloning.node_parent, *_arguments(cut), crack_rings=2)
+    P = whole(patched.prolongations[0])
+    Ps = P - patched.smoothing[0] * (patched.fine_smoothing_matrix @ P)
+    device = wp.get_device("cpu")
+    n_fine, n_coarse = P.shape[0] // 3, P.shape[1] // 3
+    t = CrackSmoothedTransfer(Transfer(patched.weights[0], patched.fine_mask, np.float64, device),
+                              patched.fine_smoothing_matrix, patched.smoothing[0], np.float64, n_fine, wp.vec3d,
+                              device)
+    rng = np.random.default_rng(1)
+    e, r, base = rng.standard_normal(3 * n_coarse), rng.standard_normal(3 * n_fine), rng.standard_normal(3 * n_fine)
+    fine = wp.array(base.reshape(-1, 3), dtype=wp.vec3d, device=device)
+    t.prolong_add(wp.array(e.reshape(-1, 3), dtype=wp.vec3d, device=device), fine)
+    want = base + Ps @ e
+    assert abs(fine.numpy().reshape(-1) - want).max() <= 1e-12 * abs(want).max()
+    coarse = wp.zeros(n_coarse, dtype=wp.vec3d, device=device)
+    t.restrict(wp.array(r.reshape(-1, 3), dtype=wp.vec3d, device=device), coarse)
+    want = Ps.T @ r
+    assert abs(coarse.numpy().reshape(-1) - want).max() <= 1e-12 * abs(want).max()
+    assert abs(Ps - P).max() > 1e-3 * abs(P).max()  # the smoothing does change the transfer
+
+
 def test_a_patched_hierarchy_never_glues_the_pieces_a_cut_separates():
     n = 12
     model = _layered(n)

@@ -92,6 +92,7 @@ solver:
   preconditioner: multigrid          # multigrid (geometric V-cycle) | amg (pyamg smoothed aggregation; pyamg on the host) | jacobi; hybrid domain solves: multigrid, else Jacobi
   multigrid_smoothing: off           # off | on | auto: smoothed prolongations across stiffness jumps (auto: contrast >= 100, <= 60k elements)
   multigrid_coarse: galerkin         # galerkin (P^T A P) | rediscretised (coarse cells as hexahedra of Voigt-averaged material; measured worse)
+  crack_smoothing: 0                 # after a cut, smooth the fine transfer at the crack and N element rings around it (0: off; RESULTS.md)
   deflation: auto                    # auto | off: deflate the rigid motions of stiff clusters hinged on 100x softer tissue (any preconditioner)
   device: auto                       # auto | cpu | cuda
   reproducible: true                 # fixed-order sums: bit-identical runs on CUDA (false: float atomics, faster)
