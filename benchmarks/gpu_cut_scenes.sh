@@ -15,5 +15,7 @@ for scene in ${SCENES:-steak steak_cut}; do
     timeout ${SCENE_LIMIT_S:-150} python3 -m pipeline $stage "${SCENE_DIR:-workflows/scenes}/$scene.yaml" --out "$dir" $extra \
       > "$dir.$stage.log" 2>&1 || { echo "$scene $stage failed: $(tail -1 "$dir.$stage.log")"; ok=0; break; }
   done
-  [ $ok = 1 ] && python3 -m benchmarks.scene_summary "$dir/results.h5" --label "$scene" --device "${DEVICE:-cuda}" --out "$OUT/results.jsonl" | tee -a "$OUT/scenes.txt"
+  twin="$OUT/scenes/${scene%%_cut*}/results.h5"   # steak_cut...: the steak run before it, its uncut twin
+  uncut=""; [ "${scene%%_cut*}" != "$scene" ] && [ -f "$twin" ] && uncut="--uncut $twin"
+  [ $ok = 1 ] && python3 -m benchmarks.scene_summary "$dir/results.h5" --label "$scene" --device "${DEVICE:-cuda}" $uncut --out "$OUT/results.jsonl" | tee -a "$OUT/scenes.txt"
 done

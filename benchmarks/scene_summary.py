@@ -2,11 +2,14 @@
 the same scene uncut).
 
     python -m benchmarks.scene_summary runs/steak/results.h5 runs/steak_cut/results.h5 [--out results.jsonl]
+    python -m benchmarks.scene_summary runs/steak_cut/results.h5 --uncut runs/steak/results.h5 --device cpu
 
 Per file one line: steps, steps/s (1 / the median step's wall time), CG iterations in all and per step, every
 step converged or not, and for a cutting run the cuts and their topology updates (find + refine + clone +
-rebuild per cut: median and total). With ``--out``, one ``scene_steps`` record per file (device and card from
-the file's metadata where it has them, else ``--device``).
+rebuild per cut: median and total), and the median wall time and CG iterations of the steps right after a cut
+(the first step each new topology solves) and of the other steps apart, with ``--uncut`` each also as the median
+ratio to the uncut twin's step of the same number. With ``--out``, one ``scene_steps`` record per file (device
+and card from the file's metadata where it has them, else ``--device``).
 """
 
 from __future__ import annotations
@@ -23,7 +26,14 @@ import numpy as np
 from benchmarks.records import append_records, command_line, record
 
 
-def summary(path: Path) -> dict:
+def _steps(series) -> np.ndarray:
+    n = series["wall_s"].shape[0]
+    return np.asarray(series["step"], np.int64) if "step" in series else np.arange(1, n + 1)
+
+
+def summary(path: Path, uncut: Path | None = None) -> dict:
+    """``uncut``: the same scene's results.h5 without its blades: the steps right after a cut and the others
+    are then also compared with the uncut run's steps of the same number (median of the per-step ratios)."""
     with h5py.File(path, "r") as f:
         series = f["series"]
         wall = np.asarray(series["wall_s"], np.float64)
@@ -42,6 +52,23 @@ def summary(path: Path) -> dict:
             out.update(cuts=int(update.size), faces_cut=int(np.asarray(ev["faces_cut"]).sum()),
                        update_ms_median=float(np.median(update)) if update.size else None,
                        update_s_total=float(update.sum() / 1e3))
+            # a topology event's step is the first step its new Simulation solves (CuttingStepper.step): the
+            # step right after a cut, whose graphs are recorded then, against the run's other steps
+            steps = _steps(series)
+            after = np.isin(steps, np.asarray(ev["step"], np.int64)) if "step" in ev else None
+            twin = None
+            if uncut is not None and after is not None:
+                with h5py.File(uncut, "r") as g:
+                    twin = dict(zip(_steps(g["series"]).tolist(), np.asarray(g["series/wall_s"], np.float64),
+                                    strict=True))
+            for name, rows in (() if after is None else (("after_cut", after), ("other", ~after))):
+                out[f"{name}_steps"] = int(rows.sum())
+                out[f"{name}_median_step_s"] = float(np.median(wall[rows])) if rows.any() else None
+                out[f"{name}_median_cg"] = float(np.median(iterations[rows])) if rows.any() else None
+                if twin is not None:
+                    ratios = [w / twin[k] for k, w in zip(steps[rows].tolist(), wall[rows], strict=True)
+                              if twin.get(k, 0.0) > 0.0]
+                    out[f"{name}_vs_uncut"] = float(np.median(ratios)) if ratios else None
         out["elements"] = int(f["mesh/hexes"].shape[0]) if "mesh/hexes" in f else None
         out["nodes"] = int(f["mesh/nodes"].shape[0]) if "mesh/nodes" in f else None
     return out
@@ -54,13 +81,14 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cuda", choices=("cpu", "cuda"), help="the device that ran them")
     p.add_argument("--out", type=Path, help="append scene_steps records to this results.jsonl")
     p.add_argument("--commit", help="the commit that made the runs (default: this checkout's)")
+    p.add_argument("--uncut", type=Path, help="the uncut twin's results.h5: the cutting runs' steps against its")
     a = p.parse_args(argv)
     labels = a.label or [r.parent.name for r in a.results]
     if len(labels) != len(a.results):
         p.error("--label: one per results file")
     records = []
     for label, path in zip(labels, a.results, strict=True):
-        s = summary(path)
+        s = summary(path, a.uncut)
         print(json.dumps({"scene": label, **s}))
         own = {k: v for k, v in s.items() if k not in ("elements", "nodes", "steps_per_s", "results")}
         records.append(record("scene_steps", device=a.device, elements=s["elements"],

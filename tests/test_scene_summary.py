@@ -35,6 +35,24 @@ def test_the_summary_takes_medians_sums_and_the_cuts_updates(tmp_path):
     assert (s["elements"], s["nodes"]) == (5, 12)
 
 
+def test_the_steps_right_after_a_cut_are_told_apart_and_set_against_the_uncut_twin(tmp_path):
+    """A topology event's step is the first step its new topology solves: steps 2 and 3 here. Their median wall
+    time and iterations apart from the others', and each over the uncut run's step of the same number."""
+    events = {"find_ms": [1.0, 1.0], "clone_ms": [1.0, 1.0], "rebuild_ms": [1.0, 1.0], "faces_cut": [1, 1],
+              "step": [2, 3]}
+    cut = _results(tmp_path / "cut.h5", [0.1, 0.6, 0.4, 0.2], [10, 20, 30, 12], [1, 1, 1, 1], events)
+    with h5py.File(cut, "a") as f:
+        f["series/step"] = np.arange(1, 5, dtype=np.int32)
+    uncut = _results(tmp_path / "uncut.h5", [0.1, 0.2, 0.2, 0.1], [10, 11, 12, 12], [1, 1, 1, 1])
+    s = summary(cut, uncut)
+    assert (s["after_cut_steps"], s["other_steps"]) == (2, 2)
+    assert s["after_cut_median_step_s"] == pytest.approx(0.5) and s["after_cut_median_cg"] == pytest.approx(25.0)
+    assert s["other_median_step_s"] == pytest.approx(0.15) and s["other_median_cg"] == pytest.approx(11.0)
+    assert s["after_cut_vs_uncut"] == pytest.approx(2.5)  # 0.6 / 0.2 and 0.4 / 0.2
+    assert s["other_vs_uncut"] == pytest.approx(1.5)  # 0.1 / 0.1 and 0.2 / 0.1
+    assert "after_cut_vs_uncut" not in summary(cut)
+
+
 def test_an_uncut_run_has_no_cuts_and_a_failed_step_shows(tmp_path):
     s = summary(_results(tmp_path / "plain.h5", [0.2, 0.2], [3, 4], [1, 0]))
     assert s["cuts"] == 0 and s["update_ms_median"] is None and not s["all_converged"]
