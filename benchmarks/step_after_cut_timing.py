@@ -4,7 +4,9 @@
 
 Runs the scene's preprocess, mesh and simulate stages with light wrappers, no profiler: per step its wall time,
 CG iterations, the time spent recording graphs (simulate.captures.captured, the device synchronised around each)
-and how many there were, the launches made one by one outside a capture and those recorded into one. The first
+and how many there were, the first replay of each graph (its upload; synchronised too), the time in
+Simulation._preconditioner (a cycle made when a step first asks for it), the launches made one by one outside a
+capture and those recorded into one. The first
 step a Simulation takes is the one right after a cut (its graphs are recorded then). Prints the medians of each
 kind of step and writes ``steps.json``. benchmarks.step_after_cut_profile says where the Python time goes;
 this says how much of the step it is, at full speed.
@@ -13,6 +15,7 @@ this says how much of the step it is, at full speed.
 from __future__ import annotations
 
 import json
+import shutil
 import statistics
 import sys
 import time
@@ -26,6 +29,7 @@ def main(argv=None) -> int:
         return 2
     scene, out, device = (*argv, "cuda")[:3]
     out = Path(out)
+    shutil.rmtree(out / "run", ignore_errors=True)  # stages up to date would skip the run
     out.mkdir(parents=True, exist_ok=True)
     import warp as wp
 
@@ -33,8 +37,31 @@ def main(argv=None) -> int:
     import simulate.simulation as simulation
     from pipeline.cli import main as hexcut
 
-    now = {"record_s": 0.0, "records": 0, "eager": 0, "recorded": 0}
+    now = {"record_s": 0.0, "records": 0, "eager": 0, "recorded": 0, "cycle_s": 0.0, "first_replay_s": 0.0,
+           "first_replays": 0}
     captured, launch, step = captures.captured, wp.launch, simulation.Simulation.step
+    replay, made = wp.capture_launch, simulation.Simulation._preconditioner
+    replayed: set[int] = set()
+
+    def timed_replay(graph, *args, **kwargs):  # a graph's first launch uploads it: timed, device synchronised
+        if id(graph) in replayed:
+            return replay(graph, *args, **kwargs)
+        replayed.add(id(graph))
+        wp.synchronize()
+        started = time.perf_counter()
+        try:
+            return replay(graph, *args, **kwargs)
+        finally:
+            wp.synchronize()
+            now["first_replay_s"] += time.perf_counter() - started
+            now["first_replays"] += 1
+
+    def timed_cycle(self, *args, **kwargs):  # the cycle of a precision, made when a step first asks for it
+        started = time.perf_counter()
+        try:
+            return made(self, *args, **kwargs)
+        finally:
+            now["cycle_s"] += time.perf_counter() - started
 
     def timed_capture(dev, launches):
         wp.synchronize_device(dev)
@@ -59,7 +86,7 @@ def main(argv=None) -> int:
         first = id(self) not in seen
         seen.add(id(self))
         for key in now:
-            now[key] = 0 if key != "record_s" else 0.0
+            now[key] = 0.0 if key.endswith("_s") else 0
         started = time.perf_counter()
         stats = step(self)
         steps.append({"step": stats.step, "first": first, "wall_s": time.perf_counter() - started,
@@ -70,8 +97,8 @@ def main(argv=None) -> int:
     for module in [m for m in list(sys.modules.values()) if getattr(m, "captured", None) is captured]:
         module.captured = timed_capture
     captures.captured = timed_capture
-    wp.launch = counted_launch
-    simulation.Simulation.step = timed_step
+    wp.launch, wp.capture_launch = counted_launch, timed_replay
+    simulation.Simulation.step, simulation.Simulation._preconditioner = timed_step, timed_cycle
     try:
         for stage in ("preprocess", "mesh", "simulate"):
             extra = ["--device", device, "--no-progress"] if stage == "simulate" else []
@@ -79,17 +106,19 @@ def main(argv=None) -> int:
             if rc:
                 return rc
     finally:
-        wp.launch, simulation.Simulation.step = launch, step
+        wp.launch, wp.capture_launch = launch, replay
+        simulation.Simulation.step, simulation.Simulation._preconditioner = step, made
     (out / "steps.json").write_text(json.dumps(steps, indent=1))
     for first, name in ((True, "right after a cut (a Simulation's first)"), (False, "the others")):
         mine = [s for s in steps[1:] if s["first"] == first]  # the run's first step compiles: left out
         if not mine:
             continue
-        med = {k: statistics.median(s[k] for s in mine) for k in ("wall_s", "cg_iterations", "record_s",
-                                                                   "records", "eager", "recorded")}
+        med = {k: statistics.median(s[k] for s in mine) for k in mine[0] if k not in ("step", "first")}
         print(f"{scene} {name}: {len(mine)} steps, median {1e3 * med['wall_s']:.1f} ms, "
               f"{med['cg_iterations']:.0f} CG, recording {1e3 * med['record_s']:.1f} ms in {med['records']:.0f} "
-              f"graphs, {med['eager']:.0f} launches one by one, {med['recorded']:.0f} recorded")
+              f"graphs, first replays {1e3 * med['first_replay_s']:.1f} ms ({med['first_replays']:.0f}), "
+              f"preconditioner asked for {1e3 * med['cycle_s']:.1f} ms, {med['eager']:.0f} launches one by one, "
+              f"{med['recorded']:.0f} recorded")
     return 0
 
 
