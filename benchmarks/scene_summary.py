@@ -69,16 +69,26 @@ def summary(path: Path, uncut: Path | None = None) -> dict:
                     ratios = [w / twin[k] for k, w in zip(steps[rows].tolist(), wall[rows], strict=True)
                               if twin.get(k, 0.0) > 0.0]
                     out[f"{name}_vs_uncut"] = float(np.median(ratios)) if ratios else None
+        # the device that ran it, as the simulate stage wrote it (older files have none)
+        out["device"] = str(f.attrs["device"]) if "device" in f.attrs else None
+        out["device_name"] = str(f.attrs["device_name"]) if "device_name" in f.attrs else None
         out["elements"] = int(f["mesh/hexes"].shape[0]) if "mesh/hexes" in f else None
         out["nodes"] = int(f["mesh/nodes"].shape[0]) if "mesh/nodes" in f else None
     return out
+
+
+def _cuda_here() -> bool:
+    import warp as wp
+
+    return wp.is_cuda_available()
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("results", nargs="+", type=Path, help="results.h5 files")
     p.add_argument("--label", nargs="*", help="a name per file (default: its folder's)")
-    p.add_argument("--device", default="cuda", choices=("cpu", "cuda"), help="the device that ran them")
+    p.add_argument("--device", choices=("cpu", "cuda"),
+                   help="the device that ran them, where a file does not say (its attrs device, device_name)")
     p.add_argument("--out", type=Path, help="append scene_steps records to this results.jsonl")
     p.add_argument("--commit", help="the commit that made the runs (default: this checkout's)")
     p.add_argument("--uncut", type=Path, help="the uncut twin's results.h5: the cutting runs' steps against its")
@@ -90,8 +100,14 @@ def main(argv=None) -> int:
     for label, path in zip(labels, a.results, strict=True):
         s = summary(path, a.uncut)
         print(json.dumps({"scene": label, **s}))
-        own = {k: v for k, v in s.items() if k not in ("elements", "nodes", "steps_per_s", "results")}
-        records.append(record("scene_steps", device=a.device, elements=s["elements"],
+        own = {k: v for k, v in s.items() if k not in ("elements", "nodes", "steps_per_s", "results", "device",
+                                                       "device_name")}
+        device, device_name = s["device"] or a.device, s["device_name"]
+        if device is None:
+            p.error(f"{path}: its attrs name no device: give --device")
+        if device_name is None and device.startswith("cuda") and not _cuda_here():
+            p.error(f"{path}: ran on {device}, no card named in its attrs and none here: the record needs it")
+        records.append(record("scene_steps", device=device, device_name=device_name, elements=s["elements"],
                               dofs=None if s["nodes"] is None else 3 * s["nodes"], steps_per_s=s["steps_per_s"],
                               iterations=s["cg_per_step"], error=None, peak_memory_bytes=None,
                               command=command_line("benchmarks.scene_summary", argv), scene=label, **own,

@@ -667,6 +667,11 @@ def _solver(sec: _Section) -> SolverSettings:
     if coarse == "rediscretised" and smoothing == "on":
         sec.fail("smoothed prolongations need Galerkin coarse operators: multigrid_smoothing off or auto, or "
                  "multigrid_coarse galerkin", "multigrid_coarse")
+    crack_smoothing = sec.integer("crack_smoothing", d.crack_smoothing, ge=0)
+    if crack_smoothing and (preconditioner != "multigrid" or coarse != "galerkin" or smoothing == "on"):
+        sec.fail("smooths the geometric multigrid's fine transfer at a crack: it needs preconditioner multigrid, "
+                 "multigrid_coarse galerkin and multigrid_smoothing off or auto (on smooths it everywhere)",
+                 "crack_smoothing")
     return SolverSettings(
         analysis=sec.choice("analysis", ANALYSES, d.analysis),
         corotational=sec.boolean("corotational", d.corotational),
@@ -685,7 +690,7 @@ def _solver(sec: _Section) -> SolverSettings:
         preconditioner=preconditioner,
         multigrid_smoothing=smoothing,
         multigrid_coarse=coarse,
-        crack_smoothing=sec.integer("crack_smoothing", d.crack_smoothing, ge=0),
+        crack_smoothing=crack_smoothing,
         deflation=_on_off(sec, "deflation", DEFLATION, d.deflation),
         device=sec.choice("device", DEVICES, d.device),
         reproducible=sec.boolean("reproducible", d.reproducible),

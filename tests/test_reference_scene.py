@@ -314,3 +314,17 @@ def test_rediscretised_coarse_operators_refuse_smoothed_prolongations_at_load(tm
     data["solver"]["multigrid_smoothing"] = "on"
     with pytest.raises(InputError, match=r"solver\.multigrid_coarse: smoothed prolongations need Galerkin"):
         _load(tmp_path, data)
+
+
+@pytest.mark.parametrize("other, value", [("preconditioner", "jacobi"), ("multigrid_coarse", "rediscretised"),
+                                          ("multigrid_smoothing", "on")])
+def test_crack_smoothing_is_refused_where_there_is_no_crack_transfer_to_smooth(other, value, tmp_path):
+    """solver.crack_smoothing smooths the geometric multigrid's fine transfer at a crack: with another
+    preconditioner, rediscretised coarse operators, or a transfer smoothed everywhere it would do nothing."""
+    from pipeline.errors import InputError
+
+    data = _with("solver.crack_smoothing", 2)
+    assert _load(tmp_path, data).solver.crack_smoothing == 2
+    data["solver"][other] = value
+    with pytest.raises(InputError, match=r"solver\.crack_smoothing: smooths the geometric multigrid"):
+        _load(tmp_path, data)

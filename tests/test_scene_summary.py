@@ -71,3 +71,17 @@ def test_the_records_it_appends_are_in_the_schema(tmp_path, capsys):
     assert [r["scene"] for r in written] == ["uncut", "cut"]
     assert all(r["name"] == "scene_steps" and r["commit"] == "abc1234" and not records.problems(r) for r in written)
     assert written[1]["update_ms_median"] == pytest.approx(6.0) and written[0]["steps_per_s"] == pytest.approx(2.0)
+
+
+def test_the_device_comes_from_the_file_and_a_file_without_one_needs_the_flag(tmp_path, capsys):
+    a = _results(tmp_path / "a.h5", [0.5], [7], [1])
+    out = tmp_path / "records.jsonl"
+    with pytest.raises(SystemExit) as stopped:
+        main([str(a), "--out", str(out)])
+    assert stopped.value.code == 2 and "its attrs name no device" in capsys.readouterr().err
+    with h5py.File(a, "a") as f:
+        f.attrs["device"], f.attrs["device_name"] = "cuda:0", "NVIDIA H100 80GB HBM3"
+    assert main([str(a), "--out", str(out), "--commit", "abc1234"]) == 0  # no card here: the file names it
+    written = records.load_records(out)[-1]
+    assert (written["device"], written["device_name"]) == ("cuda", "NVIDIA H100 80GB HBM3")
+    assert not records.problems(written)
