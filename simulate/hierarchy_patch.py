@@ -97,6 +97,8 @@ def patch_hierarchy(previous: Hierarchy, node_parent: np.ndarray, node_grid_inde
                                                           shape=(3 * fine.n_nodes, 3 * n1))
     smoothing = previous.smoothing or (0.0,)
     everywhere = bool(smoothing[0]) and previous.fine_smoothing_nodes is None
+    if previous.fine_smoothing_nodes is not None and not crack_rings:
+        return None  # its A_1 holds the crack's smoothing, which a trilinear patch would keep in some rows only
     crack_core, smoothed = None, None
     if crack_rings and not everywhere:  # the fine transfer smoothed around the crack (SolverSettings.crack_smoothing)
         crack_core = union(previous.crack_core if previous.crack_core is not None else [], changed)

@@ -700,6 +700,29 @@ def test_a_cutting_run_interrupted_after_a_cut_resumes_to_the_same_result(tmp_pa
                              ("step", "faces_cut", "nodes_cloned"))
 
 
+def test_a_run_with_crack_smoothing_interrupted_after_a_cut_resumes_to_the_same_result(tmp_path, monkeypatch):
+    """solver.crack_smoothing: the replayed cuts patch the hierarchy smoothed at the crack as the run did, omega
+    of the first cut included, so the resumed run is the uninterrupted one bit for bit."""
+    import simulate.simulation as simulation
+    from pipeline.cli import main
+
+    scene = tmp_path / "guillotine.yaml"
+    scene.write_text(GUILLOTINE_SCENE.replace("precision: float64}", "precision: float64, crack_smoothing: 2}"))
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    patched, patch = [], simulation.patch_hierarchy
+
+    def kept(*args, **kwargs):
+        patched.append(patch(*args, **kwargs))
+        return patched[-1]
+
+    monkeypatch.setattr(simulation, "patch_hierarchy", kept)
+    assert main(["run", str(scene), "--out", str(full), "--no-progress"]) == 0
+    assert patched and all(h is not None and h.fine_smoothing_matrix is not None for h in patched)  # it smoothed
+    _interrupt_and_resume(scene, cut, monkeypatch, 6)
+    _assert_same_cutting_run(full, cut, ("hexes", "origin", "fields/step", "fields/displacement", "fields/velocity"),
+                             ("step", "faces_cut", "nodes_cloned"))
+
+
 def _interrupt_and_resume(scene, out, monkeypatch, step):
     """``hexcut run`` of ``scene`` into ``out`` stopped by Ctrl-C after ``step``, then resumed to the end."""
     from conftest import interrupt_simulation_at

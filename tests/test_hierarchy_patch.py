@@ -248,6 +248,9 @@ def test_a_cut_smooths_the_fine_transfer_around_the_crack(octree):
         assert patched.level_nodes() == h_trilinear.level_nodes()
         assert abs(whole(patched.prolongations[0]) - whole(h_trilinear.prolongations[0])).max() == 0.0
         model, h = cut, patched
+    # patched without crack rings, the smoothed hierarchy is not patched at all (the caller builds anew)
+    cut, cloning, _ = _cut(model, _square(2, 3.5 * H))
+    assert patch_hierarchy(h, cloning.node_parent, *_arguments(cut), coarsest_nodes=60) is None
     # built anew on the cut model (after a refinement, or a cut no patch takes): smoothed as the patches left it
     anew = with_crack_smoothing(build_hierarchy(*_arguments(model), coarsest_nodes=60), *_arguments(model), 2,
                                 coarsest_nodes=60)
