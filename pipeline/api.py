@@ -584,7 +584,8 @@ def _failure_line(stats, settings) -> str:
         "iteration_cap": f"PCG stopped at solver.max_iterations ({settings.max_iterations})",
         "breakdown": "PCG broke down (p.Ap <= 0: the operator is not positive definite; a piece nothing holds, "
                      "or a material out of range?)",
-        "stagnation": "PCG stagnated (the residual stopped falling)",
+        "stagnation": "PCG stagnated (the residual stopped falling, in float64 too: the tolerance may lie below what "
+                      "float64 resolves for this system, as at a stiffness contrast of 1e5; raise solver.tolerance)",
         "non_finite": "the solve produced non-finite values",
         NONLINEAR_CAP: f"the co-rotational fixed point did not settle in solver.nonlinear_iterations "
                        f"({settings.nonlinear_iterations}) (try solver.load_step_halving or more steps)",

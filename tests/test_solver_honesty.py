@@ -341,3 +341,35 @@ def test_a_static_corotational_failure_is_the_one_line_error_exit_1(tmp_path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "did not settle in solver.nonlinear_iterations (2)" in err[0], err
     assert (tmp_path / "o" / "results.h5.partial").is_file() and not (tmp_path / "o" / "results.h5").exists()
+
+
+CONTRAST_1E5 = """
+name: stiff_band
+volume: {phantom: bar, size: [40, 4, 4], spacing: [0.005, 0.005, 0.005]}
+materials:
+  1: {name: soft,   E: 1.0e7, nu: 0.3, density: 1000.0}
+  2: {name: stiff,  E: 1.0e12, nu: 0.3, density: 1000.0}
+  3: {name: medium, E: 5.0e7, nu: 0.3, density: 1000.0}
+boundary: {fixed: [{face: xmin}]}
+loads: {gravity: {acceleration: [0, 0, -9.81]}}
+solver: {dt: 0.01, steps: 1, rayleigh: {alpha: 0.0, beta: 0.001}, precision: float64, device: cpu}
+"""
+
+
+def test_a_tolerance_below_the_float64_floor_stops_with_one_line_that_says_so(tmp_path, capsys):
+    """A stiffness contrast of 1e5 (bar_cut's bar, its stiff band at E 1e12): a direct float64 solve of the first
+    step reaches only |b - A y| / |b| = 4.3e-7 (python -m benchmarks.residual_floor, benchmarks/RESULTS.md), so the
+    float64 default tolerance 1e-8 cannot be met. The run stops on stagnation, in one line that names the
+    tolerance to raise, and keeps a resumable partial; at 1e-6 it runs."""
+    from pipeline.cli import main
+
+    scene, out = tmp_path / "stiff_band.yaml", tmp_path / "out"
+    scene.write_text(CONTRAST_1E5)
+    assert main(["run", str(scene), "--out", str(out), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stagnated" in err[0] and "raise solver.tolerance" in err[0], err
+    assert "solver.tolerance 1e-08" in err[0] and not (out / "results.h5").exists()
+    scene.write_text(CONTRAST_1E5.replace("precision: float64,", "precision: float64, tolerance: 1.0e-6,"))
+    assert main(["simulate", str(scene), "--out", str(out), "--no-progress", "--resume"]) == 0
+    with h5py.File(out / "results.h5") as f:
+        assert list(f["series/converged"][()]) == [True]
