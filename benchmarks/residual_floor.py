@@ -4,7 +4,7 @@ record written).
     python -m benchmarks.residual_floor SCENE.yaml OUT
 
 Runs the scene's preprocess and mesh stages into OUT, assembles the first dynamic step's operator from rest
-(c_mass M + c_stiff K on the free DoFs, as simulate.multigrid.assembled_operator and Simulation._coefficients
+(c_mass M + c_stiff K on the free DoFs, as simulate.multigrid.assembled_operator and simulation.step_coefficients
 have it) and its load b = dt^2 f(dt), solves A y = b with SciPy's sparse LU in float64, and prints
 |b - A y| / |b| beside the scene's solver.tolerance: where the direct solve's residual is above the tolerance, no
 iterative solve can meet it either (its PCG then stops on stagnation). Also prints max_i (|A| |y|)_i / max |b|,
@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     from simulate.boundary import resolve
     from simulate.model import read_model
     from simulate.multigrid import assembled_operator
+    from simulate.simulation import step_coefficients
 
     for stage in ("preprocess", "mesh"):
         rc = hexcut([stage, str(scene_path), "--out", str(out)])
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
     if C is not None:  # hanging nodes follow their masters: their masses and loads sit there
         free[c.node] = 0.0
         mass, f = C.T @ mass, C.T @ f
-    c_mass, c_stiff = 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
+    c_mass, c_stiff = step_coefficients(s)
     A = assembled_operator(mesh.hexes, mesh.material, mesh.scale, model.reference_stiffness(), mass, free, C,
                            c_mass, c_stiff)
     A = (A + sparse.diags((free.reshape(-1) == 0.0).astype(np.float64))).tocsc()  # identity rows where held

@@ -141,9 +141,10 @@ def with_crack_smoothing(h: Hierarchy, node_grid_index: np.ndarray, hexes: np.nd
     :func:`patch_hierarchy` could not take), with its fine transfer smoothed around the crack as a patch would
     have left it (same rows, an omega of its own): level 1 made anew in the rows the smoothing changes, the levels
     below built anew. ``h`` itself where nothing was copied, or its fine transfer is smoothed already."""
+    if not crack_rings or any(h.smoothing or ()) or h.fine_coarsening is None or h.masked_transfers:
+        return h  # (before the sort below: every hierarchy built with the option off passes here)
     core = copied_lattice_nodes(node_grid_index)
-    if not crack_rings or core.size == 0 or any(h.smoothing or ()) or h.fine_coarsening is None or \
-            h.masked_transfers:
+    if core.size == 0:
         return h
     fine = h.fine_lattice
     smoothed = crack_neighbourhood(core, hexes, crack_rings, fine.n_nodes)

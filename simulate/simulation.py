@@ -157,6 +157,15 @@ _NODE_ARRAYS = ("u", "v", "f_int", "kv", "f_ext", "f_ext_old", "target", "b", "g
 _INHERITED = {"u", "v", "y", "u_start", "snap_u", "snap_v", "snap_y"}
 
 
+def step_coefficients(settings: SolverSettings) -> tuple[float, float]:
+    """(c_mass, c_stiff) of a step's operator c_mass M + c_stiff K: backward Euler with Rayleigh damping in a
+    dynamic run (the step's unknown scaled by dt^2), K alone in a static one."""
+    s = settings
+    if s.analysis == "dynamic":
+        return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
+    return 0.0, 1.0
+
+
 class Simulation:
     """``Simulation(model, boundary, settings).step()`` advances one step and returns its StepStats.
 
@@ -509,10 +518,7 @@ class Simulation:
         return nodes, wp.array(values, dtype=self.k.vec3, device=self.device)
 
     def _coefficients(self) -> tuple[float, float]:
-        s = self.settings
-        if self.dynamic:
-            return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
-        return 0.0, 1.0
+        return step_coefficients(self.settings)
 
     def _norm(self, a: wp.array) -> float:
         inner_product(a, a, self._scalars, 0)
