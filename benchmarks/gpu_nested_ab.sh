@@ -4,7 +4,7 @@
 # same bits but for the timings, then the profile of the steps right after a cut (benchmarks.step_after_cut_profile)
 # for this tree. Results: $OUT/scenes.txt and results.jsonl (scene_steps, each run's), $OUT/same_bits.txt,
 # $OUT/gpu_check.log (CHECK=0 skips it), $OUT/gc_in_capture.txt (benchmarks.gc_in_capture in both trees; GC_TEST=0
-# skips it), $OUT/profile/. Stage the base tree here first (the GPU machine has no git history):
+# skips it), $OUT/profile/ (PROFILE=0 skips it). Stage the base tree here first (the GPU machine has no git history):
 #   git archive 1d291c4 | (mkdir -p gpu_base && tar -x -C gpu_base)      # untracked: carried with the tree
 #   source .warp-device/b/install.sh && HEAD_COMMIT=$(git rev-parse --short HEAD) BASE_COMMIT=1d291c4 \
 #     BASE_TREE=gpu_base bash benchmarks/gpu_nested_ab.sh
@@ -51,8 +51,8 @@ with h5py.File(sys.argv[1]) as a, h5py.File(sys.argv[2]) as b:
     print(f"steak_cut head vs base: {len(set(da) & set(db) - timed)} datasets compared, {len(differ)} differ "
           f"{differ[:8]}; only in head {sorted(set(da) - set(db))[:5]}, only in base {sorted(set(db) - set(da))[:5]}")
 EOF
-(PYTHONPATH=$ROOT:$PYTHONPATH timeout 150 python3 -m benchmarks.step_after_cut_profile steak_cut "$OUT/profile" 2>&1 \
-  | tail -2)
+[ "${PROFILE:-1}" != 0 ] && (PYTHONPATH=$ROOT:$PYTHONPATH timeout 150 python3 -m benchmarks.step_after_cut_profile \
+  steak_cut "$OUT/profile" 2>&1 | tail -2)
 for run in head1 base1 head2 base2; do sed "s/^/$run /" "$OUT/$run/scenes.txt"; cat "$OUT/$run/results.jsonl" >> "$OUT/results.jsonl"
   done | tee "$OUT/scenes.txt"
 rm -rf "$OUT"/head? "$OUT"/base? "$OUT/profile/run"   # the results come back in few files

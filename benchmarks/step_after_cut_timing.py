@@ -1,14 +1,16 @@
 """What a step right after a cut spends beyond a step without one, unprofiled (a diagnostic; no record written).
 
-    python3 -m benchmarks.step_after_cut_timing steak_cut /tmp/out/timing/steak_cut [cuda|cpu] [--eager blocks|all]
+    python3 -m benchmarks.step_after_cut_timing steak_cut /tmp/out/timing/steak_cut [cuda|cpu]
+        [--record-from-solve N] [--eager-cycles]
 
 Runs the scene's preprocess, mesh and simulate stages with light wrappers, no profiler: per step its wall time,
 CG iterations, the time spent recording graphs (simulate.captures.captured, the device synchronised around each)
 and how many there were, the first replay of each graph (its upload; synchronised too), the time in
 Simulation._preconditioner (a cycle made when a step first asks for it), the launches made one by one outside a
-capture and those recorded into one. ``--eager`` changes what is recorded, to compare: ``blocks`` launches a
-PCG's first solve's iteration blocks one by one, ``all`` also runs a cycle that has no graph yet as it is (a
-Simulation's first step then records nothing outside the blocks of later solves). The first
+capture and those recorded into one. Two options change what is recorded, to compare:
+``--record-from-solve N`` sets simulate.kernels.pcg.RECORD_FROM_SOLVE (a PCG records its iteration blocks from
+its N-th solve on; 1 records them in a Simulation's first step, as before 2026-12-25), ``--eager-cycles`` runs a
+cycle that has no graph yet as it is (a Simulation's first step then records nothing). The first
 step a Simulation takes is the one right after a cut (its graphs are recorded then). Prints the medians of each
 kind of step and writes ``steps.json``. benchmarks.step_after_cut_profile says where the Python time goes;
 this says how much of the step it is, at full speed.
@@ -24,19 +26,16 @@ import time
 from pathlib import Path
 
 
-#: --eager: ``blocks``, a PCG's first solve launches its iteration blocks one by one (no block graph recorded);
-#: ``all``, and a cycle that has no graph yet runs as it is (recorded only when a block capture needs it)
-EAGER = ("blocks", "all")
-
-
 def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    eager = None
-    if "--eager" in argv:  # an A/B of the recordings themselves
-        at = argv.index("--eager")
-        eager = argv[at + 1] if at + 1 < len(argv) else None
+    argv = list(sys.argv[1:] if argv is None else argv)
+    record_from, eager_cycles = None, "--eager-cycles" in argv  # an A/B of the recordings themselves
+    if eager_cycles:
+        argv.remove("--eager-cycles")
+    if "--record-from-solve" in argv:
+        at = argv.index("--record-from-solve")
+        record_from = argv[at + 1] if at + 1 < len(argv) else ""
         argv = argv[:at] + argv[at + 2:]
-        if eager not in EAGER:
+        if not record_from.isdigit() or int(record_from) < 1:
             print(__doc__)
             return 2
     if len(argv) not in (2, 3):
@@ -115,16 +114,7 @@ def main(argv=None) -> int:
     import simulate.kernels.pcg as pcg
     import simulate.preconditioner as preconditioner
 
-    advance, run_as_graph = pcg.PCG._advance, preconditioner.run_as_graph
-    first_solve: dict[int, int] = {}  # per PCG object, the solve_reliable calls seen
-
-    def eager_advance(self, apply, precond, x, count, first):
-        if first:
-            first_solve[id(self)] = first_solve.get(id(self), 0) + 1
-        if first_solve.get(id(self)) == 1:  # this object's first solve: its blocks launched one by one
-            self._iterations(apply, precond, x, count)
-            return
-        advance(self, apply, precond, x, count, first)
+    record_from_solve, run_as_graph = pcg.RECORD_FROM_SOLVE, preconditioner.run_as_graph
 
     def eager_cycle(dev, graphs, cycle, r, z):
         if not graphs and not dev.is_capturing:  # no graph recorded for this cycle yet: run it as it is
@@ -132,10 +122,10 @@ def main(argv=None) -> int:
             return
         run_as_graph(dev, graphs, cycle, r, z)
 
-    if eager in ("blocks", "all"):
-        pcg.PCG._advance = eager_advance
+    if record_from is not None:
+        pcg.RECORD_FROM_SOLVE = int(record_from)
     users = [m for m in list(sys.modules.values()) if getattr(m, "run_as_graph", None) is run_as_graph]
-    if eager == "all":  # every module that calls it by name (the cycles, the deflation's wrapper, AMG's)
+    if eager_cycles:  # every module that calls it by name (the cycles, the deflation's wrapper, AMG's)
         for module in users:
             module.run_as_graph = eager_cycle
     wp.launch, wp.capture_launch = counted_launch, timed_replay
@@ -148,7 +138,7 @@ def main(argv=None) -> int:
                 return rc
     finally:
         wp.launch, wp.capture_launch = launch, replay
-        pcg.PCG._advance = advance
+        pcg.RECORD_FROM_SOLVE = record_from_solve
         for module in users:
             module.run_as_graph = run_as_graph
         simulation.Simulation.step, simulation.Simulation._preconditioner = step, made

@@ -50,6 +50,13 @@ REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 #: residual norm itself rises 100x and more on a stiff cantilever before it falls)
 _GROWTH = 1e12
 
+#: a PCG records its blocks of iterations as graphs from this solve on (counted per PCG object); those before
+#: launch them one by one. A blade that cuts at every step makes a new Simulation, and so a new PCG, per step,
+#: whose first solve is then its only one: recording its blocks cost more than replaying them saved (H200,
+#: benchmarks.step_after_cut_timing steak_cut: the step right after a cut 24.2 / 20.8 ms recording from the
+#: first solve, 16.1 ms from the second; benchmarks/RESULTS.md). A long run loses one step's replays.
+RECORD_FROM_SOLVE = 2
+
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
 _DOT_BLOCK = wp.constant(DOT_BLOCK)  # the same, for kernels
@@ -251,6 +258,7 @@ class PCG:
         self._x_low = wp.zeros(n, dtype=vec3, device=device)  # solve_reliable's correction since its last update
         self._high = None
         self._graphs: dict = {}
+        self.solves = 0  #: solve and solve_reliable calls so far (blocks are recorded from RECORD_FROM_SOLVE on)
         self.capture_failures: list[str] = []  #: why a block of iterations could not be captured as a graph
 
     def _iterations(self, apply, precond, x, count: int) -> None:
@@ -267,10 +275,11 @@ class PCG:
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
     def _advance(self, apply, precond, x, count: int, first: bool) -> None:
-        """``count`` iterations; on CUDA a full block replays as a captured graph (the arrays are the same every
-        solve, and the iterations read their scalars from the device), but the ``first`` block of a solve of a
-        kind never launched on the device before, which loads the modules."""
-        if not (self.device.is_cuda and count == self.check_every):
+        """``count`` iterations; on CUDA, from this object's RECORD_FROM_SOLVE-th solve on, a full block replays
+        as a captured graph (the arrays are the same every solve, and the iterations read their scalars from
+        the device), but the ``first`` block of a solve of a kind never launched on the device before, which
+        loads the modules."""
+        if not (self.device.is_cuda and count == self.check_every and self.solves >= RECORD_FROM_SOLVE):
             self._iterations(apply, precond, x, count)
             return
         key = (id(apply), id(precond), x.ptr)
@@ -314,6 +323,7 @@ class PCG:
         product and sets x to zero."""
         k, dev, n = self.k, self.device, self.n
         precond = as_preconditioner(preconditioner)
+        self.solves += 1
         self._inner(b, b, _BB)
         bb = float(self.state.numpy()[_BB])
         if not np.isfinite(bb):
@@ -388,6 +398,7 @@ class PCG:
         residual 1e6x above the last true one; ``y`` then holds the best solution reached."""
         dev = self.device
         precond = as_preconditioner(preconditioner)
+        self.solves += 1
         if self._high is None or self._high.device != dev:
             self._high = wp.zeros(1, dtype=wp.float64, device=dev)
         x = self._x_low
