@@ -13,7 +13,8 @@
 7. a cutting run with each recorded cycle nested in the PCG's graphs as a child graph against the same run with the
    cycle's launches recorded again there (the same bits), and a cycle captured without a first run whose kernel's
    module was never loaded (the capture falls back to a first run; the result is the cycle's);
-8. a PCG's second solve, its blocks replayed as graphs, against its first, launched one by one (the same bits).
+8. a PCG's second solve, its blocks replayed as graphs, against its first, launched one by one (the same bits;
+   simulate.kernels.pcg.RECORD_FROM_SOLVE set to 2 for it).
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -353,22 +354,27 @@ def check_nested_cycles(device) -> float:
 
 
 def check_blocks_recorded_from_second_solve(device) -> float:
-    """A PCG (float64, block Jacobi, the 700-node SPD blocks) solving the same system twice from zero: its first
-    solve launches its iteration blocks one by one (simulate.kernels.pcg.RECORD_FROM_SOLVE), its second replays
-    them as graphs. The count of solution entries whose bits differ between the two; fails where the first solve
-    recorded a graph or the second none."""
+    """A PCG (float64, block Jacobi, the 700-node SPD blocks) solving the same system twice from zero with
+    simulate.kernels.pcg.RECORD_FROM_SOLVE at 2: its first solve launches its iteration blocks one by one, its
+    second replays them as graphs. The count of solution entries whose bits differ between the two; fails where
+    the first solve recorded a graph or the second none."""
+    import simulate.kernels.pcg as pcg_module
     from simulate.kernels.pcg import PCG
 
     _, _, n, vec3, operator, _, blocks = _lanczos_problem(device, wp.float64)
     b = wp.array(np.random.default_rng(12).standard_normal((n, 3)), dtype=vec3, device=device)
     pcg, xs, graphs = PCG(n, wp.float64, device, check_every=4), [], []
-    for _ in range(2):
-        x = wp.zeros(n, dtype=vec3, device=device)
-        result = pcg.solve(operator.apply, blocks, b, x, 1e-10, 2000, x_is_zero=True)
-        if not result.converged:
-            raise RuntimeError(f"the solve stopped: {result.reason}")
-        xs.append(x.numpy())
-        graphs.append(sum(1 for g in pcg._graphs.values() if g))
+    record_from, pcg_module.RECORD_FROM_SOLVE = pcg_module.RECORD_FROM_SOLVE, 2
+    try:
+        for _ in range(2):
+            x = wp.zeros(n, dtype=vec3, device=device)
+            result = pcg.solve(operator.apply, blocks, b, x, 1e-10, 2000, x_is_zero=True)
+            if not result.converged:
+                raise RuntimeError(f"the solve stopped: {result.reason}")
+            xs.append(x.numpy())
+            graphs.append(sum(1 for g in pcg._graphs.values() if g))
+    finally:
+        pcg_module.RECORD_FROM_SOLVE = record_from
     if graphs[0] or not graphs[1]:
         raise RuntimeError(f"graphs recorded after the first and second solve: {graphs}")
     print(f"gpu_check: blocks recorded from the second solve ({graphs[1]} graph); solves bit-identical: "
@@ -450,7 +456,7 @@ def main() -> int:
         "Lanczos steps replayed as a graph (differ)": (lambda: check_lanczos_replayed(device), 0.0),
         "cycles nested in the PCG graphs (differ)": (lambda: check_nested_cycles(device), 0.0),
         "cycle captured, module unloaded (differ)": (lambda: check_capture_fallback(device), 0.0),
-        "PCG blocks recorded from solve 2 (differ)": (lambda: check_blocks_recorded_from_second_solve(device), 0.0),
+        "PCG blocks replayed vs one by one (differ)": (lambda: check_blocks_recorded_from_second_solve(device), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():

@@ -9,7 +9,7 @@ and how many there were, the first replay of each graph (its upload; synchronise
 Simulation._preconditioner (a cycle made when a step first asks for it), the launches made one by one outside a
 capture and those recorded into one. Two options change what is recorded, to compare:
 ``--record-from-solve N`` sets simulate.kernels.pcg.RECORD_FROM_SOLVE (a PCG records its iteration blocks from
-its N-th solve on; 1 records them in a Simulation's first step, as before 2026-12-25), ``--eager-cycles`` runs a
+its N-th solve on; 1, the default, records them in a Simulation's first step), ``--eager-cycles`` runs a
 cycle that has no graph yet as it is (a Simulation's first step then records nothing). The first
 step a Simulation takes is the one right after a cut (its graphs are recorded then). Prints the medians of each
 kind of step and writes ``steps.json``. benchmarks.step_after_cut_profile says where the Python time goes;

@@ -497,8 +497,11 @@ def simulate_stage(scene: Scene, out_dir: Path, force: bool = False, device: str
                     stats = sim.step()
                 else:
                     cuts = len(run.events)
-                    stats = run.step()
-                    sim = run.simulation
+                    sim = None  # the stepper's Simulation only: one a cut replaces goes with the cut's update
+                    try:
+                        stats = run.step()
+                    finally:
+                        sim = run.simulation
                     for event, change in zip(run.events[cuts:], run.changes[cuts:], strict=True):
                         topology = writer.new_topology(
                             run.model, run.origin, event.step, event,

@@ -216,7 +216,7 @@ class CuttingStepper:
                            surface=sim.boundary.surface if refined is None else None)
         if sim.settings.analysis == "static":
             _refuse_unheld_pieces(cut, boundary, sim.step_index + 1)
-        parent = cloning.node_parent
+        parent, step_index = cloning.node_parent, sim.step_index
         if refined is None:
             self.simulation = Simulation.continued_after_cut(sim, cut, boundary, parent, patch=self.patch)
             self.allowed_groups = cutting.allowed_groups_after(cloning, self.allowed_groups)
@@ -227,6 +227,9 @@ class CuttingStepper:
             self.allowed_groups = cutting.allowed_groups_after(cloning, refined.allowed_groups)
             self.origin = _kept(self.origin, refined.node_source)[parent]
             change = TopologyChange(parent, refined.element_parent, refined.refined, cut_faces)
+        # the Simulation before goes now, its device arrays and graphs with it: part of the update (nothing else
+        # holds it; held on, it was freed in the step after, or by the collector inside later steps)
+        del sim
         # the next sweep's shared faces belong to the update
         self._faces = faces_after.result()
         t_rebuild = time.perf_counter()
@@ -236,7 +239,7 @@ class CuttingStepper:
         if refined is not None:
             self._lattice = refined.lattice
         setup = self.simulation.setup_ms
-        event = TopologyEvent(sim.step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,
+        event = TopologyEvent(step_index + 1, t1, int(new_faces.sum()), cloning.n_clones, cut.mesh.n_nodes,
                               1e3 * (t_find - start), 1e3 * (t_clone - t_refine), 1e3 * (t_rebuild - t_clone),
                               setup.get("hierarchy", 0.0), setup.get("smoother_bound", 0.0)
                               + setup.get("preconditioner", 0.0),
@@ -249,9 +252,8 @@ class CuttingStepper:
 
     def step(self) -> StepStats:
         """Cut what the blades sweep over the coming step, then take the step."""
-        sim = self.simulation
-        dt = sim.settings.dt
-        self.cut(sim.step_index * dt, (sim.step_index + 1) * dt)
+        dt, index = self.simulation.settings.dt, self.simulation.step_index  # no reference kept past a cut
+        self.cut(index * dt, (index + 1) * dt)
         return self.simulation.step()
 
     def check(self) -> list[str]:

@@ -34,6 +34,7 @@ monolithic solution reproduces, is reproduced at convergence (tests/test_hybrid.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,7 +67,7 @@ class HybridCoupling:
                  preconditioner: str = "efg", memory: int = 100, warmup: int = 60):
         if preconditioner not in ("efg", "none"):
             raise ValueError(f"preconditioner must be 'efg' or 'none', not {preconditioner!r}")
-        self.sim = sim
+        self.sim = weakref.proxy(sim)  # the simulation owns this coupling: no reference cycle between them
         self.overlap = overlap
         self.iterations = int(iterations)
         self.tolerance = float(tolerance)

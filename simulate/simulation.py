@@ -19,6 +19,7 @@ element, so cutting can add DoFs by growing these arrays.
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass
 from functools import partial
 
@@ -164,6 +165,20 @@ def step_coefficients(settings: SolverSettings) -> tuple[float, float]:
     if s.analysis == "dynamic":
         return 1.0 + s.rayleigh_alpha * s.dt, s.rayleigh_beta * s.dt + s.dt * s.dt
     return 0.0, 1.0
+
+
+def _weakly(method):
+    """``method`` (an object's bound method) as a callable that does not keep the object alive: what a
+    Simulation hands to the objects it owns, so that no reference cycle leaves a cut's old Simulation, its device
+    arrays and graphs, to the collector (which freed them in the steps after, at moments of its choosing)."""
+    ref, name = weakref.WeakMethod(method), method.__qualname__  # the closure holds no reference to the method
+
+    def call(*args, **kwargs):
+        bound = ref()
+        if bound is None:
+            raise ReferenceError(f"{name}: its object is gone")
+        return bound(*args, **kwargs)
+    return call
 
 
 class Simulation:
@@ -327,7 +342,7 @@ class Simulation:
             except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
                 self.notes.append(str(e))
         #: the deflation's modes as the rotations leave them, probed once per state for every precision's cycle
-        self._turned = TurnedModes(self.deflation, self._apply_host, dev) if (
+        self._turned = TurnedModes(self.deflation, _weakly(self._apply_host), dev) if (
             self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
         self._fine_lambda = None

@@ -23,6 +23,8 @@ current array, also after a growth.
 
 from __future__ import annotations
 
+import inspect
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -54,7 +56,7 @@ class DeviceState:
         self.generation = 0  #: how many growths this state has had
         self._fields: dict[str, Field] = {}
         self._arrays: dict[str, wp.array] = {}
-        self._listeners: list[Callable[[DeviceState], None]] = []
+        self._listeners: list = []  # callbacks; an object's method held weakly (weakref.WeakMethod)
 
     def count(self, kind: str) -> int:
         if kind not in KINDS:
@@ -108,8 +110,10 @@ class DeviceState:
         return tuple(f for f in self._fields.values() if kind is None or f.kind == kind)
 
     def on_growth(self, callback: Callable[[DeviceState], None]) -> None:
-        """Call ``callback(state)`` after every growth (to rebuild what held the old arrays)."""
-        self._listeners.append(callback)
+        """Call ``callback(state)`` after every growth (to rebuild what held the old arrays). An object's method
+        is held weakly: the state does not keep its owner alive (a Simulation that owns its state would otherwise
+        sit in a reference cycle, freed only by the collector, at a moment of its choosing)."""
+        self._listeners.append(weakref.WeakMethod(callback) if inspect.ismethod(callback) else callback)
 
     def grown(self, node_parent: np.ndarray, element_parent: np.ndarray) -> DeviceState:
         """A new state with every array the length of its parent map: entry i is the old entry ``parent[i]``, or
@@ -143,8 +147,12 @@ class DeviceState:
         grown = self.grown(node_parent, element_parent)
         self._arrays = grown._arrays
         self.n_nodes, self.n_elements, self.generation = grown.n_nodes, grown.n_elements, grown.generation
-        for callback in self._listeners:
-            callback(self)
+        for listener in list(self._listeners):
+            callback = listener() if isinstance(listener, weakref.WeakMethod) else listener
+            if callback is None:  # its object is gone
+                self._listeners.remove(listener)
+            else:
+                callback(self)
 
 
 def _checked_parents(parent: np.ndarray, n_old: int, what: str) -> np.ndarray:

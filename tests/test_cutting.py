@@ -1268,3 +1268,73 @@ def test_a_hybrid_run_goes_on_through_a_cut_that_misses_the_overlap():
     assert np.array_equal(after.nodes, before.nodes) and np.array_equal(after.nodes, fresh.nodes)
     assert abs(after.K - fresh.K).max() <= 1e-12 * abs(fresh.K).max()
     assert abs(after.E - fresh.E).max() <= 1e-12
+
+
+def _cut_runs(case: str):
+    """A CuttingStepper whose blade cuts in its first or second step, per kind of Simulation a cut replaces."""
+    from simulate.cut_stepper import CuttingStepper
+    from simulate.octree import octree_hex_mesh
+
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    if case == "co-rotational multigrid, deflated":
+        from benchmarks.bench_cut import layered_block, square_blade
+
+        blade, dt = square_blade(8, 60), 1.0 / 60.0
+        bc = BoundaryConditions(constraints=(Constraint(Selection(face="zmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+        settings = SolverSettings(analysis="dynamic", dt=dt, steps=4, tolerance=1e-6, precision="float32",
+                                  preconditioner="multigrid")
+        return CuttingStepper(layered_block(8), bc, settings,
+                              lambda t0, t1: blade if t0 < 1.5 * dt <= t1 else np.zeros((0, 3, 3)), device="cpu")
+    if case == "hybrid":
+        labels = np.ones((8, 3, 3), np.int32)
+        labels[4:] = 2
+        model, plane = _bar(labels=labels), _plane_x(0.045, (-1.0, 0.015), (-1.0, 1.0))
+        settings = SolverSettings(analysis="dynamic", dt=0.01, steps=4, tolerance=1e-10, precision="float64",
+                                  coupling="hybrid", corotational=False)
+    else:  # a refinement: level-1 octree elements on the blade's path
+        lab = np.full((16, 8, 8), 2, np.int32)
+        om = octree_hex_mesh(lab - 2, lab, np.full(3, H), np.zeros(3), np.eye(3), max_level=1)
+        model = Model(om.mesh, (Material("stiff", 2, 1e7, 0.3, 2000.0),), constraints=om.constraints)
+        plane = _plane_x(0.0752)
+        settings = SolverSettings(analysis="dynamic", dt=1e-3, steps=4, tolerance=1e-10, precision="float64",
+                                  preconditioner="multigrid")
+    return CuttingStepper(model, bc, settings, lambda t0, t1: plane if t0 == 0.0 else np.zeros((0, 3, 3)),
+                          device="cpu")
+
+
+@pytest.mark.parametrize("case", ["co-rotational multigrid, deflated", "hybrid", "refinement"])
+def test_a_cut_frees_the_simulation_before_it_within_its_update(case, monkeypatch):
+    """A cut replaces the run's Simulation; the old one (on CUDA its device arrays and graphs) must be gone by the
+    time the new one takes its first step, without the collector. Objects it owned held it in reference cycles
+    (the state's growth callback, the deflation's probe, the hybrid coupling), and the stepper held it through
+    the step after: it was freed there, or by the collector inside later steps."""
+    import gc
+    import weakref
+
+    run = _cut_runs(case)
+    before, gone_at_step = None, []
+    real_step = Simulation.step
+
+    def spied(self):
+        if before is not None and before() is not self:
+            gone_at_step.append(before() is None)
+        return real_step(self)
+
+    monkeypatch.setattr(Simulation, "step", spied)
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(2):
+            before = weakref.ref(run.simulation)
+            assert run.step().converged
+            if gone_at_step:
+                break
+        assert run.events, "the blade cut nothing"
+        assert gone_at_step == [True], f"{case}: the Simulation before the cut outlived its update"
+        if case == "refinement":
+            assert run.events[0].elements_refined > 0
+        if case == "hybrid":
+            assert run.simulation.coupling is not None
+            assert run.step().converged  # the coupling's simulation is the live one
+    finally:
+        gc.enable()

@@ -51,11 +51,11 @@ REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 _GROWTH = 1e12
 
 #: a PCG records its blocks of iterations as graphs from this solve on (counted per PCG object); those before
-#: launch them one by one. A blade that cuts at every step makes a new Simulation, and so a new PCG, per step,
-#: whose first solve is then its only one: recording its blocks cost more than replaying them saved (H200,
-#: benchmarks.step_after_cut_timing steak_cut: the step right after a cut 24.2 / 20.8 ms recording from the
-#: first solve, 16.1 ms from the second; benchmarks/RESULTS.md). A long run loses one step's replays.
-RECORD_FROM_SOLVE = 2
+#: launch them one by one. 1: a blade that cuts at every step makes a new Simulation, and so a new PCG, per step,
+#: and 2 (no recording in a first solve) looked faster once but was not in turn: steak_cut's step right after a
+#: cut 29.5 / 30.1 ms at 2 against 23.5 / 23.0 ms at 1 (H200, benchmarks.step_after_cut_timing
+#: --record-from-solve, alternated; benchmarks/RESULTS.md). Kept as a knob for that A/B and gpu_check.
+RECORD_FROM_SOLVE = 1
 
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
