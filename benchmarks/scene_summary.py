@@ -6,10 +6,11 @@ the same scene uncut).
 
 Per file one line: steps, steps/s (1 / the median step's wall time), CG iterations in all and per step, every
 step converged or not, and for a cutting run the cuts and their topology updates (find + refine + clone +
-rebuild per cut: median and total), and the median wall time and CG iterations of the steps right after a cut
-(the first step each new topology solves) and of the other steps apart, with ``--uncut`` each also as the median
-ratio to the uncut twin's step of the same number. With ``--out``, one ``scene_steps`` record per file (device
-and card from the file's metadata where it has them, else ``--device``).
+rebuild per cut: median and total; each part's median, the rebuild's own parts too), and the median wall time
+and CG iterations of the steps right after a cut (the first step each new topology solves) and of the other
+steps apart, with ``--uncut`` each also as the median ratio to the uncut twin's step of the same number. With
+``--out``, one ``scene_steps`` record per file (device and card from the file's metadata where it has them,
+else ``--device``).
 """
 
 from __future__ import annotations
@@ -52,6 +53,10 @@ def summary(path: Path, uncut: Path | None = None) -> dict:
             out.update(cuts=int(update.size), faces_cut=int(np.asarray(ev["faces_cut"]).sum()),
                        update_ms_median=float(np.median(update)) if update.size else None,
                        update_s_total=float(update.sum() / 1e3))
+            # each part's median (find, refine, clone, rebuild; and the rebuild's remap, hierarchy, preconditioner,
+            # which overlap: the hierarchy is patched beside the rest)
+            out["update_parts_ms_median"] = {k[:-3]: float(np.median(np.asarray(ev[k], np.float64)))
+                                             for k in sorted(ev) if k.endswith("_ms") and ev[k].shape[0]}
             # a topology event's step is the first step its new Simulation solves (CuttingStepper.step): the
             # step right after a cut, whose graphs are recorded then, against the run's other steps
             steps = _steps(series)

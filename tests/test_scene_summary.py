@@ -32,6 +32,7 @@ def test_the_summary_takes_medians_sums_and_the_cuts_updates(tmp_path):
     # per cut: 12, 23, 38 ms
     assert s["cuts"] == 3 and s["faces_cut"] == 18
     assert s["update_ms_median"] == pytest.approx(23.0) and s["update_s_total"] == pytest.approx(0.073)
+    assert s["update_parts_ms_median"] == {"find": 2.0, "refine": 0.0, "clone": 1.0, "rebuild": 20.0}
     assert (s["elements"], s["nodes"]) == (5, 12)
 
 
