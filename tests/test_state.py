@@ -43,6 +43,36 @@ def test_growth_keeps_entries_and_gives_clones_their_parents_values(rng):
     assert all(s[f.name].shape[0] == s.count(f.kind) for f in s.fields())
 
 
+def test_a_growth_callback_that_is_a_method_does_not_keep_its_object_alive(rng):
+    """An object's method registered with on_growth is held weakly: the object goes when its owner lets go of it
+    (a Simulation registers one and owns the state: held strongly, the two made a reference cycle), and a
+    growth after that skips it; a plain function is still called."""
+    import gc
+    import weakref
+
+    class Listener:
+        def __init__(self):
+            self.seen = []
+
+        def grown(self, state):
+            self.seen.append(state.n_nodes)
+
+    s, _, _ = _state(rng)
+    kept, dropped, plain = Listener(), Listener(), []
+    s.on_growth(kept.grown)
+    s.on_growth(dropped.grown)
+    s.on_growth(lambda state: plain.append(state.n_nodes))
+    gone = weakref.ref(dropped)
+    gc.disable()
+    try:
+        del dropped
+        assert gone() is None  # freed by its reference count alone
+    finally:
+        gc.enable()
+    s.grow(np.array([0, 1, 2, 3, 4, 4]), np.arange(3))
+    assert kept.seen == [6] and plain == [6]
+
+
 @pytest.mark.parametrize("node_parent, message", [
     (np.array([1, 0, 2, 3, 4]), "identity"),          # renumbers existing nodes
     (np.array([0, 1, 2, 3]), "identity"),             # drops one
