@@ -3,8 +3,11 @@ to the GIL it shares with it? One blade step on bench_cut's body, the patch on i
 run in line instead, alternately, in one process (issue 14):
 
     python -m benchmarks.patch_beside_ab --device cuda --body octree --n 80 --faces 1000 --repeats 3
+    python -m benchmarks.patch_beside_ab --device cuda --scene steak_cut --repeats 3 [--scene-out DIR]
 
-Prints and records (``cut_update``, field ``patch``: beside / in_line) the update's parts.
+Prints and records (``cut_update``, field ``patch``: beside / in_line) the update's parts. ``--scene``: the
+scene's run instead (its preprocess, mesh and simulate stages, the simulate stage run anew each time), printing
+the medians of its cuts' parts from results.h5 (no record: benchmarks.scene_summary makes those).
 """
 
 from __future__ import annotations
@@ -41,9 +44,13 @@ def main(argv=None) -> int:
     p.add_argument("--faces", type=int, default=1000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--out", default=str(HERE / "results.jsonl"))
+    p.add_argument("--scene", help="a scene of workflows/scenes with blades, run whole instead of bench_cut's body")
+    p.add_argument("--scene-out", default="/tmp/hexcut_patch_beside_ab", help="where --scene's runs go")
     args = p.parse_args(argv)
     wp.config.quiet = True
     device = "cuda:0" if args.device == "cuda" else "cpu"
+    if args.scene:
+        return _scene_ab(args.scene, args.scene_out, args.device, args.repeats)
     print(f"{'patch':>8} {'update ms':>10} {'refine':>8} {'rebuild':>8} {'hierarchy':>10}")
     for _ in range(args.repeats):
         for mode, runner in (("beside", Beside), ("in_line", InLine)):
@@ -62,6 +69,32 @@ def main(argv=None) -> int:
                 preconditioner_ms=ev.preconditioner_ms, body=args.body, patch=mode,
                 elements_refined=ev.elements_refined, elements_after=ev.elements)])
     simulation.Beside = Beside
+    return 0
+
+
+def _scene_ab(scene: str, out: str, device: str, repeats: int) -> int:
+    """The scene's run with the patch beside and in line, alternately: its cuts' medians per part (ms)."""
+    import h5py
+    import numpy as np
+
+    from pipeline.cli import main as hexcut
+
+    try:
+        for _ in range(repeats):
+            for mode, runner in (("beside", Beside), ("in_line", InLine)):
+                simulation.Beside = runner
+                for stage in ("preprocess", "mesh", "simulate"):
+                    extra = ["--device", device, "--no-progress", "--force"] if stage == "simulate" else []
+                    if rc := hexcut([stage, f"workflows/scenes/{scene}.yaml", "--out", out] + extra):
+                        return rc
+                with h5py.File(f"{out}/results.h5", "r") as f:
+                    ev = f["topology_events"]
+                    parts = {k[:-3]: float(np.median(ev[k][()])) for k in sorted(ev) if k.endswith("_ms")}
+                    step_ms = 1e3 * float(np.median(f["series/wall_s"][()]))
+                print(f"{scene} {mode:>8}: step median {step_ms:.1f} ms, cut parts (median ms) "
+                      + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()), flush=True)
+    finally:
+        simulation.Beside = Beside
     return 0
 
 
