@@ -7,7 +7,8 @@ run in line instead, alternately, in one process (issue 14):
 
 Prints and records (``cut_update``, field ``patch``: beside / in_line) the update's parts. ``--scene``: the
 scene's run instead (its preprocess, mesh and simulate stages, the simulate stage run anew each time), printing
-the medians of its cuts' parts from results.h5 (no record: benchmarks.scene_summary makes those).
+the medians of its cuts' parts from results.h5 (no record: benchmarks.scene_summary makes those); its rounds
+add ``beside_5ms``, the patch beside with the switch interval at CPython's 5 ms (simulate.background).
 """
 
 from __future__ import annotations
@@ -79,10 +80,15 @@ def _scene_ab(scene: str, out: str, device: str, repeats: int) -> int:
 
     from pipeline.cli import main as hexcut
 
+    import simulate.background as background
+
+    own_interval = background.SWITCH_INTERVAL_S
     try:
         for _ in range(repeats):
-            for mode, runner in (("beside", Beside), ("in_line", InLine)):
+            # beside_5ms: the patch beside with the interpreter's switch interval left at CPython's 5 ms
+            for mode, runner in (("beside", Beside), ("beside_5ms", Beside), ("in_line", InLine)):
                 simulation.Beside = runner
+                background.SWITCH_INTERVAL_S = 0.005 if mode == "beside_5ms" else own_interval
                 for stage in ("preprocess", "mesh", "simulate"):
                     extra = ["--device", device, "--no-progress", "--force"] if stage == "simulate" else []
                     if rc := hexcut([stage, f"workflows/scenes/{scene}.yaml", "--out", out] + extra):
@@ -91,10 +97,11 @@ def _scene_ab(scene: str, out: str, device: str, repeats: int) -> int:
                     ev = f["topology_events"]
                     parts = {k[:-3]: float(np.median(ev[k][()])) for k in sorted(ev) if k.endswith("_ms")}
                     step_ms = 1e3 * float(np.median(f["series/wall_s"][()]))
-                print(f"{scene} {mode:>8}: step median {step_ms:.1f} ms, cut parts (median ms) "
+                print(f"{scene} {mode:>10}: step median {step_ms:.1f} ms, cut parts (median ms) "
                       + ", ".join(f"{k} {v:.1f}" for k, v in parts.items()), flush=True)
     finally:
         simulation.Beside = Beside
+        background.SWITCH_INTERVAL_S = own_interval
     return 0
 
 
