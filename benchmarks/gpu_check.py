@@ -13,8 +13,8 @@
 7. a cutting run with each recorded cycle nested in the PCG's graphs as a child graph against the same run with the
    cycle's launches recorded again there (the same bits), and a cycle captured without a first run whose kernel's
    module was never loaded (the capture falls back to a first run; the result is the cycle's);
-8. a PCG's second solve, its blocks replayed as graphs, against its first, launched one by one (the same bits;
-   simulate.kernels.pcg.RECORD_FROM_SOLVE set to 2 for it).
+8. a PCG's solve with its blocks replayed as graphs against the same solve with them launched one by one (the
+   same bits).
 
 References are NumPy/SciPy, not Warp's CPU backend (the staged GPU wheel may lack its CPU compiler).
 """
@@ -353,31 +353,30 @@ def check_nested_cycles(device) -> float:
     return float(np.sum(runs[0] != runs[1]))
 
 
-def check_blocks_recorded_from_second_solve(device) -> float:
-    """A PCG (float64, block Jacobi, the 700-node SPD blocks) solving the same system twice from zero with
-    simulate.kernels.pcg.RECORD_FROM_SOLVE at 2: its first solve launches its iteration blocks one by one, its
-    second replays them as graphs. The count of solution entries whose bits differ between the two; fails where
-    the first solve recorded a graph or the second none."""
-    import simulate.kernels.pcg as pcg_module
+def check_blocks_replayed_against_one_by_one(device) -> float:
+    """A PCG (float64, block Jacobi, the 700-node SPD blocks) solving the same system twice from zero: once with
+    its iteration blocks launched one by one (PCG._advance held to PCG._iterations here), once as it runs, the
+    blocks recorded and replayed as graphs. The count of solution entries whose bits differ; fails where the
+    first solve recorded a graph or the second none."""
     from simulate.kernels.pcg import PCG
 
     _, _, n, vec3, operator, _, blocks = _lanczos_problem(device, wp.float64)
     b = wp.array(np.random.default_rng(12).standard_normal((n, 3)), dtype=vec3, device=device)
     pcg, xs, graphs = PCG(n, wp.float64, device, check_every=4), [], []
-    record_from, pcg_module.RECORD_FROM_SOLVE = pcg_module.RECORD_FROM_SOLVE, 2
-    try:
-        for _ in range(2):
-            x = wp.zeros(n, dtype=vec3, device=device)
-            result = pcg.solve(operator.apply, blocks, b, x, 1e-10, 2000, x_is_zero=True)
-            if not result.converged:
-                raise RuntimeError(f"the solve stopped: {result.reason}")
-            xs.append(x.numpy())
-            graphs.append(sum(1 for g in pcg._graphs.values() if g))
-    finally:
-        pcg_module.RECORD_FROM_SOLVE = record_from
+    for one_by_one in (True, False):
+        if one_by_one:
+            pcg._advance = lambda apply, precond, x, count, first: pcg._iterations(apply, precond, x, count)
+        else:
+            del pcg._advance  # the class's own again
+        x = wp.zeros(n, dtype=vec3, device=device)
+        result = pcg.solve(operator.apply, blocks, b, x, 1e-10, 2000, x_is_zero=True)
+        if not result.converged:
+            raise RuntimeError(f"the solve stopped: {result.reason}")
+        xs.append(x.numpy())
+        graphs.append(sum(1 for g in pcg._graphs.values() if g))
     if graphs[0] or not graphs[1]:
-        raise RuntimeError(f"graphs recorded after the first and second solve: {graphs}")
-    print(f"gpu_check: blocks recorded from the second solve ({graphs[1]} graph); solves bit-identical: "
+        raise RuntimeError(f"graphs recorded after the solve one by one and the replayed one: {graphs}")
+    print(f"gpu_check: PCG blocks replayed ({graphs[1]} graph) against one by one: bit-identical "
           f"{bool(np.array_equal(xs[0], xs[1]))}")
     return float(np.sum(xs[0] != xs[1]))
 
@@ -456,7 +455,7 @@ def main() -> int:
         "Lanczos steps replayed as a graph (differ)": (lambda: check_lanczos_replayed(device), 0.0),
         "cycles nested in the PCG graphs (differ)": (lambda: check_nested_cycles(device), 0.0),
         "cycle captured, module unloaded (differ)": (lambda: check_capture_fallback(device), 0.0),
-        "PCG blocks replayed vs one by one (differ)": (lambda: check_blocks_recorded_from_second_solve(device), 0.0),
+        "PCG blocks replayed vs one by one (differ)": (lambda: check_blocks_replayed_against_one_by_one(device), 0.0),
     }
     ok = True
     for name, (run, tol) in checks.items():

@@ -1,15 +1,15 @@
 """What a step right after a cut spends beyond a step without one, unprofiled (a diagnostic; no record written).
 
     python3 -m benchmarks.step_after_cut_timing steak_cut /tmp/out/timing/steak_cut [cuda|cpu]
-        [--record-from-solve N] [--eager-cycles]
+        [--first-solve-eager] [--eager-cycles]
 
 Runs the scene's preprocess, mesh and simulate stages with light wrappers, no profiler: per step its wall time,
 CG iterations, the time spent recording graphs (simulate.captures.captured, the device synchronised around each)
 and how many there were, the first replay of each graph (its upload; synchronised too), the time in
 Simulation._preconditioner (a cycle made when a step first asks for it), the launches made one by one outside a
 capture and those recorded into one. Two options change what is recorded, to compare:
-``--record-from-solve N`` sets simulate.kernels.pcg.RECORD_FROM_SOLVE (a PCG records its iteration blocks from
-its N-th solve on; 1, the default, records them in a Simulation's first step), ``--eager-cycles`` runs a
+``--first-solve-eager`` launches a PCG's first solve's iteration blocks one by one (recorded from its second
+solve on; the code records them in the first, a Simulation's first step), ``--eager-cycles`` runs a
 cycle that has no graph yet as it is (a Simulation's first step then records nothing). The first
 step a Simulation takes is the one right after a cut (its graphs are recorded then). Prints the medians of each
 kind of step and writes ``steps.json``. benchmarks.step_after_cut_profile says where the Python time goes;
@@ -28,16 +28,8 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    record_from, eager_cycles = None, "--eager-cycles" in argv  # an A/B of the recordings themselves
-    if eager_cycles:
-        argv.remove("--eager-cycles")
-    if "--record-from-solve" in argv:
-        at = argv.index("--record-from-solve")
-        record_from = argv[at + 1] if at + 1 < len(argv) else ""
-        argv = argv[:at] + argv[at + 2:]
-        if not record_from.isdigit() or int(record_from) < 1:
-            print(__doc__)
-            return 2
+    first_eager, eager_cycles = "--first-solve-eager" in argv, "--eager-cycles" in argv  # an A/B of the recordings
+    argv = [a for a in argv if a not in ("--first-solve-eager", "--eager-cycles")]
     if len(argv) not in (2, 3):
         print(__doc__)
         return 2
@@ -114,7 +106,16 @@ def main(argv=None) -> int:
     import simulate.kernels.pcg as pcg
     import simulate.preconditioner as preconditioner
 
-    record_from_solve, run_as_graph = pcg.RECORD_FROM_SOLVE, preconditioner.run_as_graph
+    advance, run_as_graph = pcg.PCG._advance, preconditioner.run_as_graph
+    solves: dict[int, int] = {}  # per PCG object, the solves begun (a solve's first block has first=True)
+
+    def first_solve_eager(self, apply, precond, x, count, first):
+        if first:
+            solves[id(self)] = solves.get(id(self), 0) + 1
+        if solves.get(id(self)) == 1:  # this object's first solve: its blocks launched one by one
+            self._iterations(apply, precond, x, count)
+            return
+        advance(self, apply, precond, x, count, first)
 
     def eager_cycle(dev, graphs, cycle, r, z):
         if not graphs and not dev.is_capturing:  # no graph recorded for this cycle yet: run it as it is
@@ -122,8 +123,8 @@ def main(argv=None) -> int:
             return
         run_as_graph(dev, graphs, cycle, r, z)
 
-    if record_from is not None:
-        pcg.RECORD_FROM_SOLVE = int(record_from)
+    if first_eager:
+        pcg.PCG._advance = first_solve_eager
     users = [m for m in list(sys.modules.values()) if getattr(m, "run_as_graph", None) is run_as_graph]
     if eager_cycles:  # every module that calls it by name (the cycles, the deflation's wrapper, AMG's)
         for module in users:
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
                 return rc
     finally:
         wp.launch, wp.capture_launch = launch, replay
-        pcg.RECORD_FROM_SOLVE = record_from_solve
+        pcg.PCG._advance = advance
         for module in users:
             module.run_as_graph = run_as_graph
         simulation.Simulation.step, simulation.Simulation._preconditioner = step, made

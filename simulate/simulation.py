@@ -19,7 +19,6 @@ element, so cutting can add DoFs by growing these arrays.
 from __future__ import annotations
 
 import time
-import weakref
 from dataclasses import dataclass
 from functools import partial
 
@@ -167,18 +166,13 @@ def step_coefficients(settings: SolverSettings) -> tuple[float, float]:
     return 0.0, 1.0
 
 
-def _weakly(method):
-    """``method`` (an object's bound method) as a callable that does not keep the object alive: what a
-    Simulation hands to the objects it owns, so that no reference cycle leaves a cut's old Simulation, its device
-    arrays and graphs, to the collector (which freed them in the steps after, at moments of its choosing)."""
-    ref, name = weakref.WeakMethod(method), method.__qualname__  # the closure holds no reference to the method
-
-    def call(*args, **kwargs):
-        bound = ref()
-        if bound is None:
-            raise ReferenceError(f"{name}: its object is gone")
-        return bound(*args, **kwargs)
-    return call
+def host_product(operator, vec3, device, x: np.ndarray) -> np.ndarray:
+    """``operator``'s A x on host arrays (N, 3) of float64 (the deflation's probes). Bound with
+    functools.partial it holds the operator alone, not the Simulation that owns the deflation: no reference cycle
+    leaves a cut's old Simulation, its device arrays and graphs, to the collector."""
+    out = wp.array(np.zeros_like(x, dtype=np.float64), dtype=vec3, device=device)
+    operator.apply(wp.array(np.ascontiguousarray(x, dtype=np.float64), dtype=vec3, device=device), out)
+    return out.numpy()
 
 
 class Simulation:
@@ -324,6 +318,7 @@ class Simulation:
                 mesh.nodes, mesh.hexes, mesh.material, mesh.scale, K_ref, nodal_mass, independent,
                 c.matrix(self.n_nodes) if self.n_hanging else None, self.c_mass, self.c_stiff)
             self.setup_ms["hierarchy"] = 1e3 * (time.perf_counter() - started)
+        probe = partial(host_product, self._A, self.k.vec3, dev)  # A x on the host, with the current rotations
         #: the rigid motions of small stiff clusters, deflated around the preconditioner (simulate.deflation)
         self.deflation = None
         #: the stiff materials' components the deflation's clusters come from (a cut updates them where it cut)
@@ -337,12 +332,12 @@ class Simulation:
             try:
                 self.deflation = build_deflation(
                     mesh.nodes, mesh.hexes, mesh.material, moduli, independent,
-                    c.matrix(self.n_nodes) if self.n_hanging else None, self._apply_host,
+                    c.matrix(self.n_nodes) if self.n_hanging else None, probe,
                     components=self.stiff_components)
             except ValueError as e:  # too many clusters for a dense E^-1: go on without, and say so
                 self.notes.append(str(e))
         #: the deflation's modes as the rotations leave them, probed once per state for every precision's cycle
-        self._turned = TurnedModes(self.deflation, _weakly(self._apply_host), dev) if (
+        self._turned = TurnedModes(self.deflation, probe, dev) if (
             self.deflation is not None and settings.corotational) else None
         self._cycles: dict = {}
         self._fine_lambda = None
@@ -493,12 +488,6 @@ class Simulation:
                                          for_cuts=cut_from is not None)
         return HybridCoupling(self, self.overlap, s.coupling_iterations, s.coupling_tolerance,
                               memory=s.coupling_memory, warmup=s.coupling_warmup)
-
-    def _apply_host(self, x: np.ndarray) -> np.ndarray:
-        """A x on host arrays (N, 3), the float64 operator with the current rotations (the deflation's probes)."""
-        out = self.vec3_array(np.zeros((self.n_nodes, 3)))
-        self._A.apply(self.vec3_array(x), out)
-        return out.numpy()
 
     @property
     def step_operator(self) -> WarpedStiffnessOperator:

@@ -1275,12 +1275,12 @@ def _cut_runs(case: str):
     from simulate.cut_stepper import CuttingStepper
     from simulate.octree import octree_hex_mesh
 
-    bc = BoundaryConditions(constraints=(Constraint(Selection(face="xmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
+    held = "zmin" if case == "co-rotational multigrid, deflated" else "xmin"
+    bc = BoundaryConditions(constraints=(Constraint(Selection(face=held)),), gravity=Gravity((0.0, 0.0, -9.81)))
     if case == "co-rotational multigrid, deflated":
         from benchmarks.bench_cut import layered_block, square_blade
 
         blade, dt = square_blade(8, 60), 1.0 / 60.0
-        bc = BoundaryConditions(constraints=(Constraint(Selection(face="zmin")),), gravity=Gravity((0.0, 0.0, -9.81)))
         settings = SolverSettings(analysis="dynamic", dt=dt, steps=4, tolerance=1e-6, precision="float32",
                                   preconditioner="multigrid")
         return CuttingStepper(layered_block(8), bc, settings,

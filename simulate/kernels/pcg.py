@@ -50,13 +50,6 @@ REASONS = (CONVERGED, ITERATION_CAP, BREAKDOWN, NON_FINITE, STAGNATION)
 #: residual norm itself rises 100x and more on a stiff cantilever before it falls)
 _GROWTH = 1e12
 
-#: a PCG records its blocks of iterations as graphs from this solve on (counted per PCG object); those before
-#: launch them one by one. 1: a blade that cuts at every step makes a new Simulation, and so a new PCG, per step,
-#: and 2 (no recording in a first solve) looked faster once but was not in turn: steak_cut's step right after a
-#: cut 29.5 / 30.1 ms at 2 against 23.5 / 23.0 ms at 1 (H200, benchmarks.step_after_cut_timing
-#: --record-from-solve, alternated; benchmarks/RESULTS.md). Kept as a knob for that A/B and gpu_check.
-RECORD_FROM_SOLVE = 1
-
 #: threads per block of the tiled (CUDA) inner product
 DOT_BLOCK = 256
 _DOT_BLOCK = wp.constant(DOT_BLOCK)  # the same, for kernels
@@ -258,7 +251,6 @@ class PCG:
         self._x_low = wp.zeros(n, dtype=vec3, device=device)  # solve_reliable's correction since its last update
         self._high = None
         self._graphs: dict = {}
-        self.solves = 0  #: solve and solve_reliable calls so far (blocks are recorded from RECORD_FROM_SOLVE on)
         self.capture_failures: list[str] = []  #: why a block of iterations could not be captured as a graph
 
     def _iterations(self, apply, precond, x, count: int) -> None:
@@ -275,11 +267,10 @@ class PCG:
             wp.launch(k.count_and_shift, dim=1, device=dev, inputs=[self.state, self.prev_rr, self.counter])
 
     def _advance(self, apply, precond, x, count: int, first: bool) -> None:
-        """``count`` iterations; on CUDA, from this object's RECORD_FROM_SOLVE-th solve on, a full block replays
-        as a captured graph (the arrays are the same every solve, and the iterations read their scalars from
-        the device), but the ``first`` block of a solve of a kind never launched on the device before, which
-        loads the modules."""
-        if not (self.device.is_cuda and count == self.check_every and self.solves >= RECORD_FROM_SOLVE):
+        """``count`` iterations; on CUDA a full block replays as a captured graph (the arrays are the same every
+        solve, and the iterations read their scalars from the device), but the ``first`` block of a solve of a
+        kind never launched on the device before, which loads the modules."""
+        if not (self.device.is_cuda and count == self.check_every):
             self._iterations(apply, precond, x, count)
             return
         key = (id(apply), id(precond), x.ptr)
@@ -323,7 +314,6 @@ class PCG:
         product and sets x to zero."""
         k, dev, n = self.k, self.device, self.n
         precond = as_preconditioner(preconditioner)
-        self.solves += 1
         self._inner(b, b, _BB)
         bb = float(self.state.numpy()[_BB])
         if not np.isfinite(bb):
@@ -398,7 +388,6 @@ class PCG:
         residual 1e6x above the last true one; ``y`` then holds the best solution reached."""
         dev = self.device
         precond = as_preconditioner(preconditioner)
-        self.solves += 1
         if self._high is None or self._high.device != dev:
             self._high = wp.zeros(1, dtype=wp.float64, device=dev)
         x = self._x_low
